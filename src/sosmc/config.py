@@ -1,0 +1,149 @@
+"""Reading and validating the TOML data files (vehicles, uncertainty sets, scenarios).
+
+Every accessor names the offending field in its error (``ConfigError``), so a user
+editing a file learns what to fix in one line.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError
+
+
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """Parse a TOML file, turning a missing or malformed file into a one-line ConfigError."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} file '{p}' does not exist; check the path")
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} file '{p}' is not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} file '{p}' cannot be read: {exc}") from None
+
+
+class Table:
+    """A TOML table being validated: tracks used keys so unknown ones are reported."""
+
+    def __init__(self, data: Any, where: str):
+        if not isinstance(data, dict):
+            raise ConfigError(f"'{where}' must be a table (got {type(data).__name__})")
+        self.data = data
+        self.where = where
+        self.used: set[str] = set()
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise ConfigError(f"missing required field '{self._name(key)}'")
+            return default
+        return self.data[key]
+
+    def table(self, key: str, required: bool = False) -> "Table":
+        value = self.raw(key, ... if required else {})
+        return Table(value, self._name(key))
+
+    def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
+        value = self.raw(key, default)
+        if not isinstance(value, str):
+            raise ConfigError(f"'{self._name(key)}' must be a string (got {value!r})")
+        if choices is not None and value not in choices:
+            raise ConfigError(
+                f"'{self._name(key)}' = {value!r} is unknown; choose one of {', '.join(choices)}"
+            )
+        return value
+
+    def number(
+        self,
+        key: str,
+        default: Any = ...,
+        *,
+        positive: bool = False,
+        nonnegative: bool = False,
+        integer: bool = False,
+    ) -> float:
+        value = self.raw(key, default)
+        return check_number(value, self._name(key), positive=positive, nonnegative=nonnegative, integer=integer)
+
+    def vector(self, key: str, length: int | tuple[int, ...], default: Any = ..., *, nonnegative: bool = False,
+               positive: bool = False) -> np.ndarray:
+        value = self.raw(key, default)
+        return check_vector(value, self._name(key), length, nonnegative=nonnegative, positive=positive)
+
+    def matrix(self, key: str, shape: tuple[int, int], default: Any = ...) -> np.ndarray:
+        value = self.raw(key, default)
+        return check_matrix(value, self._name(key), shape)
+
+    def finish(self) -> None:
+        """Reject keys that were never read: a typo must not be silently ignored."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(
+                f"unknown key '{self._name(unknown[0])}'; remove it or check the spelling"
+            )
+
+
+def check_number(value: Any, name: str, *, positive=False, nonnegative=False, integer=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"'{name}' must be a number (got {value!r})")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(f"'{name}' must be finite (got {value!r})")
+    if positive and v <= 0:
+        raise ConfigError(f"'{name}' must be > 0 (got {value!r})")
+    if nonnegative and v < 0:
+        raise ConfigError(f"'{name}' must be >= 0 (got {value!r})")
+    if integer and v != int(v):
+        raise ConfigError(f"'{name}' must be a whole number (got {value!r})")
+    return v
+
+
+def check_vector(value: Any, name: str, length: int | tuple[int, ...], *, nonnegative=False,
+                 positive=False) -> np.ndarray:
+    lengths = (length,) if isinstance(length, int) else tuple(length)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and lengths:
+        value = [value] * lengths[0]
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"'{name}' must be a list of numbers (got {value!r})")
+    if len(value) not in lengths:
+        want = " or ".join(str(n) for n in lengths)
+        raise ConfigError(f"'{name}' must have {want} entries (got {len(value)})")
+    out = np.array([check_number(v, f"{name}[{i}]") for i, v in enumerate(value)], dtype=float)
+    if nonnegative and np.any(out < 0):
+        raise ConfigError(f"'{name}' entries must be >= 0 (got {list(value)})")
+    if positive and np.any(out <= 0):
+        raise ConfigError(f"'{name}' entries must be > 0 (got {list(value)})")
+    return out
+
+
+def check_matrix(value: Any, name: str, shape: tuple[int, int]) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or len(value) != shape[0]:
+        raise ConfigError(f"'{name}' must be a {shape[0]}x{shape[1]} matrix (a list of {shape[0]} rows)")
+    rows = [check_vector(row, f"{name}[{i}]", shape[1]) for i, row in enumerate(value)]
+    return np.stack(rows)
+
+
+def diagonal_or_matrix(table: Table, key: str, n: int, default: Any = ...) -> np.ndarray:
+    """A weight given as a scalar, an n-vector (its diagonal) or a full n x n matrix."""
+    value = table.raw(key, default)
+    name = table._name(key)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return check_number(value, name) * np.eye(n)
+    if isinstance(value, (list, tuple)) and value and isinstance(value[0], (list, tuple)):
+        return check_matrix(value, name, (n, n))
+    return np.diag(check_vector(value, name, n))

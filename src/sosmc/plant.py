@@ -1,0 +1,264 @@
+"""The simulated plant: the vehicle plus a parametric uncertainty the controller does not know (SPEC §3).
+
+The plant's state is the free-DOF part of x = [nu; eta] (SPEC §1, §2: locked DOFs
+stay 0 and their rows and columns are removed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from importlib import resources
+from typing import Any
+
+import jax
+import numpy as np
+
+from ._jax import jnp
+from .config import Table, check_number, check_vector, read_toml
+from .errors import ConfigError
+from .linalg import solve_spd
+from .vehicle import NU_NAMES, Vehicle, coriolis_force, damping_force, kinematics, restoring, rigid_body_mass
+
+UNCERTAINTY_KINDS = ("none", "reference", "table2", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class Uncertainty:
+    """Deviations of the plant from the nominal vehicle (a JAX pytree; all zeros = nominal).
+
+    Time-varying terms are scaled by e(t) = amplitude |sin(frequency t)|:
+    ``payload`` (6, added to diag M), ``d_mass`` (kg), ``d_r_G`` (3, m), ``d_inertia`` (3),
+    ``d_added_mass`` (6, diagonal of M_A). Constant terms: ``d_quad`` (6, extra quadratic
+    drag), ``d_restoring`` (N m, extra metacentric moment), ``d_coriolis`` (6x6x6 tensor T,
+    Delta C(nu)_ij = sum_k T_ijk nu_k).
+    """
+
+    amplitude: jax.Array
+    frequency: jax.Array
+    payload: jax.Array
+    d_mass: jax.Array
+    d_r_G: jax.Array
+    d_inertia: jax.Array
+    d_added_mass: jax.Array
+    d_quad: jax.Array
+    d_restoring: jax.Array
+    d_coriolis: jax.Array
+
+    @staticmethod
+    def zero() -> "Uncertainty":
+        z = lambda *s: jnp.zeros(s)  # noqa: E731
+        return Uncertainty(
+            amplitude=jnp.asarray(1.0), frequency=jnp.asarray(1.0), payload=z(6), d_mass=jnp.asarray(0.0),
+            d_r_G=z(3), d_inertia=z(3), d_added_mass=z(6), d_quad=z(6), d_restoring=jnp.asarray(0.0),
+            d_coriolis=z(6, 6, 6),
+        )
+
+    def replace(self, **changes) -> "Uncertainty":
+        return dataclasses.replace(self, **changes)
+
+    def __add__(self, other: "Uncertainty") -> "Uncertainty":
+        """Combine two deviation sets (amplitude and frequency taken from ``self``)."""
+        return jax.tree_util.tree_map(lambda a, b: a + b, self, other).replace(
+            amplitude=self.amplitude, frequency=self.frequency
+        )
+
+
+jax.tree_util.register_dataclass(
+    Uncertainty,
+    data_fields=[f.name for f in dataclasses.fields(Uncertainty)],
+    meta_fields=[],
+)
+
+
+# --------------------------------------------------------------------------- plant equations
+def excitation(unc: Uncertainty, t):
+    """e(t) = amplitude |sin(frequency t)| (SPEC §3; Fig. 3's payload profile)."""
+    return unc.amplitude * jnp.abs(jnp.sin(unc.frequency * t))
+
+
+def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
+    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model (full 6-vectors).
+
+    ``smooth`` replaces D by the paper's D_mod (|nu_i| -> nu_i tanh nu_i).
+    """
+    return (
+        coriolis_force(veh.M, nu)
+        + damping_force(veh.D_L, veh.d_quad, nu, smooth)
+        + restoring(veh.W, veh.B_f, veh.r_G, veh.r_B, eta)
+    )
+
+
+def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f):
+    """State derivative x' of the true plant (Eq. 1-2 with the deviations of ``unc``), free DOFs only."""
+    n = veh.n_free
+    nu, eta = veh.expand(x[:n]), veh.expand(x[n:])
+    e = excitation(unc, t)
+    mass = veh.mass + unc.d_mass * e
+    r_G = veh.r_G + unc.d_r_G * e
+    M_c = rigid_body_mass(mass, r_G, veh.inertia + jnp.diag(unc.d_inertia) * e) + veh.M_A + jnp.diag(
+        unc.d_added_mass
+    ) * e
+    M = M_c + jnp.diag(unc.payload) * e
+    W = veh.W + unc.d_mass * e * veh.g0
+    theta, phi = eta[4], eta[3]
+    extra_restoring = unc.d_restoring * jnp.stack(
+        [0.0 * theta, 0.0 * theta, 0.0 * theta, jnp.cos(theta) * jnp.sin(phi), jnp.sin(theta), 0.0 * theta]
+    )
+    dC_nu = jnp.einsum("ijk,k,j->i", unc.d_coriolis, nu, nu)
+    n_force = (
+        coriolis_force(M_c, nu)
+        + dC_nu
+        + damping_force(veh.D_L, veh.d_quad + unc.d_quad, nu)
+        + restoring(W, veh.B_f, r_G, veh.r_B, eta)
+        + extra_restoring
+    )
+    nu_dot = solve_spd(veh.reduce_matrix(M), veh.reduce(veh.B @ f - n_force))
+    eta_dot = veh.reduce(kinematics(eta, nu))
+    return jnp.concatenate([nu_dot, eta_dot])
+
+
+def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False):
+    """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only."""
+    n = veh.n_free
+    nu, eta = veh.expand(x[:n]), veh.expand(x[n:])
+    nu_dot = solve_spd(veh.reduce_matrix(veh.M), veh.reduce(veh.B @ f - nominal_forces(veh, nu, eta, smooth)))
+    return jnp.concatenate([nu_dot, veh.reduce(kinematics(eta, nu))])
+
+
+# --------------------------------------------------------------------------- named sets
+_TERM = re.compile(r"[+-]?[^+-]+")
+
+
+def parse_linear_form(text: str, where: str) -> np.ndarray:
+    """'-16v+5.88p' -> coefficients on (u, v, w, p, q, r)."""
+    out = np.zeros(6)
+    s = text.replace(" ", "")
+    if s in ("", "0", "+0", "-0"):
+        return out
+    pos = 0
+    for m in _TERM.finditer(s):
+        if m.start() != pos:
+            break
+        pos = m.end()
+        term = m.group(0)
+        var = term[-1]
+        if var not in NU_NAMES:
+            try:
+                if float(term) == 0.0:
+                    continue
+            except ValueError:
+                pass
+            raise ConfigError(
+                f"'{where}' = {text!r}: each term must be a number times one of u, v, w, p, q, r"
+            )
+        coef = term[:-1]
+        try:
+            c = float(coef + "1") if coef in ("", "+", "-") else float(coef)
+        except ValueError:
+            raise ConfigError(f"'{where}' = {text!r}: cannot read the coefficient {coef!r}") from None
+        out[NU_NAMES.index(var)] += c
+    if pos != len(s):
+        raise ConfigError(f"'{where}' = {text!r} is not a linear form in u, v, w, p, q, r")
+    return out
+
+
+def _coriolis_tensor(value: Any, where: str) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 6 or any(not isinstance(r, list) or len(r) != 6 for r in value):
+        raise ConfigError(f"'{where}' must be a 6x6 matrix of strings such as \"10w\" or \"-16v+5.88p\"")
+    T = np.zeros((6, 6, 6))
+    for i, row in enumerate(value):
+        for j, entry in enumerate(row):
+            if isinstance(entry, (int, float)) and not isinstance(entry, bool):
+                if entry != 0:
+                    raise ConfigError(f"'{where}[{i}][{j}]' must be linear in the velocities, e.g. \"10w\"")
+                continue
+            if not isinstance(entry, str):
+                raise ConfigError(f"'{where}[{i}][{j}]' must be a string such as \"10w\"")
+            T[i, j] = parse_linear_form(entry, f"{where}[{i}][{j}]")
+    return T
+
+
+def uncertainty_from_table(t: Table) -> Uncertainty:
+    """Read the deviation fields of an uncertainty table (the format of presets/uncertainty.toml)."""
+    z = Uncertainty.zero()
+    t.string("description", "")
+    unc = Uncertainty(
+        amplitude=jnp.asarray(t.number("amplitude", 1.0, nonnegative=True)),
+        frequency=jnp.asarray(t.number("frequency", 1.0, nonnegative=True)),
+        payload=jnp.asarray(t.vector("payload", 6, list(np.asarray(z.payload)), nonnegative=True)),
+        d_mass=jnp.asarray(t.number("mass", 0.0)),
+        d_r_G=jnp.asarray(t.vector("r_G", 3, [0.0] * 3)),
+        d_inertia=jnp.asarray(t.vector("inertia", 3, [0.0] * 3)),
+        d_added_mass=jnp.asarray(t.vector("added_mass", 6, [0.0] * 6)),
+        d_quad=jnp.asarray(t.vector("quadratic_drag", 6, [0.0] * 6, nonnegative=True)),
+        d_restoring=jnp.asarray(t.number("restoring_moment", 0.0)),
+        d_coriolis=jnp.asarray(
+            _coriolis_tensor(t.raw("coriolis"), t._name("coriolis")) if t.has("coriolis") else np.zeros((6, 6, 6))
+        ),
+    )
+    return unc
+
+
+def _preset_sets() -> dict[str, Any]:
+    path = resources.files("sosmc") / "presets" / "uncertainty.toml"
+    with resources.as_file(path) as p:
+        return read_toml(p, "uncertainty")
+
+
+def named_uncertainty(kind: str, *, seed: int = 0, amplitude: float = 1.0,
+                      scale: tuple[float, float] | None = None, table2_scale: float | None = None) -> Uncertainty:
+    """The named sets of SPEC §3: ``none``, ``reference``, ``table2`` (times ``amplitude``), ``random`` (``seed``)."""
+    if kind not in UNCERTAINTY_KINDS:
+        raise ConfigError(f"unknown uncertainty '{kind}'; choose one of {', '.join(UNCERTAINTY_KINDS)}")
+    if kind == "none":
+        return Uncertainty.zero()
+    sets = _preset_sets()
+    if kind == "reference":
+        return uncertainty_from_table(Table(sets["reference"], "reference"))
+    if kind == "table2":
+        tab = Table(sets["table2"], "table2")
+        return uncertainty_from_table(tab).replace(amplitude=jnp.asarray(check_number(amplitude, "amplitude", nonnegative=True)))
+    rnd = Table(sets["random"], "random")
+    rnd.string("description", "")
+    lo, hi = scale if scale is not None else rnd.vector("scale", 2)
+    t2 = table2_scale if table2_scale is not None else rnd.number("table2_scale", nonnegative=True)
+    return draw_random(jax.random.PRNGKey(int(seed)), random_bounds(lo, hi, t2))
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomBounds:
+    """Bounds of the ``random`` set: reference coefficients times U[lo, hi], Table 2 deviations times U[-s, s]."""
+
+    reference: Uncertainty
+    table2: Uncertainty
+    lo: float
+    hi: float
+    table2_scale: float
+
+
+def random_bounds(lo: float = 0.0, hi: float = 2.0, table2_scale: float = 1.0) -> RandomBounds:
+    lo, hi = float(lo), float(hi)
+    if not (0.0 <= lo <= hi):
+        raise ConfigError(f"random uncertainty scale must satisfy 0 <= lo <= hi (got [{lo}, {hi}])")
+    if table2_scale < 0:
+        raise ConfigError(f"random uncertainty table2_scale must be >= 0 (got {table2_scale})")
+    return RandomBounds(named_uncertainty("reference"), named_uncertainty("table2"), lo, hi, float(table2_scale))
+
+
+def draw_random(key, bounds: RandomBounds) -> Uncertainty:
+    """One plant from the ``random`` set (jit- and vmap-able in ``key``)."""
+    ref, t2 = bounds.reference, bounds.table2
+    fields = ["payload", "d_quad", "d_restoring", "d_coriolis", "d_mass", "d_r_G", "d_inertia", "d_added_mass"]
+    keys = dict(zip(fields, jax.random.split(key, len(fields))))
+    out = {}
+    for name in ["payload", "d_quad", "d_restoring", "d_coriolis"]:
+        base = getattr(ref, name)
+        u = jax.random.uniform(keys[name], jnp.shape(base), minval=bounds.lo, maxval=bounds.hi)
+        out[name] = base * u
+    for name in ["d_mass", "d_r_G", "d_inertia", "d_added_mass"]:
+        base = getattr(t2, name)
+        s = bounds.table2_scale
+        u = jax.random.uniform(keys[name], jnp.shape(base), minval=-s, maxval=s)
+        out[name] = base * u
+    return Uncertainty(amplitude=jnp.asarray(1.0), frequency=jnp.asarray(1.0), **out)

@@ -1,0 +1,151 @@
+"""Reference trajectories t -> eta_d(t) with exact derivatives (SPEC §4).
+
+eta_d' and eta_d'' come from forward-mode automatic differentiation, never finite
+differences; the desired body velocity is nu_d = J(eta_d)^-1 eta_d' on the free DOFs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from ._jax import jnp
+from .config import Table
+from .errors import ConfigError
+from .vehicle import Vehicle, jacobian
+
+REFERENCE_KINDS = ("depth", "heading", "lawnmower")
+YAW_MODES = ("series", "tangent")
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """A reference trajectory (pytree). ``params`` meaning depends on the static ``kind``:
+
+    - ``depth`` (§4.1): [surge_speed, heave_speed, pitch]  -> x = a t, z = b t, theta = c
+    - ``heading`` (§4.2): [x_speed, y_speed, yaw]           -> x = a t, y = b t, psi = c (step at t = 0)
+    - ``lawnmower`` (§4.3): [W, S, depth] -> x = 2.5 sin(0.1t) + 0.25 (S/15) t, y = (W/2) cos(0.05t), z = depth
+      and psi from the N-term series (``yaw = "series"``, radians) or the path tangent.
+    Angles in radians, speeds in m/s.
+    """
+
+    params: jax.Array
+    yaw_coeffs: jax.Array
+    kind: str = dataclasses.field(default="depth", metadata=dict(static=True))
+    yaw: str = dataclasses.field(default="series", metadata=dict(static=True))
+
+    def replace(self, **changes) -> "Reference":
+        return dataclasses.replace(self, **changes)
+
+
+jax.tree_util.register_dataclass(Reference, data_fields=["params", "yaw_coeffs"], meta_fields=["kind", "yaw"])
+
+
+def lawnmower_yaw_coefficients(terms: int = 100) -> np.ndarray:
+    """a_n of psi_d(t) = sum_n a_n sin(n t / 20) (SPEC §4, the authors' form, radians)."""
+    n = np.arange(1, terms + 1, dtype=float)
+    return (
+        ((64 * np.pi**2 / (5 * n) - 40 * np.pi / n) * np.sin(n * np.pi / 10) - (32 * np.pi / n**2) * np.cos(n * np.pi / 10))
+        * np.sin(n * np.pi / 2)
+        / (20 * np.pi)
+    )
+
+
+def depth_reference(surge_speed=0.25, heave_speed=0.09, pitch_deg=20.0) -> Reference:
+    return Reference(jnp.array([surge_speed, heave_speed, np.radians(pitch_deg)]), jnp.zeros(1), "depth")
+
+
+def heading_reference(x_speed=0.25, y_speed=0.144, yaw_deg=30.0) -> Reference:
+    return Reference(jnp.array([x_speed, y_speed, np.radians(yaw_deg)]), jnp.zeros(1), "heading")
+
+
+def lawnmower_reference(width=25.0, spacing=15.0, depth=50.0, yaw="series", terms=100) -> Reference:
+    if yaw not in YAW_MODES:
+        raise ConfigError(f"unknown lawn-mower yaw '{yaw}'; choose one of {', '.join(YAW_MODES)}")
+    return Reference(
+        jnp.array([width, spacing, depth]), jnp.asarray(lawnmower_yaw_coefficients(int(terms))), "lawnmower", yaw
+    )
+
+
+def _lawnmower_xy(p, t):
+    W, S = p[0], p[1]
+    return jnp.stack([2.5 * jnp.sin(0.1 * t) + 0.25 * (S / 15.0) * t, 0.5 * W * jnp.cos(0.05 * t)])
+
+
+def eta_d(ref: Reference, t):
+    """Desired NED pose eta_d(t) = [x, y, z, phi, theta, psi] (SPEC §4)."""
+    p = ref.params
+    t = jnp.asarray(t, dtype=float)
+    zero = 0.0 * t
+    if ref.kind == "depth":
+        return jnp.stack([p[0] * t, zero, p[1] * t, zero, zero + p[2], zero])
+    if ref.kind == "heading":
+        return jnp.stack([p[0] * t, p[1] * t, zero, zero, zero, zero + p[2]])
+    if ref.kind == "lawnmower":
+        xy = _lawnmower_xy(p, t)
+        if ref.yaw == "series":
+            n = jnp.arange(1, ref.yaw_coeffs.shape[0] + 1, dtype=float)
+            psi = jnp.sum(ref.yaw_coeffs * jnp.sin(n * t / 20.0))
+        else:
+            vx, vy = jax.jvp(lambda s: _lawnmower_xy(p, s), (t,), (jnp.ones_like(t),))[1]
+            psi = jnp.arctan2(vy, vx)
+        return jnp.stack([xy[0], xy[1], zero + p[2], zero, zero, psi])
+    raise ConfigError(f"unknown reference kind '{ref.kind}'; choose one of {', '.join(REFERENCE_KINDS)}")
+
+
+class RefPoint(NamedTuple):
+    """The reference at one instant, on the free DOFs: eta_d, eta_d', nu_d, nu_d' (each length n_free)."""
+
+    eta: jax.Array
+    eta_dot: jax.Array
+    nu: jax.Array
+    nu_dot: jax.Array
+
+    @property
+    def x(self):
+        """x_d = [nu_d; eta_d] (Eq. 20)."""
+        return jnp.concatenate([self.nu, self.eta])
+
+
+def _nu_d(veh: Vehicle, ref: Reference, t):
+    eta, eta_dot = jax.jvp(lambda s: eta_d(ref, s), (t,), (jnp.ones_like(t),))
+    J_r = veh.reduce_matrix(jacobian(eta))
+    return jnp.linalg.solve(J_r, veh.reduce(eta_dot)), (eta, eta_dot)
+
+
+def reference_point(veh: Vehicle, ref: Reference, t) -> RefPoint:
+    """eta_d, eta_d' and nu_d = J_r(eta_d)^-1 eta_d', nu_d' at time t, all exact (forward-mode AD)."""
+    t = jnp.asarray(t, dtype=float)
+    (nu, (eta, eta_dot)), (nu_dot, _) = jax.jvp(lambda s: _nu_d(veh, ref, s), (t,), (jnp.ones_like(t),))
+    return RefPoint(veh.reduce(eta), veh.reduce(eta_dot), nu, nu_dot)
+
+
+def reference_from_table(t: Table) -> Reference:
+    """Build a Reference from a scenario's [reference] table."""
+    kind = t.string("kind", choices=REFERENCE_KINDS)
+    if kind == "depth":
+        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), t.number("pitch_deg", 20.0))
+    elif kind == "heading":
+        ref = heading_reference(t.number("x_speed", 0.25), t.number("y_speed", 0.144), t.number("yaw_deg", 30.0))
+    else:
+        ref = lawnmower_reference(
+            t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True),
+            t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
+            int(t.number("terms", 100, positive=True, integer=True)),
+        )
+    t.finish()
+    return ref
+
+
+def reference_to_dict(ref: Reference) -> dict:
+    """The inverse of reference_from_table (for writing scenario files)."""
+    p = [float(v) for v in np.asarray(ref.params)]
+    if ref.kind == "depth":
+        return {"kind": "depth", "surge_speed": p[0], "heave_speed": p[1], "pitch_deg": float(np.degrees(p[2]))}
+    if ref.kind == "heading":
+        return {"kind": "heading", "x_speed": p[0], "y_speed": p[1], "yaw_deg": float(np.degrees(p[2]))}
+    return {"kind": "lawnmower", "width": p[0], "spacing": p[1], "depth": p[2], "yaw": ref.yaw,
+            "terms": int(ref.yaw_coeffs.shape[0])}

@@ -1,0 +1,314 @@
+"""Scenarios: vehicle + uncertainty + reference + controller gains + horizon, as TOML (SPEC §4, §9).
+
+The built-in scenarios in ``sosmc/scenarios/*.toml`` are in exactly the format a user
+writes; ``Scenario.to_toml`` writes one back (``sosmc tune`` uses it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._jax import jnp
+from .config import Table, check_vector, diagonal_or_matrix, read_toml
+from .control.smc import COSTATE_MODES, CONTROLLER_KINDS, SURFACES, Controller, prepare
+from .errors import ConfigError
+from .plant import UNCERTAINTY_KINDS, Uncertainty, named_uncertainty
+from .reference import Reference, eta_d, reference_from_table, reference_to_dict
+from .vehicle import Vehicle, load_vehicle
+
+PAPER_SCENARIOS = ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20")
+
+
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """Controller settings as written in a scenario file (per DOF X, Y, Z, K, M, N where vectors)."""
+
+    lam: tuple[float, ...]
+    delta: tuple[float, ...]
+    S1: np.ndarray
+    S2: np.ndarray
+    gamma: float = 1.5
+    Q: np.ndarray = dataclasses.field(default_factory=lambda: 2.0 * np.eye(12))
+    U: Any = 1.0
+    costate: str = "windowed"
+    window: float = 1.0
+    horizon: float = 2.0
+    prediction_dt: float = 0.1
+    surface: str = "ned"
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    vehicle_spec: str
+    vehicle: Vehicle
+    reference: Reference
+    gains: Gains
+    t_final: float
+    dt: float
+    uncertainty: str = "reference"
+    seed: int = 0
+    amplitude: float = 1.0
+    nu0: tuple[float, ...] = (0.0,) * 6
+    position0: tuple[float, float, float] | None = (0.0, 0.0, 0.0)
+    attitude0_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    control_dt: float | None = None
+    paper: dict = dataclasses.field(default_factory=dict)
+    source: str = ""
+
+    def replace(self, **changes) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+    # -- pieces for the simulation
+    def plant_uncertainty(self, kind: str | None = None, seed: int | None = None) -> Uncertainty:
+        return named_uncertainty(kind or self.uncertainty, seed=self.seed if seed is None else seed,
+                                 amplitude=self.amplitude)
+
+    def initial_state(self) -> jnp.ndarray:
+        """x0 on the free DOFs; ``position0 = None`` means start on the reference pose eta_d(0)."""
+        veh = self.vehicle
+        if self.position0 is None:
+            eta = np.asarray(eta_d(self.reference, 0.0))
+        else:
+            eta = np.array([*self.position0, *np.radians(self.attitude0_deg)])
+        nu = np.asarray(self.nu0)
+        return jnp.concatenate([veh.reduce(jnp.asarray(nu)), veh.reduce(jnp.asarray(eta))])
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
+    def controller(self, kind: str = "sosmc", costate: str | None = None) -> Controller:
+        """The prepared controller on the free DOFs (gains of this scenario)."""
+        if kind not in CONTROLLER_KINDS:
+            raise ConfigError(f"unknown controller '{kind}'; choose one of {', '.join(CONTROLLER_KINDS)}")
+        costate = costate or self.gains.costate
+        if costate not in COSTATE_MODES:
+            raise ConfigError(f"unknown costate mode '{costate}'; choose one of {', '.join(COSTATE_MODES)}")
+        veh, g = self.vehicle, self.gains
+        free = list(veh.free)
+        m = veh.B.shape[1]
+        delta = np.asarray(g.delta)
+        delta = delta[free] if delta.size == 6 and m != 6 else delta
+        xi = free + [6 + i for i in free]
+        U = np.asarray(g.U, dtype=float)
+        U = U * np.eye(m) if U.ndim == 0 else (np.diag(U) if U.ndim == 1 else U)
+        ctrl = Controller(
+            S1=jnp.asarray(g.S1[np.ix_(free, free)]), S2=jnp.asarray(g.S2[np.ix_(free, free)]),
+            lam=jnp.asarray(np.asarray(g.lam)[free]), gamma=jnp.asarray(g.gamma), delta=jnp.asarray(delta),
+            Q=jnp.asarray(np.asarray(g.Q)[np.ix_(xi, xi)]), U=jnp.asarray(U), kind=kind, costate=costate,
+            surface=g.surface, window=g.window, horizon=g.horizon, prediction_dt=g.prediction_dt,
+        )
+        ctrl = prepare(veh, ctrl)
+        if not np.all(np.isfinite(np.asarray(ctrl.A))):
+            raise ConfigError(f"scenario '{self.name}': S1 M^-1 B is singular; check 'controller.S1'")
+        return ctrl
+
+    # -- files
+    def to_dict(self) -> dict:
+        g = self.gains
+        d: dict[str, Any] = {
+            "name": self.name, "description": self.description, "vehicle": self.vehicle_spec,
+            "t_final": self.t_final, "dt": self.dt,
+        }
+        if self.control_dt is not None:
+            d["control_dt"] = self.control_dt
+        unc: dict[str, Any] = {"kind": self.uncertainty}
+        if self.uncertainty == "random":
+            unc["seed"] = self.seed
+        if self.uncertainty == "table2":
+            unc["amplitude"] = self.amplitude
+        d["uncertainty"] = unc
+        d["reference"] = reference_to_dict(self.reference)
+        init: dict[str, Any] = {"nu": list(self.nu0)}
+        if self.position0 is None:
+            init["from_reference"] = True
+        else:
+            init["position"] = list(self.position0)
+            init["attitude_deg"] = list(self.attitude0_deg)
+        d["initial"] = init
+        d["controller"] = {
+            "lambda": list(g.lam), "delta": list(g.delta), "S1": _diag_or_matrix(g.S1), "S2": _diag_or_matrix(g.S2),
+            "gamma": g.gamma, "Q": _diag_or_matrix(g.Q), "U": _diag_or_matrix(np.asarray(g.U, dtype=float)),
+            "costate": g.costate, "window": g.window, "horizon": g.horizon, "prediction_dt": g.prediction_dt,
+            "surface": g.surface,
+        }
+        if self.paper:
+            d["paper"] = dict(self.paper)
+        return d
+
+    def to_toml(self) -> str:
+        return dumps_toml(self.to_dict())
+
+    def write(self, path: str | Path) -> None:
+        atomic_write_text(path, self.to_toml())
+
+
+def _diag_or_matrix(A: np.ndarray):
+    A = np.asarray(A, dtype=float)
+    if A.ndim < 2:
+        return A.tolist() if A.ndim else float(A)
+    if np.allclose(A, np.diag(np.diag(A))):
+        dg = np.diag(A)
+        return float(dg[0]) if np.all(dg == dg[0]) else dg.tolist()
+    return A.tolist()
+
+
+# --------------------------------------------------------------------------- loading
+def builtin_names() -> list[str]:
+    files = resources.files("sosmc") / "scenarios"
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_path(name: str):
+    return resources.files("sosmc") / "scenarios" / f"{name}.toml"
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name (``sosmc scenarios`` lists them) or a scenario TOML file."""
+    s = str(name_or_path)
+    if s in builtin_names():
+        with resources.as_file(builtin_path(s)) as p:
+            return scenario_from_dict(read_toml(p, "scenario"), source=s, base=None)
+    if s.endswith(".toml") or os.sep in s or Path(s).exists():
+        return scenario_from_dict(read_toml(s, "scenario"), source=s, base=Path(s).resolve().parent)
+    raise ConfigError(
+        f"unknown scenario '{s}'; run 'sosmc scenarios' to list the built-in ones, or give a path to a .toml file"
+    )
+
+
+def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None) -> Scenario:
+    """Validate a parsed scenario document; every error names its field."""
+    top = Table(data, "")
+    name = top.string("name", Path(source).stem)
+    description = top.string("description", "")
+    vehicle_spec = top.string("vehicle", "auv150")
+    veh_path = vehicle_spec
+    if base is not None and (vehicle_spec.endswith(".toml") or "/" in vehicle_spec):
+        veh_path = str((base / vehicle_spec)) if not Path(vehicle_spec).is_absolute() else vehicle_spec
+    vehicle = load_vehicle(veh_path)
+    t_final = top.number("t_final", positive=True)
+    dt = top.number("dt", 0.01, positive=True)
+    control_dt = top.raw("control_dt", None)
+    if control_dt is not None:
+        control_dt = Table({"control_dt": control_dt}, "").number("control_dt", positive=True)
+        check_multiple(control_dt, dt, "control_dt")
+    check_multiple(t_final, dt, "t_final")
+
+    ut = top.table("uncertainty")
+    unc_kind = ut.string("kind", "reference", choices=UNCERTAINTY_KINDS)
+    seed = int(ut.number("seed", 0, nonnegative=True, integer=True))
+    amplitude = ut.number("amplitude", 1.0, nonnegative=True)
+    ut.finish()
+
+    reference = reference_from_table(top.table("reference", required=True))
+
+    it = top.table("initial")
+    nu0 = tuple(it.vector("nu", 6, [0.0] * 6))
+    if it.raw("from_reference", False) is True:
+        position0 = None
+        attitude0 = (0.0, 0.0, 0.0)
+    else:
+        position0 = tuple(it.vector("position", 3, [0.0] * 3))
+        attitude0 = tuple(it.vector("attitude_deg", 3, [0.0] * 3))
+    it.finish()
+    if any(abs(nu0[i]) > 0 for i in vehicle.locked):
+        raise ConfigError("'initial.nu' must be 0 on the vehicle's locked DOFs")
+
+    gains = gains_from_table(top.table("controller", required=True), vehicle)
+
+    pt = top.raw("paper", {})
+    if not isinstance(pt, dict):
+        raise ConfigError("'paper' must be a table of published values")
+    top.finish()
+    scn = Scenario(
+        name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
+        gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
+        position0=position0, attitude0_deg=attitude0, control_dt=control_dt, paper=pt, source=source,
+    )
+    scn.controller("sosmc")  # fails early on a singular surface
+    return scn
+
+
+def check_multiple(value: float, dt: float, name: str) -> None:
+    k = value / dt
+    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+        raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of dt = {dt:g}")
+
+
+def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
+    m = vehicle.B.shape[1]
+    lam = t.vector("lambda", 6, positive=False, nonnegative=True)
+    delta = t.vector("delta", (6, m) if m != 6 else 6, nonnegative=True)
+    S1 = diagonal_or_matrix(t, "S1", 6, 1.0)
+    S2 = diagonal_or_matrix(t, "S2", 6, 1.0)
+    gamma = t.number("gamma", 1.5, positive=True)
+    Q = diagonal_or_matrix(t, "Q", 12, 2.0)
+    U = diagonal_or_matrix(t, "U", m, 1.0)
+    costate = t.string("costate", "windowed", choices=COSTATE_MODES)
+    window = t.number("window", 1.0, positive=True)
+    horizon = t.number("horizon", 2.0, positive=True)
+    prediction_dt = t.number("prediction_dt", 0.1, positive=True)
+    surface = t.string("surface", "ned", choices=SURFACES)
+    t.finish()
+    for nm, W in (("Q", Q), ("U", U)):
+        if not np.allclose(W, W.T) or np.any(np.linalg.eigvalsh(0.5 * (W + W.T)) < -1e-12):
+            raise ConfigError(f"'controller.{nm}' must be symmetric positive semi-definite")
+    return Gains(tuple(lam), tuple(delta), S1, S2, gamma, Q, U, costate, window, horizon, prediction_dt, surface)
+
+
+# --------------------------------------------------------------------------- writing
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(d: dict, prefix: str = "") -> str:
+    """A minimal TOML writer for the nested tables of scenario files."""
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}{k}"
+        out += f"\n\n[{name}]\n" + dumps_toml(v, prefix=name + ".")
+    return out.strip() + "\n" if not prefix else out.strip()
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write(path, lambda p: Path(p).write_text(text))
+
+
+def atomic_write(path: str | Path, writer) -> None:
+    """Write via a temporary file in the same folder and rename, so a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        writer(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
