@@ -248,3 +248,81 @@ def divergence_message(veh: Vehicle, x, t: float) -> str:
         f"simulation diverged at t = {t:.2f} s: {cause}; last valid state {state}; pose {pose} (angles in deg). "
         "Try a smaller dt, smaller gains (delta, lambda) or a milder uncertainty"
     )
+
+
+# --------------------------------------------------------------------------- the user-level run
+class Run:
+    """One simulated closed loop: its settings, metrics and (optionally) the recorded time series."""
+
+    def __init__(self, scenario, controller: str, costate: str | None, uncertainty: str, seed: int,
+                 dt: float, t_final: float, outcome: Outcome, record_every: int):
+        self.scenario = scenario
+        self.controller = controller
+        self.costate = costate
+        self.uncertainty = uncertainty
+        self.seed = seed
+        self.dt = dt
+        self.t_final = t_final
+        self.outcome = outcome
+        self.record_every = record_every
+        from .metrics import scalar_metrics
+
+        self.metrics = scalar_metrics(outcome.metrics)
+        self.effort_input = np.asarray(outcome.metrics["effort_input"])
+        veh = scenario.vehicle
+        n = veh.n_free
+        xf = jnp.asarray(outcome.x_final)
+        self.final_nu = np.asarray(veh.expand(xf[:n]))
+        self.final_eta = np.asarray(veh.expand(xf[n:]))
+
+    def dataset(self):
+        """The recorded time series as an xarray Dataset with units and every setting as attributes."""
+        from .results import run_dataset
+
+        return run_dataset(self)
+
+    def to_netcdf(self, path) -> None:
+        from .results import write_netcdf
+
+        write_netcdf(self.dataset(), path)
+
+
+def simulate(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
+             seed: int | None = None, dt: float | None = None, t_final: float | None = None,
+             record: bool = True, record_every: int = 1) -> Run:
+    """Simulate a scenario (a :class:`~sosmc.scenario.Scenario` or its name/path) with SMC or SOSMC.
+
+    Overrides: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
+    with ``seed``), ``dt`` and ``t_final`` (s). Raises :class:`~sosmc.errors.DivergenceError`
+    when the state becomes non-finite or |theta| reaches 89 deg.
+    """
+    from .errors import ConfigError
+    from .scenario import check_multiple, load_scenario
+
+    scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    if dt is not None:
+        if not dt > 0:
+            raise ConfigError(f"dt must be > 0 (got {dt})")
+        scn = scn.replace(dt=float(dt))
+    if t_final is not None:
+        if not t_final > 0:
+            raise ConfigError(f"t_final must be > 0 (got {t_final})")
+        scn = scn.replace(t_final=float(t_final))
+    check_multiple(scn.t_final, scn.dt, "t_final")
+    if uncertainty is not None or seed is not None:
+        scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else int(seed))
+    ctrl = scn.controller(controller, costate)
+    control_every = 1
+    if scn.control_dt is not None:
+        check_multiple(scn.control_dt, scn.dt, "control_dt")
+        control_every = int(round(scn.control_dt / scn.dt))
+    n_steps = scn.n_steps
+    if record and n_steps % record_every:
+        raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
+    out = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state(), dt=scn.dt,
+                      n_steps=n_steps, record_every=record_every, control_every=control_every, record=record)
+    if bool(out.failed):
+        k = int(out.fail_step)
+        raise DivergenceError(divergence_message(scn.vehicle, out.x_final, k * scn.dt))
+    return Run(scn, controller, ctrl.costate if controller == "sosmc" else None, scn.uncertainty, scn.seed,
+               scn.dt, scn.t_final, out, record_every)
