@@ -152,6 +152,12 @@ def reproduce(
                   + ("" if no_figures else f" and {out / 'figures'}/"))
 
 
+# `sosmc montecarlo` (issue 3) lives in montecarlo.py
+from .montecarlo import register_cli as _register_montecarlo  # noqa: E402
+
+_register_montecarlo(app)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

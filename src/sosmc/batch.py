@@ -1,0 +1,251 @@
+"""Batched closed loops: B runs as one compiled, vectorised computation (``vmap`` of
+:func:`sosmc.simulate.closed_loop`).
+
+The runs may differ in the plant (an :class:`~sosmc.plant.Uncertainty` per run), the
+initial state, the gains (``lam``, ``delta``, ``gamma``, ``S1``, ``S2`` and the rest of the
+:class:`~sosmc.control.Controller` arrays) or the reference parameters (lane width,
+spacing, depth, speeds). Each of the four inputs is either shared by every run or carries
+a leading batch axis on every array leaf (name it in ``batched``).
+
+Large batches run in chunks of one fixed size (the last one padded), so a single
+compiled function serves every chunk; the chunk size follows a memory budget. Two
+output modes: ``"metrics"`` (the §8 running sums accumulated inside the loop, memory
+independent of the run length) and ``"trajectory"`` (every ``record_every``-th step).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, Iterable, NamedTuple, Sequence
+
+import jax
+import numpy as np
+
+from ._jax import jnp
+from .control.smc import Controller, prepare
+from .errors import ConfigError
+from .plant import Uncertainty
+from .reference import Reference
+from .simulate import closed_loop
+from .vehicle import Vehicle
+
+INPUTS = ("unc", "ref", "ctrl", "x0")
+MODES = ("metrics", "trajectory")
+DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk
+MAX_CHUNK = 4096
+
+
+class BatchResult(NamedTuple):
+    """Outputs of B runs as NumPy arrays with a leading run axis.
+
+    ``metrics``: dict of (B,) arrays (``effort_input`` is (B, m)); NaN where a run diverged.
+    ``failed``: (B,) bool; ``fail_step``: (B,) int, the first step whose result left the
+    model's validity (-1 if none), so the divergence time is ``fail_step * dt``.
+    ``x_final``: (B, 2n) the last valid state. ``records``: dict of (B, T, ...) arrays in
+    ``"trajectory"`` mode, else None.
+    """
+
+    metrics: dict
+    failed: np.ndarray
+    fail_step: np.ndarray
+    x_final: np.ndarray
+    records: dict | None
+
+
+def stack(items: Sequence) -> object:
+    """Stack a list of pytrees of one structure (e.g. ``Uncertainty`` draws) along a new leading axis."""
+    if not items:
+        raise ConfigError("cannot stack an empty list of runs; give at least one")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
+
+
+def batch_size(tree) -> int:
+    """The leading-axis length shared by every leaf of a batched pytree."""
+    sizes = {int(np.shape(leaf)[0]) for leaf in jax.tree_util.tree_leaves(tree) if np.ndim(leaf) > 0}
+    if len(sizes) != 1:
+        raise ConfigError(f"a batched input needs one leading run axis on every array (got lengths {sorted(sizes)})")
+    return sizes.pop()
+
+
+def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
+    """A batched controller: ``ctrl`` with some gains replaced by per-run arrays, then prepared per run.
+
+    ``gains``: any of ``lam`` (B, n), ``delta`` (B, m), ``gamma`` (B,), ``S1``/``S2`` (B, n, n),
+    ``Q``, ``U``. The other gains are broadcast; A = (S1 M^-1 B)^-1 and K (Eq. 17-19) are
+    recomputed for every run.
+    """
+    bad = set(gains) - {"lam", "delta", "gamma", "S1", "S2", "Q", "U"}
+    if bad:
+        raise ConfigError(f"unknown gain(s) {sorted(bad)}; use lam, delta, gamma, S1, S2, Q or U")
+    arrays = {k: jnp.asarray(v, dtype=float) for k, v in gains.items()}
+    B = batch_size(arrays)
+    fields = {}
+    for name in ("S1", "S2", "lam", "gamma", "delta", "Q", "U"):
+        base = jnp.asarray(getattr(ctrl, name))
+        v = arrays.get(name)
+        if v is None:
+            v = jnp.broadcast_to(base, (B,) + base.shape)
+        elif v.shape[1:] != base.shape:
+            raise ConfigError(f"gain '{name}' must have shape (runs, {', '.join(map(str, base.shape))}) "
+                              f"(got {tuple(v.shape)})")
+        fields[name] = v
+    raw = ctrl.replace(A=None, K=None, Minv=None, **fields)
+    return jax.vmap(lambda c: prepare(veh, c))(raw)
+
+
+def with_reference_params(ref: Reference, params) -> Reference:
+    """A batched reference: ``ref`` with per-run ``params`` (B, 3), e.g. lawn-mower [W, S, depth] (SPEC §4)."""
+    p = jnp.asarray(params, dtype=float)
+    if p.ndim != 2 or p.shape[1] != ref.params.shape[0]:
+        raise ConfigError(f"reference params must have shape (runs, {ref.params.shape[0]}) (got {tuple(p.shape)})")
+    return ref.replace(params=p, yaw_coeffs=jnp.broadcast_to(ref.yaw_coeffs, (p.shape[0],) + ref.yaw_coeffs.shape))
+
+
+# --------------------------------------------------------------------------- compiled kernels
+@functools.lru_cache(maxsize=64)
+def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_every: int, control_every: int,
+            precompute_reference: bool) -> Callable:
+    """One jitted ``vmap`` of the closed loop per configuration; JAX caches it per input shape."""
+    axes = tuple(0 if name in batched else None for name in INPUTS)
+
+    def one(veh, unc, ref, ctrl, x0):
+        out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
+                          control_every=control_every, precompute_reference=precompute_reference, record=record)
+        return out.metrics, out.failed, out.fail_step, out.x_final, out.records
+
+    return jax.jit(jax.vmap(one, in_axes=(None,) + axes))
+
+
+def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", record_every: int = 1,
+              ref_batched: bool = False, precompute_reference: bool = True) -> int:
+    """A conservative estimate of the memory one run of a batch needs (bytes).
+
+    Working set of one RK4 step (a few hundred doubles, counted as 4096 to cover XLA's
+    temporaries), plus the recorded series in ``"trajectory"`` mode, plus the per-run
+    precomputed reference when the reference is batched.
+    """
+    per = 4096 * 8
+    if mode == "trajectory":
+        n_rec = n_steps // record_every + 1
+        per += n_rec * (4 * n_free + 4 * m + 2 * n_free + 2 * n_free) * 8
+    if ref_batched and precompute_reference:
+        per += (2 * n_steps + 1) * 4 * n_free * 8 * 2
+    return per
+
+
+def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int = MAX_CHUNK) -> int:
+    """The largest chunk (at most ``cap``) whose runs fit in ``budget_bytes``."""
+    return int(max(1, min(cap, budget_bytes // max(1, per_run_bytes))))
+
+
+def _take(tree, lo: int, hi: int, size: int):
+    """Rows lo..hi-1 of a batched pytree, padded to ``size`` rows by repeating the last one."""
+    def one(a):
+        a = jnp.asarray(a)
+        part = a[lo:hi]
+        if hi - lo < size:
+            part = jnp.concatenate([part, jnp.repeat(part[-1:], size - (hi - lo), axis=0)], 0)
+        return part
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
+                   batched: Iterable[str] = ("unc",), mode: str = "metrics", record_every: int = 1,
+                   control_every: int = 1, chunk_size: int | None = None,
+                   memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
+                   on_chunk: Callable[[int, int], None] | None = None) -> BatchResult:
+    """Simulate B closed loops at once; each result equals :func:`~sosmc.simulate.closed_loop` on that run's inputs.
+
+    ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
+    ``x0``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`). Runs are
+    processed in chunks of ``chunk_size`` (default: as many as fit ``memory_budget`` bytes,
+    at most 4096); every chunk has the same shape, so one compilation serves them all.
+    ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
+    ``failed`` and stop only themselves.
+    """
+    batched = frozenset(batched)
+    if not batched <= set(INPUTS) or not batched:
+        raise ConfigError(f"'batched' must name one or more of {', '.join(INPUTS)} (got {sorted(batched)})")
+    if mode not in MODES:
+        raise ConfigError(f"unknown output mode '{mode}'; choose 'metrics' or 'trajectory'")
+    if n_steps < 1 or not dt > 0:
+        raise ConfigError(f"need n_steps >= 1 and dt > 0 (got {n_steps}, {dt})")
+    record = mode == "trajectory"
+    if record and n_steps % record_every:
+        raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
+    inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0))
+    B = batch_size([inputs[k] for k in sorted(batched)])
+    if precompute_reference is None:
+        precompute_reference = "ref" not in batched  # a shared reference is tabulated once for all runs
+    n, m = veh.n_free, veh.B.shape[1]
+    if chunk_size is None:
+        per = run_bytes(n, m, n_steps, mode=mode, record_every=record_every, ref_batched="ref" in batched,
+                        precompute_reference=precompute_reference)
+        chunk_size = chunk_size_for(memory_budget, per)
+    if chunk_size < 1:
+        raise ConfigError(f"chunk size must be >= 1 (got {chunk_size})")
+    size = min(int(chunk_size), B)
+    fn = _kernel(batched, float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
+                 bool(precompute_reference))
+    pieces = []
+    for lo in range(0, B, size):
+        hi = min(B, lo + size)
+        args = [(_take(inputs[k], lo, hi, size) if k in batched else inputs[k]) for k in INPUTS]
+        out = jax.device_get(fn(veh, *args))
+        pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: hi - lo], out))
+        if on_chunk is not None:
+            on_chunk(hi, B)
+    cat = lambda *xs: np.concatenate(xs, 0)  # noqa: E731
+    metrics, failed, fail_step, x_final, records = jax.tree_util.tree_map(cat, *pieces) if len(pieces) > 1 else pieces[0]
+    return BatchResult(dict(metrics), np.asarray(failed), np.asarray(fail_step), np.asarray(x_final),
+                       None if records is None else dict(records))
+
+
+# --------------------------------------------------------------------------- scenario-level helper
+def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None, uncertainties: Uncertainty | None = None,
+                   x0=None, gains: dict | None = None, reference_params=None, t_final: float | None = None,
+                   dt: float | None = None, **kwargs) -> BatchResult:
+    """Batch the runs of one :class:`~sosmc.scenario.Scenario`, varying any of plant, x0, gains, reference.
+
+    ``uncertainties``: a batched Uncertainty (e.g. ``jax.vmap(draw_random)``); ``x0``: (B, 2n);
+    ``gains``: per-run arrays for :func:`with_gains`; ``reference_params``: (B, 3). What is not
+    given is the scenario's own. Other keywords go to :func:`simulate_batch`.
+    """
+    from .scenario import check_multiple
+
+    dt = float(dt if dt is not None else scn.dt)
+    t_final = float(t_final if t_final is not None else scn.t_final)
+    check_multiple(t_final, dt, "t_final")
+    veh = scn.vehicle
+    ctrl = scn.controller(controller, costate)
+    batched = []
+    unc = scn.plant_uncertainty()
+    if uncertainties is not None:
+        unc = uncertainties
+        batched.append("unc")
+    ref = scn.reference
+    if reference_params is not None:
+        ref = with_reference_params(ref, reference_params)
+        batched.append("ref")
+    if gains:
+        ctrl = with_gains(veh, ctrl, **gains)
+        batched.append("ctrl")
+    if x0 is None:
+        x0 = scn.initial_state()
+    else:
+        x0 = jnp.asarray(x0, dtype=float)
+        batched.append("x0")
+    if not batched:
+        raise ConfigError("nothing varies across the batch: give uncertainties, x0, gains or reference_params")
+    control_every = 1
+    if scn.control_dt is not None:
+        control_every = int(round(scn.control_dt / dt))
+    return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
+                          control_every=control_every, **kwargs)
+
+
+__all__ = [
+    "BatchResult", "simulate_batch", "scenario_batch", "stack", "batch_size", "with_gains",
+    "with_reference_params", "run_bytes", "chunk_size_for",
+]
