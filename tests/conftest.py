@@ -1,0 +1,26 @@
+import pytest
+
+import sosmc
+
+
+@pytest.fixture(scope="session")
+def auv150():
+    return sosmc.load_vehicle("auv150")
+
+
+@pytest.fixture(scope="session")
+def free6(auv150):
+    """The AUV-150 with every DOF free and six inputs (no locked roll), for full 6-DOF checks."""
+    import jax.numpy as jnp
+
+    return auv150.replace(B=jnp.eye(6), inputs=("X", "Y", "Z", "K", "M", "N"), free=(0, 1, 2, 3, 4, 5))
+
+
+@pytest.fixture(scope="session")
+def paper_runs():
+    """Full-length depth and heading runs on the paper's plant, shared by the end-state tests."""
+    out = {}
+    for name in ("depth", "heading"):
+        for c in ("smc", "sosmc"):
+            out[name, c] = sosmc.simulate(name, c, record=False)
+    return out

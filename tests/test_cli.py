@@ -1,0 +1,147 @@
+"""Every bad input gets one clean line and exit status 2; outputs are never half-written."""
+
+import importlib.resources as res
+
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+from sosmc.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def assert_clean_error(result, *needles):
+    assert result.exit_code == 2, result.output
+    text = result.output.strip()
+    assert "Traceback" not in text
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), text
+    for n in needles:
+        assert n in text, text
+
+
+def builtin_text(name):
+    return (res.files("sosmc") / "scenarios" / f"{name}.toml").read_text()
+
+
+def vehicle_text():
+    return (res.files("sosmc") / "presets" / "auv150.toml").read_text()
+
+
+def test_scenarios_lists_the_paper_scenarios():
+    r = invoke("scenarios")
+    assert r.exit_code == 0
+    for name in ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20"):
+        assert name in r.output
+
+
+def test_run_prints_metrics_and_writes_netcdf(tmp_path):
+    out = tmp_path / "run.nc"
+    r = invoke("run", "heading", "--controller", "sosmc", "--t-final", "2", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert "effort" in r.output and "path_error_avg_mm" in r.output
+    ds = xr.open_dataset(out)
+    assert ds.attrs["controller"] == "sosmc" and ds.attrs["costate"] == "windowed"
+    assert ds.attrs["t_final"] == 2.0 and ds.attrs["dt"] == 0.01 and ds.attrs["uncertainty"] == "reference"
+    assert ds.time.attrs["units"] == "s" and ds.f.attrs["units"]
+    for v in ("eta", "nu", "eta_d", "nu_d", "path_error", "yaw_error", "f", "f1", "f2", "f3", "costate"):
+        assert v in ds, v
+    assert ds.sizes["time"] == 201
+    ds.close()
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["run", "nosuch"], "unknown scenario 'nosuch'"),
+        (["run", "missing.toml"], "does not exist"),
+        (["run", "heading", "--controller", "pid"], "unknown controller 'pid'"),
+        (["run", "heading", "--costate", "forward"], "unknown costate mode 'forward'"),
+        (["run", "heading", "--uncertainty", "huge"], "unknown uncertainty 'huge'"),
+        (["run", "heading", "--dt", "0"], "--dt must be > 0"),
+        (["run", "heading", "--dt", "-0.01"], "--dt must be > 0"),
+        (["run", "heading", "--t-final", "0"], "--t-final must be > 0"),
+        (["run", "heading", "--t-final", "-5"], "--t-final must be > 0"),
+        (["run", "heading", "--dt", "0.03", "--t-final", "1"], "whole multiple of dt"),
+    ],
+)
+def test_bad_command_line_values(args, needle):
+    assert_clean_error(invoke(*args), needle)
+
+
+def test_usage_error_for_a_non_number_is_status_2():
+    r = invoke("run", "heading", "--dt", "abc")
+    assert r.exit_code == 2 and "Traceback" not in r.output
+
+
+@pytest.mark.parametrize(
+    "edit,needle",
+    [
+        (lambda s: s.replace("[reference]", "[reference\n"), "not valid TOML"),
+        (lambda s: s.replace("t_final = 30.0", "t_final = 30.0\ntfinal = 3"), "unknown key 'tfinal'"),
+        (lambda s: s.replace("gamma = 1.5", "gamma = 1.5\ngama = 2"), "unknown key 'controller.gama'"),
+        (lambda s: s.replace("t_final = 30.0", "t_final = -1.0"), "'t_final' must be > 0"),
+        (lambda s: s.replace("dt = 0.01", "dt = 0.0"), "'dt' must be > 0"),
+        (lambda s: s.replace('kind = "heading"', 'kind = "spiral"'), "'reference.kind' = 'spiral' is unknown"),
+        (lambda s: s.replace('costate = "windowed"', 'costate = "x"'), "'controller.costate'"),
+        (lambda s: s.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 2.0]"),
+         "'controller.lambda' must have 6 entries"),
+        (lambda s: s.replace('vehicle = "auv150"', 'vehicle = "auv999"'), "unknown vehicle 'auv999'"),
+        (lambda s: s.replace('vehicle = "auv150"', 'vehicle = "nothere.toml"'), "does not exist"),
+    ],
+)
+def test_bad_scenario_files(tmp_path, edit, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(edit(builtin_text("heading")))
+    assert_clean_error(invoke("run", path), needle)
+
+
+@pytest.mark.parametrize(
+    "edit,needle",
+    [
+        (lambda s: s.replace("quadratic = [120.0,", "quadratic = [-120.0,"), "'damping.quadratic' entries must be >= 0"),
+        (lambda s: s.replace("mass = 490.0", "mass = -1.0"), "'rigid_body.mass' must be > 0"),
+        (lambda s: s.replace("inertia = [17.1, 632.0, 630.0]", "inertia = [17.1, 632.0]"),
+         "'rigid_body.inertia' must have 3 entries"),
+        (lambda s: s.replace("diagonal = [49.0, 836.0, 836.0, 0.0, 1204.0, 1204.0]",
+                             "matrix = [[49,0,0,0,0,1],[0,836,0,0,0,0],[0,0,836,0,0,0],[0,0,0,0,0,0],"
+                             "[0,0,0,0,1204,0],[0,0,0,0,0,1204]]"), "must be symmetric"),
+        (lambda s: s.replace('locked = ["roll"]', "locked = []"), "fully actuated"),
+        (lambda s: s.replace('locked = ["roll"]', 'locked = ["rol"]'), "unknown degree of freedom 'rol'"),
+        (lambda s: s.replace("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, 0.0, 0.012]\nrg = 1"),
+         "unknown key 'rigid_body.rg'"),
+    ],
+)
+def test_invalid_vehicle_files(tmp_path, edit, needle):
+    (tmp_path / "veh.toml").write_text(edit(vehicle_text()))
+    (tmp_path / "scn.toml").write_text(builtin_text("heading").replace('vehicle = "auv150"', 'vehicle = "veh.toml"'))
+    assert_clean_error(invoke("run", tmp_path / "scn.toml"), needle)
+
+
+def test_non_positive_definite_mass_matrix_is_rejected(tmp_path):
+    text = vehicle_text().replace("diagonal = [49.0, 836.0, 836.0, 0.0, 1204.0, 1204.0]",
+                                  "matrix = [[49,0,0,0,0,0],[0,836,0,0,0,0],[0,0,836,0,0,0],[0,0,0,0,0,0],"
+                                  "[0,0,0,0,-2000,0],[0,0,0,0,0,1204]]")
+    (tmp_path / "veh.toml").write_text(text)
+    (tmp_path / "scn.toml").write_text(builtin_text("heading").replace('vehicle = "auv150"', 'vehicle = "veh.toml"'))
+    assert_clean_error(invoke("run", tmp_path / "scn.toml"), "not positive definite")
+
+
+def test_divergence_is_a_clean_error_and_leaves_an_existing_output_untouched(tmp_path):
+    out = tmp_path / "run.nc"
+    out.write_bytes(b"previous results")
+    r = invoke("run", "heading", "--controller", "smc", "--dt", "1.0", "--out", out)
+    assert_clean_error(r, "simulation diverged at t =")
+    assert out.read_bytes() == b"previous results"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.nc"]
+
+
+def test_reproduce_rejects_a_file_as_output_folder(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert_clean_error(invoke("reproduce", "--out", f), "is not a folder")

@@ -1,0 +1,118 @@
+"""SMC (Eq. 4-19) and SOSMC (Eq. 20-26) properties."""
+
+import jax
+import numpy as np
+import pytest
+
+import sosmc
+from sosmc._jax import jnp
+from sosmc.control.sosmc import costate_rhs, hamiltonian, hamiltonian_gradient
+from sosmc.plant import nominal_derivative
+from sosmc.reference import reference_point
+from sosmc.simulate import closed_loop
+
+rng = np.random.default_rng(1)
+
+
+@pytest.mark.parametrize("surface", ["ned", "body"])
+@pytest.mark.parametrize("name", ["depth", "heading", "lawnmower_25x15"])
+def test_smc_imposes_sigma_dot_equals_minus_F_on_the_nominal_plant(name, surface):
+    scn = sosmc.load_scenario(name)
+    veh = scn.vehicle
+    import dataclasses
+
+    scn = scn.replace(gains=dataclasses.replace(scn.gains, surface=surface))
+    ctrl = scn.controller("smc")
+    n = veh.n_free
+    for _ in range(3):
+        t = float(rng.uniform(0, scn.t_final))
+        x = jnp.concatenate([jnp.asarray(rng.normal(0, 0.2, n)),
+                             reference_point(veh, scn.reference, t).eta + jnp.asarray(rng.normal(0, 0.1, n))])
+        f = sosmc.smc_force(veh, ctrl, x, reference_point(veh, scn.reference, t)).f
+        xdot = nominal_derivative(veh, x, f)
+        sigma_of = lambda tt, xx: sosmc.sliding_surface(veh, ctrl, xx, reference_point(veh, scn.reference, tt))  # noqa: E731
+        sigma, sigma_dot = jax.jvp(sigma_of, (jnp.asarray(t), x), (jnp.asarray(1.0), xdot))
+        np.testing.assert_allclose(np.asarray(sigma_dot), -np.asarray(sosmc.switching(ctrl, sigma)), atol=1e-9)
+
+
+def test_smc_parts_sum_and_switching_form():
+    scn = sosmc.load_scenario("heading")
+    ctrl = scn.controller("smc")
+    x = jnp.asarray(rng.normal(0, 0.3, 10))
+    rp = reference_point(scn.vehicle, scn.reference, 3.0)
+    p = sosmc.smc_force(scn.vehicle, ctrl, x, rp)
+    np.testing.assert_allclose(np.asarray(p.f), np.asarray(p.f1 + p.f2 + p.f3), atol=1e-12)
+    s = jnp.asarray(rng.normal(size=5))
+    g = float(ctrl.gamma)
+    expected = np.asarray(ctrl.lam) * (1 - np.exp(-g * np.asarray(s))) / (1 + np.exp(-g * np.asarray(s)))
+    np.testing.assert_allclose(np.asarray(sosmc.switching(ctrl, s)), expected, atol=1e-12)
+
+
+def test_hamiltonian_gradient_and_costate_are_the_derivatives_of_H():
+    scn = sosmc.load_scenario("lawnmower_25x15")
+    veh = scn.vehicle
+    ctrl = scn.controller("sosmc")
+    x, P, xd = (jnp.asarray(rng.normal(0, 0.5, 10)) for _ in range(3))
+    f = jnp.asarray(rng.normal(0, 50, 5))
+    H = lambda xx, ff: hamiltonian(veh, ctrl, xx, ff, P, xd)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(hamiltonian_gradient(veh, ctrl, f, P)),
+                               np.asarray(jax.grad(H, argnums=1)(x, f)), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(costate_rhs(veh, ctrl, x, xd, P)),
+                               -np.asarray(jax.grad(H, argnums=0)(x, f)), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("costate", ["windowed", "receding", "none"])
+def test_delta_zero_reproduces_smc_exactly(costate):
+    scn = sosmc.load_scenario("heading")
+    veh, unc, x0 = scn.vehicle, scn.plant_uncertainty(), scn.initial_state()
+    kw = dict(dt=0.01, n_steps=300)
+    smc = closed_loop(veh, unc, scn.reference, scn.controller("smc"), x0, **kw)
+    ctrl = scn.controller("sosmc", costate)
+    sos = closed_loop(veh, unc, scn.reference, ctrl.replace(delta=jnp.zeros_like(ctrl.delta)), x0, **kw)
+    np.testing.assert_array_equal(np.asarray(sos.records["x"]), np.asarray(smc.records["x"]))
+    np.testing.assert_array_equal(np.asarray(sos.records["f"]), np.asarray(smc.records["f"]))
+    # and a non-zero delta does change the run
+    other = closed_loop(veh, unc, scn.reference, ctrl, x0, **kw)
+    assert np.abs(np.asarray(other.records["f"]) - np.asarray(smc.records["f"])).max() > 1.0
+
+
+def test_no_costate_mode_is_the_scaled_smc_force():
+    scn = sosmc.load_scenario("heading")
+    ctrl = scn.controller("sosmc", "none")
+    x = jnp.asarray(rng.normal(0, 0.3, 10))
+    rp = reference_point(scn.vehicle, scn.reference, 2.0)
+    f_smc = sosmc.smc_force(scn.vehicle, ctrl, x, rp).f
+    f = sosmc.sosmc_force(f_smc, hamiltonian_gradient(scn.vehicle, ctrl, f_smc, jnp.zeros(10)), ctrl.delta)
+    np.testing.assert_allclose(np.asarray(f), (1 - np.asarray(ctrl.delta)) * np.asarray(f_smc), atol=1e-12)
+
+
+def test_windowed_costate_resets_every_window():
+    scn = sosmc.load_scenario("heading")
+    out = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.controller("sosmc", "windowed"),
+                      scn.initial_state(), dt=0.01, n_steps=350)
+    P = np.asarray(out.records["P"])
+    norms = np.linalg.norm(P, axis=1)
+    assert np.all(norms[[0, 100, 200, 300]] == 0.0)
+    assert np.all(norms[[50, 150, 250]] > 0.0)
+
+
+def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate():
+    """One prediction step: P(t) = h/2 [Q e(t+h) + Q e(t) + h A(t)' Q e(t+h)] with P(t + h) = 0 (Eq. 24)."""
+    from sosmc.control.sosmc import rk4_step
+
+    scn = sosmc.load_scenario("heading")
+    veh = scn.vehicle
+    h = 0.1
+    ctrl = scn.controller("sosmc", "receding").replace(horizon=h, prediction_dt=h)
+    x0 = scn.initial_state() + jnp.asarray(rng.normal(0, 0.05, 10))
+    t = 1.0
+    rp0, rp1 = reference_point(veh, scn.reference, t), reference_point(veh, scn.reference, t + h)
+    f = sosmc.smc_force(veh, ctrl, x0, rp0).f
+    x1 = rk4_step(lambda s, z: nominal_derivative(veh, z, f), t, x0, h)
+    Q = np.asarray(ctrl.Q)
+    e0, e1 = np.asarray(x0 - rp0.x), np.asarray(x1 - rp1.x)
+    A0 = np.asarray(jax.jacfwd(lambda z: nominal_derivative(veh, z, jnp.zeros(5), smooth=True))(x0))
+    expected = 0.5 * h * (Q @ e1 + Q @ e0 + h * A0.T @ (Q @ e1))
+    P = sosmc.receding_costate(veh, ctrl, scn.reference, x0, t)
+    np.testing.assert_allclose(np.asarray(P), expected, rtol=1e-9, atol=1e-12)
+    assert np.linalg.norm(expected) > 0

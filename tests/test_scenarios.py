@@ -1,0 +1,104 @@
+"""The paper's scenarios end where the paper says, and the metrics are what §8 defines."""
+
+import json
+
+import numpy as np
+import pytest
+
+import sosmc
+from sosmc.metrics import effort_improvement, metrics_from_series
+from sosmc.scenario import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
+import tomllib
+
+
+def test_depth_reaches_27_m_at_75_m_with_20_deg_pitch(paper_runs):
+    for c in ("smc", "sosmc"):
+        eta = paper_runs["depth", c].final_eta
+        assert eta[0] == pytest.approx(75.0, abs=0.05)
+        assert eta[2] == pytest.approx(27.0, abs=0.05)
+        # the unknown extra restoring moment (SPEC §3) leaves a steady pitch lag of a couple of degrees
+        assert np.degrees(eta[4]) == pytest.approx(20.0, abs=2.5)
+
+
+def test_depth_on_the_nominal_plant_settles_exactly():
+    r = sosmc.simulate("depth", "smc", uncertainty="none", record=False)
+    np.testing.assert_allclose(r.final_eta, [75.0, 0, 27.0, 0, np.radians(20), 0], atol=1e-4)
+
+
+def test_heading_reaches_the_published_end_state(paper_runs):
+    for c in ("smc", "sosmc"):
+        eta = paper_runs["heading", c].final_eta
+        assert eta[0] == pytest.approx(7.5, abs=0.02)
+        assert eta[1] == pytest.approx(4.32, abs=0.02)
+        assert np.degrees(eta[5]) == pytest.approx(30.0, abs=0.1)
+
+
+def test_sosmc_saves_effort_on_depth_and_heading(paper_runs):
+    for name in ("depth", "heading"):
+        e_smc, e_sos = (paper_runs[name, c].metrics["effort"] for c in ("smc", "sosmc"))
+        assert effort_improvement(e_smc, e_sos) > 0
+
+
+def test_in_loop_metrics_equal_the_metrics_of_the_recorded_series():
+    r = sosmc.simulate("heading", "sosmc")
+    ds = r.dataset()
+    veh = r.scenario.vehicle
+    t = ds.time.values
+    nu_act = ds.nu.values[:, list(veh.free)] @ np.asarray(veh.B_r)
+    ref = metrics_from_series(t, ds.eta.values[:, :3], ds.eta_d.values[:, :3], ds.eta.values[:, 5],
+                              ds.eta_d.values[:, 5], ds.f.values, nu_act)
+    for k, v in ref.items():
+        assert r.metrics[k] == pytest.approx(v, rel=1e-9, abs=1e-9), k
+    assert float(np.asarray(r.outcome.metrics["effort_input"]).sum()) == pytest.approx(r.metrics["effort"], rel=1e-12)
+
+
+def test_lawnmower_trades_accuracy_for_effort():
+    smc = sosmc.simulate("lawnmower_25x15", "smc", record=False)
+    sos = sosmc.simulate("lawnmower_25x15", "sosmc", record=False)
+    assert effort_improvement(smc.metrics["effort"], sos.metrics["effort"]) > 0
+    assert sos.metrics["path_error_avg_mm"] >= smc.metrics["path_error_avg_mm"]
+    assert 20.0 < smc.metrics["path_error_max_mm"] < 1000.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lawnmower_20x10", "lawnmower_30x20"])
+def test_other_lawnmower_sizes_trade_accuracy_for_effort(name):
+    smc = sosmc.simulate(name, "smc", record=False)
+    sos = sosmc.simulate(name, "sosmc", record=False)
+    assert effort_improvement(smc.metrics["effort"], sos.metrics["effort"]) > 0
+    assert sos.metrics["path_error_avg_mm"] >= smc.metrics["path_error_avg_mm"]
+
+
+def test_builtin_scenarios_are_the_paper_ones():
+    assert set(PAPER_SCENARIOS) <= set(builtin_names())
+    lm = load_scenario("lawnmower_20x10")
+    np.testing.assert_allclose(np.asarray(lm.reference.params), [20.0, 10.0, 50.0])
+    assert load_scenario("heading").gains.lam == (1.0, 1.0, 8.0, 1.0, 3.0, 1.0)
+
+
+@pytest.mark.parametrize("name", PAPER_SCENARIOS)
+def test_builtin_scenario_file_round_trips(name, tmp_path):
+    scn = load_scenario(name)
+    path = tmp_path / f"{name}.toml"
+    scn.write(path)
+    again = load_scenario(str(path))
+    assert again.to_dict() == scn.to_dict()
+    assert tomllib.loads(path.read_text()) == scn.to_dict()
+    x0a, x0b = np.asarray(scn.initial_state()), np.asarray(again.initial_state())
+    np.testing.assert_array_equal(x0a, x0b)
+    ca, cb = scn.controller("sosmc"), again.controller("sosmc")
+    for field in ("S1", "S2", "lam", "delta", "Q", "U"):
+        np.testing.assert_array_equal(np.asarray(getattr(ca, field)), np.asarray(getattr(cb, field)))
+    json.dumps(scn.paper)
+
+
+def test_user_vehicle_file_is_used(tmp_path):
+    import importlib.resources as res
+
+    text = (res.files("sosmc") / "presets" / "auv150.toml").read_text().replace("mass = 490.0", "mass = 600.0")
+    (tmp_path / "heavy.toml").write_text(text.replace('name = "auv150"', 'name = "heavy"'))
+    doc = tomllib.loads((res.files("sosmc") / "scenarios" / "heading.toml").read_text())
+    doc["vehicle"] = "heavy.toml"
+    scn = scenario_from_dict(doc, source=str(tmp_path / "s.toml"), base=tmp_path)
+    assert scn.vehicle.name == "heavy"
+    assert float(scn.vehicle.M[0, 0]) == pytest.approx(649.0)
