@@ -99,7 +99,8 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
                                 smc=c_smc.metrics, sosmc=c_sos.metrics)
         entry["effort_by_input"] = {"inputs": list(scn.vehicle.inputs),
                                     "smc": [float(v) for v in smc.effort_input],
-                                    "sosmc": [float(v) for v in sosmc.effort_input]}
+                                    "sosmc": [float(v) for v in sosmc.effort_input],
+                                    "delta": [float(v) for v in np.asarray(scn.controller("sosmc").delta)]}
     summary["ablation"] = ablation
     summary["coarse_step"] = extras
     summary["wall_time_s"] = time.perf_counter() - start

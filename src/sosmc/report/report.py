@@ -77,6 +77,23 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
             "when every input is scaled down by (1 - delta), and the published savings cannot come from the "
             "costate either."
         )
+    bounds = []
+    for name, sc in summary["scenarios"].items():
+        by = sc.get("effort_by_input")
+        if by and "delta" in by:
+            kept = sum((1 - d) ** 2 * e for d, e in zip(by["delta"], by["smc"])) / sum(by["smc"])
+            pub = sc.get("paper", {}).get("effort_improvement_pct")
+            bounds.append(f"{name} {sc['effort_improvement_pct']:.1f} / {100 * (1 - kept):.1f}"
+                          + (f" / {pub:g}" if pub is not None else ""))
+    if bounds:
+        paras.append(
+            "**The published savings sit near the open-loop bound.** Scaling the SMC force history by (1 - delta) "
+            "with no feedback reply would save 1 - sum_i (1 - delta_i)^2 E_i / sum_i E_i of the effort (E_i the "
+            "SMC effort of input i). This run / that bound / the paper, in %: " + "; ".join(bounds) + ". In "
+            "this closed loop the SMC feedback wins back most of the force it is denied (the vehicle still needs "
+            "it to follow the path), so the saving is a fraction of the bound; the published figures are much "
+            "closer to the bound, as if the authors' loop gave far less of it back."
+        )
     depth = summary["scenarios"].get("depth")
     if depth and "M" in depth.get("effort_by_input", {}).get("inputs", []):
         by = depth["effort_by_input"]
