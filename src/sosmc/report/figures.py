@@ -69,13 +69,18 @@ def fig4_depth(smc, sosmc, out: Path) -> Path:
     return _save(fig, out / "fig04_depth_tracking.png")
 
 
-def fig5_depth_effort(smc, sosmc, out: Path) -> Path:
-    fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax, (name, lab) in zip(axs, [("X", "(a) surge X (N)"), ("Z", "(b) heave Z (N)"), ("M", "(c) pitch M (N m)")]):
+def _effort_row(smc, sosmc, panels, title, path: Path) -> Path:
+    fig, axs = plt.subplots(1, len(panels), figsize=(13, 3.6))
+    for ax, (name, lab) in zip(axs, panels):
         _pair(ax, smc, sosmc, _force(name), None, lab, lab)
     axs[0].legend(fontsize=8)
-    fig.suptitle("Fig. 5  control effort, depth control")
-    return _save(fig, out / "fig05_depth_effort.png")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def fig5_depth_effort(smc, sosmc, out: Path) -> Path:
+    panels = [("X", "(a) surge X (N)"), ("Z", "(b) heave Z (N)"), ("M", "(c) pitch M (N m)")]
+    return _effort_row(smc, sosmc, panels, "Fig. 5  control effort, depth control", out / "fig05_depth_effort.png")
 
 
 def fig6_heading(smc, sosmc, out: Path) -> Path:
@@ -90,12 +95,9 @@ def fig6_heading(smc, sosmc, out: Path) -> Path:
 
 
 def fig7_heading_effort(smc, sosmc, out: Path) -> Path:
-    fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax, (name, lab) in zip(axs, [("X", "(a) surge X (N)"), ("Y", "(b) sway Y (N)"), ("N", "(c) yaw N (N m)")]):
-        _pair(ax, smc, sosmc, _force(name), None, lab, lab)
-    axs[0].legend(fontsize=8)
-    fig.suptitle("Fig. 7  control effort, heading control")
-    return _save(fig, out / "fig07_heading_effort.png")
+    panels = [("X", "(a) surge X (N)"), ("Y", "(b) sway Y (N)"), ("N", "(c) yaw N (N m)")]
+    return _effort_row(smc, sosmc, panels, "Fig. 7  control effort, heading control",
+                       out / "fig07_heading_effort.png")
 
 
 def fig8_lawnmower_path(smc, sosmc, out: Path, others: dict | None = None) -> Path:
