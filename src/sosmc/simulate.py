@@ -72,7 +72,8 @@ def tracking_errors(veh: Vehicle, x, rp: RefPoint):
     eta = veh.expand(x[n:])
     eta_d = veh.expand(rp.eta)
     d = eta[:3] - eta_d[:3]
-    yaw = jnp.abs(jnp.angle(jnp.exp(1j * (eta[5] - eta_d[5]))))
+    dpsi = eta[5] - eta_d[5]
+    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
     return jnp.sqrt(d @ d), yaw, jnp.abs(d[0])
 
 
@@ -127,10 +128,13 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     windowed = ctrl.kind == "sosmc" and ctrl.costate == "windowed"
     w_steps = max(1, int(round(ctrl.window / dt)))
 
-    if precompute_reference:
+    if precompute_reference and windowed:  # the costate's RK4 needs x_d at the half steps too
         half = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(2 * n_steps + 1) * (0.5 * h))
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], half)  # noqa: E731
         xd_at_half = lambda j: jnp.concatenate([half.nu[j], half.eta[j]])  # noqa: E731
+    elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of the one above
+        full = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(n_steps + 1) * h)
+        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], full)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
         xd_at_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731

@@ -1,0 +1,130 @@
+"""The batched engine (sosmc.batch): batched runs equal unbatched ones, chunking does not matter,
+divergence stays confined to its own run."""
+
+import jax
+import numpy as np
+import pytest
+
+import sosmc  # noqa: F401  (float64)
+from sosmc.batch import scenario_batch, simulate_batch, stack, with_gains, with_reference_params
+from sosmc.errors import ConfigError
+from sosmc.plant import draw_random, random_bounds
+from sosmc.scenario import load_scenario
+from sosmc.simulate import closed_loop
+
+N_STEPS = 150  # 1.5 s at h = 0.01 s
+KEYS = ["effort", "effort_input", "mechanical_work_J", "path_error_max_mm", "path_error_avg_mm",
+        "yaw_error_max_deg", "yaw_error_avg_deg", "x_error_avg_mm"]
+
+
+@pytest.fixture(scope="module")
+def scn():
+    return load_scenario("lawnmower_25x15")
+
+
+@pytest.fixture(scope="module")
+def plants():
+    b = random_bounds()
+    return [draw_random(jax.random.PRNGKey(i), b) for i in range(5)]
+
+
+def assert_close(batched_value, single_value, what):
+    a, b = np.asarray(batched_value), np.asarray(single_value)
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * max(1.0, float(np.max(np.abs(b)))), err_msg=what)
+
+
+@pytest.mark.parametrize("kind,costate", [("smc", None), ("sosmc", "windowed"), ("sosmc", "none")])
+def test_batched_plants_equal_unbatched(scn, plants, kind, costate):
+    ctrl = scn.controller(kind, costate)
+    veh, ref, x0 = scn.vehicle, scn.reference, scn.initial_state()
+    res = simulate_batch(veh, stack(plants), ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, mode="trajectory",
+                         record_every=10, chunk_size=2)
+    assert res.records["x"].shape == (5, N_STEPS // 10 + 1, 10)
+    for i, unc in enumerate(plants):
+        one = closed_loop(veh, unc, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, record_every=10)
+        for k in KEYS:
+            assert_close(res.metrics[k][i], one.metrics[k], f"run {i} {k}")
+        assert_close(res.x_final[i], one.x_final, f"run {i} x_final")
+        for k in ("x", "f", "P", "sigma"):
+            assert_close(res.records[k][i], one.records[k], f"run {i} record {k}")
+    # the runs really differ, so the comparison above is not vacuous
+    assert np.unique(np.round(res.metrics["effort"], 6)).size == 5
+
+
+def test_batched_gains_x0_and_reference_equal_unbatched(scn):
+    veh, ref = scn.vehicle, scn.reference
+    base = scn.controller("sosmc", "none")
+    lam = np.asarray(base.lam)[None, :] * np.array([[0.5], [1.0], [2.0]])
+    delta = np.asarray(base.delta)[None, :] * np.array([[0.0], [1.0], [3.0]])
+    ctrls = with_gains(veh, base, lam=lam, delta=delta)
+    x0 = np.tile(np.asarray(scn.initial_state()), (3, 1))
+    x0[:, 0] = [0.0, 0.1, -0.2]  # surge velocity
+    params = np.array([[25.0, 15.0, 50.0], [20.0, 10.0, 50.0], [30.0, 20.0, 40.0]])
+    refs = with_reference_params(ref, params)
+    unc = scn.plant_uncertainty()
+    res = simulate_batch(veh, unc, refs, ctrls, x0, dt=scn.dt, n_steps=N_STEPS, batched=("ref", "ctrl", "x0"))
+    for i in range(3):
+        c = base.replace(lam=lam[i], delta=delta[i])
+        one = closed_loop(veh, unc, ref.replace(params=params[i]), sosmc.prepare(veh, c), x0[i], dt=scn.dt,
+                          n_steps=N_STEPS, record=False)
+        for k in KEYS:
+            assert_close(res.metrics[k][i], one.metrics[k], f"run {i} {k}")
+
+
+def test_delta_zero_batch_gives_smc(scn):
+    """delta = 0 in a gain batch reproduces SMC exactly (SPEC §6), also under vmap."""
+    base = scn.controller("sosmc")
+    ctrls = with_gains(scn.vehicle, base, delta=np.zeros((2, 5)))
+    res = simulate_batch(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrls, scn.initial_state(),
+                         dt=scn.dt, n_steps=N_STEPS, batched=("ctrl",))
+    smc = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.controller("smc"),
+                      scn.initial_state(), dt=scn.dt, n_steps=N_STEPS, record=False)
+    assert_close(res.metrics["effort"], np.full(2, float(smc.metrics["effort"])), "effort")
+
+
+def test_chunking_invariance(scn, plants):
+    ctrl = scn.controller("smc")
+    args = (scn.vehicle, stack(plants), scn.reference, ctrl, scn.initial_state())
+    whole = simulate_batch(*args, dt=scn.dt, n_steps=N_STEPS)
+    seen = []
+    parts = simulate_batch(*args, dt=scn.dt, n_steps=N_STEPS, chunk_size=2, on_chunk=lambda d, t: seen.append((d, t)))
+    assert seen == [(2, 5), (4, 5), (5, 5)]
+    for k in KEYS:
+        assert_close(parts.metrics[k], whole.metrics[k], k)
+
+
+def test_memory_budget_sets_chunks(scn, plants):
+    ctrl = scn.controller("smc")
+    seen = []
+    simulate_batch(scn.vehicle, stack(plants), scn.reference, ctrl, scn.initial_state(), dt=scn.dt, n_steps=20,
+                   memory_budget=70_000, on_chunk=lambda d, t: seen.append(d))
+    assert seen == [2, 4, 5]  # 70 kB holds two runs of ~32 kB
+
+
+def test_divergence_is_recorded_and_confined(scn):
+    """A run whose gains blow it up is flagged with its divergence step; the other runs are untouched."""
+    base = scn.controller("sosmc", "none")
+    delta = np.tile(np.asarray(base.delta), (3, 1))
+    delta[1] = 500.0  # f = (1 - 500) f_SMC: violently unstable
+    ctrls = with_gains(scn.vehicle, base, delta=delta)
+    res = simulate_batch(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrls, scn.initial_state(),
+                         dt=scn.dt, n_steps=N_STEPS, batched=("ctrl",))
+    assert res.failed.tolist() == [False, True, False]
+    assert 0 < res.fail_step[1] <= N_STEPS and res.fail_step[0] == res.fail_step[2] == -1
+    assert np.isnan(res.metrics["effort"][1]) and np.all(np.isfinite(res.metrics["effort"][[0, 2]]))
+    assert np.all(np.isfinite(res.x_final[1]))  # the last valid state is kept
+    one = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, base, scn.initial_state(), dt=scn.dt,
+                      n_steps=N_STEPS, record=False)
+    assert_close(res.metrics["effort"][0], one.metrics["effort"], "healthy run beside a diverged one")
+
+
+def test_scenario_batch_and_errors(scn, plants):
+    res = scenario_batch(scn, "smc", uncertainties=stack(plants[:2]), t_final=0.2)
+    assert res.metrics["effort"].shape == (2,) and res.records is None
+    with pytest.raises(ConfigError, match="nothing varies"):
+        scenario_batch(scn, "smc", t_final=0.2)
+    with pytest.raises(ConfigError, match="output mode"):
+        simulate_batch(scn.vehicle, stack(plants), scn.reference, scn.controller("smc"), scn.initial_state(),
+                       dt=0.01, n_steps=10, mode="everything")
+    with pytest.raises(ConfigError, match="gain"):
+        with_gains(scn.vehicle, scn.controller("smc"), kappa=np.ones((2, 5)))
