@@ -1,0 +1,146 @@
+"""The Monte Carlo study (sosmc.montecarlo): same seed same table, chunking and resume invariance,
+divergence recorded, the Dask path, the CLI's outputs and its clean errors."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+import sosmc  # noqa: F401
+from sosmc.cli import app
+from sosmc.errors import ConfigError
+from sosmc.montecarlo import chunk_path, describe, make_spec, run_study
+
+T_FINAL = 0.5
+SCN = "lawnmower_25x15"
+
+
+def spec(**kw):
+    base = dict(runs=5, seed=3, chunk_size=2, t_final=T_FINAL)
+    base.update(kw)
+    return make_spec(SCN, **base)
+
+
+def table(out):
+    return pd.read_parquet(out / "runs.parquet")
+
+
+@pytest.fixture(scope="module")
+def reference_table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "ref"
+    summary = run_study(spec(), out, figures=True)
+    return out, summary
+
+
+def test_outputs_and_statistics(reference_table):
+    out, summary = reference_table
+    t = table(out)
+    assert t["run"].tolist() == list(range(5)) and (t["seed"] == 3).all()
+    for col in ("smc_effort", "sosmc_effort", "smc_path_error_avg_mm", "sosmc_yaw_error_max_deg", "payload_u",
+                "coriolis_uq_w", "mass", "effort_improvement_pct", "smc_diverged", "sosmc_divergence_time_s",
+                "diverged"):
+        assert col in t
+    assert t["payload_u"].nunique() == 5  # each run its own plant
+    imp = (t["smc_effort"] - t["sosmc_effort"]) / t["smc_effort"] * 100
+    np.testing.assert_allclose(t["effort_improvement_pct"], imp, rtol=1e-12)
+    s = json.loads((out / "summary.json").read_text())
+    st = s["statistics"]["effort_improvement_pct"]
+    assert st["n"] == 5 and st["ci95"][0] < st["mean"] < st["ci95"][1]
+    assert st["mean"] == pytest.approx(float(imp.mean()), rel=1e-12)
+    assert s["statistics"]["smc"]["path_error_avg_mm"]["p50"] == pytest.approx(
+        float(np.median(t["smc_path_error_avg_mm"])), rel=1e-12)
+    assert s["fraction_diverged"]["any"] == 0.0
+    assert sorted(p.name for p in (out / "figures").iterdir()) == [
+        "effort_vs_path_error.png", "errors_hist.png", "improvement_hist.png"]
+
+
+def test_same_seed_same_table_other_chunking(reference_table, tmp_path):
+    out, _ = reference_table
+    run_study(spec(chunk_size=3), tmp_path / "b", figures=False)
+    a, b = table(out), table(tmp_path / "b")
+    pd.testing.assert_frame_equal(a, b, rtol=1e-12, check_exact=False)
+    run_study(spec(seed=4), tmp_path / "c", figures=False)
+    assert not np.allclose(table(tmp_path / "c")["smc_effort"], a["smc_effort"])
+
+
+def test_resume_continues_an_interrupted_study(reference_table, tmp_path):
+    out, _ = reference_table
+    part = run_study(spec(), tmp_path / "r", max_chunks=1, figures=False)
+    assert part == {"complete": False, "chunks_missing": 2}
+    assert chunk_path(tmp_path / "r", 0).exists() and not (tmp_path / "r" / "runs.parquet").exists()
+    stamp = chunk_path(tmp_path / "r", 0).stat().st_mtime_ns
+    with pytest.raises(ConfigError, match="--resume"):
+        run_study(spec(), tmp_path / "r", figures=False)
+    with pytest.raises(ConfigError, match="other settings"):
+        run_study(spec(seed=9), tmp_path / "r", resume=True, figures=False)
+    done = []
+    run_study(spec(), tmp_path / "r", resume=True, figures=False, progress=lambda d, t: done.append(d))
+    assert done == [2, 4, 5]  # starts from the chunk already written
+    assert chunk_path(tmp_path / "r", 0).stat().st_mtime_ns == stamp  # not recomputed
+    pd.testing.assert_frame_equal(table(tmp_path / "r"), table(out), rtol=1e-12, check_exact=False)
+
+
+def test_diverged_runs_recorded_never_dropped(tmp_path):
+    """Plants with up to 150x the reference Coriolis/drag terms: some runs blow up, all are recorded."""
+    s = make_spec(SCN, runs=6, seed=0, chunk_size=6, t_final=3.0, controller="smc", scale=(0.0, 150.0))
+    summary = run_study(s, tmp_path / "d", figures=True)
+    t = table(tmp_path / "d")
+    assert len(t) == 6
+    div = t["smc_diverged"].to_numpy()
+    assert 0 < div.sum() < 6, "this plant range should give a mix of diverged and healthy runs"
+    assert np.all(np.isnan(t.loc[div, "smc_effort"])) and np.all(np.isfinite(t.loc[~div, "smc_effort"]))
+    times = t["smc_divergence_time_s"].to_numpy()
+    assert np.all((times[div] > 0) & (times[div] <= 3.0)) and np.all(np.isnan(times[~div]))
+    assert summary["fraction_diverged"]["smc"] == pytest.approx(div.mean())
+    assert summary["statistics"]["smc"]["effort"]["n"] == int((~div).sum())
+
+
+def test_dask_local_cluster(reference_table, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    out, _ = reference_table
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_study(spec(), tmp_path / "k", scheduler=cluster.scheduler_address, figures=False)
+    pd.testing.assert_frame_equal(table(tmp_path / "k"), table(out), rtol=1e-12, check_exact=False)
+
+
+def test_describe():
+    d = describe([1.0, 2.0, 3.0, np.nan])
+    assert d["n"] == 3 and d["mean"] == 2.0 and d["std"] == 1.0 and d["p50"] == 2.0
+    assert d["ci95"][0] == pytest.approx(2.0 - 4.302652729911275 / np.sqrt(3))
+    assert describe([np.nan])["mean"] is None
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--runs", "0"], "--runs"),
+    (["--runs", "2", "--controller", "pid"], "--controller"),
+    (["--runs", "2", "--uncertainty", "reference"], "--uncertainty"),
+    (["--runs", "2", "--chunk-size", "0"], "--chunk-size"),
+    (["--runs", "2", "--t-final", "-1"], "--t-final"),
+    (["--runs", "2", "--scale", "2", "1"], "scale"),
+    (["--runs", "2", "--costate", "sideways"], "costate"),
+])
+def test_cli_bad_input_one_line_exit_2(args, needle):
+    r = CliRunner().invoke(app, ["montecarlo", SCN, *args])
+    assert r.exit_code == 2, r.output
+    msg = r.output.strip()
+    assert needle in msg and "Traceback" not in msg and len(msg.splitlines()) == 1
+
+
+def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path):
+    r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])
+    assert r.exit_code == 2 and "unknown scenario" in r.output
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1", "--t-final", "0.05", "--out", str(tmp_path / "s"),
+                                 "--scheduler", "tcp://127.0.0.1:1"])
+    assert r.exit_code == 2 and "scheduler" in r.output, r.output
+
+
+def test_cli_writes_the_three_outputs(tmp_path):
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "3", "--t-final", "0.2", "--controller", "both",
+                                 "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert "effort improvement" in r.output
+    for f in ("runs.parquet", "summary.json", "figures/improvement_hist.png"):
+        assert (tmp_path / "o" / f).exists()
