@@ -1,0 +1,175 @@
+"""SPEC §7 optimum: exact discrete adjoint vs finite differences, LQ vs Riccati, J* <= J_SMC."""
+
+import jax
+import numpy as np
+import pytest
+import scipy.linalg
+
+import sosmc  # noqa: F401  (float64)
+from sosmc._jax import jnp
+from sosmc.optimal import discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
+from sosmc.plant import nominal_derivative
+from sosmc.reference import reference_point
+from sosmc.scenario import load_scenario
+
+
+def _short(name, t_final):
+    return load_scenario(name).replace(t_final=t_final)
+
+
+def test_adjoint_gradient_matches_finite_differences():
+    scn = _short("lawnmower_25x15", 2.0)
+    veh, ref = scn.vehicle, scn.reference
+    dt, every = 0.05, 2
+    K = 20
+    t = np.arange(K * every + 1) * dt
+    xd = jax.vmap(lambda tt: reference_point(veh, ref, tt).x)(jnp.asarray(t))
+    ctrl = scn.controller("smc")
+    fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
+    x0 = scn.initial_state() + 0.01
+    F = jax.random.normal(jax.random.PRNGKey(0), (K, 5)) * 50.0
+    J = lambda F: discrete_cost(fun, x0, F, xd, ctrl.Q, ctrl.U, dt, every)  # noqa: E731
+    g = np.asarray(jax.grad(J)(F))
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        d = rng.standard_normal(F.shape)
+        eps = 1e-3
+        fd = (float(J(F + eps * d)) - float(J(F - eps * d))) / (2 * eps)
+        assert np.isclose(np.sum(g * d), fd, rtol=1e-7, atol=1e-9)
+    # componentwise on a few entries, and through the SMC-stabilised coordinates too
+    for (k, i) in [(0, 0), (7, 4), (19, 2)]:
+        e = np.zeros(F.shape)
+        e[k, i] = 1.0
+        fd = (float(J(F + 1e-3 * e)) - float(J(F - 1e-3 * e))) / 2e-3
+        assert np.isclose(g[k, i], fd, rtol=1e-6, atol=1e-8)
+    rps = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(K) * dt * every)
+    fb = lambda x, k: sosmc.smc_force(veh, ctrl, x, jax.tree_util.tree_map(lambda a: a[k], rps)).f  # noqa: E731
+
+    def Jv(V):
+        xs, Fv = stabilised_rollout(fun, fb, x0, V, dt, every)
+        e = xs - xd
+        return jnp.sum(e * e) + jnp.sum(Fv * Fv) * 1e-4
+
+    V = F * 0.1
+    gv = np.asarray(jax.grad(Jv)(V))
+    d = rng.standard_normal(V.shape)
+    fd = (float(Jv(V + 1e-3 * d)) - float(Jv(V - 1e-3 * d))) / 2e-3
+    assert np.isclose(np.sum(gv * d), fd, rtol=1e-6)
+
+
+def _lq_problem():
+    """A damped 2-mass chain: x = [p1, p2, v1, v2], u = forces on both masses."""
+    A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [-2.0, 1.0, -0.3, 0.0], [1.0, -1.0, 0.0, -0.2]])
+    B = np.array([[0, 0], [0, 0], [1.0, 0.0], [0.0, 0.5]])
+    Q = np.diag([4.0, 2.0, 0.5, 0.5])
+    U = np.diag([1.0, 2.0])
+    return A, B, Q, U
+
+
+def _rk4_discrete(A, B, h):
+    """x_{k+1} = Phi x_k + Gamma u_k: RK4 with u held, applied to x' = Ax + Bu (exact for this scheme)."""
+    n = A.shape[0]
+    I = np.eye(n)
+    Ah = A * h
+    Phi = I + Ah + Ah @ Ah / 2 + Ah @ Ah @ Ah / 6 + Ah @ Ah @ Ah @ Ah / 24
+    Gam = h * (I + Ah / 2 + Ah @ Ah / 6 + Ah @ Ah @ Ah / 24) @ B
+    return Phi, Gam
+
+
+def _riccati_tracking(Phi, Gam, Q, U, h, r, x0):
+    """Finite-horizon discrete LQ tracking by the backward Riccati recursion; trapezoidal state weights."""
+    N = r.shape[0] - 1
+    w = np.full(N + 1, h)
+    w[0] = w[-1] = h / 2
+    R = h * U
+    P = w[N] * Q
+    p = w[N] * Q @ r[N]
+    Ks, ks = [None] * N, [None] * N
+    for k in range(N - 1, -1, -1):
+        S = R + Gam.T @ P @ Gam
+        K = np.linalg.solve(S, Gam.T @ P @ Phi)
+        kff = np.linalg.solve(S, Gam.T @ p)
+        Ks[k], ks[k] = K, kff
+        Acl = Phi - Gam @ K
+        p = w[k] * Q @ r[k] + Acl.T @ p
+        P = w[k] * Q + Phi.T @ P @ Phi - Phi.T @ P @ Gam @ K
+    x = x0.copy()
+    us = []
+    for k in range(N):
+        u = -Ks[k] @ x + ks[k]
+        us.append(u)
+        x = Phi @ x + Gam @ u
+    return np.array(us)
+
+
+def test_lq_tracking_matches_riccati():
+    A, B, Q, U = _lq_problem()
+    h, N = 0.05, 200
+    t = np.arange(N + 1) * h
+    r = np.stack([np.sin(0.5 * t), 0.5 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t), -0.15 * np.sin(0.3 * t)], 1)
+    x0 = np.array([0.3, -0.2, 0.0, 0.1])
+    fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
+    cost = lambda z: discrete_cost(fun, jnp.asarray(x0), z, jnp.asarray(r), jnp.asarray(Q), jnp.asarray(U), h, 1)  # noqa: E731
+    vg = jax.jit(jax.value_and_grad(cost))
+    u_opt, rep = lbfgs(vg, np.zeros((N, 2)), rel_gtol=1e-10, maxiter=3000)
+    Phi, Gam = _rk4_discrete(A, B, h)
+    u_ric = _riccati_tracking(Phi, Gam, Q, U, h, r, x0)
+    assert rep.converged
+    assert np.max(np.abs(u_opt - u_ric)) < 1e-5 * max(1.0, np.max(np.abs(u_ric)))
+    # the rollout really is x_{k+1} = Phi x_k + Gamma u_k
+    xs = np.asarray(rollout(fun, jnp.asarray(x0), jnp.asarray(u_ric), h, 1))
+    assert np.allclose(xs[1], Phi @ x0 + Gam @ u_ric[0], atol=1e-13)
+
+
+def test_lq_regulator_matches_algebraic_riccati_mid_horizon():
+    """Far from both ends the finite-horizon optimum is the stationary LQR u = -K x (scipy's DARE)."""
+    A, B, Q, U = _lq_problem()
+    h, N = 0.05, 400
+    x0 = np.array([1.0, -0.5, 0.2, 0.0])
+    fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
+    r = np.zeros((N + 1, 4))
+    cost = lambda z: discrete_cost(fun, jnp.asarray(x0), z, jnp.asarray(r), jnp.asarray(Q), jnp.asarray(U), h, 1)  # noqa: E731
+    u_opt, rep = lbfgs(jax.jit(jax.value_and_grad(cost)), np.zeros((N, 2)), rel_gtol=1e-11, maxiter=5000)
+    Phi, Gam = _rk4_discrete(A, B, h)
+    P = scipy.linalg.solve_discrete_are(Phi, Gam, h * Q, h * U)
+    K = np.linalg.solve(h * U + Gam.T @ P @ Gam, Gam.T @ P @ Phi)
+    xs = np.asarray(rollout(fun, jnp.asarray(x0), jnp.asarray(u_opt), h, 1))
+    for k in (50, 100, 150):
+        u_lqr = -K @ xs[k]
+        assert np.allclose(u_opt[k], u_lqr, atol=1e-6 + 1e-4 * np.abs(u_lqr).max())
+    # and the continuous-time limit: K_d -> U^-1 B' P_c (scipy's CARE) as h -> 0, at first order in h
+    Pc = scipy.linalg.solve_continuous_are(A, B, Q, U)
+    Kc = np.linalg.solve(U, B.T @ Pc)
+    errs = []
+    for hh in (h, h / 2, h / 4):
+        Ph, Gh = _rk4_discrete(A, B, hh)
+        Pd = scipy.linalg.solve_discrete_are(Ph, Gh, hh * Q, hh * U)
+        errs.append(np.max(np.abs(np.linalg.solve(hh * U + Gh.T @ Pd @ Gh, Gh.T @ Pd @ Ph) - Kc)))
+    assert errs[0] < 0.1 * np.max(np.abs(Kc))
+    assert 1.6 < errs[0] / errs[1] < 2.5 and 1.6 < errs[1] / errs[2] < 2.5
+
+
+@pytest.mark.slow
+def test_optimum_not_worse_than_smc_and_tracked_on_plant():
+    scn = _short("depth", 20.0)
+    res = optimal(scn, dt=0.1, control_dt=0.2, maxiter=200, polish_iter=100)
+    assert res.J <= res.J_smc
+    assert res.J < 0.9 * res.J_smc  # the SMC history is far from stationary: a real decrease
+    assert res.report.grad_norm < 1e-2 * res.report.grad_norm0
+    cl = res.closed_loop_metrics
+    assert np.isfinite(cl["effort"]) and cl["effort"] > 0
+    # nominal trajectory and the closed-loop one on the uncertain plant stay close (SMC feedback)
+    assert abs(cl["path_error_rms_mm"] - res.nominal_metrics["path_error_rms_mm"]) < 0.2 * res.nominal_metrics[
+        "path_error_rms_mm"] + 5.0
+
+
+@pytest.mark.slow
+def test_optimum_on_nominal_plant_replays_exactly():
+    scn = _short("heading", 6.0)
+    res = optimal(scn, dt=0.1, control_dt=0.1, maxiter=60, polish_iter=30, closed_loop_check=False)
+    from sosmc.optimal import closed_loop_tracking
+
+    cl = closed_loop_tracking(scn, res, uncertainty="none")
+    # on the nominal plant the feedback on the residual is zero: same effort and errors
+    assert np.isclose(cl["effort"], res.nominal_metrics["effort"], rtol=1e-9)
+    assert np.isclose(cl["path_error_rms_mm"], res.nominal_metrics["path_error_rms_mm"], rtol=1e-9, atol=1e-9)
