@@ -158,6 +158,11 @@ from .montecarlo import register_cli as _register_montecarlo  # noqa: E402
 _register_montecarlo(app)
 
 
+from .cli_study import register as _register_study  # noqa: E402
+
+_register_study(app)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

@@ -1,0 +1,219 @@
+"""Energy-accuracy frontiers: effort (Eq. 27's integral of f'f) against tracking error.
+
+Families, all evaluated on the scenario's (uncertain) plant:
+
+- ``smc``: the SMC of Eq. 16-19 with its switching gains lambda scaled (scale 1 = the paper's point);
+- ``sosmc_<costate>``: the SOSMC of Eq. 26 with the paper's delta scaled, for each costate mode
+  (SPEC §6; scale 0 is SMC exactly);
+- ``optimal``: the SPEC §7 optimum for Q scaled against U (:mod:`sosmc.optimal`), tracked on the
+  plant by SMC on the residual; ``optimal_nominal`` is the same history on the nominal model
+  (open loop, the model it was optimised on).
+
+The SMC and SOSMC sweeps are one ``vmap`` over the Controller pytree each. RMS path error is
+computed here from the recorded states (trapezoidal rule), not in the simulation loop.
+
+The *efficiency gap* of a SOSMC point is its effort divided by the optimal effort at the same RMS
+path error, interpolated (log-log) along the ``optimal`` frontier; outside the frontier's range of
+errors it is not extrapolated (NaN). Because the optimum is only as good as the solver got it
+(an unconverged optimum over-estimates the least effort), a gap is then a lower bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from ._jax import jnp
+from .errors import ConfigError
+from .scenario import Scenario, atomic_write, check_multiple
+from .simulate import closed_loop, tracking_errors
+
+DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
+DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
+DEFAULT_Q_SCALES = (1.0, 30.0, 1000.0)
+COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
+           "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
+
+
+def _stack(ctrls):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ctrls)
+
+
+def errors_from_records(veh, x, eta_d, dt: float) -> dict:
+    """Path / yaw error statistics from recorded states x (T, 2n) and references eta_d (T, n)."""
+    rp = jax.tree_util.tree_map(lambda a: a, dict(eta=eta_d))
+    from .reference import RefPoint
+
+    ep, ey, _ = jax.vmap(lambda xx, e: tracking_errors(veh, xx, RefPoint(e, e, e, e)))(x, rp["eta"])
+    ep, ey = np.asarray(ep), np.asarray(ey)
+    trap = lambda y: float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))  # noqa: E731
+    return dict(path_error_rms_mm=1e3 * np.sqrt(trap(ep**2)), path_error_avg_mm=1e3 * trap(ep),
+                path_error_max_mm=1e3 * float(ep.max()), yaw_error_avg_deg=float(np.degrees(trap(ey))),
+                yaw_error_max_deg=float(np.degrees(ey.max())))
+
+
+def sweep(scn: Scenario, controllers, *, dt: float, unc=None) -> list[dict]:
+    """Run a list of prepared Controllers (same kind and costate) as one vmapped closed loop; metrics per run."""
+    check_multiple(scn.t_final, dt, "t_final")
+    veh = scn.vehicle
+    unc = scn.plant_uncertainty() if unc is None else unc
+    n_steps = int(round(scn.t_final / dt))
+    batched = _stack(controllers)
+    out = jax.vmap(lambda c: closed_loop(veh, unc, scn.reference, c, scn.initial_state(), dt=dt, n_steps=n_steps,
+                                         record=True))(batched)
+    rows = []
+    for i in range(len(controllers)):
+        failed = bool(out.failed[i])
+        if failed:
+            row = {k: float("nan") for k in COLUMNS[4:10]}
+        else:
+            row = errors_from_records(veh, out.records["x"][i], out.records["eta_d"][i], dt)
+            row["effort"] = float(out.metrics["effort"][i])
+        row["failed"] = failed
+        rows.append(row)
+    return rows
+
+
+def delta_sweep(scn: Scenario, scales, costate: str, dt: float) -> list[dict]:
+    base = scn.controller("sosmc", costate)
+    ctrls = [base.replace(delta=base.delta * float(s)) for s in scales]
+    return sweep(scn, ctrls, dt=dt)
+
+
+def lambda_sweep(scn: Scenario, scales, dt: float) -> list[dict]:
+    base = scn.controller("smc")
+    return sweep(scn, [base.replace(lam=base.lam * float(s)) for s in scales], dt=dt)
+
+
+@dataclasses.dataclass
+class FrontierResult:
+    scenario: str
+    table: "object"             # pandas DataFrame, columns COLUMNS (+ optimiser columns)
+    optima: list                # OptimalResult per Q scale
+    gaps: dict                  # family -> efficiency gap at the paper's delta (scale 1)
+    wall_s: float
+
+
+def efficiency_gap(effort: float, rms_mm: float, frontier_rms, frontier_effort) -> float:
+    """effort / E_opt(rms), E_opt interpolated log-log on the optimal frontier; NaN outside its range."""
+    r = np.asarray(frontier_rms, float)
+    e = np.asarray(frontier_effort, float)
+    ok = np.isfinite(r) & np.isfinite(e) & (r > 0) & (e > 0)
+    r, e = r[ok], e[ok]
+    if len(r) < 2 or not np.isfinite(rms_mm) or rms_mm < r.min() or rms_mm > r.max():
+        return float("nan")
+    o = np.argsort(r)
+    e_opt = np.exp(np.interp(np.log(rms_mm), np.log(r[o]), np.log(e[o])))
+    return float(effort / e_opt)
+
+
+def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCALES,
+             lambda_scales=DEFAULT_LAMBDA_SCALES, costates=("windowed", "receding", "none"),
+             q_scales=DEFAULT_Q_SCALES, opt_dt: float = 0.1, opt_maxiter: int = 300, opt_polish: int = 0,
+             progress: Callable[[str], None] | None = None) -> FrontierResult:
+    """All frontier families of one scenario (see the module docstring); ``dt`` for SMC/SOSMC, ``opt_dt``
+    for the optimum (RK4 step and control grid), ``opt_maxiter`` L-BFGS iterations per Q scale."""
+    import pandas as pd
+
+    from .optimal import optimal
+
+    if not dt > 0 or not opt_dt > 0:
+        raise ConfigError("--dt and --opt-dt must be > 0")
+    say = progress or (lambda msg: None)
+    t0 = time.perf_counter()
+    rows = []
+
+    def add(family, scales, results, plant="scenario", extra=None):
+        for s, r in zip(scales, results):
+            rows.append(dict(scenario=scn.name, family=family, scale=float(s), plant=plant, dt=dt, **r,
+                             **(extra or {})))
+
+    say(f"{scn.name}: SMC over lambda scale")
+    add("smc", lambda_scales, lambda_sweep(scn, lambda_scales, dt))
+    for c in costates:
+        say(f"{scn.name}: SOSMC ({c}) over delta scale")
+        add(f"sosmc_{c}", delta_scales, delta_sweep(scn, delta_scales, c, dt))
+    optima = []
+    F = None
+    for q in sorted(q_scales):
+        say(f"{scn.name}: optimum for Q x {q:g}")
+        res = optimal(scn, q_scale=float(q), dt=opt_dt, control_dt=opt_dt, maxiter=opt_maxiter,
+                      polish_iter=opt_polish, F_init=F)
+        F = res.F
+        optima.append(res)
+        rep = res.report
+        info = dict(J=rep.J, J_smc=rep.J0, grad_norm=rep.grad_norm, grad_norm0=rep.grad_norm0,
+                    iterations=rep.iterations, converged=rep.converged, solver_wall_s=rep.wall_s)
+        cl = {k: res.closed_loop_metrics[k] for k in COLUMNS[4:10] if k in res.closed_loop_metrics}
+        nm = {k: res.nominal_metrics[k] for k in COLUMNS[4:10] if k in res.nominal_metrics}
+        rows.append(dict(scenario=scn.name, family="optimal", scale=float(q), plant="scenario", dt=opt_dt,
+                         failed=False, **cl, **info))
+        rows.append(dict(scenario=scn.name, family="optimal_nominal", scale=float(q), plant="none", dt=opt_dt,
+                         failed=False, **nm, **info))
+    table = pd.DataFrame(rows)
+    opt = table[table.family == "optimal"]
+    gaps = {}
+    for fam in sorted(set(table.family)):
+        if not fam.startswith("sosmc") and fam != "smc":
+            continue
+        sub = table[(table.family == fam) & np.isclose(table.scale, 1.0)]
+        if len(sub):
+            r = sub.iloc[0]
+            gaps[fam] = efficiency_gap(r.effort, r.path_error_rms_mm, opt.path_error_rms_mm, opt.effort)
+    table["efficiency_gap"] = [
+        efficiency_gap(r.effort, r.path_error_rms_mm, opt.path_error_rms_mm, opt.effort)
+        if (r.family.startswith("sosmc") or r.family == "smc") else np.nan for r in table.itertuples()
+    ]
+    return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- outputs
+STYLE = {"smc": ("tab:red", "o"), "sosmc_windowed": ("tab:blue", "s"), "sosmc_receding": ("tab:cyan", "^"),
+         "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x")}
+
+
+def figure(res: FrontierResult, path) -> None:
+    """Effort against RMS path error, max path error and average yaw error; written atomically (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tab = res.table
+    metrics = [("path_error_rms_mm", "RMS path error (mm)"), ("path_error_max_mm", "max path error (mm)"),
+               ("yaw_error_avg_deg", "average yaw error (deg)")]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    for ax, (col, label) in zip(axes, metrics):
+        for fam, (colour, marker) in STYLE.items():
+            sub = tab[tab.family == fam].sort_values("scale")
+            if not len(sub):
+                continue
+            name = {"smc": "SMC (lambda scale)", "optimal": "optimum on plant (Q/U)",
+                    "optimal_nominal": "optimum, nominal open loop"}.get(fam, f"SOSMC {fam[6:]} (delta scale)")
+            ax.plot(sub[col], sub.effort, marker=marker, color=colour, label=name, lw=1.2, ms=5)
+            one = sub[np.isclose(sub.scale, 1.0)]
+            if len(one) and fam in ("smc", "sosmc_windowed"):
+                ax.plot(one[col], one.effort, marker="*", color=colour, ms=15, ls="none")
+        ax.set_xlabel(label)
+        ax.set_ylabel("effort  (N^2 s)")
+        if (tab[col] > 0).all():
+            ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{res.scenario}: energy-accuracy frontier (stars: the paper's gains)")
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def write_table(res_list, path) -> None:
+    import pandas as pd
+
+    tab = pd.concat([r.table for r in res_list], ignore_index=True)
+    atomic_write(path, lambda p: tab.to_parquet(p, index=False))
