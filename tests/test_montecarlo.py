@@ -129,7 +129,8 @@ def test_cli_bad_input_one_line_exit_2(args, needle):
     assert needle in msg and "Traceback" not in msg and len(msg.splitlines()) == 1
 
 
-def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path):
+def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path, monkeypatch):
+    monkeypatch.setattr("sosmc.montecarlo.SCHEDULER_TIMEOUT_S", 2)
     r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])
     assert r.exit_code == 2 and "unknown scenario" in r.output
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1", "--t-final", "0.05", "--out", str(tmp_path / "s"),

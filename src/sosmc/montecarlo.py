@@ -33,6 +33,7 @@ from .scenario import atomic_write, atomic_write_text, check_multiple, load_scen
 CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
 STUDY_FILE = "study.json"
+SCHEDULER_TIMEOUT_S = 20  # seconds to reach a --scheduler before giving up
 _NU = ("u", "v", "w", "p", "q", "r")
 _XYZ = ("x", "y", "z")
 # draw parameter -> component labels (the Uncertainty fields draw_random sets)
@@ -259,7 +260,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         except ImportError:  # pragma: no cover - dask[distributed] is a dependency
             raise SosmcError("--scheduler needs dask.distributed; pip install 'dask[distributed]'") from None
         try:
-            client = Client(scheduler, timeout=30)
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError) as exc:
             raise SosmcError(f"cannot reach the Dask scheduler at '{scheduler}' ({exc}); check --scheduler") from None
         try:

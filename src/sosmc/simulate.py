@@ -94,14 +94,25 @@ def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoi
 
 
 def _rk4(fun, y, h, stage_args):
-    """Classical RK4 on a pytree state; ``stage_args`` are the arguments at t, t + h/2, t + h."""
+    """Classical RK4 on a pytree state; ``stage_args`` are the arguments at t, t + h/2, t + h.
+
+    The four stages run as a ``lax.scan`` over one traced copy of ``fun``: a quarter of the
+    code to compile, the same arithmetic in the same order as the written-out formula.
+    """
     a0, am, a1 = stage_args
     tm = jax.tree_util.tree_map
-    k1 = fun(y, a0)
-    k2 = fun(tm(lambda a, b: a + 0.5 * h * b, y, k1), am)
-    k3 = fun(tm(lambda a, b: a + 0.5 * h * b, y, k2), am)
-    k4 = fun(tm(lambda a, b: a + h * b, y, k3), a1)
-    return tm(lambda a, b1, b2, b3, b4: a + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4), y, k1, k2, k3, k4)
+    args = tm(lambda p, q, r: jnp.stack([p, q, q, r]), a0, am, a1)
+    coef = jnp.array([[0.0, 1.0], [0.5 * h, 2.0], [0.5 * h, 2.0], [h, 1.0]])  # (step from y, weight)
+
+    def stage(carry, inp):
+        k_prev, acc = carry
+        (c, w), arg = inp
+        k = fun(tm(lambda a, b: a + c * b, y, k_prev), arg)
+        return (k, tm(lambda s, b: s + w * b, acc, k)), None
+
+    zeros = tm(jnp.zeros_like, y)
+    (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), ((coef[:, 0], coef[:, 1]), args))
+    return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
 
 
 def _valid(veh: Vehicle, x):
