@@ -1,0 +1,54 @@
+"""Frontier sweeps: vmapped sweeps equal single runs, RMS from records, the gap interpolation, outputs."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import sosmc
+from sosmc.frontier import delta_sweep, efficiency_gap, figure, frontier, write_table
+from sosmc.scenario import load_scenario
+
+
+def test_delta_sweep_matches_single_runs():
+    scn = load_scenario("heading").replace(t_final=5.0)
+    rows = delta_sweep(scn, (0.0, 1.0), "windowed", dt=0.05)
+    smc = sosmc.simulate(scn, "smc", dt=0.05, record=True)
+    sos = sosmc.simulate(scn, "sosmc", dt=0.05, record=True)
+    assert np.isclose(rows[0]["effort"], smc.metrics["effort"], rtol=1e-10)
+    assert np.isclose(rows[1]["effort"], sos.metrics["effort"], rtol=1e-10)
+    assert np.isclose(rows[1]["path_error_avg_mm"], sos.metrics["path_error_avg_mm"], rtol=1e-9)
+    assert np.isclose(rows[1]["path_error_max_mm"], sos.metrics["path_error_max_mm"], rtol=1e-9)
+    # RMS >= mean (Jensen), and computed from the records independently here
+    x = np.asarray(sos.outcome.records["x"])
+    ed = np.asarray(sos.outcome.records["eta_d"])
+    e = np.linalg.norm(x[:, 5:8] - ed[:, :3], axis=1)
+    rms = 1e3 * np.sqrt(np.trapezoid(e**2) / (len(e) - 1))
+    assert np.isclose(rows[1]["path_error_rms_mm"], rms, rtol=1e-9)
+    assert rows[1]["path_error_rms_mm"] >= rows[1]["path_error_avg_mm"]
+
+
+def test_efficiency_gap_interpolation():
+    r = [10.0, 100.0]
+    e = [1000.0, 10.0]
+    # log-log: E(31.62) = 100
+    assert np.isclose(efficiency_gap(200.0, 10**1.5, r, e), 2.0)
+    assert np.isnan(efficiency_gap(200.0, 5.0, r, e))      # outside: no extrapolation
+    assert np.isnan(efficiency_gap(200.0, 500.0, r, e))
+
+
+@pytest.mark.slow
+def test_frontier_outputs(tmp_path):
+    scn = load_scenario("heading").replace(t_final=6.0)
+    res = frontier(scn, dt=0.05, delta_scales=(0.0, 1.0), lambda_scales=(1.0,), costates=("windowed",),
+                   q_scales=(1.0, 1e4), opt_maxiter=40)
+    fams = set(res.table.family)
+    assert {"smc", "sosmc_windowed", "optimal", "optimal_nominal"} <= fams
+    opt = res.table[res.table.family == "optimal"]
+    assert (opt.J <= opt.J_smc).all()
+    # more weight on the state gives a more accurate optimum
+    assert opt.sort_values("scale").path_error_rms_mm.is_monotonic_decreasing
+    figure(res, tmp_path / "f.png")
+    write_table([res], tmp_path / "t.parquet")
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    back = pd.read_parquet(tmp_path / "t.parquet")
+    assert len(back) == len(res.table)
