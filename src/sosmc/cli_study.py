@@ -33,7 +33,8 @@ def optimum_lines(res) -> list[str]:
         f"f held on a {res.control_dt:g} s grid, nominal model)",
         f"  J*  = {rep.J:.6g}   J(SMC history) = {rep.J0:.6g}   ratio {rep.J / rep.J0:.4f}"
         f"   (SMC closed loop at dt: {res.J_smc_closed_loop:.6g})",
-        f"  |dJ/df| = {rep.grad_norm:.3g} (start {rep.grad_norm0:.3g}), {rep.iterations} L-BFGS iterations, "
+        f"  |dJ/df| = {rep.grad_norm:.3g} (start {rep.grad_norm0:.3g}); |dJ/dv| (SMC-stabilised coordinates) = "
+        f"{rep.grad_norm_v:.3g} (start {rep.grad_norm_v0:.3g}); {rep.iterations} L-BFGS iterations, "
         f"{rep.evaluations} evaluations, {rep.wall_s:.1f} s; converged: {rep.converged} ({rep.message})",
         f"  nominal (open loop): effort {nm['effort']:.6g} N^2 s, RMS path error {nm['path_error_rms_mm']:.2f} mm, "
         f"avg {nm['path_error_avg_mm']:.2f} mm, max {nm['path_error_max_mm']:.1f} mm, "
@@ -117,7 +118,7 @@ def register(app: typer.Typer) -> None:
         dt: float = typer.Option(0.05, "--dt", help="RK4 step of the SMC/SOSMC sweeps (s)"),
         delta_scales: str = typer.Option(",".join(map(str, (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0))), "--delta-scales"),
         lambda_scales: str = typer.Option("0.5,1,2,4", "--lambda-scales"),
-        q_scales: str = typer.Option("1,30,1000", "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
+        q_scales: str = typer.Option("1,100,1000,10000,100000,1000000", "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
         costates: str = typer.Option("windowed,receding,none", "--costates"),
         opt_dt: float = typer.Option(0.1, "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
         opt_maxiter: int = typer.Option(300, "--opt-maxiter", help="L-BFGS iterations per Q scale"),

@@ -35,7 +35,7 @@ from .simulate import closed_loop, tracking_errors
 
 DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
 DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
-DEFAULT_Q_SCALES = (1.0, 30.0, 1000.0)
+DEFAULT_Q_SCALES = (1.0, 1e2, 1e3, 1e4, 1e5, 1e6)
 COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
            "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
 
@@ -140,7 +140,9 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
         add(f"sosmc_{c}", delta_scales, delta_sweep(scn, delta_scales, c, dt))
     optima = []
     F = None
-    for q in sorted(q_scales):
+    # homotopy from the SMC history: the most accurate (largest Q) optimum starts from SMC, each
+    # smaller Q starts from the previous optimum
+    for q in sorted(q_scales, reverse=True):
         say(f"{scn.name}: optimum for Q x {q:g}")
         res = optimal(scn, q_scale=float(q), dt=opt_dt, control_dt=opt_dt, maxiter=opt_maxiter,
                       polish_iter=opt_polish, F_init=F)
@@ -148,6 +150,7 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
         optima.append(res)
         rep = res.report
         info = dict(J=rep.J, J_smc=rep.J0, grad_norm=rep.grad_norm, grad_norm0=rep.grad_norm0,
+                    grad_norm_v=rep.grad_norm_v, grad_norm_v0=rep.grad_norm_v0,
                     iterations=rep.iterations, converged=rep.converged, solver_wall_s=rep.wall_s)
         cl = {k: res.closed_loop_metrics[k] for k in COLUMNS[4:10] if k in res.closed_loop_metrics}
         nm = {k: res.nominal_metrics[k] for k in COLUMNS[4:10] if k in res.nominal_metrics}

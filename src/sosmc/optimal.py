@@ -119,6 +119,8 @@ class SolverReport:
     wall_s: float
     converged: bool
     message: str
+    grad_norm_v0: float = float("nan")  # |dJ/dv| in the SMC-stabilised coordinates (start, end)
+    grad_norm_v: float = float("nan")
 
 
 def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6, maxiter: int = 5000,
@@ -281,6 +283,7 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     n_stab = maxiter if polish_iter <= 0 else max(1, maxiter - polish_iter)
     z, rep = lbfgs(vg, start * s, rel_gtol=rel_gtol, maxiter=n_stab)
     V = z / s
+    gv0, gv = rep.grad_norm0 * s, rep.grad_norm * s  # |dJ/dv| in N-based units
     J_smc = float(cost_v(jnp.zeros((K, m))))
     _, F_smc = stabilised_rollout(fun, feedback, x0, jnp.zeros((K, m)), dt, every)
     _, F = stabilised_rollout(fun, feedback, x0, jnp.asarray(V), dt, every)
@@ -303,6 +306,7 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     rep.J = float(cost_f(jnp.asarray(F)))
     rep.grad_norm0 = float(np.linalg.norm(g0))  # |dJ/df| at the SMC history
     rep.grad_norm = float(np.linalg.norm(gF))   # |dJ/df| at the optimum
+    rep.grad_norm_v0, rep.grad_norm_v = float(gv0), float(gv)
     xs = rollout(fun, x0, jnp.asarray(F), dt, every)
     F, F_smc, xs = np.asarray(F), np.asarray(F_smc), np.asarray(xs)
     # the optimum is an open-loop history: replaying F without feedback gives the same trajectory
