@@ -5,6 +5,7 @@ Families, all evaluated on the scenario's (uncertain) plant:
 - ``smc``: the SMC of Eq. 16-19 with its switching gains lambda scaled (scale 1 = the paper's point);
 - ``sosmc_<costate>``: the SOSMC of Eq. 26 with the paper's delta scaled, for each costate mode
   (SPEC §6; scale 0 is SMC exactly);
+- ``smc_nominal``, ``sosmc_windowed_nominal``: the same two sweeps on the nominal plant;
 - ``optimal``: the SPEC §7 optimum for Q scaled against U (:mod:`sosmc.optimal`), tracked on the
   plant by SMC on the residual; ``optimal_nominal`` is the same history on the nominal model
   (open loop, the model it was optimised on).
@@ -13,7 +14,8 @@ The SMC and SOSMC sweeps are one ``vmap`` over the Controller pytree each. RMS p
 computed here from the recorded states (trapezoidal rule), not in the simulation loop.
 
 The *efficiency gap* of a SOSMC point is its effort divided by the optimal effort at the same RMS
-path error, interpolated (log-log) along the ``optimal`` frontier; outside the frontier's range of
+path error, interpolated (log-log) along the ``optimal`` frontier (on the scenario's plant; for the ``*_nominal``
+families along ``optimal_nominal``, the like-for-like comparison on the model the optimum knows); outside the frontier's range of
 errors it is not extrapolated (NaN). Because the optimum is only as good as the solver got it
 (an unconverged optimum over-estimates the least effort), a gap is then a lower bound.
 """
@@ -79,15 +81,15 @@ def sweep(scn: Scenario, controllers, *, dt: float, unc=None) -> list[dict]:
     return rows
 
 
-def delta_sweep(scn: Scenario, scales, costate: str, dt: float) -> list[dict]:
+def delta_sweep(scn: Scenario, scales, costate: str, dt: float, unc=None) -> list[dict]:
     base = scn.controller("sosmc", costate)
     ctrls = [base.replace(delta=base.delta * float(s)) for s in scales]
-    return sweep(scn, ctrls, dt=dt)
+    return sweep(scn, ctrls, dt=dt, unc=unc)
 
 
-def lambda_sweep(scn: Scenario, scales, dt: float) -> list[dict]:
+def lambda_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
     base = scn.controller("smc")
-    return sweep(scn, [base.replace(lam=base.lam * float(s)) for s in scales], dt=dt)
+    return sweep(scn, [base.replace(lam=base.lam * float(s)) for s in scales], dt=dt, unc=unc)
 
 
 @dataclasses.dataclass
@@ -138,6 +140,12 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
     for c in costates:
         say(f"{scn.name}: SOSMC ({c}) over delta scale")
         add(f"sosmc_{c}", delta_scales, delta_sweep(scn, delta_scales, c, dt))
+    # the same on the nominal plant, the model the optimum is optimised on (the like-for-like gap)
+    nominal = scn.plant_uncertainty("none")
+    say(f"{scn.name}: SMC and SOSMC (windowed) on the nominal plant")
+    add("smc_nominal", lambda_scales, lambda_sweep(scn, lambda_scales, dt, nominal), plant="none")
+    add("sosmc_windowed_nominal", delta_scales, delta_sweep(scn, delta_scales, "windowed", dt, nominal),
+        plant="none")
     optima = []
     F = None
     # homotopy from the SMC history: the most accurate (largest Q) optimum starts from SMC, each
@@ -160,24 +168,26 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
                          failed=False, **nm, **info))
     table = pd.DataFrame(rows)
     opt = table[table.family == "optimal"]
+    opt_nom = table[table.family == "optimal_nominal"]
+
+    def gap_of(r):
+        if not (r.family.startswith("sosmc") or r.family.startswith("smc")):
+            return np.nan
+        o = opt_nom if r.plant == "none" else opt  # compare on the same plant
+        return efficiency_gap(r.effort, r.path_error_rms_mm, o.path_error_rms_mm, o.effort)
+
+    table["efficiency_gap"] = [gap_of(r) for r in table.itertuples()]
     gaps = {}
-    for fam in sorted(set(table.family)):
-        if not fam.startswith("sosmc") and fam != "smc":
-            continue
-        sub = table[(table.family == fam) & np.isclose(table.scale, 1.0)]
-        if len(sub):
-            r = sub.iloc[0]
-            gaps[fam] = efficiency_gap(r.effort, r.path_error_rms_mm, opt.path_error_rms_mm, opt.effort)
-    table["efficiency_gap"] = [
-        efficiency_gap(r.effort, r.path_error_rms_mm, opt.path_error_rms_mm, opt.effort)
-        if (r.family.startswith("sosmc") or r.family == "smc") else np.nan for r in table.itertuples()
-    ]
+    for r in table.itertuples():
+        if np.isclose(r.scale, 1.0) and (r.family.startswith("sosmc") or r.family.startswith("smc")):
+            gaps[r.family] = float(r.efficiency_gap)
     return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------- outputs
 STYLE = {"smc": ("tab:red", "o"), "sosmc_windowed": ("tab:blue", "s"), "sosmc_receding": ("tab:cyan", "^"),
-         "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x")}
+         "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x"),
+         "smc_nominal": ("salmon", "."), "sosmc_windowed_nominal": ("lightblue", ".")}
 
 
 def figure(res: FrontierResult, path) -> None:
@@ -197,7 +207,9 @@ def figure(res: FrontierResult, path) -> None:
             if not len(sub):
                 continue
             name = {"smc": "SMC (lambda scale)", "optimal": "optimum on plant (Q/U)",
-                    "optimal_nominal": "optimum, nominal open loop"}.get(fam, f"SOSMC {fam[6:]} (delta scale)")
+                    "optimal_nominal": "optimum, nominal open loop", "smc_nominal": "SMC, nominal plant",
+                    "sosmc_windowed_nominal": "SOSMC windowed, nominal plant"}.get(
+                fam, f"SOSMC {fam[6:]} (delta scale)")
             ax.plot(sub[col], sub.effort, marker=marker, color=colour, label=name, lw=1.2, ms=5)
             one = sub[np.isclose(sub.scale, 1.0)]
             if len(one) and fam in ("smc", "sosmc_windowed"):
