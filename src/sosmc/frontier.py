@@ -196,6 +196,7 @@ def figure(res: FrontierResult, path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401
 
     tab = res.table
     metrics = [("path_error_rms_mm", "RMS path error (mm)"), ("path_error_max_mm", "max path error (mm)"),
@@ -216,8 +217,9 @@ def figure(res: FrontierResult, path) -> None:
                 ax.plot(one[col], one.effort, marker="*", color=colour, ms=15, ls="none")
         ax.set_xlabel(label)
         ax.set_ylabel("effort  (N^2 s)")
-        if (tab[col] > 0).all():
+        if (tab[col].dropna() > 0).all():
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
