@@ -119,26 +119,17 @@ def reproduce(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .reproduce import reproduce as run_all
-    from .scenario import PAPER_SCENARIOS
 
     if out.exists() and not out.is_dir():
         raise SosmcError(f"--out '{out}' exists and is not a folder")
-    per_scenario = 6  # smc, sosmc, two more costate modes, the coarse-step pair
-    total = per_scenario * len(PAPER_SCENARIOS) + 2
-    with Progress(TextColumn("{task.description:<44}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+    with Progress(TextColumn("{task.description:<40}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console) as bar:
-        task = bar.add_task("starting", total=total)
-        seen = {"n": 0}
+        task = bar.add_task("simulating (compiling on first use)", total=None)
 
-        def progress(msg):
-            if seen["n"]:
-                bar.advance(task)
-            seen["n"] += 1
-            bar.update(task, description=msg or "done")
+        def progress(done, total, label):
+            bar.update(task, completed=done, total=total, description=label)
 
         summary = run_all(out, progress=progress, figures=not no_figures)
-        bar.update(task, completed=total)
-    cols = {}
     table = Table(title="effort improvement (Eq. 27): paper vs this run")
     for c in ("scenario", "paper (%)", "this run (%)", "SMC path avg (mm)", "SOSMC path avg (mm)"):
         table.add_column(c, justify="right" if c != "scenario" else "left")
@@ -146,7 +137,6 @@ def reproduce(
         table.add_row(name, f"{s['paper'].get('effort_improvement_pct', float('nan')):.2f}",
                       f"{s['effort_improvement_pct']:.2f}", f"{s['smc']['path_error_avg_mm']:.2f}",
                       f"{s['sosmc']['path_error_avg_mm']:.2f}")
-    del cols
     console.print(table)
     console.print(f"wrote {out / 'summary.json'}, {out / 'report.md'}, {out / 'report.html'}"
                   + ("" if no_figures else f" and {out / 'figures'}/"))

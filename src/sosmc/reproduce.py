@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
+import jax
 import numpy as np
 
 from . import __version__
 from .metrics import METRICS, effort_improvement
 from .scenario import PAPER_SCENARIOS, atomic_write_text, load_scenario
-from .simulate import simulate
+from .simulate import Plan, execute, plan
 
 FIGURE_RECORD_DT = 0.05  # s between recorded samples for the figures (metrics use every step)
 
@@ -42,75 +44,103 @@ def _entry(run) -> dict:
     return d
 
 
+def _signature(p: Plan):
+    """What decides a compilation: the static settings and the pytree structure and shapes of the inputs."""
+    leaves, tree = jax.tree_util.tree_flatten(p.args)
+    return tree, tuple(np.shape(x) for x in leaves), tuple(sorted(p.kwargs.items()))
+
+
+def _jobs(scn, coarse_dt: float) -> dict:
+    """Every simulation one scenario needs: label -> keyword arguments of :func:`simulate`."""
+    rec = _record_every(scn)
+    jobs = {"smc": dict(controller="smc", record_every=rec),
+            scn.gains.costate: dict(controller="sosmc", record_every=rec)}
+    for mode in ("windowed", "receding", "none"):
+        jobs.setdefault(mode, dict(controller="sosmc", costate=mode, record=mode != "none", record_every=rec))
+    if coarse_dt and coarse_dt != scn.dt:
+        jobs["coarse_smc"] = dict(controller="smc", dt=coarse_dt, record=False)
+        jobs["coarse_sosmc"] = dict(controller="sosmc", dt=coarse_dt, record=False)
+    return jobs
+
+
 def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progress: Callable | None = None,
-              coarse_dt: float = 0.1, figures: bool = True) -> dict:
+              coarse_dt: float = 0.1, figures: bool = True, workers: int = 2) -> dict:
     """Run everything, write ``out/summary.json``, ``out/figures/*.png``, ``out/report.md`` and ``out/report.html``.
 
-    ``progress(description)`` is called before each simulation and once at the end with ``None``.
+    The distinct configurations are compiled on ``workers`` threads first, then the runs execute.
+    ``progress(done, total, label)`` is called as each step finishes.
     """
     from .report.figures import paper_figures
     from .report.report import write_report
 
     out = Path(out)
-    tell = progress or (lambda _msg: None)
+    tell = progress or (lambda _done, _total, _label: None)
     start = time.perf_counter()
-    summary: dict = {"sosmc_version": __version__, "settings": {}, "scenarios": {}}
+    loaded = {name: load_scenario(name) for name in scenarios}
+    plans = {(name, label): plan(scn, **kw) for name, scn in loaded.items() for label, kw in _jobs(scn, coarse_dt).items()}
+    total = 2 * len(plans) + 2
+    done = 0
+    # XLA compiles outside the GIL, so the distinct configurations compile in parallel; runs are
+    # then executed one at a time (concurrent executions on the CPU client can starve each other).
+    distinct = {}
+    for key, p in plans.items():
+        distinct.setdefault(_signature(p), key)
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = {pool.submit(plans[key].compile): key for key in distinct.values()}
+        for fut in as_completed(futures):
+            fut.result()
+            done += 1
+            tell(done, total, "compiled " + " ".join(futures[fut]))
+    done = len(plans)
+    runs: dict = {}
+    for key, p in plans.items():
+        runs[key] = execute(p)
+        done += 1
+        tell(done, total, "ran " + " ".join(key))
+
+    first = loaded[scenarios[0]]
+    summary: dict = {"sosmc_version": __version__,
+                     "settings": {"dt": first.dt, "costate": first.gains.costate, "uncertainty": first.uncertainty},
+                     "scenarios": {}}
     ablation: dict = {}
-    datasets: dict = {}
     extras: dict = {}
-    for name in scenarios:
-        scn = load_scenario(name)
-        if not summary["settings"]:
-            summary["settings"] = {"dt": scn.dt, "costate": scn.gains.costate, "uncertainty": scn.uncertainty}
-        rec = _record_every(scn)
-        tell(f"{name}: SMC")
-        smc = simulate(scn, "smc", record_every=rec)
-        tell(f"{name}: SOSMC ({scn.gains.costate})")
-        sosmc = simulate(scn, "sosmc", record_every=rec)
+    datasets: dict = {}
+    for name, scn in loaded.items():
+        smc, sosmc = runs[name, "smc"], runs[name, scn.gains.costate]
         E0 = smc.metrics["effort"]
-        entry = {
+        summary["scenarios"][name] = {
             "t_final": scn.t_final,
             "smc": _entry(smc),
             "sosmc": _entry(sosmc),
             "effort_improvement_pct": effort_improvement(E0, sosmc.metrics["effort"]),
             "paper": dict(scn.paper),
+            "effort_by_input": {"inputs": list(scn.vehicle.inputs),
+                                "smc": [float(v) for v in smc.effort_input],
+                                "sosmc": [float(v) for v in sosmc.effort_input],
+                                "delta": [float(v) for v in np.asarray(scn.controller("sosmc").delta)]},
         }
-        summary["scenarios"][name] = entry
-        datasets[name] = (smc.dataset(), sosmc.dataset())
-        rows = {scn.gains.costate: dict(effort=sosmc.metrics["effort"], improvement=entry["effort_improvement_pct"],
-                                        path_avg=sosmc.metrics["path_error_avg_mm"],
-                                        path_max=sosmc.metrics["path_error_max_mm"],
-                                        costate_share=costate_share(sosmc))}
-        for mode in ("windowed", "receding", "none"):
-            if mode in rows:
-                continue
-            tell(f"{name}: SOSMC ({mode} costate)")
-            r = simulate(scn, "sosmc", costate=mode, record=mode != "none", record_every=rec)
-            rows[mode] = dict(effort=r.metrics["effort"], improvement=effort_improvement(E0, r.metrics["effort"]),
-                              path_avg=r.metrics["path_error_avg_mm"], path_max=r.metrics["path_error_max_mm"],
-                              costate_share=costate_share(r) if mode != "none" else 0.0)
-        ablation[name] = {k: rows[k] for k in ("windowed", "receding", "none")}
-        if coarse_dt and coarse_dt != scn.dt:
-            tell(f"{name}: SMC and SOSMC at h = {coarse_dt:g} s")
-            c_smc = simulate(scn, "smc", dt=coarse_dt, record=False)
-            c_sos = simulate(scn, "sosmc", dt=coarse_dt, record=False)
-            extras[name] = dict(dt=coarse_dt, improvement=effort_improvement(c_smc.metrics["effort"],
-                                                                             c_sos.metrics["effort"]),
+        ablation[name] = {
+            mode: dict(effort=r.metrics["effort"], improvement=effort_improvement(E0, r.metrics["effort"]),
+                       path_avg=r.metrics["path_error_avg_mm"], path_max=r.metrics["path_error_max_mm"],
+                       costate_share=costate_share(r) if r.outcome.records is not None else 0.0)
+            for mode in ("windowed", "receding", "none") for r in [runs[name, mode]]
+        }
+        if (name, "coarse_smc") in runs:
+            c_smc, c_sos = runs[name, "coarse_smc"], runs[name, "coarse_sosmc"]
+            extras[name] = dict(dt=c_smc.dt, improvement=effort_improvement(c_smc.metrics["effort"],
+                                                                           c_sos.metrics["effort"]),
                                 smc=c_smc.metrics, sosmc=c_sos.metrics)
-        entry["effort_by_input"] = {"inputs": list(scn.vehicle.inputs),
-                                    "smc": [float(v) for v in smc.effort_input],
-                                    "sosmc": [float(v) for v in sosmc.effort_input],
-                                    "delta": [float(v) for v in np.asarray(scn.controller("sosmc").delta)]}
+        if figures:
+            datasets[name] = (smc.dataset(), sosmc.dataset())
     summary["ablation"] = ablation
     summary["coarse_step"] = extras
-    summary["wall_time_s"] = time.perf_counter() - start
     out.mkdir(parents=True, exist_ok=True)
     figure_files = []
     if figures:
-        tell("figures")
         figure_files = paper_figures(datasets, out / "figures")
+        tell(len(plans) * 2 + 1, total, "figures")
+    summary["wall_time_s"] = time.perf_counter() - start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    tell("report")
     write_report(out, summary, ablation, extras, figure_files)
-    tell(None)
+    tell(total, total, "report")
     return summary

@@ -302,15 +302,24 @@ class Run:
         write_netcdf(self.dataset(), path)
 
 
-def simulate(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
-             seed: int | None = None, dt: float | None = None, t_final: float | None = None,
-             record: bool = True, record_every: int = 1) -> Run:
-    """Simulate a scenario (a :class:`~sosmc.scenario.Scenario` or its name/path) with SMC or SOSMC.
+class Plan(NamedTuple):
+    """A simulation fully specified: the scenario with its overrides applied and the closed_loop call."""
 
-    Overrides: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
-    with ``seed``), ``dt`` and ``t_final`` (s). Raises :class:`~sosmc.errors.DivergenceError`
-    when the state becomes non-finite or |theta| reaches 89 deg.
-    """
+    scenario: object
+    controller: str
+    costate: str | None
+    args: tuple
+    kwargs: dict
+
+    def compile(self):
+        """Compile ahead of time; this fills the jit cache, so :func:`execute` then only runs."""
+        return closed_loop.lower(*self.args, **self.kwargs).compile()
+
+
+def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
+         seed: int | None = None, dt: float | None = None, t_final: float | None = None,
+         record: bool = True, record_every: int = 1) -> Plan:
+    """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
     from .errors import ConfigError
     from .scenario import check_multiple, load_scenario
 
@@ -334,10 +343,28 @@ def simulate(scenario, controller: str = "sosmc", *, costate: str | None = None,
     n_steps = scn.n_steps
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
-    out = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state(), dt=scn.dt,
-                      n_steps=n_steps, record_every=record_every, control_every=control_every, record=record)
+    args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
+    kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record)
+    return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
+
+
+def execute(p: Plan) -> Run:
+    """Run a :class:`Plan`; a diverged run raises :class:`~sosmc.errors.DivergenceError`."""
+    scn = p.scenario
+    out = closed_loop(*p.args, **p.kwargs)
     if bool(out.failed):
         k = int(out.fail_step)
         raise DivergenceError(divergence_message(scn.vehicle, out.x_final, k * scn.dt))
-    return Run(scn, controller, ctrl.costate if controller == "sosmc" else None, scn.uncertainty, scn.seed,
-               scn.dt, scn.t_final, out, record_every)
+    return Run(scn, p.controller, p.costate, scn.uncertainty, scn.seed, scn.dt, scn.t_final, out,
+               p.kwargs["record_every"])
+
+
+def simulate(scenario, controller: str = "sosmc", **options) -> Run:
+    """Simulate a scenario (a :class:`~sosmc.scenario.Scenario` or its name/path) with SMC or SOSMC.
+
+    Options: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
+    with ``seed``), ``dt`` and ``t_final`` (s), ``record`` (keep the time series, default True)
+    and ``record_every``. Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
+    non-finite or |theta| reaches 89 deg.
+    """
+    return execute(plan(scenario, controller, **options))
