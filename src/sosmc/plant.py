@@ -106,8 +106,12 @@ def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f):
         [0.0 * theta, 0.0 * theta, 0.0 * theta, jnp.cos(theta) * jnp.sin(phi), jnp.sin(theta), 0.0 * theta]
     )
     dC_nu = jnp.einsum("ijk,k,j->i", unc.d_coriolis, nu, nu)
+    nu1, nu2 = nu[:3], nu[3:]
+    a = jnp.concatenate([mass * nu1 - mass * jnp.cross(r_G, nu2),
+                         mass * jnp.cross(r_G, nu1) + veh.inertia @ nu2 + unc.d_inertia * e * nu2])
+    a = a + veh.M_A @ nu + unc.d_added_mass * e * nu  # = M_c nu without a per-plant matrix product
     n_force = (
-        coriolis_force(M_c, nu)
+        jnp.concatenate([jnp.cross(nu2, a[:3]), jnp.cross(nu1, a[:3]) + jnp.cross(nu2, a[3:])])
         + dC_nu
         + damping_force(veh.D_L, veh.d_quad + unc.d_quad, nu)
         + restoring(W, veh.B_f, r_G, veh.r_B, eta)
