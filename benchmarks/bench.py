@@ -1,0 +1,281 @@
+"""sosmc benchmarks (issue 3): run ``python benchmarks/bench.py``; results go to BENCHMARKS.md by hand.
+
+Measures, in one run, on this machine:
+
+1. a plain NumPy per-step loop of the SMC closed loop of ``lawnmower_25x15`` (the baseline);
+2. single compiled runs of ``lawnmower_25x15`` (20 000 RK4 steps at h = 0.01 s) with SMC and
+   SOSMC in each costate mode: compile time, steps/s, real-time factor;
+3. batched throughput (vehicle-steps/s) for B = 1, 64, 256, 1024, 4096 random plants,
+   metrics-only mode, each B in a fresh subprocess so its peak RSS is its own;
+4. wall time of ``sosmc reproduce`` from a cold start (a fresh process, no compilation cache).
+
+Every speed is also given as a ratio to the NumPy baseline. Writes ``benchmarks/last_run.json``
+and prints a Markdown summary. Options: ``--skip-reproduce``, ``--batch-steps N`` (steps per
+batched run, default 1000), ``--repeats R`` (default 5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+SCENARIO = "lawnmower_25x15"
+BATCH_SIZES = (1, 64, 256, 1024, 4096)
+
+
+def machine() -> dict:
+    import jax
+    import jaxlib
+    import numpy as np
+
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
+            "jaxlib": jaxlib.__version__, "numpy": np.__version__, "platform": platform.platform(),
+            "load_average_at_start": os.getloadavg()}
+
+
+# --------------------------------------------------------------------------- NumPy baseline
+def numpy_baseline(n_steps: int) -> dict:
+    """The SMC closed loop (Eq. 16-19) on the reference-uncertainty plant, one step at a time in NumPy.
+
+    The reference is tabulated beforehand with sosmc's own (exact, AD) reference points, as the
+    compiled loop does; the loop itself is plain NumPy: RK4, the plant of SPEC §3, the SMC force.
+    """
+    import jax
+    import numpy as np
+
+    import sosmc  # noqa: F401
+    from sosmc.reference import reference_point
+    from sosmc.scenario import load_scenario
+
+    scn = load_scenario(SCENARIO)
+    veh, ref, h = scn.vehicle, scn.reference, scn.dt
+    unc = jax.tree_util.tree_map(np.asarray, scn.plant_uncertainty())
+    ctrl = jax.tree_util.tree_map(np.asarray, scn.controller("smc"))
+    tab = jax.vmap(lambda t: reference_point(veh, ref, t))(np.arange(n_steps + 1) * h)
+    tab = [np.asarray(a) for a in tab]
+    free = list(veh.free)
+    M_nom = np.asarray(veh.M)
+    M_A, mass0, rG0, I0 = np.asarray(veh.M_A), float(veh.mass), np.asarray(veh.r_G), np.asarray(veh.inertia)
+    d_quad, D_L = np.asarray(veh.d_quad), np.asarray(veh.D_L)
+    W0, B_f, r_B, g0, Bm = float(veh.W), float(veh.B_f), np.asarray(veh.r_B), float(veh.g0), np.asarray(veh.B)
+    K, A, S1, S2, lam, gamma = ctrl.K, ctrl.A, ctrl.S1, ctrl.S2, ctrl.lam, float(ctrl.gamma)
+
+    def skew(a):
+        return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+    def coriolis(N, nu):
+        a1 = N[:3, :3] @ nu[:3] + N[:3, 3:] @ nu[3:]
+        a2 = N[3:, :3] @ nu[:3] + N[3:, 3:] @ nu[3:]
+        return np.concatenate([np.cross(nu[3:], a1), np.cross(nu[:3], a1) + np.cross(nu[3:], a2)])
+
+    def restoring(W, r_G, eta):
+        sphi, cphi, sth, cth = np.sin(eta[3]), np.cos(eta[3]), np.sin(eta[4]), np.cos(eta[4])
+        xg, yg, zg = r_G
+        xb, yb, zb = r_B
+        return np.array([(W - B_f) * sth, -(W - B_f) * cth * sphi, -(W - B_f) * cth * cphi,
+                         -(yg * W - yb * B_f) * cth * cphi + (zg * W - zb * B_f) * cth * sphi,
+                         (zg * W - zb * B_f) * sth + (xg * W - xb * B_f) * cth * cphi,
+                         -(xg * W - xb * B_f) * cth * sphi - (yg * W - yb * B_f) * sth])
+
+    def kinematics(eta, nu):
+        phi, th, psi = eta[3:]
+        cphi, sphi, cth, sth, cpsi, spsi = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi)
+        R = np.array([[cpsi * cth, -spsi * cphi + cpsi * sth * sphi, spsi * sphi + cpsi * cphi * sth],
+                      [spsi * cth, cpsi * cphi + sphi * sth * spsi, -cpsi * sphi + sth * spsi * cphi],
+                      [-sth, cth * sphi, cth * cphi]])
+        p, q, r = nu[3:]
+        tth = np.tan(th)
+        return np.concatenate([R @ nu[:3], [p + (sphi * q + cphi * r) * tth, cphi * q - sphi * r,
+                                            (sphi * q + cphi * r) / cth]])
+
+    def expand(v):
+        out = np.zeros(6)
+        out[free] = v
+        return out
+
+    def plant(t, x, f):
+        nu, eta = expand(x[:5]), expand(x[5:])
+        e = float(unc.amplitude) * abs(np.sin(float(unc.frequency) * t))
+        mass = mass0 + float(unc.d_mass) * e
+        r_G = rG0 + unc.d_r_G * e
+        mS = mass * skew(r_G)
+        M_c = np.block([[mass * np.eye(3), -mS], [mS, I0 + np.diag(unc.d_inertia) * e]]) + M_A \
+            + np.diag(unc.d_added_mass) * e
+        M = M_c + np.diag(unc.payload) * e
+        W = W0 + float(unc.d_mass) * e * g0
+        extra = float(unc.d_restoring) * np.array([0, 0, 0, np.cos(eta[4]) * np.sin(eta[3]), np.sin(eta[4]), 0])
+        n = (coriolis(M_c, nu) + np.einsum("ijk,k,j->i", unc.d_coriolis, nu, nu)
+             + D_L @ nu + (d_quad + unc.d_quad) * np.abs(nu) * nu + restoring(W, r_G, eta) + extra)
+        nu_dot = np.linalg.solve(M[np.ix_(free, free)], (Bm @ f - n)[free])
+        return np.concatenate([nu_dot, kinematics(eta, nu)[free]])
+
+    def smc(x, k):
+        eta_d, eta_dot_d, nu_d, nu_dot_d = (a[k] for a in tab)
+        nu, eta = expand(x[:5]), expand(x[5:])
+        nominal = coriolis(M_nom, nu) + D_L @ nu + d_quad * np.abs(nu) * nu + restoring(W0, rG0, eta)
+        f1 = K @ nominal[free] + A @ (S1 @ nu_dot_d)
+        err_dot = kinematics(eta, nu)[free] - eta_dot_d
+        err = x[5:] - eta_d
+        f2 = -A @ (S2 @ err_dot)
+        sigma = S1 @ (x[:5] - nu_d) + S2 @ err
+        f3 = -A @ (lam * np.tanh(0.5 * gamma * sigma))
+        return f1 + f2 + f3
+
+    x = np.asarray(scn.initial_state(), dtype=float)
+    effort = 0.0
+    t0 = time.perf_counter()
+    for k in range(n_steps):
+        t = k * h
+        f = smc(x, k)
+        k1 = plant(t, x, f)
+        k2 = plant(t + 0.5 * h, x + 0.5 * h * k1, f)
+        k3 = plant(t + 0.5 * h, x + 0.5 * h * k2, f)
+        k4 = plant(t + h, x + h * k3, f)
+        x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        effort += float(f @ f) * h
+    wall = time.perf_counter() - t0
+    return {"n_steps": n_steps, "wall_s": wall, "steps_per_s": n_steps / wall, "effort": effort}
+
+
+# --------------------------------------------------------------------------- single runs
+def single_runs(repeats: int) -> dict:
+    import jax
+
+    import sosmc  # noqa: F401
+    from sosmc.scenario import load_scenario
+    from sosmc.simulate import closed_loop
+
+    scn = load_scenario(SCENARIO)
+    veh, unc, ref, x0 = scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.initial_state()
+    out = {}
+    for label, kind, costate in (("smc", "smc", None), ("sosmc_windowed", "sosmc", "windowed"),
+                                 ("sosmc_receding", "sosmc", "receding"), ("sosmc_none", "sosmc", "none")):
+        ctrl = scn.controller(kind, costate)
+        t0 = time.perf_counter()
+        compiled = closed_loop.lower(veh, unc, ref, ctrl, x0, dt=scn.dt, n_steps=scn.n_steps, record=False).compile()
+        compile_s = time.perf_counter() - t0
+        reps = repeats if costate != "receding" else max(1, min(repeats, 2))
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(compiled(veh, unc, ref, ctrl, x0))
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        out[label] = {"compile_s": compile_s, "run_s_median": med, "runs": reps, "steps_per_s": scn.n_steps / med,
+                      "real_time_factor": scn.t_final / med, "effort": float(res.metrics["effort"])}
+    return out
+
+
+# --------------------------------------------------------------------------- batched
+def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
+    """One batch size in this (fresh) process: compile, then the median of ``repeats`` runs."""
+    import jax
+
+    import sosmc  # noqa: F401
+    from sosmc.batch import simulate_batch
+    from sosmc.plant import draw_random, random_bounds
+    from sosmc.scenario import load_scenario
+
+    scn = load_scenario(SCENARIO)
+    bounds = random_bounds()
+    uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), bounds))(jax.numpy.arange(B))
+    ctrl = scn.controller(controller)
+    args = (scn.vehicle, uncs, scn.reference, ctrl, scn.initial_state())
+    kw = dict(dt=scn.dt, n_steps=n_steps, chunk_size=B, mode="metrics")
+    t0 = time.perf_counter()
+    simulate_batch(*args, **kw)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = simulate_batch(*args, **kw)
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return {"B": B, "controller": controller, "n_steps": n_steps, "first_call_s": first, "run_s_median": med,
+            "vehicle_steps_per_s": B * n_steps / med, "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "diverged": int(r.failed.sum())}
+
+
+def batched(n_steps: int, repeats: int) -> list[dict]:
+    rows = []
+    for controller in ("smc", "sosmc"):
+        for B in BATCH_SIZES:
+            if controller == "sosmc" and B not in (1, 1024):
+                continue
+            reps = repeats if B * n_steps <= 300_000 else max(2, repeats // 2)
+            cmd = [sys.executable, __file__, "--batched-worker", str(B), str(n_steps), str(reps), controller]
+            p = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+            print(f"  batched {controller} B={B}: {rows[-1]['vehicle_steps_per_s']:.0f} vehicle-steps/s", flush=True)
+    return rows
+
+
+def reproduce_cold() -> dict:
+    env = dict(os.environ)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-c", "from sosmc.cli import main; main()", "reproduce", "--out",
+                            str(Path(tmp) / "results")], capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - t0
+    return {"wall_s": wall, "returncode": p.returncode}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--skip-reproduce", action="store_true")
+    ap.add_argument("--batch-steps", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batched-worker", nargs=4, metavar=("B", "N", "R", "CTRL"))
+    a = ap.parse_args()
+    if a.batched_worker:
+        B, N, R, C = a.batched_worker
+        print(json.dumps(batched_worker(int(B), int(N), int(R), C)))
+        return
+    res = {"machine": machine(), "scenario": SCENARIO}
+    print("NumPy baseline ...", flush=True)
+    res["numpy_baseline"] = numpy_baseline(20000)
+    print("single runs ...", flush=True)
+    res["single"] = single_runs(a.repeats)
+    print("batched ...", flush=True)
+    res["batched"] = batched(a.batch_steps, a.repeats)
+    if not a.skip_reproduce:
+        print("sosmc reproduce (cold) ...", flush=True)
+        res["reproduce_cold"] = reproduce_cold()
+    res["machine"]["load_average_at_end"] = os.getloadavg()
+    base = res["numpy_baseline"]["steps_per_s"]
+    (HERE / "last_run.json").write_text(json.dumps(res, indent=2) + "\n")
+    print("\n| measurement | value | x NumPy baseline |\n|---|---|---|")
+    print(f"| NumPy loop, SMC | {base:,.0f} steps/s | 1 |")
+    for k, v in res["single"].items():
+        print(f"| single {k} | {v['steps_per_s']:,.0f} steps/s (RTF {v['real_time_factor']:,.0f}, compile "
+              f"{v['compile_s']:.2f} s) | {v['steps_per_s'] / base:.1f} |")
+    for r in res["batched"]:
+        print(f"| batched {r['controller']} B={r['B']} | {r['vehicle_steps_per_s']:,.0f} vehicle-steps/s "
+              f"(peak RSS {r['peak_rss_MiB']:.0f} MiB) | {r['vehicle_steps_per_s'] / base:.1f} |")
+    if "reproduce_cold" in res:
+        print(f"| sosmc reproduce, cold | {res['reproduce_cold']['wall_s']:.1f} s (rc {res['reproduce_cold']['returncode']}) | |")
+    rel = abs(res["numpy_baseline"]["effort"] - res["single"]["smc"]["effort"]) / res["single"]["smc"]["effort"]
+    print(f"\nNumPy baseline effort vs compiled SMC effort: relative difference {rel:.2e}")
+
+
+if __name__ == "__main__":
+    main()
