@@ -18,6 +18,13 @@ stationarity condition). The NLP is solved with L-BFGS (``scipy.optimize.minimiz
 method ``L-BFGS-B`` without bounds) on the jitted value-and-gradient, started from the
 SMC run's force history (the paper's steepest-descent idea carried to convergence).
 
+Coordinates. Plain open-loop shooting in f is the same NLP but very badly conditioned over a
+200 s horizon (an early yaw moment swings the whole remaining path: |dJ/df| reaches 1e10-1e13 on
+the lawn-mower), so L-BFGS first works in SMC-stabilised coordinates v, f_k = v_k + f_SMC(x(t_k))
+(:func:`stabilised_rollout`; v = 0 is exactly the SMC history), optionally followed by a polish
+in f. Both |dJ/df| and |dJ/dv| are reported; on the depth run the polish converges in f to
+|dJ/df| ~ 1e-5, on the lawn-mower the stabilised coordinates are the meaningful measure.
+
 The optimum is open loop on the *nominal* model. To compare it with SMC and SOSMC on the
 same (uncertain) plant, :func:`closed_loop_tracking` runs it with SMC feedback on the
 residual: f = f*(t) + f_SMC(x; x*) - f_SMC(x*; x*), i.e. the SMC of Eq. 16-19 tracking the
