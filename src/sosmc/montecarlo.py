@@ -367,11 +367,13 @@ def write_figures(table, spec: StudySpec, folder: Path) -> list[Path]:
     keys = ["path_error_max_mm", "path_error_avg_mm", "yaw_error_max_deg", "yaw_error_avg_deg"]
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
     for ax, key in zip(axes.ravel(), keys):
-        for k in spec.controllers:
-            v = table[f"{k}_{key}"].to_numpy()
-            v = v[np.isfinite(v)]
+        vals = {k: table[f"{k}_{key}"].to_numpy() for k in spec.controllers}
+        vals = {k: v[np.isfinite(v)] for k, v in vals.items()}
+        every = np.concatenate(list(vals.values()))
+        edges = np.histogram_bin_edges(every, bins=60) if every.size else 10  # shared bins: comparable bars
+        for k, v in vals.items():
             if v.size:
-                ax.hist(v, bins=40, alpha=0.6, color=COLORS[k], label=k.upper())
+                ax.hist(v, bins=edges, alpha=0.6, color=COLORS[k], label=k.upper())
         ax.set_xlabel(f"{key.rsplit('_', 1)[0].replace('_', ' ')} [{METRICS[key][0]}]")
         ax.legend()
     fig.suptitle(f"{spec.scenario}: tracking errors over {len(table)} plants")
