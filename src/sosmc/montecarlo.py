@@ -266,7 +266,14 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         try:
             futures = {client.submit(run_chunk, sd, c, pure=False): c for c in todo}
             for fut in as_completed(futures):
-                finished(futures[fut], fut.result())
+                try:
+                    df = fut.result()
+                except SosmcError:
+                    raise
+                except Exception as exc:  # a worker without sosmc, out of memory, killed, ...
+                    raise SosmcError(f"a Dask worker failed on chunk {futures[fut]} ({type(exc).__name__}: {exc}); "
+                                     "check that the workers have sosmc installed, then rerun with --resume") from None
+                finished(futures[fut], df)
         finally:
             client.close()
     else:
