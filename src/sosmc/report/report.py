@@ -87,12 +87,12 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
                           + (f" / {pub:g}" if pub is not None else ""))
     if bounds:
         paras.append(
-            "**The published savings sit near the open-loop bound.** Scaling the SMC force history by (1 - delta) "
+            "**The published savings lie between this run's and the open-loop bound.** Scaling the SMC force history by (1 - delta) "
             "with no feedback reply would save 1 - sum_i (1 - delta_i)^2 E_i / sum_i E_i of the effort (E_i the "
             "SMC effort of input i). This run / that bound / the paper, in %: " + "; ".join(bounds) + ". In "
             "this closed loop the SMC feedback wins back most of the force it is denied (the vehicle still needs "
-            "it to follow the path), so the saving is a fraction of the bound; the published figures are much "
-            "closer to the bound, as if the authors' loop gave far less of it back."
+            "it to follow the path), so the saving is a fraction of the bound; the published figures lie "
+            "between the two, as if the authors' loop gave back much less of the force it was denied."
         )
     depth = summary["scenarios"].get("depth")
     if depth and "M" in depth.get("effort_by_input", {}).get("inputs", []):
