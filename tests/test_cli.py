@@ -63,10 +63,13 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
         (["run", "heading", "--controller", "pid"], "unknown controller 'pid'"),
         (["run", "heading", "--costate", "forward"], "unknown costate mode 'forward'"),
         (["run", "heading", "--uncertainty", "huge"], "unknown uncertainty 'huge'"),
-        (["run", "heading", "--dt", "0"], "--dt must be > 0"),
-        (["run", "heading", "--dt", "-0.01"], "--dt must be > 0"),
-        (["run", "heading", "--t-final", "0"], "--t-final must be > 0"),
-        (["run", "heading", "--t-final", "-5"], "--t-final must be > 0"),
+        (["run", "heading", "--dt", "0"], "--dt must be a finite number > 0"),
+        (["run", "heading", "--dt", "-0.01"], "--dt must be a finite number > 0"),
+        (["run", "heading", "--t-final", "0"], "--t-final must be a finite number > 0"),
+        (["run", "heading", "--t-final", "-5"], "--t-final must be a finite number > 0"),
+        (["run", "heading", "--t-final", "inf"], "--t-final must be a finite number > 0"),
+        (["run", "heading", "--t-final", "1e308", "--dt", "1e-300"], "use a larger dt"),
+        (["run", "heading", "--out", "/nonexistent_dir_sosmc/x.nc"], "does not exist; create it first"),
         (["run", "heading", "--dt", "0.03", "--t-final", "1"], "whole multiple of dt"),
     ],
 )
@@ -93,6 +96,10 @@ def test_usage_error_for_a_non_number_is_status_2():
          "'controller.lambda' must have 6 entries"),
         (lambda s: s.replace('vehicle = "auv150"', 'vehicle = "auv999"'), "unknown vehicle 'auv999'"),
         (lambda s: s.replace('vehicle = "auv150"', 'vehicle = "nothere.toml"'), "does not exist"),
+        (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [10.0, 0.0, 0.0]"),
+         "'initial.attitude_deg' must be 0 on the vehicle's locked angles"),
+        (lambda s: s.replace("position = [0.0, 0.0, 0.0]", "from_reference = 1"),
+         "'initial.from_reference' must be true or false"),
     ],
 )
 def test_bad_scenario_files(tmp_path, edit, needle):
@@ -139,6 +146,22 @@ def test_divergence_is_a_clean_error_and_leaves_an_existing_output_untouched(tmp
     assert_clean_error(r, "simulation diverged at t =")
     assert out.read_bytes() == b"previous results"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.nc"]
+
+
+def test_out_that_is_a_folder_is_rejected_before_simulating(tmp_path):
+    (tmp_path / "d.nc").mkdir()
+    assert_clean_error(invoke("run", "heading", "--t-final", "1", "--out", tmp_path / "d.nc"), "is a folder")
+
+
+def test_outputs_have_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    out = tmp_path / "run.nc"
+    assert invoke("run", "heading", "--t-final", "1", "--out", out).exit_code == 0
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~umask
 
 
 def test_reproduce_rejects_a_file_as_output_folder(tmp_path):

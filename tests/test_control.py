@@ -74,6 +74,12 @@ def test_delta_zero_reproduces_smc_exactly(costate):
     # and a non-zero delta does change the run
     other = closed_loop(veh, unc, scn.reference, ctrl, x0, **kw)
     assert np.abs(np.asarray(other.records["f"]) - np.asarray(smc.records["f"])).max() > 1.0
+    if costate != "none":
+        # the costate reaches the applied force (tiny, but not zero: README and report quantify it)
+        ref = closed_loop(veh, unc, scn.reference, scn.controller("sosmc", "none"), x0, **kw)
+        diff = np.abs(np.asarray(other.records["f"]) - np.asarray(ref.records["f"])).max()
+        assert diff > 1e-9, diff
+        assert np.abs(np.asarray(other.records["P"])).max() > 1e-3
 
 
 def test_no_costate_mode_is_the_scaled_smc_force():

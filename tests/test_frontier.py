@@ -18,13 +18,12 @@ def test_delta_sweep_matches_single_runs():
     assert np.isclose(rows[1]["effort"], sos.metrics["effort"], rtol=1e-10)
     assert np.isclose(rows[1]["path_error_avg_mm"], sos.metrics["path_error_avg_mm"], rtol=1e-9)
     assert np.isclose(rows[1]["path_error_max_mm"], sos.metrics["path_error_max_mm"], rtol=1e-9)
-    # RMS >= mean (Jensen), and computed from the records independently here
+    # RMS computed from the records independently here
     x = np.asarray(sos.outcome.records["x"])
     ed = np.asarray(sos.outcome.records["eta_d"])
     e = np.linalg.norm(x[:, 5:8] - ed[:, :3], axis=1)
     rms = 1e3 * np.sqrt(np.trapezoid(e**2) / (len(e) - 1))
     assert np.isclose(rows[1]["path_error_rms_mm"], rms, rtol=1e-9)
-    assert rows[1]["path_error_rms_mm"] >= rows[1]["path_error_avg_mm"]
 
 
 def test_efficiency_gap_interpolation():

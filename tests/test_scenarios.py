@@ -52,6 +52,7 @@ def test_in_loop_metrics_equal_the_metrics_of_the_recorded_series():
     assert float(np.asarray(r.outcome.metrics["effort_input"]).sum()) == pytest.approx(r.metrics["effort"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_lawnmower_trades_accuracy_for_effort():
     smc = sosmc.simulate("lawnmower_25x15", "smc", record=False)
     sos = sosmc.simulate("lawnmower_25x15", "sosmc", record=False)

@@ -6,6 +6,7 @@ Every user error (``SosmcError``) becomes one line on stderr and exit status 2.
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from pathlib import Path
 from typing import Optional
@@ -41,6 +42,9 @@ def user_errors(fn):
             return fn(*args, **kwargs)
         except SosmcError as exc:
             fail(str(exc))
+        except OSError as exc:
+            where = f" '{exc.filename}'" if getattr(exc, "filename", None) else ""
+            fail(f"cannot write or read{where}: {exc.strerror or exc}; check the path and its permissions")
         except KeyboardInterrupt:
             fail("interrupted; outputs already written are complete, nothing was left half-written")
 
@@ -87,13 +91,18 @@ def run(
     from .simulate import simulate
 
     for value, name in ((dt, "--dt"), (t_final, "--t-final")):
-        if value is not None and not value > 0:
-            raise SosmcError(f"{name} must be > 0 (got {value:g})")
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            raise SosmcError(f"{name} must be a finite number > 0 (got {value:g})")
     if seed is not None and seed < 0:
         raise SosmcError(f"--seed must be >= 0 (got {seed})")
     scn = load_scenario(scenario)
-    if out is not None and out.suffix not in (".nc", ".nc4", ".netcdf"):
-        raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")
+    if out is not None:
+        if out.suffix not in (".nc", ".nc4", ".netcdf"):
+            raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")
+        if out.is_dir():
+            raise SosmcError(f"--out '{out}' is a folder; give a file name such as '{out / 'run.nc'}'")
+        if not out.resolve().parent.is_dir():
+            raise SosmcError(f"--out '{out}': the folder '{out.parent}' does not exist; create it first")
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         r = simulate(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
                      record=out is not None)

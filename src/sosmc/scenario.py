@@ -7,6 +7,7 @@ writes; ``Scenario.to_toml`` writes one back (``sosmc tune`` uses it).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tempfile
 from importlib import resources
@@ -213,7 +214,10 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
 
     it = top.table("initial")
     nu0 = tuple(it.vector("nu", 6, [0.0] * 6))
-    if it.raw("from_reference", False) is True:
+    from_reference = it.raw("from_reference", False)
+    if not isinstance(from_reference, bool):
+        raise ConfigError(f"'initial.from_reference' must be true or false (got {from_reference!r})")
+    if from_reference:
         position0 = None
         attitude0 = (0.0, 0.0, 0.0)
     else:
@@ -222,6 +226,8 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     it.finish()
     if any(abs(nu0[i]) > 0 for i in vehicle.locked):
         raise ConfigError("'initial.nu' must be 0 on the vehicle's locked DOFs")
+    if any(abs(attitude0[i - 3]) > 0 for i in vehicle.locked if i >= 3):
+        raise ConfigError("'initial.attitude_deg' must be 0 on the vehicle's locked angles (roll for the AUV-150)")
 
     gains = gains_from_table(top.table("controller", required=True), vehicle)
 
@@ -239,7 +245,12 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
 
 
 def check_multiple(value: float, dt: float, name: str) -> None:
+    for v, nm in ((value, name), (dt, "dt")):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
     k = value / dt
+    if not math.isfinite(k) or k > 1e9:
+        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of dt = {dt:g}; use a larger dt or a shorter run")
     if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
         raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of dt = {dt:g}")
 
@@ -307,6 +318,9 @@ def atomic_write(path: str | Path, writer) -> None:
     os.close(fd)
     try:
         writer(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -8,6 +8,7 @@ function of its inputs and batches with ``vmap`` (see :mod:`sosmc.batch`).
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -152,9 +153,6 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
 
     def control(x, P, k):
         return control_law(veh, ref, ctrl, x, P, rp_at(k), k * h)
-
-    def plant_rhs(t):
-        return lambda y, f: plant_derivative(veh, unc, t, y, f)
 
     def step(carry: Carry, k):
         x, P = carry.x, carry.P
@@ -325,12 +323,12 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
 
     scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
     if dt is not None:
-        if not dt > 0:
-            raise ConfigError(f"dt must be > 0 (got {dt})")
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ConfigError(f"dt must be a finite number > 0 (got {dt})")
         scn = scn.replace(dt=float(dt))
     if t_final is not None:
-        if not t_final > 0:
-            raise ConfigError(f"t_final must be > 0 (got {t_final})")
+        if not (t_final > 0 and math.isfinite(t_final)):
+            raise ConfigError(f"t_final must be a finite number > 0 (got {t_final})")
         scn = scn.replace(t_final=float(t_final))
     check_multiple(scn.t_final, scn.dt, "t_final")
     if uncertainty is not None or seed is not None:
