@@ -69,7 +69,8 @@ def register(app: typer.Typer) -> None:
     def progress_bar():
         from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-        return Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err_console)
+        return Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err_console,
+                        transient=True)
 
     @app.command()
     @user_errors

@@ -435,7 +435,7 @@ def register_cli(app) -> None:
         t0 = time.perf_counter()
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                      console=err_console) as bar:
+                      console=err_console, transient=True) as bar:
             task = bar.add_task(f"{spec.scenario} (first chunk compiles)", total=spec.runs, rate="")
             first = {}
 
