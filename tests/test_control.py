@@ -122,3 +122,32 @@ def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate
     P = sosmc.receding_costate(veh, ctrl, scn.reference, x0, t)
     np.testing.assert_allclose(np.asarray(P), expected, rtol=1e-9, atol=1e-12)
     assert np.linalg.norm(expected) > 0
+
+
+def test_receding_costate_over_several_prediction_steps_matches_a_plain_loop():
+    """K = 3 prediction steps: forward RK4 under SMC, then backward Heun from P(t + T_h) = 0, written out by hand."""
+    scn = sosmc.load_scenario("lawnmower_25x15")
+    veh = scn.vehicle
+    h, K, t = 0.1, 3, 7.0
+    ctrl = scn.controller("sosmc", "receding").replace(horizon=K * h, prediction_dt=h)
+    x0 = scn.initial_state() + jnp.asarray(rng.normal(0, 0.05, 10))
+    F = lambda z, f: np.asarray(nominal_derivative(veh, jnp.asarray(z), jnp.asarray(f)))  # noqa: E731
+    A = lambda z: np.asarray(jax.jacfwd(lambda y: nominal_derivative(veh, y, jnp.zeros(5), smooth=True))(jnp.asarray(z)))  # noqa: E731
+    xs, xds = [np.asarray(x0)], []
+    for k in range(K + 1):
+        rp = reference_point(veh, scn.reference, t + k * h)
+        xds.append(np.asarray(rp.x))
+        if k == K:
+            break
+        y = xs[-1]
+        f = np.asarray(sosmc.smc_force(veh, ctrl, jnp.asarray(y), rp).f)
+        k1 = F(y, f); k2 = F(y + h / 2 * k1, f); k3 = F(y + h / 2 * k2, f); k4 = F(y + h * k3, f)  # noqa: E702
+        xs.append(y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+    Q = np.asarray(ctrl.Q)
+    g = lambda k, P: Q @ (xs[k] - xds[k]) + A(xs[k]).T @ P  # noqa: E731  (dP/d(-t))
+    P = np.zeros(10)
+    for k in range(K - 1, -1, -1):
+        g1 = g(k + 1, P)
+        P = P + h / 2 * (g1 + g(k, P + h * g1))
+    np.testing.assert_allclose(np.asarray(sosmc.receding_costate(veh, ctrl, scn.reference, x0, t)), P,
+                               rtol=1e-8, atol=1e-12)

@@ -39,6 +39,14 @@ def test_sosmc_saves_effort_on_depth_and_heading(paper_runs):
         assert effort_improvement(e_smc, e_sos) > 0
 
 
+@pytest.mark.parametrize("name,improvement,x_avg", [("depth", 4.90, (5.72, 10.48)), ("heading", 12.82, (13.76, 22.47))])
+def test_reproduction_matches_the_readme_table(paper_runs, name, improvement, x_avg):
+    """A regression pin: the numbers the README and report publish (RK4, h = 0.01 s) must not drift."""
+    smc, sos = paper_runs[name, "smc"], paper_runs[name, "sosmc"]
+    assert effort_improvement(smc.metrics["effort"], sos.metrics["effort"]) == pytest.approx(improvement, abs=0.01)
+    assert (smc.metrics["x_error_avg_mm"], sos.metrics["x_error_avg_mm"]) == pytest.approx(x_avg, abs=0.01)
+
+
 def test_in_loop_metrics_equal_the_metrics_of_the_recorded_series():
     r = sosmc.simulate("heading", "sosmc")
     ds = r.dataset()
