@@ -120,6 +120,8 @@ def test_bad_scenario_files(tmp_path, edit, needle):
                              "[0,0,0,0,1204,0],[0,0,0,0,0,1204]]"), "must be symmetric"),
         (lambda s: s.replace('locked = ["roll"]', "locked = []"), "fully actuated"),
         (lambda s: s.replace('locked = ["roll"]', 'locked = ["rol"]'), "unknown degree of freedom 'rol'"),
+        (lambda s: s.replace('locked = ["roll"]', 'locked = ["roll"]\nB = [[1,0,0,0,0],[0,1,0,0,0],[0,0,1,0,0],'
+                             '[0,0.5,0,0,0],[0,0,0,1,0],[0,0,0,0,1]]'), "non-zero rows for the locked DOF(s) roll"),
         (lambda s: s.replace("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, 0.0, 0.012]\nrg = 1"),
          "unknown key 'rigid_body.rg'"),
     ],

@@ -243,7 +243,7 @@ def preset_names() -> list[str]:
 def load_vehicle(name_or_path: str | Path) -> Vehicle:
     """Load a vehicle preset by name (e.g. ``"auv150"``) or from a TOML file path, validated."""
     s = str(name_or_path)
-    if s.endswith(".toml") or "/" in s or Path(s).is_file():
+    if s.endswith(".toml") or "/" in s or (s not in preset_names() and Path(s).is_file()):
         data = read_toml(s, "vehicle")
         return vehicle_from_dict(data, source=s)
     if s not in preset_names():
@@ -357,6 +357,9 @@ def validate_vehicle(veh: Vehicle) -> None:
             f"the vehicle has {veh.n_free} free DOFs but {m} inputs; the sliding mode controller needs a "
             "fully actuated vehicle: lock the unactuated DOFs in 'actuation.locked' or add inputs"
         )
+    if veh.locked and np.any(np.asarray(veh.B)[list(veh.locked), :] != 0):
+        names = ", ".join(DOF_NAMES[i] for i in veh.locked)
+        raise ConfigError(f"'actuation.B' has non-zero rows for the locked DOF(s) {names}; zero them or unlock")
     Br = np.asarray(veh.B_r)
     if abs(np.linalg.det(Br)) < 1e-12:
         raise ConfigError("'actuation.B' restricted to the free DOFs is singular; every free DOF needs an input")
