@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from ._jax import jnp
-from .config import Table, check_number, check_vector, read_toml
+from .config import Table, check_number, read_toml
 from .errors import ConfigError
 from .linalg import solve_spd
 from .vehicle import NU_NAMES, Vehicle, coriolis_force, damping_force, kinematics, restoring, rigid_body_mass

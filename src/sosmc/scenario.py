@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ._jax import jnp
-from .config import Table, check_vector, diagonal_or_matrix, read_toml
+from .config import Table, diagonal_or_matrix, read_toml
 from .control.smc import COSTATE_MODES, CONTROLLER_KINDS, SURFACES, Controller, prepare
 from .errors import ConfigError
 from .plant import UNCERTAINTY_KINDS, Uncertainty, named_uncertainty
