@@ -1,4 +1,4 @@
-"""SPEC §7 optimum: exact discrete adjoint vs finite differences, LQ vs Riccati, J* <= J_SMC."""
+"""SPEC §7 optimum: exact discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
 
 import jax
 import numpy as np
@@ -7,7 +7,7 @@ import scipy.linalg
 
 import sosmc  # noqa: F401  (float64)
 from sosmc._jax import jnp
-from sosmc.optimal import discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
+from sosmc.optimal import DDP, discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
 from sosmc.plant import nominal_derivative
 from sosmc.reference import reference_point
 from sosmc.scenario import load_scenario
@@ -28,8 +28,8 @@ def test_adjoint_gradient_matches_finite_differences():
     fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     x0 = scn.initial_state() + 0.01
     F = jax.random.normal(jax.random.PRNGKey(0), (K, 5)) * 50.0
-    J = lambda F: discrete_cost(fun, x0, F, xd, ctrl.Q, ctrl.U, dt, every)  # noqa: E731
-    g = np.asarray(jax.grad(J)(F))
+    J = jax.jit(lambda F: discrete_cost(fun, x0, F, xd, ctrl.Q, ctrl.U, dt, every))
+    g = np.asarray(jax.jit(jax.grad(J))(F))
     rng = np.random.default_rng(1)
     for _ in range(3):
         d = rng.standard_normal(F.shape)
@@ -45,13 +45,14 @@ def test_adjoint_gradient_matches_finite_differences():
     rps = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(K) * dt * every)
     fb = lambda x, k: sosmc.smc_force(veh, ctrl, x, jax.tree_util.tree_map(lambda a: a[k], rps)).f  # noqa: E731
 
+    @jax.jit
     def Jv(V):
         xs, Fv = stabilised_rollout(fun, fb, x0, V, dt, every)
         e = xs - xd
         return jnp.sum(e * e) + jnp.sum(Fv * Fv) * 1e-4
 
     V = F * 0.1
-    gv = np.asarray(jax.grad(Jv)(V))
+    gv = np.asarray(jax.jit(jax.grad(Jv))(V))
     d = rng.standard_normal(V.shape)
     fd = (float(Jv(V + 1e-3 * d)) - float(Jv(V - 1e-3 * d))) / 2e-3
     assert np.isclose(np.sum(gv * d), fd, rtol=1e-6)
@@ -121,6 +122,30 @@ def test_lq_tracking_matches_riccati():
     assert np.allclose(xs[1], Phi @ x0 + Gam @ u_ric[0], atol=1e-13)
 
 
+def test_ddp_on_lq_tracking_is_the_riccati_solution_in_one_step():
+    """Linear dynamics, quadratic cost: one DDP step is exact (the backward pass *is* the Riccati recursion)."""
+    A, B, Q, U = _lq_problem()
+    h, N = 0.05, 200
+    t = np.arange(N + 1) * h
+    r = np.stack([np.sin(0.5 * t), 0.5 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t), -0.15 * np.sin(0.3 * t)], 1)
+    x0 = np.array([0.3, -0.2, 0.0, 0.1])
+    fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
+    u_ddp, rep = DDP(fun, h, 1).solve(x0, np.zeros((N, 2)), r, Q, U, maxiter=10)
+    Phi, Gam = _rk4_discrete(A, B, h)
+    u_ric = _riccati_tracking(Phi, Gam, Q, U, h, r, x0)
+    assert rep.converged and rep.iterations == 1  # one Newton step, then the decrement certifies it
+    assert np.max(np.abs(u_ddp - u_ric)) < 1e-10 * max(1.0, np.max(np.abs(u_ric)))
+    assert rep.grad_norm < 1e-9 * rep.grad_norm0
+    # with the force held over two RK4 steps, the result is still the exact discrete optimum
+    u2, rep2 = DDP(fun, h, 2).solve(x0, np.zeros((N // 2, 2)), r, Q, U, maxiter=10)
+    cost2 = jax.jit(jax.value_and_grad(lambda z: discrete_cost(fun, jnp.asarray(x0), z, jnp.asarray(r), jnp.asarray(Q),
+                                                                 jnp.asarray(U), h, 2)))
+    u_lb, rep_lb = lbfgs(cost2, np.zeros((N // 2, 2)), rel_gtol=1e-11, maxiter=3000)
+    assert rep2.converged and rep2.iterations == 1
+    assert np.max(np.abs(u2 - u_lb)) < 1e-6 * max(1.0, np.max(np.abs(u_lb)))
+    assert rep2.J <= rep_lb.J + 1e-12 * abs(rep_lb.J)
+
+
 def test_lq_regulator_matches_algebraic_riccati_mid_horizon():
     """Far from both ends the finite-horizon optimum is the stationary LQR u = -K x (scipy's DARE)."""
     A, B, Q, U = _lq_problem()
@@ -150,12 +175,42 @@ def test_lq_regulator_matches_algebraic_riccati_mid_horizon():
 
 
 @pytest.mark.slow
+def test_ddp_reaches_a_stationary_point_below_smc():
+    """Short lawn-mower horizon: DDP stops at a point where the exact adjoint gradient vanishes, below J_SMC."""
+    scn = _short("lawnmower_25x15", 8.0)
+    res = optimal(scn, dt=0.1, control_dt=0.1, closed_loop_check=False)
+    rep = res.report
+    assert rep.method == "ddp" and rep.converged
+    assert res.J < res.J_smc
+    assert rep.grad_norm < 1e-8 * rep.grad_norm0      # |dJ/df| by reverse-mode AD, independent of the DDP pass
+    assert rep.decrement <= 1e-13 * res.J
+    # the reported J is the discrete J of the returned open-loop history, recomputed here
+    veh = scn.vehicle
+    fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
+    ctrl = scn.controller("smc")
+    J = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F), jnp.asarray(res.xd), ctrl.Q, ctrl.U, 0.1, 1))
+    assert np.isclose(J, res.J, rtol=1e-13)
+    # and no direction does better: J rises quadratically along random perturbations of the optimum
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        d = rng.standard_normal(res.F.shape)
+        d *= 1.0 / np.linalg.norm(d)
+        Jp = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F + d), jnp.asarray(res.xd), ctrl.Q,
+                                 ctrl.U, 0.1, 1))
+        Jm = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F - d), jnp.asarray(res.xd), ctrl.Q,
+                                 ctrl.U, 0.1, 1))
+        assert Jp > res.J and Jm > res.J
+        assert abs(Jp - Jm) < 1e-6 * (Jp + Jm - 2 * res.J)  # the odd (gradient) part is nil next to the curvature
+
+
+@pytest.mark.slow
 def test_optimum_not_worse_than_smc_and_tracked_on_plant():
     scn = _short("depth", 20.0)
-    res = optimal(scn, dt=0.1, control_dt=0.2, maxiter=200, polish_iter=100)
+    res = optimal(scn, dt=0.1, control_dt=0.2)
+    assert res.report.converged
     assert res.J <= res.J_smc
     assert res.J < 0.9 * res.J_smc  # the SMC history is far from stationary: a real decrease
-    assert res.report.grad_norm < 1e-2 * res.report.grad_norm0
+    assert res.report.grad_norm < 1e-8 * res.report.grad_norm0
     cl = res.closed_loop_metrics
     assert np.isfinite(cl["effort"]) and cl["effort"] > 0
     # nominal trajectory and the closed-loop one on the uncertain plant stay close (SMC feedback)
@@ -166,10 +221,25 @@ def test_optimum_not_worse_than_smc_and_tracked_on_plant():
 @pytest.mark.slow
 def test_optimum_on_nominal_plant_replays_exactly():
     scn = _short("heading", 6.0)
-    res = optimal(scn, dt=0.1, control_dt=0.1, maxiter=60, polish_iter=30, closed_loop_check=False)
+    res = optimal(scn, dt=0.1, control_dt=0.1, closed_loop_check=False)
     from sosmc.optimal import closed_loop_tracking
 
     cl = closed_loop_tracking(scn, res, uncertainty="none")
     # on the nominal plant the feedback on the residual is zero: same effort and errors
     assert np.isclose(cl["effort"], res.nominal_metrics["effort"], rtol=1e-9)
     assert np.isclose(cl["path_error_rms_mm"], res.nominal_metrics["path_error_rms_mm"], rtol=1e-9, atol=1e-9)
+
+
+def test_cli_optimal_bad_method_exit_2():
+    from typer.testing import CliRunner
+
+    from sosmc.cli import app
+
+    for args, needle in ((["--method", "newton"], "--method"), (["--polish", "10"], "--polish"),
+                         (["--method", "lbfgs", "--maxiter", "0"], "--maxiter")):
+        r = CliRunner().invoke(app, ["optimal", "depth", *args])
+        assert r.exit_code == 2, r.output
+        lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.output
+    r = CliRunner().invoke(app, ["frontier", "depth", "--opt-method", "newton"])
+    assert r.exit_code == 2 and "--opt-method" in r.output, r.output

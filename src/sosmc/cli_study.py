@@ -25,6 +25,18 @@ def _parse_floats(text: str, name: str) -> tuple[float, ...]:
     return vals
 
 
+def convergence_line(rep) -> str:
+    """How far the solver got: |dJ/df| by the exact discrete adjoint, iterations, wall time, converged."""
+    common = (f"  |dJ/df| = {rep.grad_norm:.3g} (at the SMC history {rep.grad_norm0:.3g}); ")
+    if rep.method == "ddp":
+        return (common + f"Newton decrement {rep.decrement:.3g}; {rep.iterations} DDP iterations, "
+                f"{rep.evaluations} forward passes, {rep.wall_s:.1f} s (+ {rep.compile_s:.0f} s compiling); "
+                f"converged: {rep.converged} ({rep.message})")
+    return (common + f"|dJ/dv| (SMC-stabilised coordinates) = {rep.grad_norm_v:.3g} (start {rep.grad_norm_v0:.3g}); "
+            f"{rep.iterations} L-BFGS iterations, {rep.evaluations} evaluations, {rep.wall_s:.1f} s; "
+            f"converged: {rep.converged} ({rep.message})")
+
+
 def optimum_lines(res) -> list[str]:
     rep = res.report
     nm, cl = res.nominal_metrics, res.closed_loop_metrics or {}
@@ -33,9 +45,7 @@ def optimum_lines(res) -> list[str]:
         f"f held on a {res.control_dt:g} s grid, nominal model)",
         f"  J*  = {rep.J:.6g}   J(SMC history) = {rep.J0:.6g}   ratio {rep.J / rep.J0:.4f}"
         f"   (SMC closed loop at dt: {res.J_smc_closed_loop:.6g})",
-        f"  |dJ/df| = {rep.grad_norm:.3g} (start {rep.grad_norm0:.3g}); |dJ/dv| (SMC-stabilised coordinates) = "
-        f"{rep.grad_norm_v:.3g} (start {rep.grad_norm_v0:.3g}); {rep.iterations} L-BFGS iterations, "
-        f"{rep.evaluations} evaluations, {rep.wall_s:.1f} s; converged: {rep.converged} ({rep.message})",
+        convergence_line(rep),
         f"  nominal (open loop): effort {nm['effort']:.6g} N^2 s, RMS path error {nm['path_error_rms_mm']:.2f} mm, "
         f"avg {nm['path_error_avg_mm']:.2f} mm, max {nm['path_error_max_mm']:.1f} mm, "
         f"yaw avg {nm['yaw_error_avg_deg']:.3f} deg",
@@ -80,15 +90,26 @@ def register(app: typer.Typer) -> None:
         u: float = typer.Option(1.0, "--u", help="scale on the scenario's U (input weight of Eq. 20)"),
         dt: float = typer.Option(0.1, "--dt", help="RK4 step of the optimisation (s)"),
         control_dt: Optional[float] = typer.Option(None, "--control-dt", help="force grid (s; default = dt)"),
-        maxiter: int = typer.Option(1000, "--maxiter", help="L-BFGS iterations (SMC-stabilised coordinates)"),
-        polish: int = typer.Option(300, "--polish", help="further L-BFGS iterations in the plain f coordinates"),
+        method: str = typer.Option("ddp", "--method",
+                                   help="ddp (second-order DDP, the default) | lbfgs (L-BFGS, slow on long horizons)"),
+        maxiter: Optional[int] = typer.Option(None, "--maxiter",
+                                              help="iteration cap (default 200 for ddp, 1000 for lbfgs)"),
+        polish: Optional[int] = typer.Option(None, "--polish",
+                                             help="lbfgs only: iterations in the plain f coordinates (default 300)"),
         t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
     ) -> None:
-        """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history, by L-BFGS."""
-        from .optimal import optimal as solve, result_dataset
+        """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history (DDP by default)."""
+        from .optimal import METHODS, optimal as solve, result_dataset
         from .scenario import atomic_write, load_scenario
 
+        if method not in METHODS:
+            raise SosmcError(f"unknown --method '{method}'; choose from {', '.join(METHODS)}")
+        if method == "ddp" and polish is not None:
+            raise SosmcError("--polish applies to --method lbfgs only (DDP needs no polish)")
+        if maxiter is None:
+            maxiter = 200 if method == "ddp" else 1000
+        polish = (300 if method == "lbfgs" else 0) if polish is None else polish
         if maxiter < 1 or polish < 0:
             raise SosmcError("--maxiter must be >= 1 and --polish >= 0")
         scn = load_scenario(scenario)
@@ -101,9 +122,9 @@ def register(app: typer.Typer) -> None:
             path = out / f"optimal_{scn.name}.nc" if (out.is_dir() or out.suffix == "") else out
             if path.suffix not in (".nc", ".nc4"):
                 raise SosmcError(f"--out '{out}' should be a folder or end in .nc (netCDF)")
-        with console.status(f"optimising {scn.name} (compiling, then L-BFGS)"):
-            res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt or dt, maxiter=maxiter,
-                        polish_iter=polish)
+        with console.status(f"optimising {scn.name} (compiling, then {method.upper()})") as status:
+            res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt or dt, method=method,
+                        maxiter=maxiter, polish_iter=polish, progress=status.update)
         for line in optimum_lines(res):
             console.print(line, highlight=False)
         if path is not None:
@@ -122,7 +143,9 @@ def register(app: typer.Typer) -> None:
         q_scales: str = typer.Option("1,100,1000,10000,100000,1000000", "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
         costates: str = typer.Option("windowed,receding,none", "--costates"),
         opt_dt: float = typer.Option(0.1, "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
-        opt_maxiter: int = typer.Option(300, "--opt-maxiter", help="L-BFGS iterations per Q scale"),
+        opt_method: str = typer.Option("ddp", "--opt-method", help="solver of the optimum: ddp | lbfgs"),
+        opt_maxiter: Optional[int] = typer.Option(None, "--opt-maxiter",
+                                                  help="iteration cap per Q scale (default 200 ddp, 300 lbfgs)"),
         tune_delta: bool = typer.Option(True, "--tune/--no-tune",
                                         help="also tune delta for the paper-delta SOSMC's average path error"),
         report: bool = typer.Option(True, "--report/--no-report", help="write DIR/report.md"),
@@ -131,8 +154,16 @@ def register(app: typer.Typer) -> None:
         from .frontier import figure, frontier as run_frontier, write_table
         from .scenario import atomic_write_text, load_scenario
 
+        from .optimal import METHODS
+
         if out.exists() and not out.is_dir():
             raise SosmcError(f"--out '{out}' exists and is not a folder")
+        if opt_method not in METHODS:
+            raise SosmcError(f"unknown --opt-method '{opt_method}'; choose from {', '.join(METHODS)}")
+        if opt_maxiter is None:
+            opt_maxiter = 200 if opt_method == "ddp" else 300
+        if opt_maxiter < 1:
+            raise SosmcError("--opt-maxiter must be >= 1")
         ds = _parse_floats(delta_scales, "--delta-scales")
         ls = _parse_floats(lambda_scales, "--lambda-scales")
         qs = _parse_floats(q_scales, "--q-scales")
@@ -149,7 +180,7 @@ def register(app: typer.Typer) -> None:
             say = lambda msg: bar.update(task, description=msg)  # noqa: E731
             for scn in scns:
                 res = run_frontier(scn, dt=dt, delta_scales=ds, lambda_scales=ls, costates=cs, q_scales=qs,
-                                   opt_dt=opt_dt, opt_maxiter=opt_maxiter, progress=say)
+                                   opt_dt=opt_dt, opt_method=opt_method, opt_maxiter=opt_maxiter, progress=say)
                 results.append(res)
                 figure(res, out / f"frontier_{scn.name}.png")
                 if tune_delta:
@@ -223,8 +254,10 @@ def report_markdown(results, tunes, out: Path) -> str:
              "scenario's uncertain plant. SMC/SOSMC sweeps at the step given in the table (`dt`), the optimum at "
              "its own `dt` (RK4 step = force grid). RMS path error is computed from the recorded states.", "",
              "The *efficiency gap* is SOSMC's effort divided by the optimal effort at the same RMS path error, "
-             "interpolated log-log on the optimum-on-plant frontier (n/a outside its range). An optimum stopped "
-             "before convergence over-estimates the least effort, so the gap is then a lower bound.", ""]
+             "interpolated log-log on the optimum-on-plant frontier (n/a outside its range). Each optimum is solved "
+             "by DDP (unless stated) and its convergence is listed below (|dJ/df| by the exact discrete adjoint, "
+             "Newton decrement); an optimum with `converged: False` over-estimates the least effort, and a gap "
+             "against it is only a lower bound. A converged optimum is still a local one (nonconvex problem).", ""]
     for res in results:
         tab = res.table
         lines += [f"## {res.scenario}", "", f"![frontier](frontier_{res.scenario}.png)", "",

@@ -14,10 +14,13 @@ The SMC and SOSMC sweeps are one ``vmap`` over the Controller pytree each. RMS p
 computed here from the recorded states (trapezoidal rule), not in the simulation loop.
 
 The *efficiency gap* of a SOSMC point is its effort divided by the optimal effort at the same RMS
-path error, interpolated (log-log) along the ``optimal`` frontier (on the scenario's plant; for the ``*_nominal``
-families along ``optimal_nominal``, the like-for-like comparison on the model the optimum knows); outside the frontier's range of
-errors it is not extrapolated (NaN). Because the optimum is only as good as the solver got it
-(an unconverged optimum over-estimates the least effort), a gap is then a lower bound.
+path error, interpolated (log-log) along the ``optimal`` frontier (on the scenario's plant; for the
+``*_nominal`` families along ``optimal_nominal``, the like-for-like comparison on the model the optimum
+knows); outside the frontier's range of errors it is not extrapolated (NaN). The optima are solved by
+DDP to a Newton decrement at the rounding level of J (each row carries ``converged``, |dJ/df| and the
+decrement). Each is a local optimum of a nonconvex problem, reached by homotopy from the SMC history,
+so its effort is an upper bound on the true least effort and a gap against it a lower bound on the
+true gap; converged, that bound is no longer loosened by a solver stopped early.
 """
 
 from __future__ import annotations
@@ -115,16 +118,19 @@ def efficiency_gap(effort: float, rms_mm: float, frontier_rms, frontier_effort) 
 
 def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCALES,
              lambda_scales=DEFAULT_LAMBDA_SCALES, costates=("windowed", "receding", "none"),
-             q_scales=DEFAULT_Q_SCALES, opt_dt: float = 0.1, opt_maxiter: int = 300, opt_polish: int = 0,
-             progress: Callable[[str], None] | None = None) -> FrontierResult:
+             q_scales=DEFAULT_Q_SCALES, opt_dt: float = 0.1, opt_method: str = "ddp", opt_maxiter: int | None = None,
+             opt_polish: int = 0, progress: Callable[[str], None] | None = None) -> FrontierResult:
     """All frontier families of one scenario (see the module docstring); ``dt`` for SMC/SOSMC, ``opt_dt``
-    for the optimum (RK4 step and control grid), ``opt_maxiter`` L-BFGS iterations per Q scale."""
+    for the optimum (RK4 step and control grid), solved by ``opt_method`` (:func:`sosmc.optimal.optimal`) with at
+    most ``opt_maxiter`` iterations per Q scale (``opt_polish``: L-BFGS only)."""
     import pandas as pd
 
-    from .optimal import optimal
+    from .optimal import METHODS, ddp_solver, optimal
 
     if not dt > 0 or not opt_dt > 0:
         raise ConfigError("--dt and --opt-dt must be > 0")
+    if opt_method not in METHODS:
+        raise ConfigError(f"unknown optimum method '{opt_method}'; choose from {', '.join(METHODS)}")
     say = progress or (lambda msg: None)
     t0 = time.perf_counter()
     rows = []
@@ -147,18 +153,20 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
         plant="none")
     optima = []
     F = None
+    solver = ddp_solver(scn, opt_dt, opt_dt) if opt_method == "ddp" else None  # compiled once for all Q
     # homotopy from the SMC history: the most accurate (largest Q) optimum starts from SMC, each
     # smaller Q starts from the previous optimum
     for q in sorted(q_scales, reverse=True):
         say(f"{scn.name}: optimum for Q x {q:g}")
-        res = optimal(scn, q_scale=float(q), dt=opt_dt, control_dt=opt_dt, maxiter=opt_maxiter,
-                      polish_iter=opt_polish, F_init=F)
+        res = optimal(scn, q_scale=float(q), dt=opt_dt, control_dt=opt_dt, method=opt_method, maxiter=opt_maxiter,
+                      polish_iter=opt_polish, F_init=F, solver=solver,
+                      progress=lambda m, q=q: say(f"{scn.name}: optimum for Q x {q:g}: {m}"))
         F = res.F
         optima.append(res)
         rep = res.report
         info = dict(J=rep.J, J_smc=rep.J0, grad_norm=rep.grad_norm, grad_norm0=rep.grad_norm0,
-                    grad_norm_v=rep.grad_norm_v, grad_norm_v0=rep.grad_norm_v0,
-                    iterations=rep.iterations, converged=rep.converged, solver_wall_s=rep.wall_s)
+                    grad_norm_v=rep.grad_norm_v, grad_norm_v0=rep.grad_norm_v0, decrement=rep.decrement,
+                    method=rep.method, iterations=rep.iterations, converged=rep.converged, solver_wall_s=rep.wall_s)
         cl = {k: res.closed_loop_metrics[k] for k in COLUMNS[4:10] if k in res.closed_loop_metrics}
         nm = {k: res.nominal_metrics[k] for k in COLUMNS[4:10] if k in res.nominal_metrics}
         rows.append(dict(scenario=scn.name, family="optimal", scale=float(q), plant="scenario", dt=opt_dt,

@@ -14,16 +14,26 @@ on the nominal model x' = F(x, f) (Eq. 13, 22) over the scenario's horizon. Disc
 The gradient of this discrete J is obtained by reverse-mode automatic differentiation
 through the RK4 rollout: that *is* the exact discrete adjoint (the costate recursion of
 Eq. 23-24 for the discretised system; the Pontryagin condition dH/df = 0 of Eq. 25 is its
-stationarity condition). The NLP is solved with L-BFGS (``scipy.optimize.minimize``,
-method ``L-BFGS-B`` without bounds) on the jitted value-and-gradient, started from the
-SMC run's force history (the paper's steepest-descent idea carried to convergence).
+stationarity condition). Its norm |dJ/df| at the returned history is the convergence
+certificate, whatever solver produced it.
 
-Coordinates. Plain open-loop shooting in f is the same NLP but very badly conditioned over a
-200 s horizon (an early yaw moment swings the whole remaining path: |dJ/df| reaches 1e10-1e13 on
-the lawn-mower), so L-BFGS first works in SMC-stabilised coordinates v, f_k = v_k + f_SMC(x(t_k))
-(:func:`stabilised_rollout`; v = 0 is exactly the SMC history), optionally followed by a polish
-in f. Both |dJ/df| and |dJ/dv| are reported; on the depth run the polish converges in f to
-|dJ/df| ~ 1e-5, on the lawn-mower the stabilised coordinates are the meaningful measure.
+Solvers, both started from the SMC run's force history (the paper's steepest-descent idea
+carried to convergence):
+
+- ``ddp`` (default, :class:`DDP`): differential dynamic programming — the stage-wise Newton
+  method of optimal control. Backward Riccati pass (``lax.scan``) on step Jacobians from
+  ``jax.jacfwd`` plus the second-order dynamics term, forward pass of the resulting local
+  feedback policy, line search on the true discrete J, Gauss-Newton (iLQR) fallback and
+  Levenberg regularisation where the second-order Q_uu is not positive definite. It
+  converges quadratically: the 200 s lawn-mower in about 20 iterations to a Newton decrement
+  at the rounding level of J.
+- ``lbfgs``: L-BFGS (``scipy.optimize.minimize``, ``L-BFGS-B`` without bounds) on the jitted
+  value-and-gradient. Plain open-loop shooting in f is very badly conditioned over a 200 s
+  horizon (an early yaw moment swings the whole remaining path: |dJ/df| reaches 1e10-1e13 on
+  the lawn-mower), so it first works in SMC-stabilised coordinates v, f_k = v_k + f_SMC(x(t_k))
+  (:func:`stabilised_rollout`; v = 0 is exactly the SMC history), optionally followed by a
+  polish in f. It converges on the depth run but not on the lawn-mower (thousands of
+  iterations leave |dJ/df| ~ 1e4); it is kept for comparison and as an independent check.
 
 The optimum is open loop on the *nominal* model. To compare it with SMC and SOSMC on the
 same (uncertain) plant, :func:`closed_loop_tracking` runs it with SMC feedback on the
@@ -126,8 +136,11 @@ class SolverReport:
     wall_s: float
     converged: bool
     message: str
-    grad_norm_v0: float = float("nan")  # |dJ/dv| in the SMC-stabilised coordinates (start, end)
+    grad_norm_v0: float = float("nan")  # |dJ/dv| in the SMC-stabilised coordinates (start, end; L-BFGS only)
     grad_norm_v: float = float("nan")
+    decrement: float = float("nan")     # DDP: Newton decrement at the returned point
+    method: str = "lbfgs"
+    compile_s: float = 0.0              # DDP: compiling its pieces, before (and not in) wall_s
 
 
 def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6, maxiter: int = 5000,
@@ -162,6 +175,195 @@ def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6, m
     conv = bool(np.max(np.abs(g)) <= gtol * 1.0000001) or bool(res.success)
     return res.x.reshape(shape), SolverReport(J0, J, float(np.linalg.norm(g0)), float(np.linalg.norm(g)),
                                               int(res.nit), n_eval["n"], wall, conv, str(res.message))
+
+
+# --------------------------------------------------------------------------- DDP (the default solver)
+class DDP:
+    """Differential dynamic programming on the discrete NLP of this module (same J, same rollout).
+
+    Stage k maps (x_k, f_k) to x_{k+1} by ``control_every`` RK4 steps with f_k held; its cost is the
+    trapezoidal state cost of the RK4 nodes inside the interval plus the exact input cost, so the
+    stage costs and the terminal cost add up to :func:`discrete_cost` exactly.
+
+    One iteration: linearise the stages along the current trajectory (step Jacobians by ``jax.jacfwd``,
+    vmapped over k), a backward Riccati pass (``lax.scan``) for the local policy
+    f_k = f̄_k + α k_k + K_k (x_k - x̄_k), and a forward pass of that policy with a backtracking line
+    search on the true discrete J of the resulting open-loop history. The backward pass is full
+    second-order DDP (the Hessian of V_x' x_{k+1}(x, f), Hessian-vector products of the RK4 step, is
+    added to Q_xx, Q_uu, Q_ux), which converges quadratically near the optimum; where that Q_uu is
+    not positive definite (far from the optimum) the iteration falls back to the Gauss-Newton
+    (iLQR) pass, whose Q_uu always is, with Levenberg regularisation mu I on Q_uu grown on failure.
+    The feedback K_k is what makes a 200 s horizon tractable: the forward pass is a stabilised
+    rollout, so an early yaw moment no longer swings the rest of the path unchecked.
+
+    The jitted pieces take x0, x_d, Q and U as arguments, so one instance serves several cost
+    weights (the frontier's Q/U sweep) without recompiling.
+    """
+
+    ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
+
+    def __init__(self, fun: Callable, dt: float, control_every: int):
+        self.dt, self.every = float(dt), int(control_every)
+        dt, every = self.dt, self.every
+
+        def step(x, f):
+            if every == 1:
+                return rk4(fun, x, f, dt)
+            return jax.lax.fori_loop(0, every, lambda _, y: rk4(fun, y, f, dt), x)
+
+        def nodes(x, f):  # the RK4 nodes inside the interval, x itself first
+            if every == 1:
+                return x[None]
+
+            def sub(y, _):
+                y1 = rk4(fun, y, f, dt)
+                return y1, y1
+
+            _, ys = jax.lax.scan(sub, x, None, length=every - 1)
+            return jnp.concatenate([x[None], ys], 0)
+
+        def stage(x, f, xdk, wk, Q, U):
+            e = nodes(x, f) - xdk
+            return 0.5 * (jnp.sum(wk * jnp.einsum("ti,ij,tj->t", e, Q, e)) + dt * every * (f @ U @ f))
+
+        def terminal(x, xdN, wN, Q):
+            e = x - xdN
+            return 0.5 * wN * (e @ Q @ e)
+
+        def derivatives(xs, F, xd_s, w_s, xdN, wN, Q, U):
+            """Step Jacobians and stage-cost derivatives along (xs, F), vmapped over k."""
+            A, B = jax.vmap(jax.jacfwd(step, argnums=(0, 1)))(xs[:-1], F)
+            lx, lu = jax.vmap(jax.grad(stage, argnums=(0, 1)), (0, 0, 0, 0, None, None))(xs[:-1], F, xd_s, w_s, Q, U)
+            H = jax.vmap(jax.hessian(stage, argnums=(0, 1)), (0, 0, 0, 0, None, None))(xs[:-1], F, xd_s, w_s, Q, U)
+            Vx = jax.grad(terminal)(xs[-1], xdN, wN, Q)
+            Vxx = jax.hessian(terminal)(xs[-1], xdN, wN, Q)
+            return A, B, lx, lu, H[0][0], H[1][1], H[1][0], Vx, Vxx
+
+        def backward(xs, F, derivs, mu, second_order):
+            A, B, lx, lu, lxx, luu, lux, Vx, Vxx = derivs
+            m = F.shape[1]
+
+            def body(carry, inp):
+                Vx, Vxx, ok = carry
+                A, B, lx, lu, lxx, luu, lux, x, f = inp
+                Qx, Qu = lx + A.T @ Vx, lu + B.T @ Vx
+                Qxx, Quu, Qux = lxx + A.T @ Vxx @ A, luu + B.T @ Vxx @ B, lux + B.T @ Vxx @ A
+                if second_order:  # + d2/dz2 (V_x' step(z)), the term iLQR drops
+                    Hd = jax.hessian(lambda x, f: Vx @ step(x, f), argnums=(0, 1))(x, f)
+                    Qxx, Quu, Qux = Qxx + Hd[0][0], Quu + Hd[1][1], Qux + Hd[1][0]
+                L = jnp.linalg.cholesky(0.5 * (Quu + Quu.T) + mu * jnp.eye(m))
+                ok = ok & jnp.all(jnp.isfinite(L))
+                kk = -jax.scipy.linalg.cho_solve((L, True), Qu)
+                KK = -jax.scipy.linalg.cho_solve((L, True), Qux)
+                Vx = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
+                Vxx = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
+                return (Vx, 0.5 * (Vxx + Vxx.T), ok), (kk, KK, kk @ Qu, 0.5 * kk @ Quu @ kk)
+
+            (_, _, ok), (kk, KK, d1, d2) = jax.lax.scan(
+                body, (Vx, Vxx, jnp.asarray(True)), (A, B, lx, lu, lxx, luu, lux, xs[:-1], F), reverse=True)
+            d1, d2 = jnp.sum(d1), jnp.sum(d2)
+            return kk, KK, d1, d2, ok & jnp.isfinite(d1) & jnp.isfinite(d2)
+
+        def forward(x0, xs, F, kk, KK, alpha):
+            def body(x, inp):
+                xb, fb, k, Kg = inp
+                f = fb + alpha * k + Kg @ (x - xb)
+                return step(x, f), f
+
+            _, Fn = jax.lax.scan(body, x0, (xs[:-1], F, kk, KK))
+            return Fn
+
+        cost = lambda x0, F, xd, Q, U: discrete_cost(fun, x0, F, xd, Q, U, dt, every)  # noqa: E731
+        self.cost = jax.jit(cost)
+        self.grad = jax.jit(jax.grad(cost, argnums=1))
+        self.nodes = jax.jit(lambda x0, F: rollout(fun, x0, F, dt, every)[::every])
+        self.derivatives = jax.jit(derivatives)
+        self.backward = jax.jit(backward, static_argnames="second_order")
+        self.forward = jax.jit(forward)
+
+    def solve(self, x0, F0, xd, Q, U, *, maxiter: int = 200, tol: float = 1e-13,
+              progress: Callable[[str], None] | None = None) -> tuple[np.ndarray, SolverReport]:
+        """DDP from the open-loop history F0 (K, m) until the Newton decrement <= tol |J| (or maxiter).
+
+        The Newton decrement is -sum_k k_k' Q_u,k of the full second-order step, the decrease the
+        local quadratic model predicts for alpha = 1 (times two); it is the stopping test. The
+        convergence certificate reported beside it is |dJ/df| by reverse-mode AD (the exact discrete
+        adjoint, independent of the Riccati pass), at the start and at the end.
+        """
+        dt, every = self.dt, self.every
+        x0, xd, Q, U = (jnp.asarray(a) for a in (x0, xd, Q, U))
+        F = jnp.asarray(F0)
+        K, nx = F.shape[0], xd.shape[1]
+        if xd.shape[0] != K * every + 1:
+            raise ConfigError(f"x_d must hold K * control_every + 1 = {K * every + 1} nodes (got {xd.shape[0]})")
+        w = np.full(K * every + 1, dt)
+        w[0] = w[-1] = 0.5 * dt
+        xd_s, w_s = xd[:-1].reshape(K, every, nx), jnp.asarray(w[:-1].reshape(K, every))
+        args = (xd_s, w_s, xd[-1], float(w[-1]), Q, U)
+        tc = time.perf_counter()
+        xs = self.nodes(x0, F)
+        derivs = self.derivatives(xs, F, *args)
+        for second_order in (True, False):  # compile every piece once, outside the timed solve
+            kk, KK, *_ = self.backward(xs, F, derivs, 0.0, second_order=second_order)
+        self.cost(x0, self.forward(x0, xs, F, kk, KK, 1.0), xd, Q, U).block_until_ready()
+        self.grad(x0, F, xd, Q, U).block_until_ready()
+        compile_s = time.perf_counter() - tc
+        t0 = time.perf_counter()
+        J0 = float(self.cost(x0, F, xd, Q, U))
+        g0 = float(jnp.linalg.norm(self.grad(x0, F, xd, Q, U)))
+        if not np.isfinite(J0):
+            raise DivergenceError("the start force history leaves the model's validity (J is not finite)")
+        J = J0
+        mu, mu_min = 0.0, 1e-6
+        n_eval, n_ddp, n_gn, it = 1, 0, 0, 0
+        converged, message, decrement = False, f"stopped after {maxiter} iterations", float("nan")
+        say = progress or (lambda msg: None)
+        while it < maxiter:
+            it += 1
+            accepted = False
+            derivs = self.derivatives(xs, F, *args)
+            for second_order in (True, False):
+                kk, KK, d1, d2, ok = self.backward(xs, F, derivs, mu if second_order else 0.0,
+                                                   second_order=second_order)
+                if not bool(ok):
+                    continue
+                d1, d2 = float(d1), float(d2)
+                if second_order:
+                    decrement = -d1
+                    if decrement <= tol * max(1.0, abs(J)):
+                        converged, message = True, f"Newton decrement {decrement:.3g} <= {tol:g} |J|"
+                        break
+                for alpha in self.ALPHAS:
+                    Fn = self.forward(x0, xs, F, kk, KK, alpha)
+                    Jn = float(self.cost(x0, Fn, xd, Q, U))
+                    n_eval += 1
+                    expected = -(alpha * d1 + alpha**2 * d2)
+                    if np.isfinite(Jn) and J - Jn > 1e-4 * max(expected, 0.0) and Jn < J:
+                        accepted = True
+                        break
+                if accepted:
+                    n_ddp += second_order
+                    n_gn += not second_order
+                    break
+            if converged:
+                it -= 1  # the last pass only certified the point
+                break
+            if accepted:
+                F, J = Fn, Jn
+                xs = self.nodes(x0, F)
+                mu = 0.0 if mu <= mu_min else mu / 10.0
+                say(f"DDP iteration {it}: J = {J:.10g}, decrement {decrement:.3g}")
+            else:
+                mu = max(mu_min, 10.0 * mu)
+                if mu > 1e10:
+                    message = "no descent step found (the decrement is at the rounding level of J)"
+                    break
+        gF = float(jnp.linalg.norm(self.grad(x0, F, xd, Q, U)))
+        wall = time.perf_counter() - t0
+        msg = f"DDP: {message}; {n_ddp} second-order and {n_gn} Gauss-Newton steps"
+        rep = SolverReport(J0, J, g0, gF, it, n_eval, wall, converged, msg, decrement=decrement, method="ddp",
+                           compile_s=compile_s)
+        return np.asarray(F), rep
 
 
 # --------------------------------------------------------------------------- the scenario's optimum
@@ -246,74 +448,82 @@ def path_metrics(veh, x, xd_eta, t) -> dict:
     )
 
 
+METHODS = ("ddp", "lbfgs")
+DEFAULT_MAXITER = {"ddp": 200, "lbfgs": 2000}
+
+
+def ddp_solver(scn, dt: float = 0.1, control_dt: float = 0.1) -> DDP:
+    """A :class:`DDP` on the scenario's nominal model; reusable across Q, U and start histories."""
+    veh = scn.vehicle
+    every = int(round(control_dt / dt))
+    return DDP(lambda x, f: nominal_derivative(veh, x, f), dt, every)
+
+
 def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, dt: float = 0.1,
-            control_dt: float = 0.1, rel_gtol: float = 1e-6, maxiter: int = 2000, polish_iter: int = 0, F_init=None,
-            closed_loop_check: bool = True) -> OptimalResult:
+            control_dt: float = 0.1, method: str = "ddp", maxiter: int | None = None, tol: float = 1e-13,
+            rel_gtol: float = 1e-6, polish_iter: int = 0, F_init=None, closed_loop_check: bool = True,
+            solver: DDP | None = None, progress: Callable[[str], None] | None = None) -> OptimalResult:
     """Solve SPEC §7 for a scenario: min over piecewise-constant f of the discrete Eq. 20 (Q, U scaled by
     ``q_scale``, ``u_scale``), nominal model, RK4 at ``dt``, f on a ``control_dt`` grid, from the SMC history.
 
-    Variables: f_k = v_k + f_SMC(x(t_k), x_d(t_k)) (Eq. 16-19 as a fixed feedback, see
-    :func:`stabilised_rollout`); v = 0 *is* the SMC run's force history (SMC sampled every ``control_dt``
-    on the nominal plant), so J at v = 0 is J_SMC. A plain open-loop shooting in f is the same NLP
-    but so badly conditioned over a 200 s horizon (an early yaw moment swings the whole path) that
-    L-BFGS stalls; the feedback only changes the coordinates. ``F_init`` (K, m) warm-starts from another force history (frontiers).
-    ``polish_iter`` > 0 spends the last iterations in the plain f coordinates. With ``closed_loop_check``
-    the optimum is also run on the scenario's plant (:func:`closed_loop_tracking`).
+    The start is the SMC run's force history (SMC of Eq. 16-19 sampled every ``control_dt`` on the
+    nominal plant), or ``F_init`` (K, m), another open-loop history (the frontier's homotopy).
+
+    ``method="ddp"`` (default): :class:`DDP` until the Newton decrement is <= ``tol`` |J| (at most
+    ``maxiter`` iterations, default 200); ``solver`` reuses a compiled :func:`ddp_solver`.
+    ``method="lbfgs"``: L-BFGS in SMC-stabilised coordinates f_k = v_k + f_SMC(x(t_k), x_d(t_k))
+    (:func:`stabilised_rollout`; v = 0 *is* the SMC history) until max|g| <= ``rel_gtol`` max|g0|,
+    with ``polish_iter`` of its ``maxiter`` (default 2000) iterations spent in the plain f coordinates.
+    It is kept for comparison: on the 200 s lawn-mower it does not converge in thousands of
+    iterations (the problem is too badly conditioned), where DDP converges in tens.
+
+    Either way J is the discrete J of the returned open-loop history and ``report.grad_norm`` is
+    |dJ/df| by the exact discrete adjoint. With ``closed_loop_check`` the optimum is also run on the
+    scenario's plant (:func:`closed_loop_tracking`).
     """
+    if method not in METHODS:
+        raise ConfigError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
+    maxiter = DEFAULT_MAXITER[method] if maxiter is None else int(maxiter)
+    if maxiter < 1 or polish_iter < 0:
+        raise ConfigError(f"maxiter must be >= 1 and polish_iter >= 0 (got {maxiter}, {polish_iter})")
+    if method == "ddp" and polish_iter:
+        raise ConfigError("polish_iter (the open-loop L-BFGS polish) applies to method 'lbfgs' only")
     ctrl, Qs, Us, every, K, t, xd = _problem(scn, dt, control_dt, q_scale, u_scale, Q, U)
     veh, ref = scn.vehicle, scn.reference
     x0 = scn.initial_state()
     fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     rps = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(K) * control_dt)
     feedback = lambda x, k: smc_force(veh, ctrl, x, jax.tree_util.tree_map(lambda a: a[k], rps)).f  # noqa: E731
-
-    def cost_v(V):
-        xs, F = stabilised_rollout(fun, feedback, x0, V, dt, every)
-        return _cost(xs, F, xd, Qs, Us, dt, every)
-
+    m = veh.B.shape[1]
     # J of the SMC closed loop with f updated at every RK4 step (no control-grid hold), same functional
     f_steps, _ = smc_history(scn, dt, control_dt)
     J_cl = float(discrete_cost(fun, x0, jnp.asarray(f_steps), xd, Qs, Us, dt, 1))
-    m = veh.B.shape[1]
-    # precondition: z = sqrt(control_dt) v makes the input part of the Hessian ~ U
-    s = np.sqrt(dt * every)
-    vg = jax.jit(jax.value_and_grad(lambda z: cost_v(z / s)))
-    if F_init is None:
-        start = np.zeros((K, m))
-    else:  # the v that reproduces the open-loop history F_init
+    _, F_smc = jax.jit(lambda: stabilised_rollout(fun, feedback, x0, jnp.zeros((K, m)), dt, every))()
+    if F_init is not None:
         F_init = jnp.asarray(F_init)
         if F_init.shape != (K, m):
             raise ConfigError(f"F_init must have shape {(K, m)} (got {F_init.shape})")
-        xs0 = rollout(fun, x0, F_init, dt, every)[::every][:K]
-        start = np.asarray(F_init - jax.vmap(feedback)(xs0, jnp.arange(K)))
-    vg(jnp.asarray(start * s))  # compile outside the timed solve
-    n_stab = maxiter if polish_iter <= 0 else max(1, maxiter - polish_iter)
-    z, rep = lbfgs(vg, start * s, rel_gtol=rel_gtol, maxiter=n_stab)
-    V = z / s
-    gv0, gv = rep.grad_norm0 * s, rep.grad_norm * s  # |dJ/dv| in N-based units
-    J_smc = float(cost_v(jnp.zeros((K, m))))
-    _, F_smc = stabilised_rollout(fun, feedback, x0, jnp.zeros((K, m)), dt, every)
-    _, F = stabilised_rollout(fun, feedback, x0, jnp.asarray(V), dt, every)
-    # polish in the plain open-loop coordinates f (cheaper per evaluation, well conditioned near the
-    # optimum); the gradient norm reported is always that of dJ/df, the NLP's own variables
-    cost_f = partial(discrete_cost, fun, x0, xd=xd, Q=Qs, U=Us, dt=dt, control_every=every)
-    vgf = jax.jit(jax.value_and_grad(lambda z: cost_f(z / s)))
-    zf0 = np.asarray(F) * s
-    if polish_iter > 0:
-        vgf(jnp.asarray(zf0))
-        zf, rep2 = lbfgs(vgf, zf0, rel_gtol=rel_gtol, maxiter=polish_iter)
-        if rep2.J <= rep.J:
-            F = zf / s
-            rep = SolverReport(J_smc, rep2.J, 0.0, rep2.grad_norm, rep.iterations + rep2.iterations,
-                               rep.evaluations + rep2.evaluations, rep.wall_s + rep2.wall_s, rep2.converged,
-                               f"stabilised: {rep.message}; open-loop polish: {rep2.message}")
-    g0 = np.asarray(vgf(jnp.asarray(np.asarray(F_smc) * s))[1]) * s
-    gF = np.asarray(vgf(jnp.asarray(np.asarray(F) * s))[1]) * s
-    rep.J0 = J_smc
+    if method == "ddp":
+        if solver is None:
+            solver = DDP(fun, dt, every)
+        elif (solver.dt, solver.every) != (float(dt), every):
+            raise ConfigError(f"the DDP solver was built for dt = {solver.dt:g}, control_every = {solver.every}")
+        F, rep = solver.solve(x0, F_smc if F_init is None else F_init, xd, Qs, Us, maxiter=maxiter, tol=tol,
+                              progress=progress)
+        J_smc = float(solver.cost(x0, F_smc, xd, Qs, Us))
+        g_smc = float(jnp.linalg.norm(solver.grad(x0, F_smc, xd, Qs, Us)))
+        cost_f = lambda F: solver.cost(x0, F, xd, Qs, Us)  # noqa: E731
+    else:
+        F, rep = _solve_lbfgs(fun, feedback, x0, xd, Qs, Us, dt, every, K, m, F_init, rel_gtol, maxiter,
+                              polish_iter)
+        cost_f = jax.jit(partial(discrete_cost, fun, x0, xd=xd, Q=Qs, U=Us, dt=dt, control_every=every))
+        gradf = jax.jit(jax.grad(cost_f))
+        J_smc = float(cost_f(F_smc))
+        g_smc = float(jnp.linalg.norm(gradf(F_smc)))
+        rep.grad_norm = float(jnp.linalg.norm(gradf(jnp.asarray(F))))  # |dJ/df| at the optimum
+    rep.J0 = J_smc                  # J and |dJ/df| at the SMC history, whatever the start was
+    rep.grad_norm0 = g_smc
     rep.J = float(cost_f(jnp.asarray(F)))
-    rep.grad_norm0 = float(np.linalg.norm(g0))  # |dJ/df| at the SMC history
-    rep.grad_norm = float(np.linalg.norm(gF))   # |dJ/df| at the optimum
-    rep.grad_norm_v0, rep.grad_norm_v = float(gv0), float(gv)
     xs = rollout(fun, x0, jnp.asarray(F), dt, every)
     F, F_smc, xs = np.asarray(F), np.asarray(F_smc), np.asarray(xs)
     # the optimum is an open-loop history: replaying F without feedback gives the same trajectory
@@ -325,6 +535,44 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     if closed_loop_check:
         res.closed_loop_metrics = closed_loop_tracking(scn, res)
     return res
+
+
+def _solve_lbfgs(fun, feedback, x0, xd, Qs, Us, dt, every, K, m, F_init, rel_gtol, maxiter, polish_iter):
+    """L-BFGS in the SMC-stabilised coordinates v, then optionally in f (``method="lbfgs"``)."""
+
+    def cost_v(V):
+        xs, F = stabilised_rollout(fun, feedback, x0, V, dt, every)
+        return _cost(xs, F, xd, Qs, Us, dt, every)
+
+    # precondition: z = sqrt(control_dt) v makes the input part of the Hessian ~ U
+    s = np.sqrt(dt * every)
+    vg = jax.jit(jax.value_and_grad(lambda z: cost_v(z / s)))
+    if F_init is None:
+        start = np.zeros((K, m))
+    else:  # the v that reproduces the open-loop history F_init
+        xs0 = rollout(fun, x0, F_init, dt, every)[::every][:K]
+        start = np.asarray(F_init - jax.vmap(feedback)(xs0, jnp.arange(K)))
+    vg(jnp.asarray(start * s))  # compile outside the timed solve
+    n_stab = maxiter if polish_iter <= 0 else max(1, maxiter - polish_iter)
+    z, rep = lbfgs(vg, start * s, rel_gtol=rel_gtol, maxiter=n_stab)
+    V = z / s
+    gv0, gv = rep.grad_norm0 * s, rep.grad_norm * s  # |dJ/dv| in N-based units
+    _, F = stabilised_rollout(fun, feedback, x0, jnp.asarray(V), dt, every)
+    rep.message = f"L-BFGS (stabilised coordinates): {rep.message}"
+    if polish_iter > 0:  # in the plain open-loop coordinates f
+        cost_f = partial(discrete_cost, fun, x0, xd=xd, Q=Qs, U=Us, dt=dt, control_every=every)
+        vgf = jax.jit(jax.value_and_grad(lambda z: cost_f(z / s)))
+        zf0 = np.asarray(F) * s
+        vgf(jnp.asarray(zf0))
+        zf, rep2 = lbfgs(vgf, zf0, rel_gtol=rel_gtol, maxiter=polish_iter)
+        if rep2.J <= rep.J:
+            F = zf / s
+            rep = SolverReport(rep.J0, rep2.J, rep.grad_norm0, rep2.grad_norm, rep.iterations + rep2.iterations,
+                               rep.evaluations + rep2.evaluations, rep.wall_s + rep2.wall_s, rep2.converged,
+                               f"{rep.message}; open-loop polish: {rep2.message}")
+    rep.grad_norm_v0, rep.grad_norm_v = float(gv0), float(gv)
+    rep.method = "lbfgs"
+    return np.asarray(F), rep
 
 
 def closed_loop_tracking(scn, res: OptimalResult, uncertainty: str | None = None, seed: int | None = None) -> dict:
@@ -340,8 +588,20 @@ def closed_loop_tracking(scn, res: OptimalResult, uncertainty: str | None = None
     unc = scn.plant_uncertainty(uncertainty, seed)
     every = int(round(res.control_dt / res.dt))
     f_steps = jnp.repeat(jnp.asarray(res.F), every, axis=0)
-    xs = jnp.asarray(res.x)
-    h = res.dt
+    (x_end, failed), (xr, fr) = _track(veh, unc, ctrl, jnp.asarray(res.x), f_steps, res.dt)
+    if bool(failed):
+        raise DivergenceError(f"the optimum tracked by SMC diverged on the '{scn.uncertainty}' plant")
+    xr = np.concatenate([np.asarray(xr), np.asarray(x_end)[None]], 0)
+    fr = np.asarray(fr)
+    out = path_metrics(veh, xr, res.xd[:, n:], res.t)
+    out["effort"] = float(res.dt * np.sum(fr**2))
+    return out
+
+
+@partial(jax.jit, static_argnums=5)
+def _track(veh, unc, ctrl, xs, f_steps, h):
+    """The loop of :func:`closed_loop_tracking` (arrays as arguments: one compilation per shape and step)."""
+    n = veh.n_free
 
     def refpoint(xk, fk):
         nu_s, eta_s = xk[:n], xk[n:]
@@ -362,15 +622,7 @@ def closed_loop_tracking(scn, res: OptimalResult, uncertainty: str | None = None
         fail = fail | ~jnp.all(jnp.isfinite(x1))
         return (jnp.where(fail, x, x1), fail), (x, f)
 
-    run = jax.jit(lambda: jax.lax.scan(step, (xs[0], jnp.asarray(False)), jnp.arange(f_steps.shape[0])))
-    (x_end, failed), (xr, fr) = run()
-    if bool(failed):
-        raise DivergenceError(f"the optimum tracked by SMC diverged on the '{scn.uncertainty}' plant")
-    xr = np.concatenate([np.asarray(xr), np.asarray(x_end)[None]], 0)
-    fr = np.asarray(fr)
-    out = path_metrics(veh, xr, res.xd[:, n:], res.t)
-    out["effort"] = float(h * np.sum(fr**2))
-    return out
+    return jax.lax.scan(step, (xs[0], jnp.asarray(False)), jnp.arange(f_steps.shape[0]))
 
 
 # --------------------------------------------------------------------------- output
@@ -389,7 +641,8 @@ def result_dataset(res: OptimalResult, scn):
         scenario=res.scenario, q_scale=res.q_scale, u_scale=res.u_scale, dt=res.dt, control_dt=res.control_dt,
         J=rep.J, J_smc_history=rep.J0, J_smc_closed_loop=res.J_smc_closed_loop, grad_norm=rep.grad_norm,
         grad_norm0=rep.grad_norm0, iterations=rep.iterations, evaluations=rep.evaluations, wall_s=rep.wall_s,
-        converged=int(rep.converged), solver_message=rep.message, model="nominal (SPEC §2), RK4, f held per control step",
+        converged=int(rep.converged), solver_message=rep.message, method=rep.method, newton_decrement=rep.decrement,
+        grad_norm_v=rep.grad_norm_v, model="nominal (SPEC §2), RK4, f held per control step",
         **{f"nominal_{k}": v for k, v in res.nominal_metrics.items()},
         **({f"closed_loop_{k}": v for k, v in (res.closed_loop_metrics or {}).items()}),
     )
