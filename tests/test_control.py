@@ -62,15 +62,16 @@ def test_hamiltonian_gradient_and_costate_are_the_derivatives_of_H():
 
 
 @pytest.mark.parametrize("costate", ["windowed", "receding", "none"])
-def test_delta_zero_reproduces_smc_exactly(costate):
+def test_delta_zero_reproduces_smc(costate):
     scn = sosmc.load_scenario("heading")
     veh, unc, x0 = scn.vehicle, scn.plant_uncertainty(), scn.initial_state()
     kw = dict(dt=0.01, n_steps=300)
     smc = closed_loop(veh, unc, scn.reference, scn.controller("smc"), x0, **kw)
     ctrl = scn.controller("sosmc", costate)
     sos = closed_loop(veh, unc, scn.reference, ctrl.replace(delta=jnp.zeros_like(ctrl.delta)), x0, **kw)
-    np.testing.assert_array_equal(np.asarray(sos.records["x"]), np.asarray(smc.records["x"]))
-    np.testing.assert_array_equal(np.asarray(sos.records["f"]), np.asarray(smc.records["f"]))
+    # to rounding: the two programs are compiled separately, and XLA may order the same sums differently
+    np.testing.assert_allclose(np.asarray(sos.records["x"]), np.asarray(smc.records["x"]), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(sos.records["f"]), np.asarray(smc.records["f"]), rtol=1e-13, atol=1e-12)
     # and a non-zero delta does change the run
     other = closed_loop(veh, unc, scn.reference, ctrl, x0, **kw)
     assert np.abs(np.asarray(other.records["f"]) - np.asarray(smc.records["f"])).max() > 1.0

@@ -14,11 +14,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from . import components as C
 from ._jax import jnp
 from .config import Table, check_number, read_toml
 from .errors import ConfigError
-from .linalg import solve_spd
-from .vehicle import NU_NAMES, Vehicle, coriolis_force, damping_force, kinematics, restoring, rigid_body_mass
+from .vehicle import NU_NAMES, Vehicle, coriolis_force, damping_force, restoring
 
 UNCERTAINTY_KINDS = ("none", "reference", "table2", "random")
 
@@ -32,6 +32,10 @@ class Uncertainty:
     ``d_added_mass`` (6, diagonal of M_A). Constant terms: ``d_quad`` (6, extra quadratic
     drag), ``d_restoring`` (N m, extra metacentric moment), ``d_coriolis`` (6x6x6 tensor T,
     Delta C(nu)_ij = sum_k T_ijk nu_k).
+
+    Static: ``coriolis_terms``, the (i, j, k) entries of T that may be non-zero (``None``: any).
+    The plant then sums Delta C(nu) nu over those terms only (about 30 for the paper's set,
+    instead of a dense 6x6x6 contraction). ``replace(d_coriolis=...)`` resets it to ``None``.
     """
 
     amplitude: jax.Array
@@ -44,6 +48,7 @@ class Uncertainty:
     d_quad: jax.Array
     d_restoring: jax.Array
     d_coriolis: jax.Array
+    coriolis_terms: tuple[tuple[int, int, int], ...] | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     @staticmethod
     def zero() -> "Uncertainty":
@@ -51,24 +56,41 @@ class Uncertainty:
         return Uncertainty(
             amplitude=jnp.asarray(1.0), frequency=jnp.asarray(1.0), payload=z(6), d_mass=jnp.asarray(0.0),
             d_r_G=z(3), d_inertia=z(3), d_added_mass=z(6), d_quad=z(6), d_restoring=jnp.asarray(0.0),
-            d_coriolis=z(6, 6, 6),
+            d_coriolis=z(6, 6, 6), coriolis_terms=(),
         )
 
     def replace(self, **changes) -> "Uncertainty":
+        if "d_coriolis" in changes and "coriolis_terms" not in changes:
+            changes["coriolis_terms"] = None
         return dataclasses.replace(self, **changes)
 
     def __add__(self, other: "Uncertainty") -> "Uncertainty":
         """Combine two deviation sets (amplitude and frequency taken from ``self``)."""
-        return jax.tree_util.tree_map(lambda a, b: a + b, self, other).replace(
-            amplitude=self.amplitude, frequency=self.frequency
-        )
+        summed = {name: getattr(self, name) + getattr(other, name) for name in _DATA_FIELDS}
+        terms = None
+        if self.coriolis_terms is not None and other.coriolis_terms is not None:
+            terms = tuple(sorted(set(self.coriolis_terms) | set(other.coriolis_terms)))
+        return Uncertainty(**summed, coriolis_terms=terms).replace(amplitude=self.amplitude, frequency=self.frequency)
 
 
-jax.tree_util.register_dataclass(
-    Uncertainty,
-    data_fields=[f.name for f in dataclasses.fields(Uncertainty)],
-    meta_fields=[],
-)
+_DATA_FIELDS = [f.name for f in dataclasses.fields(Uncertainty) if f.name != "coriolis_terms"]
+jax.tree_util.register_dataclass(Uncertainty, data_fields=_DATA_FIELDS, meta_fields=["coriolis_terms"])
+
+
+def coriolis_terms_of(T) -> tuple[tuple[int, int, int], ...]:
+    """The (i, j, k) indices of the non-zero entries of a concrete 6x6x6 tensor."""
+    return tuple(tuple(int(a) for a in idx) for idx in zip(*np.nonzero(np.asarray(T))))
+
+
+def coriolis_force_deviation(unc: Uncertainty, nu: list) -> list:
+    """Delta C(nu) nu, component i = sum_jk T_ijk nu_k nu_j (SPEC §3); ``nu`` as 6 components."""
+    if unc.coriolis_terms is None:
+        vec = C.stack(nu, unc.d_coriolis[0, 0, 0])
+        return list(jnp.einsum("ijk,k...,j...->i...", unc.d_coriolis, vec, vec))
+    out: list = [0.0] * 6
+    for i, j, k in unc.coriolis_terms:
+        out[i] = C.add(out[i], C.mul(unc.d_coriolis[i, j, k], nu[k], nu[j]))
+    return out
 
 
 # --------------------------------------------------------------------------- plant equations
@@ -78,7 +100,7 @@ def excitation(unc: Uncertainty, t):
 
 
 def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
-    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model (full 6-vectors).
+    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model (full 6-vectors, matrix form).
 
     ``smooth`` replaces D by the paper's D_mod (|nu_i| -> nu_i tanh nu_i).
     """
@@ -89,45 +111,47 @@ def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
     )
 
 
+def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Terms:
+    """M(t) and n(nu, eta, t) of the true plant (SPEC §3), in component form (:mod:`sosmc.components`).
+
+    M_c = M_RB(m + dm e, r_G + dr_G e, I_o + dI e) + M_A + dM_A e; M = M_c + payload e;
+    n = C_{M_c}(nu) nu + Delta C(nu) nu + (D_L + diag((d + dd) |nu|)) nu + g(W + dm e g0, r_G + dr_G e)
+    + the extra metacentric moment, with e = e(t).
+    """
+    e = excitation(unc, t)
+    m = veh.mass + unc.d_mass * e
+    r_G = [veh.r_G[i] + unc.d_r_G[i] * e for i in range(3)]
+    I_o = [[veh.inertia[i, j] + (unc.d_inertia[i] * e if i == j else 0.0) for j in range(3)] for i in range(3)]
+    M_A = [[veh.M_A[i, j] + (unc.d_added_mass[i] * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    M_c = [[C.add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(C.rigid_body_mass(m, r_G, I_o), M_A)]
+    W = veh.W + unc.d_mass * e * veh.g0
+    d_quad = [veh.d_quad[i] + unc.d_quad[i] for i in range(6)]
+    sphi, sth, cth = C.sin(eta[3]), C.sin(eta[4]), C.cos(eta[4])
+    extra = [0.0, 0.0, 0.0, C.mul(unc.d_restoring, cth, sphi), C.mul(unc.d_restoring, sth), 0.0]
+    n = [
+        C.add(*terms) for terms in zip(
+            C.coriolis_force(M_c, nu),
+            coriolis_force_deviation(unc, nu),
+            C.damping_force(C.entries(veh.D_L), d_quad, nu),
+            C.restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta),
+            extra,
+        )
+    ]
+    fr = veh.free
+    M = [[C.add(M_c[i][j], unc.payload[i] * e if i == j else 0.0) for j in fr] for i in fr]
+    return C.Terms(M, [n[i] for i in fr])
+
+
 def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f):
     """State derivative x' of the true plant (Eq. 1-2 with the deviations of ``unc``), free DOFs only."""
-    n = veh.n_free
-    nu, eta = veh.expand(x[:n]), veh.expand(x[n:])
-    e = excitation(unc, t)
-    mass = veh.mass + unc.d_mass * e
-    r_G = veh.r_G + unc.d_r_G * e
-    M_c = rigid_body_mass(mass, r_G, veh.inertia + jnp.diag(unc.d_inertia) * e) + veh.M_A + jnp.diag(
-        unc.d_added_mass
-    ) * e
-    M = M_c + jnp.diag(unc.payload) * e
-    W = veh.W + unc.d_mass * e * veh.g0
-    theta, phi = eta[4], eta[3]
-    extra_restoring = unc.d_restoring * jnp.stack(
-        [0.0 * theta, 0.0 * theta, 0.0 * theta, jnp.cos(theta) * jnp.sin(phi), jnp.sin(theta), 0.0 * theta]
-    )
-    dC_nu = jnp.einsum("ijk,k,j->i", unc.d_coriolis, nu, nu)
-    nu1, nu2 = nu[:3], nu[3:]
-    a = jnp.concatenate([mass * nu1 - mass * jnp.cross(r_G, nu2),
-                         mass * jnp.cross(r_G, nu1) + veh.inertia @ nu2 + unc.d_inertia * e * nu2])
-    a = a + veh.M_A @ nu + unc.d_added_mass * e * nu  # = M_c nu without a per-plant matrix product
-    n_force = (
-        jnp.concatenate([jnp.cross(nu2, a[:3]), jnp.cross(nu1, a[:3]) + jnp.cross(nu2, a[3:])])
-        + dC_nu
-        + damping_force(veh.D_L, veh.d_quad + unc.d_quad, nu)
-        + restoring(W, veh.B_f, r_G, veh.r_B, eta)
-        + extra_restoring
-    )
-    nu_dot = solve_spd(veh.reduce_matrix(M), veh.reduce(veh.B @ f - n_force))
-    eta_dot = veh.reduce(kinematics(eta, nu))
-    return jnp.concatenate([nu_dot, eta_dot])
+    nf = veh.n_free
+    return C.derivative(veh, plant_terms(veh, unc, t, C.full(veh, x[:nf]), C.full(veh, x[nf:])), x, f)
 
 
 def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False):
     """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only."""
-    n = veh.n_free
-    nu, eta = veh.expand(x[:n]), veh.expand(x[n:])
-    nu_dot = solve_spd(veh.reduce_matrix(veh.M), veh.reduce(veh.B @ f - nominal_forces(veh, nu, eta, smooth)))
-    return jnp.concatenate([nu_dot, veh.reduce(kinematics(eta, nu))])
+    nf = veh.n_free
+    return C.derivative(veh, C.nominal_terms(veh, C.full(veh, x[:nf]), C.full(veh, x[nf:]), smooth), x, f)
 
 
 # --------------------------------------------------------------------------- named sets
@@ -187,6 +211,7 @@ def uncertainty_from_table(t: Table) -> Uncertainty:
     """Read the deviation fields of an uncertainty table (the format of presets/uncertainty.toml)."""
     z = Uncertainty.zero()
     t.string("description", "")
+    T = _coriolis_tensor(t.raw("coriolis"), t._name("coriolis")) if t.has("coriolis") else np.zeros((6, 6, 6))
     unc = Uncertainty(
         amplitude=jnp.asarray(t.number("amplitude", 1.0, nonnegative=True)),
         frequency=jnp.asarray(t.number("frequency", 1.0, nonnegative=True)),
@@ -197,9 +222,8 @@ def uncertainty_from_table(t: Table) -> Uncertainty:
         d_added_mass=jnp.asarray(t.vector("added_mass", 6, [0.0] * 6)),
         d_quad=jnp.asarray(t.vector("quadratic_drag", 6, [0.0] * 6, nonnegative=True)),
         d_restoring=jnp.asarray(t.number("restoring_moment", 0.0)),
-        d_coriolis=jnp.asarray(
-            _coriolis_tensor(t.raw("coriolis"), t._name("coriolis")) if t.has("coriolis") else np.zeros((6, 6, 6))
-        ),
+        d_coriolis=jnp.asarray(T),
+        coriolis_terms=coriolis_terms_of(T),
     )
     return unc
 
@@ -265,4 +289,5 @@ def draw_random(key, bounds: RandomBounds) -> Uncertainty:
         s = bounds.table2_scale
         u = jax.random.uniform(keys[name], jnp.shape(base), minval=-s, maxval=s)
         out[name] = base * u
-    return Uncertainty(amplitude=jnp.asarray(1.0), frequency=jnp.asarray(1.0), **out)
+    return Uncertainty(amplitude=jnp.asarray(1.0), frequency=jnp.asarray(1.0), **out,
+                       coriolis_terms=ref.coriolis_terms)  # the draw scales the reference entries: same pattern

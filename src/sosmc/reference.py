@@ -7,15 +7,18 @@ differences; the desired body velocity is nu_d = J(eta_d)^-1 eta_d' on the free 
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
+from . import components as C
 from ._jax import jnp
 from .config import Table
 from .errors import ConfigError
-from .vehicle import Vehicle, jacobian
+from .vehicle import Vehicle
 
 REFERENCE_KINDS = ("depth", "heading", "lawnmower")
 YAW_MODES = ("series", "tangent")
@@ -70,6 +73,48 @@ def lawnmower_reference(width=25.0, spacing=15.0, depth=50.0, yaw="series", term
     )
 
 
+@partial(jax.custom_jvp, nondiff_argnums=(2,))
+def trig_series(a, theta, phase: int = 0):
+    """sum_n a_n sin(n theta + phase pi/2), n = 1..N: the lawn-mower yaw series (phase 0) and its derivatives.
+
+    Evaluated by Clenshaw's recurrence (one sin and one cos per instant instead of N of each);
+    its derivative is the series with coefficients n a_n and the next phase, so derivatives of
+    any order stay exact.
+    """
+    sin_sum, cos_sum = _clenshaw(a, theta)
+    return (sin_sum, cos_sum, -sin_sum, -cos_sum)[phase % 4]
+
+
+@jax.jit
+def _clenshaw(a, theta):
+    """(sum a_n sin(n theta), sum a_n cos(n theta)) by b_k = a_k + 2 cos(theta) b_{k+1} - b_{k+2}."""
+    c = jnp.cos(theta)
+
+    def step(carry, a_k):
+        b1, b2 = carry
+        return (a_k + 2.0 * c * b1 - b2, b1), None
+
+    z = jnp.zeros_like(theta)
+    (b1, b2), _ = jax.lax.scan(step, (z, z), a, reverse=True)
+    return b1 * jnp.sin(theta), b1 * c - b2
+
+
+def _trig_series_jvp(phase, primals, tangents):
+    a, theta = primals
+    da, dtheta = tangents
+    n = jnp.arange(1, a.shape[0] + 1, dtype=float)
+    out = trig_series(a, theta, phase)
+    tangent = jnp.zeros_like(out)
+    if not isinstance(da, SymbolicZero):  # the coefficients are constants in time: usually no term
+        tangent = tangent + trig_series(da, theta, phase)
+    if not isinstance(dtheta, SymbolicZero):
+        tangent = tangent + trig_series(n * a, theta, phase + 1) * dtheta
+    return out, tangent
+
+
+trig_series.defjvp(_trig_series_jvp, symbolic_zeros=True)
+
+
 def _lawnmower_xy(p, t):
     W, S = p[0], p[1]
     return jnp.stack([2.5 * jnp.sin(0.1 * t) + 0.25 * (S / 15.0) * t, 0.5 * W * jnp.cos(0.05 * t)])
@@ -87,8 +132,7 @@ def eta_d(ref: Reference, t):
     if ref.kind == "lawnmower":
         xy = _lawnmower_xy(p, t)
         if ref.yaw == "series":
-            n = jnp.arange(1, ref.yaw_coeffs.shape[0] + 1, dtype=float)
-            psi = jnp.sum(ref.yaw_coeffs * jnp.sin(n * t / 20.0))
+            psi = trig_series(ref.yaw_coeffs, t / 20.0)
         else:
             vx, vy = jax.jvp(lambda s: _lawnmower_xy(p, s), (t,), (jnp.ones_like(t),))[1]
             psi = jnp.arctan2(vy, vx)
@@ -112,8 +156,8 @@ class RefPoint(NamedTuple):
 
 def _nu_d(veh: Vehicle, ref: Reference, t):
     eta, eta_dot = jax.jvp(lambda s: eta_d(ref, s), (t,), (jnp.ones_like(t),))
-    J_r = veh.reduce_matrix(jacobian(eta))
-    return jnp.linalg.solve(J_r, veh.reduce(eta_dot)), (eta, eta_dot)
+    nu = C.inverse_kinematics(veh, [eta[i] for i in range(6)], [eta_dot[i] for i in range(6)])
+    return jnp.stack(nu), (eta, eta_dot)
 
 
 def reference_point(veh: Vehicle, ref: Reference, t) -> RefPoint:

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from . import components as C
 from ._jax import jnp
 from .control.smc import Controller, smc_force
 from .control.sosmc import costate_rhs, hamiltonian_gradient, receding_costate, sosmc_force
@@ -70,12 +71,11 @@ class Outcome(NamedTuple):
 def tracking_errors(veh: Vehicle, x, rp: RefPoint):
     """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (§8)."""
     n = veh.n_free
-    eta = veh.expand(x[n:])
-    eta_d = veh.expand(rp.eta)
-    d = eta[:3] - eta_d[:3]
-    dpsi = eta[5] - eta_d[5]
+    eta, eta_d = C.full(veh, x[n:]), C.full(veh, rp.eta)
+    d = [C.sub(eta[i], eta_d[i]) for i in range(3)]
+    dpsi = C.sub(eta[5], eta_d[5])
     yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
-    return jnp.sqrt(d @ d), yaw, jnp.abs(d[0])
+    return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
 
 
 def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoint, t) -> ControlOut:

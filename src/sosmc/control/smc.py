@@ -7,10 +7,10 @@ from typing import NamedTuple
 
 import jax
 
+from .. import components as C
 from .._jax import jnp
-from ..plant import nominal_forces
 from ..reference import RefPoint
-from ..vehicle import Vehicle, jacobian, kinematics
+from ..vehicle import Vehicle, jacobian
 
 CONTROLLER_KINDS = ("smc", "sosmc")
 COSTATE_MODES = ("windowed", "receding", "none")
@@ -102,18 +102,18 @@ def smc_force(veh: Vehicle, ctrl: Controller, x, rp: RefPoint) -> SMCParts:
     with A = (S1 M^-1 B)^-1; ``ctrl`` must come from :func:`prepare`.
     """
     n = veh.n_free
-    nu_r, eta_r = x[:n], x[n:]
-    nu, eta = veh.expand(nu_r), veh.expand(eta_r)
-    f1 = ctrl.K @ veh.reduce(nominal_forces(veh, nu, eta)) + ctrl.A @ (ctrl.S1 @ rp.nu_dot)
+    nu, eta = C.full(veh, x[:n]), C.full(veh, x[n:])
+    f1 = C.vadd(C.mv(ctrl.K, C.nominal_terms(veh, nu, eta).n), C.mv(ctrl.A, C.mv(ctrl.S1, C.comps(rp.nu_dot))))
+    eta_dot = C.free(veh, C.kinematics(eta, nu))
     if ctrl.surface == "ned":
-        err_dot = veh.reduce(kinematics(eta, nu)) - rp.eta_dot
-        err = eta_r - rp.eta
+        err_dot = C.vsub(eta_dot, C.comps(rp.eta_dot))
+        err = C.vsub(C.comps(x[n:]), C.comps(rp.eta))
     else:
-        eta_dot = veh.reduce(kinematics(eta, nu))
-        err, err_dot = jax.jvp(
-            lambda e, ed: _position_error(veh, ctrl, e, rp._replace(eta=ed)), (eta_r, rp.eta), (eta_dot, rp.eta_dot)
-        )
-    f2 = -ctrl.A @ (ctrl.S2 @ err_dot)
-    sigma = ctrl.S1 @ (nu_r - rp.nu) + ctrl.S2 @ err
-    f3 = -ctrl.A @ switching(ctrl, sigma)
+        err, err_dot = jax.jvp(lambda e, ed: _position_error(veh, ctrl, e, rp._replace(eta=ed)), (x[n:], rp.eta),
+                               (C.stack(eta_dot, x[0]), rp.eta_dot))
+        err, err_dot = C.comps(err), C.comps(err_dot)
+    f2 = [C.neg(v) for v in C.mv(ctrl.A, C.mv(ctrl.S2, err_dot))]
+    sigma = C.vadd(C.mv(ctrl.S1, C.vsub(C.comps(x[:n]), C.comps(rp.nu))), C.mv(ctrl.S2, err))
+    f3 = [C.neg(v) for v in C.mv(ctrl.A, C.comps(switching(ctrl, C.stack(sigma, x[0]))))]
+    f1, f2, f3, sigma = (C.stack(v, x[0]) for v in (f1, f2, f3, sigma))
     return SMCParts(f1 + f2 + f3, f1, f2, f3, sigma)

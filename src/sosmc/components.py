@@ -1,0 +1,293 @@
+"""The model of SPEC §1-3 written component by component, for the compiled loop.
+
+:mod:`sosmc.vehicle` states the Fossen terms in textbook matrix form; this module computes
+the same quantities with every vector a list of its 6 components and every matrix a list of
+lists. A locked DOF's component is the Python number ``0.0``, so the terms it multiplies
+vanish while tracing instead of being computed as zeros. Why: a closed-loop step is a few
+thousand floating-point operations, and XLA on the CPU runs it fastest as one fused
+elementwise program. Small matrix products, gathers and scatters of the locked-DOF bookkeeping
+split it into hundreds of kernels (and a scatter keeps XLA from compiling the whole loop as
+one function, see :mod:`sosmc._jax`); under ``vmap`` the component form is a set of loops
+over the runs. The tests check every function here against its matrix form.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from ._jax import jnp
+
+Number = float  # a static component (a Python float: 0.0 at a locked DOF)
+
+
+# --------------------------------------------------------------------------- static-aware arithmetic
+def _zero(a) -> bool:
+    return isinstance(a, float) and a == 0.0
+
+
+def mul(*factors):
+    """Product that stays the Python 0.0 when a factor is a static zero (and skips static ones)."""
+    out = 1.0
+    for f in factors:
+        if _zero(f):
+            return 0.0
+        if isinstance(f, float) and f == 1.0:
+            continue
+        out = f if isinstance(out, float) and out == 1.0 else out * f
+    return out
+
+
+def add(*terms):
+    """Sum that drops static zeros (``0.0`` if every term is one)."""
+    out = 0.0
+    for t in terms:
+        if _zero(t):
+            continue
+        out = t if _zero(out) else out + t
+    return out
+
+
+def neg(a):
+    return 0.0 if _zero(a) else -a
+
+
+def sub(a, b):
+    return add(a, neg(b))
+
+
+def sin(a):
+    return math.sin(a) if isinstance(a, float) else jnp.sin(a)
+
+
+def cos(a):
+    return math.cos(a) if isinstance(a, float) else jnp.cos(a)
+
+
+def tan(a):
+    return math.tan(a) if isinstance(a, float) else jnp.tan(a)
+
+
+def absolute(a):
+    return abs(a) if isinstance(a, float) else jnp.abs(a)
+
+
+def tanh(a):
+    return math.tanh(a) if isinstance(a, float) else jnp.tanh(a)
+
+
+def dot(row, vec):
+    """sum_j row_j vec_j."""
+    return add(*(mul(r, v) for r, v in zip(row, vec)))
+
+
+def matvec(A, vec):
+    return [dot(row, vec) for row in A]
+
+
+def comps(v) -> list:
+    """An array's components along its first axis (static slices)."""
+    return [v[i] for i in range(v.shape[0])]
+
+
+def mv(M, vec: list) -> list:
+    """M vec for a matrix array M (its entries read by static index: no dot kernel)."""
+    return [dot([M[i, j] for j in range(M.shape[1])], vec) for i in range(M.shape[0])]
+
+
+def vadd(a: list, b: list) -> list:
+    return [add(p, q) for p, q in zip(a, b)]
+
+
+def vsub(a: list, b: list) -> list:
+    return [sub(p, q) for p, q in zip(a, b)]
+
+
+def cross(a, b):
+    """a x b of two 3-vectors (Fossen Eq. 2.10)."""
+    return [sub(mul(a[1], b[2]), mul(a[2], b[1])), sub(mul(a[2], b[0]), mul(a[0], b[2])),
+            sub(mul(a[0], b[1]), mul(a[1], b[0]))]
+
+
+# --------------------------------------------------------------------------- free-DOF bookkeeping
+def full(veh, v_r) -> list:
+    """A free-DOF vector (n, ...) as the 6 components of the full vector (static 0.0 at locked DOFs)."""
+    pos = {d: k for k, d in enumerate(veh.free)}
+    return [v_r[pos[d]] if d in pos else 0.0 for d in range(6)]
+
+
+def free(veh, v: list) -> list:
+    """The free-DOF components of a full 6-vector."""
+    return [v[d] for d in veh.free]
+
+
+def stack(components: list, like):
+    """A list of components as an array (n, ...); static components are broadcast to ``like``'s shape."""
+    z = jnp.zeros_like(like)
+    return jnp.stack([z + c if isinstance(c, float) else c for c in components])
+
+
+def entries(A, rows=range(6), cols=range(6)) -> list:
+    """A matrix array as a list of lists of its entries (static indices: slices, no gather)."""
+    return [[A[i, j] for j in cols] for i in rows]
+
+
+def solve_spd(A: list, b: list) -> list:
+    """Solve A x = b, A small symmetric positive definite (Gaussian elimination without pivoting)."""
+    n = len(b)
+    A = [list(row) for row in A]
+    b = list(b)
+    for k in range(n):
+        inv = 1.0 / A[k][k]
+        for i in range(k + 1, n):
+            factor = mul(A[i][k], inv)
+            for j in range(k + 1, n):
+                A[i][j] = sub(A[i][j], mul(factor, A[k][j]))
+            b[i] = sub(b[i], mul(factor, b[k]))
+    x: list = [None] * n
+    for i in reversed(range(n)):
+        acc = b[i]
+        for j in range(i + 1, n):
+            acc = sub(acc, mul(A[i][j], x[j]))
+        x[i] = acc / A[i][i]
+    return x
+
+
+def solve_small(A: list, b: list) -> list:
+    """Solve A x = b for n <= 3 by Cramer's rule (no pivoting needed, any non-singular A)."""
+    n = len(b)
+    if n == 0:
+        return []
+    if n == 1:
+        return [b[0] / A[0][0]]
+    if n == 2:
+        det = sub(mul(A[0][0], A[1][1]), mul(A[0][1], A[1][0]))
+        return [sub(mul(A[1][1], b[0]), mul(A[0][1], b[1])) / det, sub(mul(A[0][0], b[1]), mul(A[1][0], b[0])) / det]
+    if n != 3:
+        raise ValueError("solve_small handles at most 3 unknowns")
+
+    def det3(M):
+        return add(mul(M[0][0], sub(mul(M[1][1], M[2][2]), mul(M[1][2], M[2][1]))),
+                   neg(mul(M[0][1], sub(mul(M[1][0], M[2][2]), mul(M[1][2], M[2][0])))),
+                   mul(M[0][2], sub(mul(M[1][0], M[2][1]), mul(M[1][1], M[2][0]))))
+
+    det = det3(A)
+    cols = [[[b[i] if j == k else A[i][j] for j in range(3)] for i in range(3)] for k in range(3)]
+    return [det3(M) / det for M in cols]
+
+
+# --------------------------------------------------------------------------- the Fossen terms
+def rigid_body_mass(m, r_G: list, I_o: list) -> list:
+    """M_RB about the body origin (Fossen Eq. 3.44) as a 6x6 list; ``I_o`` a 3x3 list."""
+    S = [[0.0, neg(r_G[2]), r_G[1]], [r_G[2], 0.0, neg(r_G[0])], [neg(r_G[1]), r_G[0], 0.0]]
+    M = [[0.0] * 6 for _ in range(6)]
+    for i in range(3):
+        M[i][i] = m
+        for j in range(3):
+            M[i][j + 3] = neg(mul(m, S[i][j]))
+            M[i + 3][j] = mul(m, S[i][j])
+            M[i + 3][j + 3] = I_o[i][j]
+    return M
+
+
+def coriolis_force(M: list, nu: list) -> list:
+    """C(nu) nu of the mass matrix M as cross products: [nu2 x a1; nu1 x a1 + nu2 x a2], a = M nu (Fossen Eq. 6.43)."""
+    a = matvec(M, nu)
+    top = cross(nu[3:], a[:3])
+    bottom = [add(p, q) for p, q in zip(cross(nu[:3], a[:3]), cross(nu[3:], a[3:]))]
+    return top + bottom
+
+
+def damping_force(D_L: list, d_quad: list, nu: list, smooth: bool = False) -> list:
+    """D(nu) nu = D_L nu + d_i |nu_i| nu_i; ``smooth``: the paper's D_mod, |nu_i| -> nu_i tanh nu_i."""
+    mag = [mul(v, tanh(v)) if smooth else absolute(v) for v in nu]
+    return [add(dot(D_L[i], nu), mul(d_quad[i], mag[i], nu[i])) for i in range(6)]
+
+
+def restoring(W, B_f, r_G: list, r_B: list, eta: list) -> list:
+    """g(eta) of weight W at r_G and buoyancy B_f at r_B (Fossen Eq. 4.6)."""
+    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
+    net = sub(W, B_f)
+    mx, my, mz = (sub(mul(r_G[i], W), mul(r_B[i], B_f)) for i in range(3))
+    return [
+        mul(net, sth),
+        neg(mul(net, cth, sphi)),
+        neg(mul(net, cth, cphi)),
+        add(neg(mul(my, cth, cphi)), mul(mz, cth, sphi)),
+        add(mul(mz, sth), mul(mx, cth, cphi)),
+        sub(neg(mul(mx, cth, sphi)), mul(my, sth)),
+    ]
+
+
+def rotation(eta: list) -> list:
+    """R(Theta), body to NED, ZYX convention (Fossen Eq. 2.18), as a 3x3 list."""
+    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
+    spsi, cpsi = sin(eta[5]), cos(eta[5])
+    return [
+        [mul(cpsi, cth), add(neg(mul(spsi, cphi)), mul(cpsi, sth, sphi)), add(mul(spsi, sphi), mul(cpsi, cphi, sth))],
+        [mul(spsi, cth), add(mul(cpsi, cphi), mul(sphi, sth, spsi)), add(neg(mul(cpsi, sphi)), mul(sth, spsi, cphi))],
+        [neg(sth), mul(cth, sphi), mul(cth, cphi)],
+    ]
+
+
+def rate_transform(eta: list) -> list:
+    """T(Theta), body rates to Euler-angle rates (Fossen Eq. 2.29), as a 3x3 list."""
+    sphi, cphi, cth, tth = sin(eta[3]), cos(eta[3]), cos(eta[4]), tan(eta[4])
+    return [[1.0, mul(sphi, tth), mul(cphi, tth)], [0.0, cphi, neg(sphi)], [0.0, sphi / cth, cphi / cth]]
+
+
+def inverse_kinematics(veh, eta: list, eta_dot: list) -> list:
+    """nu on the free DOFs with J_r(eta) nu = eta' on the free DOFs (Eq. 2; J is block diagonal, R and T)."""
+    lin = [d for d in veh.free if d < 3]
+    ang = [d - 3 for d in veh.free if d >= 3]
+    R, T = rotation(eta), rate_transform(eta)
+    return (solve_small([[R[i][j] for j in lin] for i in lin], [eta_dot[i] for i in lin])
+            + solve_small([[T[i][j] for j in ang] for i in ang], [eta_dot[i + 3] for i in ang]))
+
+
+def kinematics(eta: list, nu: list) -> list:
+    """eta' = J(eta) nu (Eq. 2): R(Theta) nu_1 (Fossen Eq. 2.18) and T(Theta) nu_2 (Eq. 2.29)."""
+    sphi, cphi, cth, tth = sin(eta[3]), cos(eta[3]), cos(eta[4]), tan(eta[4])
+    R = rotation(eta)
+    p, q, r = nu[3:]
+    turn = add(mul(sphi, q), mul(cphi, r))
+    rates = [add(p, mul(turn, tth)), sub(mul(cphi, q), mul(sphi, r)), turn / cth if not _zero(turn) else 0.0]
+    return matvec(R, nu[:3]) + rates
+
+
+# --------------------------------------------------------------------------- the state equations
+class Terms(NamedTuple):
+    """M (free x free entries) and n(nu, eta) = C nu + D nu + g (free components) of Eq. 1."""
+
+    M: list
+    n: list
+
+
+def nominal_terms(veh, nu: list, eta: list, smooth: bool = False) -> Terms:
+    """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1)."""
+    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in
+         zip(rigid_body_mass(veh.mass, [veh.r_G[i] for i in range(3)], entries(veh.inertia, range(3), range(3))),
+             entries(veh.M_A))]
+    n = [
+        add(c, d, g) for c, d, g in zip(
+            coriolis_force(M, nu),
+            damping_force(entries(veh.D_L), [veh.d_quad[i] for i in range(6)], nu, smooth),
+            restoring(veh.W, veh.B_f, [veh.r_G[i] for i in range(3)], [veh.r_B[i] for i in range(3)], eta),
+        )
+    ]
+    fr = veh.free
+    return Terms([[M[i][j] for j in fr] for i in fr], [n[i] for i in fr])
+
+
+def input_force(veh, f) -> list:
+    """B f on the free DOFs (Eq. 1)."""
+    m = veh.B.shape[1]
+    return [dot([veh.B[i, j] for j in range(m)], [f[j] for j in range(m)]) for i in veh.free]
+
+
+def derivative(veh, terms: Terms, x, f):
+    """x' = [M^-1 (B f - n); J(eta) nu] on the free DOFs, as an array (2n, ...)."""
+    nf = veh.n_free
+    nu, eta = full(veh, x[:nf]), full(veh, x[nf:])
+    nu_dot = solve_spd(terms.M, [sub(b, n) for b, n in zip(input_force(veh, f), terms.n)])
+    return stack(nu_dot + free(veh, kinematics(eta, nu)), x[0])
