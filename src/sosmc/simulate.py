@@ -186,9 +186,9 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         a = carry.acc
         live = (~carry.failed).astype(float)
         acc = Accumulators(
-            effort=a.effort + live * (f @ f) * h,
+            effort=a.effort + live * C.dot(C.comps(f), C.comps(f)) * h,
             effort_input=a.effort_input + live * f * f * h,
-            work=a.work + live * jnp.abs(f @ (veh.B_r.T @ x[:n])) * h,
+            work=a.work + live * jnp.abs(C.dot(C.comps(f), C.mv(veh.B_r.T, C.comps(x[:n])))) * h,
             path_sum=a.path_sum + live * e_path,
             path_max=jnp.maximum(a.path_max, live * e_path),
             yaw_sum=a.yaw_sum + live * e_yaw,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 
+from .. import components as C
 from .._jax import jnp
 from ..plant import nominal_derivative
 from ..reference import Reference, reference_point
@@ -20,7 +21,8 @@ def hamiltonian(veh: Vehicle, ctrl: Controller, x, f, P, x_d):
 def hamiltonian_gradient(veh: Vehicle, ctrl: Controller, f, P):
     """dH/df = U f + B' M^-T P1 (Eq. 25); ``ctrl`` must come from ``prepare`` (it holds M_r^-1)."""
     n = veh.n_free
-    return ctrl.U @ f + veh.B_r.T @ (ctrl.Minv.T @ P[:n])
+    Minv_T_P1 = C.mv(ctrl.Minv.T, C.comps(P[:n]))
+    return C.stack(C.vadd(C.mv(ctrl.U, C.comps(f)), C.mv(veh.B_r.T, Minv_T_P1)), f[0])
 
 
 def costate_rhs(veh: Vehicle, ctrl: Controller, x, x_d, P):
@@ -30,7 +32,7 @@ def costate_rhs(veh: Vehicle, ctrl: Controller, x, x_d, P):
     """
     f0 = jnp.zeros(veh.B.shape[1])
     _, vjp = jax.vjp(lambda y: nominal_derivative(veh, y, f0, smooth=True), x)
-    return -ctrl.Q @ (x - x_d) - vjp(P)[0]
+    return -C.stack(C.mv(ctrl.Q, C.comps(x - x_d)), x[0]) - vjp(P)[0]
 
 
 def sosmc_force(f_smc, grad, delta):
