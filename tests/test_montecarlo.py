@@ -145,3 +145,16 @@ def test_cli_writes_the_three_outputs(tmp_path):
     assert "effort improvement" in r.output
     for f in ("runs.parquet", "summary.json", "figures/improvement_hist.png"):
         assert (tmp_path / "o" / f).exists()
+
+
+def test_worker_processes_give_the_same_table(reference_table, tmp_path):
+    """--workers 2: chunks on two local worker processes, the same table as in-process."""
+    out, _ = reference_table
+    run_study(spec(), tmp_path / "w", workers=2, figures=False)
+    pd.testing.assert_frame_equal(table(tmp_path / "w"), table(out), rtol=1e-12, check_exact=False)
+
+
+def test_bad_worker_count_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="--workers"):
+        run_study(spec(), tmp_path / "bad", workers=0)
+    assert not (tmp_path / "bad").exists()

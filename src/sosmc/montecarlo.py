@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -227,16 +228,20 @@ def _write_chunk(out: Path, chunk: int, df) -> None:
 
 
 def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None, figures: bool = True,
+              workers: int = 1, progress: Callable[[int, int], None] | None = None, figures: bool = True,
               max_chunks: int | None = None) -> dict:
     """Run (or continue) a study; write ``runs.parquet``, ``summary.json`` and the figures; return the summary.
 
     ``scheduler``: address of a running ``dask.distributed`` scheduler (each chunk becomes one
-    task); without it chunks run in this process. ``progress(runs_done, runs_total)`` after
+    task). Without it, ``workers = 1`` runs the chunks in this process and ``workers > 1``
+    starts that many single-threaded worker processes on this machine (a Dask ``LocalCluster``;
+    a compiled simulation loop runs on one core). ``progress(runs_done, runs_total)`` after
     each chunk. ``max_chunks`` stops after that many new chunks (an interrupted study, for tests).
     """
     import pandas as pd
 
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1 (got {workers})")
     out = Path(out)
     todo = _prepare_out(out, spec, resume)
     if max_chunks is not None:
@@ -254,6 +259,13 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         done += len(df)
         tell(done, spec.runs)
 
+    cluster = None
+    if not scheduler and workers > 1 and len(todo) > 1:
+        from distributed import LocalCluster
+
+        cluster = LocalCluster(n_workers=min(workers, len(todo)), threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        scheduler = cluster.scheduler_address
     if scheduler:
         try:
             from distributed import Client, as_completed
@@ -262,6 +274,8 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError) as exc:
+            if cluster is not None:
+                cluster.close()
             raise SosmcError(f"cannot reach the Dask scheduler at '{scheduler}' ({exc}); check --scheduler") from None
         try:
             futures = {client.submit(run_chunk, sd, c, pure=False): c for c in todo}
@@ -276,6 +290,8 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
                 finished(futures[fut], df)
         finally:
             client.close()
+            if cluster is not None:
+                cluster.close()
     else:
         for c in todo:
             finished(c, run_chunk(sd, c))
@@ -423,6 +439,8 @@ def register_cli(app) -> None:
         dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
         out: Path = typer.Option(Path("montecarlo"), "--out", "-o", help="output folder"),
         scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler"),
+        workers: int = typer.Option(1, "--workers", "-j", help="worker processes on this machine (one core "
+                                    "each; ignored with --scheduler)"),
         resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
         chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="runs per chunk (default 250)"),
         no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
@@ -448,7 +466,7 @@ def register_cli(app) -> None:
                 el = time.perf_counter() - t0
                 bar.update(task, completed=done, description=spec.scenario, rate=f"{new / el:.1f} runs/s")
 
-            summary = run_study(spec, out, resume=resume, scheduler=scheduler, progress=progress,
+            summary = run_study(spec, out, resume=resume, scheduler=scheduler, workers=workers, progress=progress,
                                 figures=not no_figures)
         st = summary["statistics"]
         if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
