@@ -26,6 +26,13 @@ def test_delta_sweep_matches_single_runs():
     assert np.isclose(rows[1]["path_error_rms_mm"], rms, rtol=1e-9)
 
 
+def test_frontier_rejects_unknown_optimum_method_before_sweeping():
+    from sosmc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="lbfgs"):
+        frontier(load_scenario("heading"), opt_method="newton")
+
+
 def test_efficiency_gap_interpolation():
     r = [10.0, 100.0]
     e = [1000.0, 10.0]
@@ -44,6 +51,10 @@ def test_frontier_outputs(tmp_path):
     assert {"smc", "sosmc_windowed", "optimal", "optimal_nominal"} <= fams
     opt = res.table[res.table.family == "optimal"]
     assert (opt.J <= opt.J_smc).all()
+    # every optimum on the frontier is a converged one (DDP, Newton decrement at the rounding level of J),
+    # stationary by the exact adjoint in the SMC-stabilised coordinates
+    assert opt.converged.all() and (opt.method == "ddp").all()
+    assert (opt.grad_norm_v < 1e-6 * opt.grad_norm_v0).all()
     # more weight on the state gives a more accurate optimum
     assert opt.sort_values("scale").path_error_rms_mm.is_monotonic_decreasing
     figure(res, tmp_path / "f.png")

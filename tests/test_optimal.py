@@ -7,7 +7,7 @@ import scipy.linalg
 
 import sosmc  # noqa: F401  (float64)
 from sosmc._jax import jnp
-from sosmc.optimal import DDP, discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
+from sosmc.optimal import DDP, ddp_solver, discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
 from sosmc.plant import nominal_derivative
 from sosmc.reference import reference_point
 from sosmc.scenario import load_scenario
@@ -177,36 +177,33 @@ def test_lq_regulator_matches_algebraic_riccati_mid_horizon():
 @pytest.mark.slow
 def test_ddp_reaches_a_stationary_point_below_smc():
     """Short lawn-mower horizon: DDP stops at a point where the exact adjoint gradient vanishes, below J_SMC."""
-    scn = _short("lawnmower_25x15", 8.0)
+    scn = _short("lawnmower_25x15", 6.0)  # 6 s like the heading test below: the same compiled DDP pieces
     res = optimal(scn, dt=0.1, control_dt=0.1, closed_loop_check=False)
     rep = res.report
     assert rep.method == "ddp" and rep.converged
     assert res.J < res.J_smc
     assert rep.grad_norm < 1e-8 * rep.grad_norm0      # |dJ/df| by reverse-mode AD, independent of the DDP pass
+    assert rep.grad_norm_v < 1e-8 * rep.grad_norm_v0  # the same through the SMC-stabilised rollout
     assert rep.decrement <= 1e-13 * res.J
     # the reported J is the discrete J of the returned open-loop history, recomputed here
-    veh = scn.vehicle
-    fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     ctrl = scn.controller("smc")
-    J = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F), jnp.asarray(res.xd), ctrl.Q, ctrl.U, 0.1, 1))
-    assert np.isclose(J, res.J, rtol=1e-13)
-    # and no direction does better: J rises quadratically along random perturbations of the optimum
+    J = ddp_solver(scn).cost(scn.initial_state(), jnp.asarray(res.F), jnp.asarray(res.xd), ctrl.Q, ctrl.U)
+    assert np.isclose(float(J), res.J, rtol=1e-13)
+    # and no direction does better: J rises along random perturbations of the optimum, evenly both ways
     rng = np.random.default_rng(0)
     for _ in range(2):
         d = rng.standard_normal(res.F.shape)
         d *= 1.0 / np.linalg.norm(d)
-        Jp = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F + d), jnp.asarray(res.xd), ctrl.Q,
-                                 ctrl.U, 0.1, 1))
-        Jm = float(discrete_cost(fun, scn.initial_state(), jnp.asarray(res.F - d), jnp.asarray(res.xd), ctrl.Q,
-                                 ctrl.U, 0.1, 1))
+        Jp, Jm = (float(ddp_solver(scn).cost(scn.initial_state(), jnp.asarray(res.F + sgn * d), jnp.asarray(res.xd),
+                                             ctrl.Q, ctrl.U)) for sgn in (1.0, -1.0))
         assert Jp > res.J and Jm > res.J
         assert abs(Jp - Jm) < 1e-6 * (Jp + Jm - 2 * res.J)  # the odd (gradient) part is nil next to the curvature
 
 
 @pytest.mark.slow
 def test_optimum_not_worse_than_smc_and_tracked_on_plant():
-    scn = _short("depth", 20.0)
-    res = optimal(scn, dt=0.1, control_dt=0.2)
+    scn = _short("depth", 6.0)  # 6 s on the 0.1 s grid: the DDP compiled for the two tests above serves
+    res = optimal(scn, dt=0.1, control_dt=0.1)
     assert res.report.converged
     assert res.J <= res.J_smc
     assert res.J < 0.9 * res.J_smc  # the SMC history is far from stationary: a real decrease

@@ -26,14 +26,14 @@ def _parse_floats(text: str, name: str) -> tuple[float, ...]:
 
 
 def convergence_line(rep) -> str:
-    """How far the solver got: |dJ/df| by the exact discrete adjoint, iterations, wall time, converged."""
-    common = (f"  |dJ/df| = {rep.grad_norm:.3g} (at the SMC history {rep.grad_norm0:.3g}); ")
+    """How far the solver got: |dJ/df| and |dJ/dv| by the exact discrete adjoint, iterations, wall time."""
+    common = (f"  |dJ/df| = {rep.grad_norm:.3g} (at the SMC history {rep.grad_norm0:.3g}); |dJ/dv| (SMC-stabilised "
+              f"coordinates) = {rep.grad_norm_v:.3g} (at the SMC history {rep.grad_norm_v0:.3g}); ")
     if rep.method == "ddp":
         return (common + f"Newton decrement {rep.decrement:.3g}; {rep.iterations} DDP iterations, "
                 f"{rep.evaluations} forward passes, {rep.wall_s:.1f} s (+ {rep.compile_s:.0f} s compiling); "
                 f"converged: {rep.converged} ({rep.message})")
-    return (common + f"|dJ/dv| (SMC-stabilised coordinates) = {rep.grad_norm_v:.3g} (start {rep.grad_norm_v0:.3g}); "
-            f"{rep.iterations} L-BFGS iterations, {rep.evaluations} evaluations, {rep.wall_s:.1f} s; "
+    return (common + f"{rep.iterations} L-BFGS iterations, {rep.evaluations} evaluations, {rep.wall_s:.1f} s; "
             f"converged: {rep.converged} ({rep.message})")
 
 

@@ -45,6 +45,7 @@ this reproduces f* exactly (the feedback is zero along x*).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from functools import partial
 from typing import Callable
@@ -136,7 +137,7 @@ class SolverReport:
     wall_s: float
     converged: bool
     message: str
-    grad_norm_v0: float = float("nan")  # |dJ/dv| in the SMC-stabilised coordinates (start, end; L-BFGS only)
+    grad_norm_v0: float = float("nan")  # |dJ/dv| in the SMC-stabilised coordinates (at the SMC history, end)
     grad_norm_v: float = float("nan")
     decrement: float = float("nan")     # DDP: Newton decrement at the returned point
     method: str = "lbfgs"
@@ -178,6 +179,91 @@ def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6, m
 
 
 # --------------------------------------------------------------------------- DDP (the default solver)
+@functools.lru_cache(maxsize=32)
+def _ddp_kernels(fun: Callable, dt: float, every: int) -> dict:
+    """The jitted pieces of :class:`DDP` for a model ``fun(p, x, f)`` (p: a pytree of parameters, passed at
+    call time). Cached on (fun, dt, every), so every solver on the same model function — each scenario,
+    Q and U of a frontier, each test — shares one compilation per array shape."""
+
+    def step(p, x, f):
+        fp = partial(fun, p)
+        if every == 1:
+            return rk4(fp, x, f, dt)
+        return jax.lax.fori_loop(0, every, lambda _, y: rk4(fp, y, f, dt), x)
+
+    def nodes(p, x, f):  # the RK4 nodes inside the interval, x itself first
+        if every == 1:
+            return x[None]
+
+        def sub(y, _):
+            y1 = rk4(partial(fun, p), y, f, dt)
+            return y1, y1
+
+        _, ys = jax.lax.scan(sub, x, None, length=every - 1)
+        return jnp.concatenate([x[None], ys], 0)
+
+    def stage(p, x, f, xdk, wk, Q, U):
+        e = nodes(p, x, f) - xdk
+        return 0.5 * (jnp.sum(wk * jnp.einsum("ti,ij,tj->t", e, Q, e)) + dt * every * (f @ U @ f))
+
+    def terminal(x, xdN, wN, Q):
+        e = x - xdN
+        return 0.5 * wN * (e @ Q @ e)
+
+    def derivatives(p, xs, F, xd_s, w_s, xdN, wN, Q, U):
+        """Step Jacobians and stage-cost derivatives along (xs, F), vmapped over k."""
+        A, B = jax.vmap(jax.jacfwd(partial(step, p), argnums=(0, 1)))(xs[:-1], F)
+        ax = (0, 0, 0, 0, None, None)
+        lx, lu = jax.vmap(jax.grad(partial(stage, p), argnums=(0, 1)), ax)(xs[:-1], F, xd_s, w_s, Q, U)
+        H = jax.vmap(jax.hessian(partial(stage, p), argnums=(0, 1)), ax)(xs[:-1], F, xd_s, w_s, Q, U)
+        Vx = jax.grad(terminal)(xs[-1], xdN, wN, Q)
+        Vxx = jax.hessian(terminal)(xs[-1], xdN, wN, Q)
+        return A, B, lx, lu, H[0][0], H[1][1], H[1][0], Vx, Vxx
+
+    def backward(p, xs, F, derivs, mu, second_order):
+        A, B, lx, lu, lxx, luu, lux, Vx, Vxx = derivs
+        m = F.shape[1]
+
+        def body(carry, inp):
+            Vx, Vxx, ok = carry
+            A, B, lx, lu, lxx, luu, lux, x, f = inp
+            Qx, Qu = lx + A.T @ Vx, lu + B.T @ Vx
+            Qxx, Quu, Qux = lxx + A.T @ Vxx @ A, luu + B.T @ Vxx @ B, lux + B.T @ Vxx @ A
+            if second_order:  # + d2/dz2 (V_x' step(z)), the term iLQR drops
+                Hd = jax.hessian(lambda x, f: Vx @ step(p, x, f), argnums=(0, 1))(x, f)
+                Qxx, Quu, Qux = Qxx + Hd[0][0], Quu + Hd[1][1], Qux + Hd[1][0]
+            L = jnp.linalg.cholesky(0.5 * (Quu + Quu.T) + mu * jnp.eye(m))
+            ok = ok & jnp.all(jnp.isfinite(L))
+            kk = -jax.scipy.linalg.cho_solve((L, True), Qu)
+            KK = -jax.scipy.linalg.cho_solve((L, True), Qux)
+            Vx = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
+            Vxx = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
+            return (Vx, 0.5 * (Vxx + Vxx.T), ok), (kk, KK, kk @ Qu, 0.5 * kk @ Quu @ kk)
+
+        (_, _, ok), (kk, KK, d1, d2) = jax.lax.scan(
+            body, (Vx, Vxx, jnp.asarray(True)), (A, B, lx, lu, lxx, luu, lux, xs[:-1], F), reverse=True)
+        d1, d2 = jnp.sum(d1), jnp.sum(d2)
+        return kk, KK, d1, d2, ok & jnp.isfinite(d1) & jnp.isfinite(d2)
+
+    def forward(p, x0, xs, F, kk, KK, alpha):
+        def body(x, inp):
+            xb, fb, k, Kg = inp
+            f = fb + alpha * k + Kg @ (x - xb)
+            return step(p, x, f), f
+
+        _, Fn = jax.lax.scan(body, x0, (xs[:-1], F, kk, KK))
+        return Fn
+
+    def cost(p, x0, F, xd, Q, U):
+        return discrete_cost(partial(fun, p), x0, F, xd, Q, U, dt, every)
+
+    return dict(cost=jax.jit(cost), grad=jax.jit(jax.grad(cost, argnums=2)),
+                nodes=jax.jit(lambda p, x0, F: rollout(partial(fun, p), x0, F, dt, every)[::every]),
+                trajectory=jax.jit(lambda p, x0, F: rollout(partial(fun, p), x0, F, dt, every)),
+                derivatives=jax.jit(derivatives), backward=jax.jit(backward, static_argnames="second_order"),
+                forward=jax.jit(forward))
+
+
 class DDP:
     """Differential dynamic programming on the discrete NLP of this module (same J, same rollout).
 
@@ -202,84 +288,17 @@ class DDP:
 
     ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
 
-    def __init__(self, fun: Callable, dt: float, control_every: int):
+    def __init__(self, fun: Callable, dt: float, control_every: int, params=None):
+        """``fun(x, f)`` the model; or, with ``params``, ``fun(params, x, f)`` with a pytree ``params`` (then
+        the compiled pieces are shared by every DDP on the same ``fun``, see :func:`_ddp_kernels`)."""
         self.dt, self.every = float(dt), int(control_every)
-        dt, every = self.dt, self.every
-
-        def step(x, f):
-            if every == 1:
-                return rk4(fun, x, f, dt)
-            return jax.lax.fori_loop(0, every, lambda _, y: rk4(fun, y, f, dt), x)
-
-        def nodes(x, f):  # the RK4 nodes inside the interval, x itself first
-            if every == 1:
-                return x[None]
-
-            def sub(y, _):
-                y1 = rk4(fun, y, f, dt)
-                return y1, y1
-
-            _, ys = jax.lax.scan(sub, x, None, length=every - 1)
-            return jnp.concatenate([x[None], ys], 0)
-
-        def stage(x, f, xdk, wk, Q, U):
-            e = nodes(x, f) - xdk
-            return 0.5 * (jnp.sum(wk * jnp.einsum("ti,ij,tj->t", e, Q, e)) + dt * every * (f @ U @ f))
-
-        def terminal(x, xdN, wN, Q):
-            e = x - xdN
-            return 0.5 * wN * (e @ Q @ e)
-
-        def derivatives(xs, F, xd_s, w_s, xdN, wN, Q, U):
-            """Step Jacobians and stage-cost derivatives along (xs, F), vmapped over k."""
-            A, B = jax.vmap(jax.jacfwd(step, argnums=(0, 1)))(xs[:-1], F)
-            lx, lu = jax.vmap(jax.grad(stage, argnums=(0, 1)), (0, 0, 0, 0, None, None))(xs[:-1], F, xd_s, w_s, Q, U)
-            H = jax.vmap(jax.hessian(stage, argnums=(0, 1)), (0, 0, 0, 0, None, None))(xs[:-1], F, xd_s, w_s, Q, U)
-            Vx = jax.grad(terminal)(xs[-1], xdN, wN, Q)
-            Vxx = jax.hessian(terminal)(xs[-1], xdN, wN, Q)
-            return A, B, lx, lu, H[0][0], H[1][1], H[1][0], Vx, Vxx
-
-        def backward(xs, F, derivs, mu, second_order):
-            A, B, lx, lu, lxx, luu, lux, Vx, Vxx = derivs
-            m = F.shape[1]
-
-            def body(carry, inp):
-                Vx, Vxx, ok = carry
-                A, B, lx, lu, lxx, luu, lux, x, f = inp
-                Qx, Qu = lx + A.T @ Vx, lu + B.T @ Vx
-                Qxx, Quu, Qux = lxx + A.T @ Vxx @ A, luu + B.T @ Vxx @ B, lux + B.T @ Vxx @ A
-                if second_order:  # + d2/dz2 (V_x' step(z)), the term iLQR drops
-                    Hd = jax.hessian(lambda x, f: Vx @ step(x, f), argnums=(0, 1))(x, f)
-                    Qxx, Quu, Qux = Qxx + Hd[0][0], Quu + Hd[1][1], Qux + Hd[1][0]
-                L = jnp.linalg.cholesky(0.5 * (Quu + Quu.T) + mu * jnp.eye(m))
-                ok = ok & jnp.all(jnp.isfinite(L))
-                kk = -jax.scipy.linalg.cho_solve((L, True), Qu)
-                KK = -jax.scipy.linalg.cho_solve((L, True), Qux)
-                Vx = Qx + KK.T @ Quu @ kk + KK.T @ Qu + Qux.T @ kk
-                Vxx = Qxx + KK.T @ Quu @ KK + KK.T @ Qux + Qux.T @ KK
-                return (Vx, 0.5 * (Vxx + Vxx.T), ok), (kk, KK, kk @ Qu, 0.5 * kk @ Quu @ kk)
-
-            (_, _, ok), (kk, KK, d1, d2) = jax.lax.scan(
-                body, (Vx, Vxx, jnp.asarray(True)), (A, B, lx, lu, lxx, luu, lux, xs[:-1], F), reverse=True)
-            d1, d2 = jnp.sum(d1), jnp.sum(d2)
-            return kk, KK, d1, d2, ok & jnp.isfinite(d1) & jnp.isfinite(d2)
-
-        def forward(x0, xs, F, kk, KK, alpha):
-            def body(x, inp):
-                xb, fb, k, Kg = inp
-                f = fb + alpha * k + Kg @ (x - xb)
-                return step(x, f), f
-
-            _, Fn = jax.lax.scan(body, x0, (xs[:-1], F, kk, KK))
-            return Fn
-
-        cost = lambda x0, F, xd, Q, U: discrete_cost(fun, x0, F, xd, Q, U, dt, every)  # noqa: E731
-        self.cost = jax.jit(cost)
-        self.grad = jax.jit(jax.grad(cost, argnums=1))
-        self.nodes = jax.jit(lambda x0, F: rollout(fun, x0, F, dt, every)[::every])
-        self.derivatives = jax.jit(derivatives)
-        self.backward = jax.jit(backward, static_argnames="second_order")
-        self.forward = jax.jit(forward)
+        if params is None:
+            model, params = (lambda _, x, f: fun(x, f)), ()
+        else:
+            model = fun
+        kern = _ddp_kernels(model, self.dt, self.every)
+        for name, f in kern.items():
+            setattr(self, name, partial(f, params))
 
     def solve(self, x0, F0, xd, Q, U, *, maxiter: int = 200, tol: float = 1e-13,
               progress: Callable[[str], None] | None = None) -> tuple[np.ndarray, SolverReport]:
@@ -454,9 +473,8 @@ DEFAULT_MAXITER = {"ddp": 200, "lbfgs": 2000}
 
 def ddp_solver(scn, dt: float = 0.1, control_dt: float = 0.1) -> DDP:
     """A :class:`DDP` on the scenario's nominal model; reusable across Q, U and start histories."""
-    veh = scn.vehicle
     every = int(round(control_dt / dt))
-    return DDP(lambda x, f: nominal_derivative(veh, x, f), dt, every)
+    return DDP(nominal_derivative, dt, every, params=scn.vehicle)
 
 
 def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, dt: float = 0.1,
@@ -493,19 +511,19 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     x0 = scn.initial_state()
     fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     rps = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(K) * control_dt)
-    feedback = lambda x, k: smc_force(veh, ctrl, x, jax.tree_util.tree_map(lambda a: a[k], rps)).f  # noqa: E731
+    feedback = _smc_feedback(veh, ctrl, rps)
     m = veh.B.shape[1]
     # J of the SMC closed loop with f updated at every RK4 step (no control-grid hold), same functional
     f_steps, _ = smc_history(scn, dt, control_dt)
-    J_cl = float(discrete_cost(fun, x0, jnp.asarray(f_steps), xd, Qs, Us, dt, 1))
-    _, F_smc = jax.jit(lambda: stabilised_rollout(fun, feedback, x0, jnp.zeros((K, m)), dt, every))()
+    J_cl = float(_ddp_kernels(nominal_derivative, float(dt), 1)["cost"](veh, x0, jnp.asarray(f_steps), xd, Qs, Us))
+    F_smc = _smc_start(veh, ctrl, rps, x0, dt, every)
     if F_init is not None:
         F_init = jnp.asarray(F_init)
         if F_init.shape != (K, m):
             raise ConfigError(f"F_init must have shape {(K, m)} (got {F_init.shape})")
     if method == "ddp":
         if solver is None:
-            solver = DDP(fun, dt, every)
+            solver = ddp_solver(scn, dt, control_dt)
         elif (solver.dt, solver.every) != (float(dt), every):
             raise ConfigError(f"the DDP solver was built for dt = {solver.dt:g}, control_every = {solver.every}")
         F, rep = solver.solve(x0, F_smc if F_init is None else F_init, xd, Qs, Us, maxiter=maxiter, tol=tol,
@@ -523,8 +541,16 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
         rep.grad_norm = float(jnp.linalg.norm(gradf(jnp.asarray(F))))  # |dJ/df| at the optimum
     rep.J0 = J_smc                  # J and |dJ/df| at the SMC history, whatever the start was
     rep.grad_norm0 = g_smc
+    # the same exact adjoint through the SMC-stabilised rollout, v = F - f_SMC(x(t_k)) along F's trajectory. In f
+    # the problem is so stiff along the first steps (open loop, the sway/yaw motion drifts away over 200 s; on the
+    # lawn-mower at Q x 1e3 the curvature of J along dJ/df at the optimum measures ~1e23) that |dJ/df| keeps a
+    # floor set by the rounding of f (~1e-14 relative); in v the same stationarity is well conditioned
+    V = _stabilised_coordinates(veh, ctrl, rps, x0, jnp.asarray(F), dt, every)
+    rep.grad_norm_v0 = float(jnp.linalg.norm(_stabilised_grad(veh, ctrl, rps, x0, jnp.zeros_like(V), xd, Qs, Us,
+                                                              dt, every)))
+    rep.grad_norm_v = float(jnp.linalg.norm(_stabilised_grad(veh, ctrl, rps, x0, V, xd, Qs, Us, dt, every)))
     rep.J = float(cost_f(jnp.asarray(F)))
-    xs = rollout(fun, x0, jnp.asarray(F), dt, every)
+    xs = _ddp_kernels(nominal_derivative, float(dt), every)["trajectory"](veh, x0, jnp.asarray(F))
     F, F_smc, xs = np.asarray(F), np.asarray(F_smc), np.asarray(xs)
     # the optimum is an open-loop history: replaying F without feedback gives the same trajectory
     n = veh.n_free
@@ -535,6 +561,37 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     if closed_loop_check:
         res.closed_loop_metrics = closed_loop_tracking(scn, res)
     return res
+
+
+def _smc_feedback(veh, ctrl, rps):
+    return lambda x, k: smc_force(veh, ctrl, x, jax.tree_util.tree_map(lambda a: a[k], rps)).f
+
+
+@partial(jax.jit, static_argnums=(4, 5))
+def _smc_start(veh, ctrl, rps, x0, dt, every):
+    """The SMC history on the control grid: the stabilised rollout with v = 0 on the nominal model."""
+    V = jnp.zeros((rps.eta.shape[0], veh.B.shape[1]))
+    return stabilised_rollout(lambda x, f: nominal_derivative(veh, x, f), _smc_feedback(veh, ctrl, rps), x0, V,
+                              dt, every)[1]
+
+
+@partial(jax.jit, static_argnums=(5, 6))
+def _stabilised_coordinates(veh, ctrl, rps, x0, F, dt, every):
+    """v_k = F_k - f_SMC(x(t_k)) along the open-loop trajectory of F (the inverse of :func:`stabilised_rollout`)."""
+    xs = rollout(lambda x, f: nominal_derivative(veh, x, f), x0, F, dt, every)[::every][:-1]
+    return F - jax.vmap(_smc_feedback(veh, ctrl, rps))(xs, jnp.arange(F.shape[0]))
+
+
+@partial(jax.jit, static_argnums=(8, 9))
+def _stabilised_grad(veh, ctrl, rps, x0, V, xd, Q, U, dt, every):
+    """dJ/dv in the SMC-stabilised coordinates (reverse-mode AD through :func:`stabilised_rollout`)."""
+
+    def cost_v(V):
+        xs, F = stabilised_rollout(lambda x, f: nominal_derivative(veh, x, f), _smc_feedback(veh, ctrl, rps), x0, V,
+                                   dt, every)
+        return _cost(xs, F, xd, Q, U, dt, every)
+
+    return jax.grad(cost_v)(V)
 
 
 def _solve_lbfgs(fun, feedback, x0, xd, Qs, Us, dt, every, K, m, F_init, rel_gtol, maxiter, polish_iter):
@@ -556,7 +613,6 @@ def _solve_lbfgs(fun, feedback, x0, xd, Qs, Us, dt, every, K, m, F_init, rel_gto
     n_stab = maxiter if polish_iter <= 0 else max(1, maxiter - polish_iter)
     z, rep = lbfgs(vg, start * s, rel_gtol=rel_gtol, maxiter=n_stab)
     V = z / s
-    gv0, gv = rep.grad_norm0 * s, rep.grad_norm * s  # |dJ/dv| in N-based units
     _, F = stabilised_rollout(fun, feedback, x0, jnp.asarray(V), dt, every)
     rep.message = f"L-BFGS (stabilised coordinates): {rep.message}"
     if polish_iter > 0:  # in the plain open-loop coordinates f
@@ -570,7 +626,6 @@ def _solve_lbfgs(fun, feedback, x0, xd, Qs, Us, dt, every, K, m, F_init, rel_gto
             rep = SolverReport(rep.J0, rep2.J, rep.grad_norm0, rep2.grad_norm, rep.iterations + rep2.iterations,
                                rep.evaluations + rep2.evaluations, rep.wall_s + rep2.wall_s, rep2.converged,
                                f"{rep.message}; open-loop polish: {rep2.message}")
-    rep.grad_norm_v0, rep.grad_norm_v = float(gv0), float(gv)
     rep.method = "lbfgs"
     return np.asarray(F), rep
 

@@ -96,8 +96,9 @@ def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str
 
 def _score(m: dict, bounds: Bounds):
     viol = bounds.violation(m).max(axis=1)          # worst plant
-    effort = np.nanmean(np.where(np.isfinite(m["effort"]), m["effort"], np.nan), axis=1)
-    effort = np.where(np.isfinite(effort), effort, np.inf)
+    ok = np.isfinite(m["effort"])
+    n_ok = ok.sum(axis=1)                           # mean over the plants that did not diverge; inf if none
+    effort = np.where(n_ok > 0, np.where(ok, m["effort"], 0.0).sum(axis=1) / np.maximum(n_ok, 1), np.inf)
     return viol, effort
 
 
