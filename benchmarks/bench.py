@@ -6,8 +6,8 @@ Measures, in one run, on this machine:
 2. single compiled runs of ``lawnmower_25x15`` (20 000 RK4 steps at h = 0.01 s) with SMC and
    SOSMC in each costate mode: compile time, steps/s, real-time factor;
 3. batched throughput (vehicle-steps/s) for B = 1, 64, 256, 1024, 4096 random plants,
-   metrics-only mode, each B in a fresh subprocess so its peak RSS is its own; a 256-run
-   Monte Carlo study (both controllers) in a fresh process;
+   metrics-only mode, each B in a fresh subprocess so its peak RSS is its own; a 1000-run
+   Monte Carlo study (both controllers) in a fresh process, in-process and on 2 worker processes;
 4. wall time of ``sosmc reproduce`` from a cold start (a fresh process, no compilation cache).
 
 Every speed is also given as a ratio to the NumPy baseline. Writes ``benchmarks/last_run.json``
@@ -230,20 +230,25 @@ import json, sys, time
 sys.path.insert(0, {here!r})
 from bench import peak_rss_mib
 from sosmc.montecarlo import make_spec, run_study
-spec = make_spec({scenario!r}, {runs}, seed=0, chunk_size={runs})
+spec = make_spec({scenario!r}, {runs}, seed=0, chunk_size={chunk})
 t0 = time.perf_counter()
-run_study(spec, {out!r}, figures=False)
+run_study(spec, {out!r}, figures=False, workers={workers})
 print(json.dumps(dict(wall_s=time.perf_counter() - t0, peak_rss_MiB=peak_rss_mib())))
 """
 
 
-def montecarlo_small(runs: int) -> dict:
-    """A ``runs``-run study (both controllers, full 200 s) in a fresh process; the 10 000-run time is
-    extrapolated as compile + 10 000 / runs x (run time), chunks of ``runs``."""
+def montecarlo_study(runs: int, workers: int, chunk: int = 250) -> dict:
+    """A ``runs``-run study (both controllers, full 200 s) in a fresh process, ``workers`` worker
+    processes (1: in-process); the 10 000-run time is extrapolated linearly from it (the compile
+    and worker start-up included once per ``runs``, so the extrapolation is conservative).
+    Peak RSS is the main process's (with workers, each worker process holds about as much)."""
     with tempfile.TemporaryDirectory() as tmp:
-        code = MC_SNIPPET.format(here=str(HERE), scenario=SCENARIO, runs=runs, out=str(Path(tmp) / "mc"))
+        code = MC_SNIPPET.format(here=str(HERE), scenario=SCENARIO, runs=runs, out=str(Path(tmp) / "mc"),
+                                 chunk=chunk, workers=workers)
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return {"runs": runs, **json.loads(p.stdout.strip().splitlines()[-1])}
+    r = {"runs": runs, "workers": workers, "chunk_size": chunk, **json.loads(p.stdout.strip().splitlines()[-1])}
+    r["extrapolated_10000_runs_s"] = r["wall_s"] * 10000 / runs
+    return r
 
 
 def batched(n_steps: int, repeats: int) -> list[dict]:
@@ -289,8 +294,8 @@ def main() -> None:
     res["single"] = single_runs(a.repeats)
     print("batched ...", flush=True)
     res["batched"] = batched(a.batch_steps, a.repeats)
-    print("Monte Carlo (256 runs, both controllers) ...", flush=True)
-    res["montecarlo"] = montecarlo_small(256)
+    print("Monte Carlo (1000 runs, both controllers; in-process and 2 worker processes) ...", flush=True)
+    res["montecarlo"] = [montecarlo_study(1000, 1), montecarlo_study(1000, 2)]
     if not a.skip_reproduce:
         print("sosmc reproduce (cold) ...", flush=True)
         res["reproduce_cold"] = reproduce_cold()
@@ -305,9 +310,9 @@ def main() -> None:
     for r in res["batched"]:
         print(f"| batched {r['controller']} B={r['B']} | {r['vehicle_steps_per_s']:,.0f} vehicle-steps/s "
               f"(peak RSS {r['peak_rss_MiB']:.0f} MiB) | {r['vehicle_steps_per_s'] / base:.1f} |")
-    mc = res["montecarlo"]
-    print(f"| montecarlo {mc['runs']} runs x 2 controllers (incl. 2 compiles) | {mc['wall_s']:.1f} s, "
-          f"peak RSS {mc['peak_rss_MiB']:.0f} MiB | |")
+    for mc in res["montecarlo"]:
+        print(f"| montecarlo {mc['runs']} runs x 2 controllers, workers={mc['workers']} | {mc['wall_s']:.1f} s "
+              f"(10 000 runs: {mc['extrapolated_10000_runs_s'] / 60:.1f} min), peak RSS {mc['peak_rss_MiB']:.0f} MiB | |")
     if "reproduce_cold" in res:
         print(f"| sosmc reproduce, cold | {res['reproduce_cold']['wall_s']:.1f} s (rc {res['reproduce_cold']['returncode']}) | |")
     rel = abs(res["numpy_baseline"]["effort"] - res["single"]["smc"]["effort"]) / res["single"]["smc"]["effort"]

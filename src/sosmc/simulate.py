@@ -18,7 +18,7 @@ import numpy as np
 from . import components as C
 from ._jax import jnp
 from .control.smc import Controller, smc_force
-from .control.sosmc import costate_rhs, hamiltonian_gradient, receding_costate, sosmc_force
+from .control.sosmc import costate_rhs, hamiltonian_gradient, prediction_steps, receding_costate, sosmc_force
 from .errors import DivergenceError
 from .plant import Uncertainty, plant_derivative
 from .reference import RefPoint, Reference, reference_point
@@ -78,8 +78,11 @@ def tracking_errors(veh: Vehicle, x, rp: RefPoint):
     return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
 
 
-def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoint, t) -> ControlOut:
-    """The controller's output at one instant: SMC (Eq. 16-19) or SOSMC (Eq. 26) with the chosen costate."""
+def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoint, t, ahead=None) -> ControlOut:
+    """The controller's output at one instant: SMC (Eq. 16-19) or SOSMC (Eq. 26) with the chosen costate.
+
+    ``ahead``: the reference over the receding horizon, see :func:`~sosmc.control.receding_costate`.
+    """
     parts = smc_force(veh, ctrl, x, rp)
     zeros = jnp.zeros_like(x)
     if ctrl.kind == "smc":
@@ -87,7 +90,7 @@ def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoi
     if ctrl.costate == "windowed":
         P_used = P
     elif ctrl.costate == "receding":
-        P_used = receding_costate(veh, ctrl, ref, x, t)
+        P_used = receding_costate(veh, ctrl, ref, x, t, ahead)
     else:
         P_used = zeros
     f = sosmc_force(parts.f, hamiltonian_gradient(veh, ctrl, parts.f, P_used), ctrl.delta)
@@ -139,20 +142,29 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     h = dt
     windowed = ctrl.kind == "sosmc" and ctrl.costate == "windowed"
     w_steps = max(1, int(round(ctrl.window / dt)))
+    extra = record_every if record else 0  # frozen steps after the end (see the scan below)
+    # the receding prediction grid t + k prediction_dt lies on the step grid when prediction_dt / dt is whole:
+    # then its reference comes from the table (extended by the horizon) instead of being evaluated in the loop
+    ahead_stride = 0
+    if ctrl.kind == "sosmc" and ctrl.costate == "receding":
+        r = ctrl.prediction_dt / dt
+        ahead_stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
 
     if precompute_reference and windowed:  # the costate's RK4 needs x_d at the half steps too
-        half = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(2 * n_steps + 1) * (0.5 * h))
+        half = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(2 * (n_steps + extra) + 1) * (0.5 * h))
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], half)  # noqa: E731
         xd_at_half = lambda j: jnp.concatenate([half.nu[j], half.eta[j]])  # noqa: E731
     elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of the one above
-        full = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(n_steps + 1) * h)
+        rows = n_steps + extra + 1 + (prediction_steps(ctrl) * ahead_stride if ahead_stride else 0)
+        full = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * h)
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], full)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
         xd_at_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
 
     def control(x, P, k):
-        return control_law(veh, ref, ctrl, x, P, rp_at(k), k * h)
+        ahead = (lambda j: rp_at(k + j * ahead_stride)) if ahead_stride and precompute_reference else None
+        return control_law(veh, ref, ctrl, x, P, rp_at(k), k * h, ahead)
 
     def step(carry: Carry, k):
         x, P = carry.x, carry.P
@@ -177,14 +189,15 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         else:
             x_next = _rk4(lambda y, tt: plant_derivative(veh, unc, tt, y, f), x, h, (t, t + 0.5 * h, t + h))
             P_next = P
-        ok = _valid(veh, x_next)
+        frozen = k >= n_steps  # the extra steps after the end only record the final instant
+        ok = _valid(veh, x_next) | frozen
         newly = (~carry.failed) & (~ok)
         failed = carry.failed | (~ok)
-        x_next = jnp.where(failed, x, x_next)
-        P_next = jnp.where(failed, P, P_next)
+        x_next = jnp.where(failed | frozen, x, x_next)
+        P_next = jnp.where(failed | frozen, P, P_next)
         e_path, e_yaw, e_x = tracking_errors(veh, x, rp)
         a = carry.acc
-        live = (~carry.failed).astype(float)
+        live = ((~carry.failed) & (~frozen)).astype(float)
         acc = Accumulators(
             effort=a.effort + live * C.dot(C.comps(f), C.comps(f)) * h,
             effort_input=a.effort_input + live * f * f * h,
@@ -205,7 +218,9 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     acc0 = Accumulators(z, jnp.zeros(m), z, z, z, z, z, z)
     u0 = ControlOut(jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(n), jnp.zeros(2 * n))
     carry0 = Carry(x0, jnp.zeros(2 * n), u0, acc0, jnp.asarray(False), jnp.asarray(-1))
-    steps = jnp.arange(n_steps)
+    # With records, the loop runs record_every "frozen" steps past the end (state, costate and metrics
+    # held): the first of them records the final instant, so the control law is compiled only once.
+    steps = jnp.arange(n_steps + extra)
     if record and record_every > 1:
         if n_steps % record_every:
             raise ValueError("n_steps must be a multiple of record_every")
@@ -237,10 +252,6 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         yaw_error_avg_deg=jnp.degrees(trap(a.yaw_sum, 1)),
         x_error_avg_mm=1e3 * trap(a.x_sum, 2),
     )
-    if record:
-        uN = control(carry.x, carry.P, n_steps)
-        last = dict(x=carry.x, eta_d=rpN.eta, nu_d=rpN.nu, f=uN.f, f1=uN.f1, f2=uN.f2, f3=uN.f3, sigma=uN.sigma, P=uN.P)
-        records = jax.tree_util.tree_map(lambda r, l: jnp.concatenate([r, l[None]], 0), records, last)
     return Outcome(carry.x, metrics, carry.failed, carry.fail_step, records if record else None)
 
 

@@ -61,26 +61,34 @@ def rk4_step(fun, t, y, h):
     return y + (h / 6.0) * acc
 
 
-def receding_costate(veh: Vehicle, ctrl: Controller, ref: Reference, x, t):
+def prediction_steps(ctrl: Controller) -> int:
+    """K = T_h / prediction_dt, the number of prediction steps of the receding costate."""
+    return max(1, int(round(ctrl.horizon / ctrl.prediction_dt)))
+
+
+def receding_costate(veh: Vehicle, ctrl: Controller, ref: Reference, x, t, ahead=None):
     """P(t) from the boundary condition P(t + T_h) = 0 (SPEC §6, ``receding``).
 
     Predicts the nominal closed loop under SMC over [t, t + T_h] with RK4 at
     ``prediction_dt``, then integrates the costate equation (Eq. 24) backward from
-    P(t + T_h) = 0 with Heun's method on the predicted grid.
+    P(t + T_h) = 0 with Heun's method on the predicted grid. ``ahead(k)``, if given, is the
+    reference at t + k prediction_dt (e.g. read from a table); otherwise it is evaluated.
     """
     hp = ctrl.prediction_dt
-    K = max(1, int(round(ctrl.horizon / hp)))
+    K = prediction_steps(ctrl)
+    if ahead is None:
+        ahead = lambda k: reference_point(veh, ref, t + k * hp)  # noqa: E731
 
     def forward(y, k):
         tk = t + k * hp
-        rp = reference_point(veh, ref, tk)
+        rp = ahead(k)
         f = smc_force(veh, ctrl, y, rp).f
         y_next = rk4_step(lambda s, z: nominal_derivative(veh, z, f), tk, y, hp)
         return y_next, (y, rp.x)
 
     y_end, (ys, xds) = jax.lax.scan(forward, x, jnp.arange(K))
     ys = jnp.concatenate([ys, y_end[None]], axis=0)
-    xds = jnp.concatenate([xds, reference_point(veh, ref, t + K * hp).x[None]], axis=0)
+    xds = jnp.concatenate([xds, ahead(K).x[None]], axis=0)
 
     def backward(P, k):
         # dP/d(-t) = -P' : step from node k+1 back to node k
