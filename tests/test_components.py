@@ -6,7 +6,6 @@ import pytest
 
 from sosmc import components as C
 from sosmc._jax import jnp
-from sosmc.linalg import solve_spd
 from sosmc.plant import Uncertainty, excitation, named_uncertainty, nominal_derivative, plant_derivative
 from sosmc.reference import lawnmower_yaw_coefficients, trig_series
 from sosmc.vehicle import (
@@ -82,7 +81,7 @@ def matrix_form_plant(veh, unc, t, x, f):
     extra = unc.d_restoring * jnp.array([0, 0, 0, jnp.cos(eta[4]) * jnp.sin(eta[3]), jnp.sin(eta[4]), 0])
     forces = (coriolis_matrix(M_c, nu) @ nu + jnp.einsum("ijk,k,j->i", unc.d_coriolis, nu, nu)
               + damping_matrix(veh.D_L, veh.d_quad + unc.d_quad, nu) @ nu + restoring(W, veh.B_f, r_G, veh.r_B, eta) + extra)
-    nu_dot = solve_spd(veh.reduce_matrix(M), veh.reduce(veh.B @ f - forces))
+    nu_dot = jnp.linalg.solve(veh.reduce_matrix(M), veh.reduce(veh.B @ f - forces))
     return jnp.concatenate([nu_dot, veh.reduce(jacobian(eta) @ nu)])
 
 
