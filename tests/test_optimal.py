@@ -1,4 +1,4 @@
-"""SPEC §7 optimum: exact discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
+"""SPEC §7 optimum: discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
 
 import jax
 import numpy as np

@@ -282,8 +282,9 @@ class DDP:
     The feedback K_k is what makes a 200 s horizon tractable: the forward pass is a stabilised
     rollout, so an early yaw moment no longer swings the rest of the path unchecked.
 
-    The jitted pieces take x0, x_d, Q and U as arguments, so one instance serves several cost
-    weights (the frontier's Q/U sweep) without recompiling.
+    The jitted pieces (:func:`_ddp_kernels`) take x0, x_d, Q, U and the model's parameters as
+    arguments, so the frontier's Q/U sweep, and every scenario with the same vehicle shapes and
+    horizon, reuse one compilation.
     """
 
     ALPHAS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.003, 0.001)
