@@ -264,7 +264,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         from distributed import LocalCluster
 
         cluster = LocalCluster(n_workers=min(workers, len(todo)), threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.ERROR)  # any free port: studies can run side by side
         scheduler = cluster.scheduler_address
     if scheduler:
         try:
