@@ -18,8 +18,6 @@ from typing import NamedTuple
 
 from ._jax import jnp
 
-Number = float  # a static component (a Python float: 0.0 at a locked DOF)
-
 
 # --------------------------------------------------------------------------- static-aware arithmetic
 def _zero(a) -> bool:
