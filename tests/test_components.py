@@ -131,3 +131,15 @@ def test_yaw_series_and_its_derivatives_are_exact_sums():
         assert float(psi(tt)) == pytest.approx(np.sum(np.asarray(a) * np.sin(w)), abs=1e-13)
         assert float(d1(tt)) == pytest.approx(np.sum(np.asarray(a) * n / 20 * np.cos(w)), abs=1e-13)
         assert float(d2(tt)) == pytest.approx(-np.sum(np.asarray(a) * (n / 20) ** 2 * np.sin(w)), abs=1e-13)
+
+
+def test_plants_with_different_coriolis_patterns_stack_into_one_batch(auv150):
+    """A nominal plant (no Delta C terms) and a random one batch together; each run is its own plant."""
+    from sosmc.batch import stack
+
+    plants = [named_uncertainty("none"), named_uncertainty("random", seed=1)]
+    batch = stack(plants)
+    x, f = jnp.asarray(rng.normal(0, 0.3, 10)), jnp.asarray(rng.normal(0, 40, 5))
+    out = jax.vmap(lambda u: plant_derivative(auv150, u, 0.7, x, f))(batch)
+    for i, u in enumerate(plants):
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(plant_derivative(auv150, u, 0.7, x, f)), rtol=1e-13)

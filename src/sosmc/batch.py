@@ -24,7 +24,7 @@ import numpy as np
 from ._jax import jnp
 from .control.smc import Controller, prepare
 from .errors import ConfigError
-from .plant import Uncertainty
+from .plant import Uncertainty, with_common_pattern
 from .reference import Reference
 from .simulate import closed_loop
 from .vehicle import Vehicle
@@ -56,6 +56,7 @@ def stack(items: Sequence) -> object:
     """Stack a list of pytrees of one structure (e.g. ``Uncertainty`` draws) along a new leading axis."""
     if not items:
         raise ConfigError("cannot stack an empty list of runs; give at least one")
+    items = with_common_pattern(list(items))
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
 
 

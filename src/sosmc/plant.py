@@ -77,6 +77,15 @@ _DATA_FIELDS = [f.name for f in dataclasses.fields(Uncertainty) if f.name != "co
 jax.tree_util.register_dataclass(Uncertainty, data_fields=_DATA_FIELDS, meta_fields=["coriolis_terms"])
 
 
+def with_common_pattern(uncs: list) -> list:
+    """The same deviation sets, each with the union of their Delta C patterns, so they stack into one batch."""
+    if not uncs or not all(isinstance(u, Uncertainty) for u in uncs):
+        return list(uncs)
+    patterns = [u.coriolis_terms for u in uncs]
+    common = None if any(p is None for p in patterns) else tuple(sorted(set().union(*patterns)))
+    return [dataclasses.replace(u, coriolis_terms=common) for u in uncs]
+
+
 def coriolis_terms_of(T) -> tuple[tuple[int, int, int], ...]:
     """The (i, j, k) indices of the non-zero entries of a concrete 6x6x6 tensor."""
     return tuple(tuple(int(a) for a in idx) for idx in zip(*np.nonzero(np.asarray(T))))

@@ -30,6 +30,7 @@ import numpy as np
 
 from ._jax import jnp
 from .errors import ConfigError, SosmcError
+from .plant import with_common_pattern
 from .scenario import Scenario, check_multiple
 from .simulate import closed_loop
 
@@ -72,7 +73,7 @@ class TuneResult:
 def _plants(scn: Scenario, robust: int):
     uncs = [scn.plant_uncertainty()]
     uncs += [scn.plant_uncertainty("random", seed=s) for s in range(1, robust + 1)]
-    return uncs
+    return with_common_pattern(uncs)  # one Delta C pattern, so the plants stack into one batch
 
 
 def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str | None = None) -> dict:
