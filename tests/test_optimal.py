@@ -1,5 +1,7 @@
 """SPEC §7 optimum: discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
 
+from types import SimpleNamespace
+
 import jax
 import numpy as np
 import pytest
@@ -103,43 +105,43 @@ def _riccati_tracking(Phi, Gam, Q, U, h, r, x0):
     return np.array(us)
 
 
-def test_lq_tracking_matches_riccati():
+def _lq_tracking():
+    """The LQ tracking test problem on 200 steps of 0.05 s, and its Riccati solution."""
     A, B, Q, U = _lq_problem()
     h, N = 0.05, 200
     t = np.arange(N + 1) * h
     r = np.stack([np.sin(0.5 * t), 0.5 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t), -0.15 * np.sin(0.3 * t)], 1)
     x0 = np.array([0.3, -0.2, 0.0, 0.1])
     fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
-    cost = lambda z: discrete_cost(fun, jnp.asarray(x0), z, jnp.asarray(r), jnp.asarray(Q), jnp.asarray(U), h, 1)  # noqa: E731
-    vg = jax.jit(jax.value_and_grad(cost))
-    u_opt, rep = lbfgs(vg, np.zeros((N, 2)), rel_gtol=1e-10, maxiter=3000)
     Phi, Gam = _rk4_discrete(A, B, h)
-    u_ric = _riccati_tracking(Phi, Gam, Q, U, h, r, x0)
+    return SimpleNamespace(Q=Q, U=U, h=h, N=N, r=r, x0=x0, fun=fun, Phi=Phi, Gam=Gam,
+                           u_ric=_riccati_tracking(Phi, Gam, Q, U, h, r, x0))
+
+
+def test_lq_tracking_matches_riccati():
+    lq = _lq_tracking()
+    cost = lambda z: discrete_cost(lq.fun, jnp.asarray(lq.x0), z, jnp.asarray(lq.r), jnp.asarray(lq.Q),  # noqa: E731
+                                   jnp.asarray(lq.U), lq.h, 1)
+    u_opt, rep = lbfgs(jax.jit(jax.value_and_grad(cost)), np.zeros((lq.N, 2)), rel_gtol=1e-10, maxiter=3000)
     assert rep.converged
-    assert np.max(np.abs(u_opt - u_ric)) < 1e-5 * max(1.0, np.max(np.abs(u_ric)))
+    assert np.max(np.abs(u_opt - lq.u_ric)) < 1e-5 * max(1.0, np.max(np.abs(lq.u_ric)))
     # the rollout really is x_{k+1} = Phi x_k + Gamma u_k
-    xs = np.asarray(rollout(fun, jnp.asarray(x0), jnp.asarray(u_ric), h, 1))
-    assert np.allclose(xs[1], Phi @ x0 + Gam @ u_ric[0], atol=1e-13)
+    xs = np.asarray(rollout(lq.fun, jnp.asarray(lq.x0), jnp.asarray(lq.u_ric), lq.h, 1))
+    assert np.allclose(xs[1], lq.Phi @ lq.x0 + lq.Gam @ lq.u_ric[0], atol=1e-13)
 
 
 def test_ddp_on_lq_tracking_is_the_riccati_solution_in_one_step():
     """Linear dynamics, quadratic cost: one DDP step is exact (the backward pass *is* the Riccati recursion)."""
-    A, B, Q, U = _lq_problem()
-    h, N = 0.05, 200
-    t = np.arange(N + 1) * h
-    r = np.stack([np.sin(0.5 * t), 0.5 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t), -0.15 * np.sin(0.3 * t)], 1)
-    x0 = np.array([0.3, -0.2, 0.0, 0.1])
-    fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
-    u_ddp, rep = DDP(fun, h, 1).solve(x0, np.zeros((N, 2)), r, Q, U, maxiter=10)
-    Phi, Gam = _rk4_discrete(A, B, h)
-    u_ric = _riccati_tracking(Phi, Gam, Q, U, h, r, x0)
+    lq = _lq_tracking()
+    N = lq.N
+    u_ddp, rep = DDP(lq.fun, lq.h, 1).solve(lq.x0, np.zeros((N, 2)), lq.r, lq.Q, lq.U, maxiter=10)
     assert rep.converged and rep.iterations == 1  # one Newton step, then the decrement certifies it
-    assert np.max(np.abs(u_ddp - u_ric)) < 1e-10 * max(1.0, np.max(np.abs(u_ric)))
+    assert np.max(np.abs(u_ddp - lq.u_ric)) < 1e-10 * max(1.0, np.max(np.abs(lq.u_ric)))
     assert rep.grad_norm < 1e-9 * rep.grad_norm0
     # with the force held over two RK4 steps, the result is still the exact discrete optimum
-    u2, rep2 = DDP(fun, h, 2).solve(x0, np.zeros((N // 2, 2)), r, Q, U, maxiter=10)
-    cost2 = jax.jit(jax.value_and_grad(lambda z: discrete_cost(fun, jnp.asarray(x0), z, jnp.asarray(r), jnp.asarray(Q),
-                                                                 jnp.asarray(U), h, 2)))
+    u2, rep2 = DDP(lq.fun, lq.h, 2).solve(lq.x0, np.zeros((N // 2, 2)), lq.r, lq.Q, lq.U, maxiter=10)
+    cost2 = jax.jit(jax.value_and_grad(lambda z: discrete_cost(lq.fun, jnp.asarray(lq.x0), z, jnp.asarray(lq.r),
+                                                                 jnp.asarray(lq.Q), jnp.asarray(lq.U), lq.h, 2)))
     u_lb, rep_lb = lbfgs(cost2, np.zeros((N // 2, 2)), rel_gtol=1e-11, maxiter=3000)
     assert rep2.converged and rep2.iterations == 1
     assert np.max(np.abs(u2 - u_lb)) < 1e-6 * max(1.0, np.max(np.abs(u_lb)))
