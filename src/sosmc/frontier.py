@@ -32,10 +32,11 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ._jax import jnp
+from .batch import simulate_batch, stack
 from .errors import ConfigError
+from .reference import RefPoint
 from .scenario import Scenario, atomic_write, check_multiple
-from .simulate import closed_loop, tracking_errors
+from .simulate import tracking_errors
 
 DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
 DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
@@ -44,16 +45,9 @@ COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm"
            "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
 
 
-def _stack(ctrls):
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ctrls)
-
-
 def errors_from_records(veh, x, eta_d, dt: float) -> dict:
     """Path / yaw error statistics from recorded states x (T, 2n) and references eta_d (T, n)."""
-    rp = jax.tree_util.tree_map(lambda a: a, dict(eta=eta_d))
-    from .reference import RefPoint
-
-    ep, ey, _ = jax.vmap(lambda xx, e: tracking_errors(veh, xx, RefPoint(e, e, e, e)))(x, rp["eta"])
+    ep, ey, _ = jax.vmap(lambda xx, e: tracking_errors(veh, xx, RefPoint(e, None, None, None)))(x, eta_d)
     ep, ey = np.asarray(ep), np.asarray(ey)
     trap = lambda y: float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))  # noqa: E731
     return dict(path_error_rms_mm=1e3 * np.sqrt(trap(ep**2)), path_error_avg_mm=1e3 * trap(ep),
@@ -66,10 +60,8 @@ def sweep(scn: Scenario, controllers, *, dt: float, unc=None) -> list[dict]:
     check_multiple(scn.t_final, dt, "t_final")
     veh = scn.vehicle
     unc = scn.plant_uncertainty() if unc is None else unc
-    n_steps = int(round(scn.t_final / dt))
-    batched = _stack(controllers)
-    out = jax.vmap(lambda c: closed_loop(veh, unc, scn.reference, c, scn.initial_state(), dt=dt, n_steps=n_steps,
-                                         record=True))(batched)
+    out = simulate_batch(veh, unc, scn.reference, stack(controllers), scn.initial_state(), dt=dt,
+                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl",), mode="trajectory")
     rows = []
     for i in range(len(controllers)):
         failed = bool(out.failed[i])

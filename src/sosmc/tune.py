@@ -25,14 +25,12 @@ import dataclasses
 import time
 from typing import Callable
 
-import jax
 import numpy as np
 
 from ._jax import jnp
+from .batch import simulate_batch, stack
 from .errors import ConfigError, SosmcError
-from .plant import with_common_pattern
 from .scenario import Scenario, check_multiple
-from .simulate import closed_loop
 
 
 @dataclasses.dataclass
@@ -73,7 +71,7 @@ class TuneResult:
 def _plants(scn: Scenario, robust: int):
     uncs = [scn.plant_uncertainty()]
     uncs += [scn.plant_uncertainty("random", seed=s) for s in range(1, robust + 1)]
-    return with_common_pattern(uncs)  # one Delta C pattern, so the plants stack into one batch
+    return uncs
 
 
 def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str | None = None) -> dict:
@@ -83,10 +81,8 @@ def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str
     C, P = len(deltas), len(uncs)
     ctrls = [base.replace(delta=jnp.asarray(d)) for d in deltas for _ in range(P)]
     plants = [u for _ in range(C) for u in uncs]
-    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    n_steps = int(round(scn.t_final / dt))
-    out = jax.vmap(lambda c, u: closed_loop(scn.vehicle, u, scn.reference, c, scn.initial_state(), dt=dt,
-                                            n_steps=n_steps, record=False))(stack(ctrls), stack(plants))
+    out = simulate_batch(scn.vehicle, stack(plants), scn.reference, stack(ctrls), scn.initial_state(), dt=dt,
+                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl", "unc"))
     m = {k: np.asarray(out.metrics[k]).reshape(C, P) for k in
          ("effort", "path_error_avg_mm", "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg")}
     failed = np.asarray(out.failed).reshape(C, P)
