@@ -20,6 +20,7 @@ from ._jax import jnp
 from .control.smc import Controller, smc_force
 from .control.sosmc import costate_rhs, hamiltonian_gradient, prediction_steps, receding_costate, sosmc_force
 from .errors import DivergenceError
+from .integrate import rk4
 from .plant import Uncertainty, plant_derivative
 from .reference import RefPoint, Reference, reference_point
 from .vehicle import Vehicle
@@ -97,28 +98,6 @@ def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoi
     return ControlOut(f, parts.f1, parts.f2, parts.f3, parts.sigma, P_used)
 
 
-def _rk4(fun, y, h, stage_args):
-    """Classical RK4 on a pytree state; ``stage_args`` are the arguments at t, t + h/2, t + h.
-
-    The four stages run as a ``lax.scan`` over one traced copy of ``fun``: a quarter of the
-    code to compile, the same arithmetic in the same order as the written-out formula.
-    """
-    a0, am, a1 = stage_args
-    tm = jax.tree_util.tree_map
-    args = tm(lambda p, q, r: jnp.stack([p, q, q, r]), a0, am, a1)
-    coef = jnp.array([[0.0, 1.0], [0.5 * h, 2.0], [0.5 * h, 2.0], [h, 1.0]])  # (step from y, weight)
-
-    def stage(carry, inp):
-        k_prev, acc = carry
-        (c, w), arg = inp
-        k = fun(tm(lambda a, b: a + c * b, y, k_prev), arg)
-        return (k, tm(lambda s, b: s + w * b, acc, k)), None
-
-    zeros = tm(jnp.zeros_like, y)
-    (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), ((coef[:, 0], coef[:, 1]), args))
-    return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
-
-
 def _valid(veh: Vehicle, x):
     ok = jnp.all(jnp.isfinite(x))
     if 4 in veh.free:
@@ -184,10 +163,10 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
                 tt, xdd = args
                 return (plant_derivative(veh, unc, tt, xx, f), costate_rhs(veh, ctrl, xx, xdd, PP))
 
-            x_next, P_next = _rk4(aug, (x, P), h, tuple(zip(ts, xd)))
+            x_next, P_next = rk4(aug, (x, P), h, tuple(zip(ts, xd)))
             P_next = jnp.where((k + 1) % w_steps == 0, jnp.zeros_like(P_next), P_next)
         else:
-            x_next = _rk4(lambda y, tt: plant_derivative(veh, unc, tt, y, f), x, h, (t, t + 0.5 * h, t + h))
+            x_next = rk4(lambda y, tt: plant_derivative(veh, unc, tt, y, f), x, h, (t, t + 0.5 * h, t + h))
             P_next = P
         frozen = k >= n_steps  # the extra steps after the end only record the final instant
         ok = _valid(veh, x_next) | frozen

@@ -6,6 +6,7 @@ import jax
 
 from .. import components as C
 from .._jax import jnp
+from ..integrate import rk4
 from ..plant import nominal_derivative
 from ..reference import Reference, reference_point
 from ..vehicle import Vehicle
@@ -41,24 +42,9 @@ def sosmc_force(f_smc, grad, delta):
 
 
 def rk4_step(fun, t, y, h):
-    """One classical Runge-Kutta step of y' = fun(t, y).
-
-    The stages run as a ``lax.scan`` over one traced copy of ``fun`` (a quarter of the code to
-    compile); the arithmetic is that of y + h/6 (k1 + 2 k2 + 2 k3 + k4), in the same order.
-    """
+    """One classical Runge-Kutta step of y' = fun(t, y) (:func:`sosmc.integrate.rk4`)."""
     t = jnp.asarray(t, dtype=float)
-    ts = jnp.stack([t, t + 0.5 * h, t + 0.5 * h, t + h])
-    coef = jnp.array([[0.0, 1.0], [0.5 * h, 2.0], [0.5 * h, 2.0], [h, 1.0]])  # (step from y, weight)
-
-    def stage(carry, inp):
-        k_prev, acc = carry
-        c, w, tk = inp
-        k = fun(tk, y + c * k_prev)
-        return (k, acc + w * k), None
-
-    z = jnp.zeros_like(y)
-    (_, acc), _ = jax.lax.scan(stage, (z, z), (coef[:, 0], coef[:, 1], ts))
-    return y + (h / 6.0) * acc
+    return rk4(lambda yy, tt: fun(tt, yy), y, h, (t, t + 0.5 * h, t + h))
 
 
 def prediction_steps(ctrl: Controller) -> int:
