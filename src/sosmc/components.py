@@ -261,20 +261,27 @@ class Terms(NamedTuple):
     n: list
 
 
-def nominal_terms(veh, nu: list, eta: list, smooth: bool = False) -> Terms:
-    """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1)."""
-    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in
-         zip(rigid_body_mass(veh.mass, [veh.r_G[i] for i in range(3)], entries(veh.inertia, range(3), range(3))),
-             entries(veh.M_A))]
-    n = [
-        add(c, d, g) for c, d, g in zip(
-            coriolis_force(M, nu),
-            damping_force(entries(veh.D_L), [veh.d_quad[i] for i in range(6)], nu, smooth),
-            restoring(veh.W, veh.B_f, [veh.r_G[i] for i in range(3)], [veh.r_B[i] for i in range(3)], eta),
-        )
-    ]
+def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: list, d_quad: list, W,
+                    smooth: bool = False):
+    """M_c = M_RB(m, r_G, I_o) + M_A (6x6) and the force terms [C(nu) nu, D(nu) nu, g(eta)] (6-vectors)
+    of Eq. 1 for the given mass properties; the vehicle gives D_L, B_f and r_B."""
+    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(rigid_body_mass(m, r_G, I_o), M_A)]
+    return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth),
+               restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta)]
+
+
+def reduced(veh, M: list, n: list) -> Terms:
+    """The free-DOF rows and columns of a full M and n."""
     fr = veh.free
     return Terms([[M[i][j] for j in fr] for i in fr], [n[i] for i in fr])
+
+
+def nominal_terms(veh, nu: list, eta: list, smooth: bool = False) -> Terms:
+    """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1)."""
+    M, forces = mass_and_forces(veh, nu, eta, m=veh.mass, r_G=[veh.r_G[i] for i in range(3)],
+                                I_o=entries(veh.inertia, range(3), range(3)), M_A=entries(veh.M_A),
+                                d_quad=[veh.d_quad[i] for i in range(6)], W=veh.W, smooth=smooth)
+    return reduced(veh, M, [add(*terms) for terms in zip(*forces)])
 
 
 def input_force(veh, f) -> list:

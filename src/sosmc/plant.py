@@ -132,23 +132,15 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Ter
     r_G = [veh.r_G[i] + unc.d_r_G[i] * e for i in range(3)]
     I_o = [[veh.inertia[i, j] + (unc.d_inertia[i] * e if i == j else 0.0) for j in range(3)] for i in range(3)]
     M_A = [[veh.M_A[i, j] + (unc.d_added_mass[i] * e if i == j else 0.0) for j in range(6)] for i in range(6)]
-    M_c = [[C.add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(C.rigid_body_mass(m, r_G, I_o), M_A)]
-    W = veh.W + unc.d_mass * e * veh.g0
     d_quad = [veh.d_quad[i] + unc.d_quad[i] for i in range(6)]
+    W = veh.W + unc.d_mass * e * veh.g0
+    M_c, (coriolis, damping, g_eta) = C.mass_and_forces(veh, nu, eta, m=m, r_G=r_G, I_o=I_o, M_A=M_A,
+                                                          d_quad=d_quad, W=W)
     sphi, sth, cth = C.sin(eta[3]), C.sin(eta[4]), C.cos(eta[4])
     extra = [0.0, 0.0, 0.0, C.mul(unc.d_restoring, cth, sphi), C.mul(unc.d_restoring, sth), 0.0]
-    n = [
-        C.add(*terms) for terms in zip(
-            C.coriolis_force(M_c, nu),
-            coriolis_force_deviation(unc, nu),
-            C.damping_force(C.entries(veh.D_L), d_quad, nu),
-            C.restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta),
-            extra,
-        )
-    ]
-    fr = veh.free
-    M = [[C.add(M_c[i][j], unc.payload[i] * e if i == j else 0.0) for j in fr] for i in fr]
-    return C.Terms(M, [n[i] for i in fr])
+    n = [C.add(*terms) for terms in zip(coriolis, coriolis_force_deviation(unc, nu), damping, g_eta, extra)]
+    M = [[C.add(M_c[i][j], unc.payload[i] * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    return C.reduced(veh, M, n)
 
 
 def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f):
