@@ -53,6 +53,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from . import integrate
 from ._jax import jnp
 from .control.smc import smc_force
 from .errors import ConfigError, DivergenceError
@@ -65,11 +66,8 @@ from .vehicle import jacobian
 # --------------------------------------------------------------------------- the discrete problem
 def rk4(fun: Callable, x, f, h):
     """One classical RK4 step of x' = fun(x, f) with f held over the step (zero-order hold)."""
-    k1 = fun(x, f)
-    k2 = fun(x + 0.5 * h * k1, f)
-    k3 = fun(x + 0.5 * h * k2, f)
-    k4 = fun(x + h * k3, f)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    z = jnp.zeros(())
+    return integrate.rk4(lambda y, _: fun(y, f), x, h, (z, z, z))
 
 
 def rollout(fun: Callable, x0, F, dt: float, control_every: int):
@@ -670,11 +668,7 @@ def _track(veh, unc, ctrl, xs, f_steps, h):
         rp = refpoint(xs[k], f_steps[k])
         f = f_steps[k] + smc_force(veh, ctrl, x, rp).f - smc_force(veh, ctrl, xs[k], rp).f
         t = k * h
-        k1 = plant_derivative(veh, unc, t, x, f)
-        k2 = plant_derivative(veh, unc, t + 0.5 * h, x + 0.5 * h * k1, f)
-        k3 = plant_derivative(veh, unc, t + 0.5 * h, x + 0.5 * h * k2, f)
-        k4 = plant_derivative(veh, unc, t + h, x + h * k3, f)
-        x1 = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        x1 = integrate.rk4(lambda y, tt: plant_derivative(veh, unc, tt, y, f), x, h, (t, t + 0.5 * h, t + h))
         fail = fail | ~jnp.all(jnp.isfinite(x1))
         return (jnp.where(fail, x, x1), fail), (x, f)
 
