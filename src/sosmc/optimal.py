@@ -53,6 +53,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from . import components as C
 from . import integrate
 from ._jax import jnp
 from .control.smc import smc_force
@@ -60,7 +61,6 @@ from .errors import ConfigError, DivergenceError
 from .plant import nominal_derivative, plant_derivative
 from .reference import RefPoint, reference_point
 from .simulate import closed_loop, tracking_errors
-from .vehicle import jacobian
 
 
 # --------------------------------------------------------------------------- the discrete problem
@@ -659,7 +659,7 @@ def _track(veh, unc, ctrl, xs, f_steps, h):
 
     def refpoint(xk, fk):
         nu_s, eta_s = xk[:n], xk[n:]
-        eta_dot = veh.reduce(jacobian(veh.expand(eta_s)) @ veh.expand(nu_s))
+        eta_dot = C.stack(C.free(veh, C.kinematics(C.full(veh, eta_s), C.full(veh, nu_s))), xk[0])  # J(eta) nu
         nu_dot = nominal_derivative(veh, xk, fk)[:n]
         return RefPoint(eta=eta_s, eta_dot=eta_dot, nu=nu_s, nu_dot=nu_dot)
 
