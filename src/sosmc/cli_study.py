@@ -12,6 +12,7 @@ from typing import Optional
 import numpy as np
 import typer
 
+from .control.smc import COSTATE_MODES
 from .errors import SosmcError
 
 
@@ -171,8 +172,8 @@ def register(app: typer.Typer) -> None:
             raise SosmcError("--lambda-scales and --q-scales must be > 0")
         cs = tuple(c.strip() for c in costates.split(",") if c.strip())
         for c in cs:
-            if c not in ("windowed", "receding", "none"):
-                raise SosmcError(f"unknown costate mode '{c}'; choose from windowed, receding, none")
+            if c not in COSTATE_MODES:
+                raise SosmcError(f"unknown costate mode '{c}'; choose from {', '.join(COSTATE_MODES)}")
         scns = [load_scenario(s) for s in scenarios]
         results, tunes = [], {}
         with progress_bar() as bar:
@@ -232,8 +233,8 @@ def register(app: typer.Typer) -> None:
 
         if out.suffix != ".toml":
             raise SosmcError(f"--out '{out}' should end in .toml")
-        if costate is not None and costate not in ("windowed", "receding", "none"):
-            raise SosmcError(f"unknown costate mode '{costate}'; choose from windowed, receding, none")
+        if costate is not None and costate not in COSTATE_MODES:
+            raise SosmcError(f"unknown costate mode '{costate}'; choose from {', '.join(COSTATE_MODES)}")
         scn = load_scenario(scenario)
         with progress_bar() as bar:
             task = bar.add_task("tuning")
