@@ -63,8 +63,8 @@ def numpy_baseline(n_steps: int) -> dict:
     import numpy as np
 
     import sosmc  # noqa: F401
-    from sosmc.reference import reference_point
-    from sosmc.scenario import load_scenario
+    from sosmc.model.reference import reference_point
+    from sosmc.io.scenarios import load_scenario
 
     scn = load_scenario(SCENARIO)
     veh, ref, h = scn.vehicle, scn.reference, scn.dt
@@ -161,8 +161,8 @@ def single_runs(repeats: int) -> dict:
     import jax
 
     import sosmc  # noqa: F401
-    from sosmc.scenario import load_scenario
-    from sosmc.simulate import closed_loop
+    from sosmc.io.scenarios import load_scenario
+    from sosmc.sim.loop import closed_loop
 
     scn = load_scenario(SCENARIO)
     veh, unc, ref, x0 = scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.initial_state()
@@ -191,9 +191,10 @@ def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
     import jax
 
     import sosmc  # noqa: F401
-    from sosmc.batch import simulate_batch
-    from sosmc.plant import draw_random, random_bounds
-    from sosmc.scenario import load_scenario
+    from sosmc.sim.batch import simulate_batch
+    from sosmc.model.plant import draw_random
+    from sosmc.io.uncertainty import random_bounds
+    from sosmc.io.scenarios import load_scenario
 
     scn = load_scenario(SCENARIO)
     bounds = random_bounds()
@@ -229,7 +230,7 @@ MC_SNIPPET = """
 import json, sys, time
 sys.path.insert(0, {here!r})
 from bench import peak_rss_mib
-from sosmc.montecarlo import make_spec, run_study
+from sosmc.studies.montecarlo import make_spec, run_study
 spec = make_spec({scenario!r}, {runs}, seed=0, chunk_size={chunk})
 t0 = time.perf_counter()
 run_study(spec, {out!r}, figures=False, workers={workers})

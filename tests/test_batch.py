@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 import sosmc  # noqa: F401  (float64)
-from sosmc.batch import scenario_batch, simulate_batch, stack, with_gains, with_reference_params
+from sosmc.sim.batch import scenario_batch, simulate_batch, stack, with_gains, with_reference_params
 from sosmc.errors import ConfigError
-from sosmc.plant import draw_random, random_bounds
-from sosmc.scenario import load_scenario
-from sosmc.simulate import closed_loop
+from sosmc.model.plant import draw_random
+from sosmc.io.uncertainty import random_bounds
+from sosmc.io.scenarios import load_scenario
+from sosmc.sim.loop import closed_loop
 
 N_STEPS = 150  # 1.5 s at h = 0.01 s
 KEYS = ["effort", "effort_input", "mechanical_work_J", "path_error_max_mm", "path_error_avg_mm",

@@ -4,13 +4,12 @@ import jax
 import numpy as np
 import pytest
 
-from sosmc import components as C
+from sosmc.model import _components as C
 from sosmc._jax import jnp
-from sosmc.plant import Uncertainty, excitation, named_uncertainty, nominal_derivative, plant_derivative
-from sosmc.reference import lawnmower_yaw_coefficients, trig_series
-from sosmc.vehicle import (
-    coriolis_matrix, damping_matrix, euler_rate_transform, jacobian, kinematics, restoring, rigid_body_mass, rotation,
-)
+from sosmc.model.plant import Uncertainty, excitation, nominal_derivative, plant_derivative
+from sosmc.io.uncertainty import named_uncertainty
+from sosmc.model.reference import lawnmower_yaw_coefficients, trig_series
+from sosmc.model.terms import coriolis_matrix, damping_matrix, euler_rate_transform, jacobian, kinematics, restoring, rigid_body_mass, rotation
 
 rng = np.random.default_rng(11)
 
@@ -135,7 +134,7 @@ def test_yaw_series_and_its_derivatives_are_exact_sums():
 
 def test_plants_with_different_coriolis_patterns_stack_into_one_batch(auv150):
     """A nominal plant (no Delta C terms) and a random one batch together; each run is its own plant."""
-    from sosmc.batch import stack
+    from sosmc.sim.batch import stack
 
     plants = [named_uncertainty("none"), named_uncertainty("random", seed=1)]
     batch = stack(plants)

@@ -7,9 +7,9 @@ import pytest
 import sosmc
 from sosmc._jax import jnp
 from sosmc.control.sosmc import costate_rhs, hamiltonian, hamiltonian_gradient
-from sosmc.plant import nominal_derivative
-from sosmc.reference import reference_point
-from sosmc.simulate import closed_loop
+from sosmc.model.plant import nominal_derivative
+from sosmc.model.reference import reference_point
+from sosmc.sim.loop import closed_loop
 
 rng = np.random.default_rng(1)
 

@@ -5,8 +5,8 @@ import pandas as pd
 import pytest
 
 import sosmc
-from sosmc.frontier import delta_sweep, efficiency_gap, figure, frontier, write_table
-from sosmc.scenario import load_scenario
+from sosmc.studies.frontier import delta_sweep, efficiency_gap, figure, frontier, write_table
+from sosmc.io.scenarios import load_scenario
 
 
 def test_delta_sweep_matches_single_runs():

@@ -9,9 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 import sosmc  # noqa: F401
-from sosmc.cli import app
+from sosmc.cli.app import app
 from sosmc.errors import ConfigError
-from sosmc.montecarlo import chunk_path, describe, make_spec, run_study
+from sosmc.studies.montecarlo import chunk_path, describe, make_spec, run_study
 
 T_FINAL = 0.5
 SCN = "lawnmower_25x15"
@@ -130,7 +130,7 @@ def test_cli_bad_input_one_line_exit_2(args, needle):
 
 
 def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path, monkeypatch):
-    monkeypatch.setattr("sosmc.montecarlo.SCHEDULER_TIMEOUT_S", 2)
+    monkeypatch.setattr("sosmc.studies.montecarlo.SCHEDULER_TIMEOUT_S", 2)
     r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])
     assert r.exit_code == 2 and "unknown scenario" in r.output
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1", "--t-final", "0.05", "--out", str(tmp_path / "s"),

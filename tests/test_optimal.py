@@ -9,10 +9,10 @@ import scipy.linalg
 
 import sosmc  # noqa: F401  (float64)
 from sosmc._jax import jnp
-from sosmc.optimal import DDP, ddp_solver, discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
-from sosmc.plant import nominal_derivative
-from sosmc.reference import reference_point
-from sosmc.scenario import load_scenario
+from sosmc.studies.optimal import DDP, ddp_solver, discrete_cost, lbfgs, optimal, rollout, stabilised_rollout
+from sosmc.model.plant import nominal_derivative
+from sosmc.model.reference import reference_point
+from sosmc.io.scenarios import load_scenario
 
 
 def _short(name, t_final):
@@ -221,7 +221,7 @@ def test_optimum_not_worse_than_smc_and_tracked_on_plant():
 def test_optimum_on_nominal_plant_replays_exactly():
     scn = _short("heading", 6.0)
     res = optimal(scn, dt=0.1, control_dt=0.1, closed_loop_check=False)
-    from sosmc.optimal import closed_loop_tracking
+    from sosmc.studies.optimal import closed_loop_tracking
 
     cl = closed_loop_tracking(scn, res, uncertainty="none")
     # on the nominal plant the feedback on the residual is zero: same effort and errors
@@ -232,7 +232,7 @@ def test_optimum_on_nominal_plant_replays_exactly():
 def test_cli_optimal_bad_method_exit_2():
     from typer.testing import CliRunner
 
-    from sosmc.cli import app
+    from sosmc.cli.app import app
 
     for args, needle in ((["--method", "newton"], "--method"), (["--polish", "10"], "--polish"),
                          (["--method", "lbfgs", "--maxiter", "0"], "--maxiter")):

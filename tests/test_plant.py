@@ -5,9 +5,8 @@ import pytest
 
 from sosmc._jax import jnp
 from sosmc.errors import ConfigError
-from sosmc.plant import (
-    Uncertainty, excitation, named_uncertainty, nominal_derivative, parse_linear_form, plant_derivative,
-)
+from sosmc.model.plant import Uncertainty, excitation, nominal_derivative, plant_derivative
+from sosmc.io.uncertainty import named_uncertainty, parse_linear_form
 
 rng = np.random.default_rng(2)
 

@@ -5,7 +5,7 @@ import pytest
 
 import sosmc
 from sosmc._jax import jnp
-from sosmc.reference import depth_reference, eta_d, heading_reference, lawnmower_reference, reference_point
+from sosmc.model.reference import depth_reference, eta_d, heading_reference, lawnmower_reference, reference_point
 
 REFS = {
     "depth": depth_reference(),

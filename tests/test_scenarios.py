@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import sosmc
-from sosmc.metrics import effort_improvement, metrics_from_series
-from sosmc.scenario import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
+from sosmc.sim.metrics import effort_improvement, metrics_from_series
+from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
 import tomllib
 
 

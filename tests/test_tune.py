@@ -5,10 +5,10 @@ import pytest
 from typer.testing import CliRunner
 
 import sosmc
-from sosmc.cli import app
+from sosmc.cli.app import app
 from sosmc.errors import SosmcError
-from sosmc.scenario import load_scenario
-from sosmc.tune import tune
+from sosmc.io.scenarios import load_scenario
+from sosmc.studies.tune import tune
 
 
 def _short():

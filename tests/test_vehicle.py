@@ -8,8 +8,8 @@ from scipy.linalg import expm
 import sosmc
 from sosmc._jax import jnp
 from sosmc.control.sosmc import rk4_step
-from sosmc.plant import Uncertainty, plant_derivative
-from sosmc.vehicle import coriolis_force, euler_rate_transform, rotation
+from sosmc.model.plant import Uncertainty, plant_derivative
+from sosmc.model.terms import coriolis_force, euler_rate_transform, rotation
 
 rng = np.random.default_rng(0)
 
@@ -82,8 +82,8 @@ def test_jacobian_matches_finite_differences_of_the_motion(trial):
     nu = rng.normal(size=6)
     R0 = np.asarray(rotation(phi, theta, psi))
     h = 1e-5
-    Rp, Rm = R0 @ expm(np.asarray(sosmc.vehicle.skew(jnp.asarray(nu[3:]))) * h), R0 @ expm(
-        -np.asarray(sosmc.vehicle.skew(jnp.asarray(nu[3:]))) * h)
+    Rp, Rm = R0 @ expm(np.asarray(sosmc.model.terms.skew(jnp.asarray(nu[3:]))) * h), R0 @ expm(
+        -np.asarray(sosmc.model.terms.skew(jnp.asarray(nu[3:]))) * h)
     ang_rate = (_euler_from_R(Rp) - _euler_from_R(Rm)) / (2 * h)
     eta = jnp.array([0.0, 0.0, 0.0, phi, theta, psi])
     J = np.asarray(sosmc.jacobian(eta))

@@ -4,6 +4,11 @@ Implements Sarkar, Nandy, Vadali, Roy and Shome, "Modelling and simulation of a 
 energy efficient AUV controller" (Mathematics and Computers in Simulation): the Fossen
 model of the CSIR-CMERI AUV-150, a sliding mode controller with smooth switching (SMC)
 and its energy sub-optimal variant (SOSMC). Everything is JAX in float64.
+
+Layers (each imports only those above it): ``model`` (the Fossen terms, vehicle, plant,
+reference) -> ``control`` (the controller protocol, SMC, SOSMC, the optimum tracker) ->
+``sim`` (integrators, the one closed loop, batches, metrics) -> ``studies`` (reproduce,
+Monte Carlo, optimum, frontier, tune); ``io`` reads and writes files; ``cli`` is the leaf.
 """
 
 __version__ = "0.1.0"
@@ -14,15 +19,16 @@ from .control import (
     sliding_surface, smc_force, sosmc_force, switching,
 )
 from .errors import ConfigError, DivergenceError, SosmcError
-from .metrics import effort_improvement
-from .plant import Uncertainty, named_uncertainty, nominal_derivative, nominal_forces, plant_derivative
-from .reference import RefPoint, Reference, eta_d, reference_point
-from .scenario import Scenario, builtin_names, load_scenario
-from .simulate import Run, closed_loop, simulate
-from .vehicle import (
-    Vehicle, coriolis_force, coriolis_matrix, damping_matrix, jacobian, kinematics, load_vehicle, restoring,
-    rigid_body_mass,
-)
+from .io.scenarios import Scenario, builtin_names, load_scenario
+from .io.uncertainty import named_uncertainty
+from .io.vehicles import load_vehicle
+from .model.plant import Uncertainty, nominal_derivative, nominal_forces, plant_derivative
+from .model.reference import RefPoint, Reference, eta_d, reference_point
+from .model.terms import coriolis_force, coriolis_matrix, damping_matrix, jacobian, kinematics, restoring, rigid_body_mass
+from .model.vehicle import Vehicle
+from .sim.loop import closed_loop
+from .sim.metrics import effort_improvement
+from .studies.run import Run, simulate
 
 __all__ = [
     "__version__", "Controller", "SMCParts", "costate_rhs", "hamiltonian", "hamiltonian_gradient", "prepare",

@@ -7,10 +7,11 @@ from typing import NamedTuple
 
 import jax
 
-from .. import components as C
+from ..model import _components as C
 from .._jax import jnp
-from ..reference import RefPoint
-from ..vehicle import Vehicle, jacobian
+from ..model.reference import RefPoint
+from ..model.vehicle import Vehicle
+from ..model.terms import jacobian
 
 CONTROLLER_KINDS = ("smc", "sosmc")
 COSTATE_MODES = ("windowed", "receding", "none")

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import jax
 
-from .. import components as C
+from ..model import _components as C
 from .._jax import jnp
-from ..integrate import rk4
-from ..plant import nominal_derivative
-from ..reference import Reference, reference_point
-from ..vehicle import Vehicle
+from ..sim.integrators import rk4
+from ..model.plant import nominal_derivative
+from ..model.reference import Reference, reference_point
+from ..model.vehicle import Vehicle
 from .smc import Controller, smc_force
 
 
@@ -42,7 +42,7 @@ def sosmc_force(f_smc, grad, delta):
 
 
 def rk4_step(fun, t, y, h):
-    """One classical Runge-Kutta step of y' = fun(t, y) (:func:`sosmc.integrate.rk4`)."""
+    """One classical Runge-Kutta step of y' = fun(t, y) (:func:`sosmc.sim.integrators.rk4`)."""
     t = jnp.asarray(t, dtype=float)
     return rk4(lambda yy, tt: fun(tt, yy), y, h, (t, t + 0.5 * h, t + h))
 

@@ -3,7 +3,7 @@
 Run ``i`` of a study with seed ``s`` uses the plant ``draw_random(fold_in(PRNGKey(s), i))``,
 so a run's plant depends only on (seed, i): the same seed gives the same table whatever
 the chunking, the scheduler or an interruption. Chunks of runs are simulated with the
-batched engine (:mod:`sosmc.batch`), in-process or on a Dask cluster, and each finished
+batched engine (:mod:`sosmc.sim.batch`), in-process or on a Dask cluster, and each finished
 chunk is written atomically to ``DIR/chunks/`` so ``--resume`` continues a study.
 
 Outputs: ``DIR/runs.parquet`` (one row per run: draw parameters, every metric of each
@@ -24,12 +24,15 @@ from typing import Callable, Optional, Tuple
 import jax
 import numpy as np
 
-from . import __version__
-from ._jax import jnp
-from .errors import ConfigError, SosmcError
-from .metrics import METRICS
-from .plant import Uncertainty, draw_random, random_bounds
-from .scenario import atomic_write, atomic_write_text, check_multiple, load_scenario
+from .. import __version__
+from .._jax import jnp
+from ..errors import ConfigError, SosmcError
+from ..sim.metrics import METRICS
+from ..model.plant import Uncertainty, draw_random
+from ..io.uncertainty import random_bounds
+from ..io.files import atomic_write, atomic_write_text
+from ..sim.loop import check_multiple
+from ..io.scenarios import load_scenario
 
 CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
@@ -109,8 +112,8 @@ def make_spec(scenario: str, runs: int, *, seed: int = 0, controller: str = "bot
     scn.controller("sosmc", costate)  # validates the costate mode
     check_multiple(t_final or scn.t_final, dt or scn.dt, "t_final")
     if scale is None or table2_scale is None:
-        from .config import Table
-        from .plant import _preset_sets
+        from ..io.toml import Table
+        from ..io.uncertainty import _preset_sets
 
         rnd = Table(_preset_sets()["random"], "random")
         scale = tuple(scale if scale is not None else rnd.vector("scale", 2))
@@ -163,7 +166,7 @@ def run_chunk(spec_dict: dict, chunk: int):
     """Simulate chunk ``chunk`` of a study and return its rows (a pandas DataFrame); runs on any worker."""
     import pandas as pd
 
-    from .batch import simulate_batch
+    from ..sim.batch import simulate_batch
 
     spec = StudySpec.from_dict(spec_dict)
     scn = load_scenario(spec.scenario)
@@ -420,7 +423,7 @@ def register_cli(app) -> None:
     """Add ``sosmc montecarlo`` to the typer app of :mod:`sosmc.cli`."""
     import typer
 
-    from .cli import console, err_console, user_errors
+    from ..cli.app import console, err_console, user_errors
 
     @app.command()
     @user_errors

@@ -13,7 +13,7 @@ generation costs about as much as one reverse-mode pass through a 20 000-step si
 
 The search runs at a coarser step ``dt`` (default 0.05 s; the errors at 0.05 s and 0.01 s agree to
 a few per cent for these scenarios). The winner is then re-checked by a fresh
-:func:`sosmc.simulate.simulate` (and the robust plants at the scenario's own step); if the fine
+:func:`sosmc.studies.run.simulate` (and the robust plants at the scenario's own step); if the fine
 check misses a bound, the bounds used by the search are tightened by the observed ratio and the
 search is refined (at most ``retries`` times). If nothing meets the bounds a :class:`SosmcError`
 says so.
@@ -27,10 +27,11 @@ from typing import Callable
 
 import numpy as np
 
-from ._jax import jnp
-from .batch import simulate_batch, stack
-from .errors import ConfigError, SosmcError
-from .scenario import Scenario, check_multiple
+from .._jax import jnp
+from ..sim.batch import simulate_batch, stack
+from ..errors import ConfigError, SosmcError
+from ..io.scenarios import Scenario
+from ..sim.loop import check_multiple
 
 
 @dataclasses.dataclass
@@ -135,7 +136,7 @@ def _search(scn, bounds, uncs, *, dt, costate, delta_max, population, generation
 
 
 def _fresh(scn: Scenario, costate) -> dict:
-    from .simulate import simulate
+    from .run import simulate
 
     return simulate(scn, "sosmc", costate=costate, record=False).metrics
 
@@ -145,7 +146,7 @@ def tune(scn: Scenario, *, path_error_mm: float, peak_path_error_mm: float | Non
          delta_max: float = 1.0, population: int = 16, generations: int = 6, retries: int = 2, seed: int = 0,
          progress: Callable[[str], None] | None = None) -> TuneResult:
     """Find the per-input delta of least effort meeting the bounds (module docstring); re-checked fresh."""
-    from .simulate import simulate
+    from .run import simulate
 
     for v, nm in ((path_error_mm, "--path-error-mm"), (peak_path_error_mm, "--peak-path-error-mm"),
                   (yaw_error_deg, "--yaw-error-deg")):

@@ -1,6 +1,6 @@
 """The paper's metrics (SPEC §8): control effort and Eq. 27, path and yaw errors, mechanical work.
 
-The running sums are accumulated inside the compiled loop (:func:`sosmc.simulate.closed_loop`);
+The running sums are accumulated inside the compiled loop (:func:`sosmc.sim.loop.closed_loop`);
 this module names them, converts them, and computes the same quantities from a recorded
 time series (used to cross-check the in-loop sums).
 """
@@ -8,6 +8,11 @@ time series (used to cross-check the in-loop sums).
 from __future__ import annotations
 
 import numpy as np
+
+from .._jax import jnp
+from ..model import _components as C
+from ..model.reference import RefPoint
+from ..model.vehicle import Vehicle
 
 # key -> (unit, description); the order is the order of every table
 METRICS = {
@@ -50,3 +55,13 @@ def metrics_from_series(t, pos, pos_d, psi, psi_d, f, nu_act) -> dict[str, float
         "yaw_error_avg_deg": float(np.degrees(_trapezoid_mean(e_yaw))),
         "mechanical_work_J": float((np.abs((f[:-1] * nu_act[:-1]).sum(-1)) * h).sum()),
     }
+
+
+def tracking_errors(veh: Vehicle, x, rp: RefPoint):
+    """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (§8)."""
+    n = veh.n_free
+    eta, eta_d = C.full(veh, x[n:]), C.full(veh, rp.eta)
+    d = [C.sub(eta[i], eta_d[i]) for i in range(3)]
+    dpsi = C.sub(eta[5], eta_d[5])
+    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
+    return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])

@@ -12,8 +12,8 @@ from typing import Optional
 import numpy as np
 import typer
 
-from .control.smc import COSTATE_MODES
-from .errors import SosmcError
+from ..control.smc import COSTATE_MODES
+from ..errors import SosmcError
 
 
 def _parse_floats(text: str, name: str) -> tuple[float, ...]:
@@ -75,7 +75,7 @@ def _tune_lines(tr) -> list[str]:
 
 
 def register(app: typer.Typer) -> None:
-    from .cli import console, err_console, user_errors
+    from .app import console, err_console, user_errors
 
     def progress_bar():
         from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -101,8 +101,9 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
     ) -> None:
         """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history (DDP by default)."""
-        from .optimal import METHODS, optimal as solve, result_dataset
-        from .scenario import atomic_write, load_scenario
+        from ..studies.optimal import METHODS, optimal as solve, result_dataset
+        from ..io.files import atomic_write
+        from ..io.scenarios import load_scenario
 
         if method not in METHODS:
             raise SosmcError(f"unknown --method '{method}'; choose from {', '.join(METHODS)}")
@@ -152,10 +153,11 @@ def register(app: typer.Typer) -> None:
         report: bool = typer.Option(True, "--report/--no-report", help="write DIR/report.md"),
     ) -> None:
         """Effort-accuracy frontiers (SMC, SOSMC per costate mode, optimum) with the efficiency gap; Parquet + PNG."""
-        from .frontier import figure, frontier as run_frontier, write_table
-        from .scenario import atomic_write_text, load_scenario
+        from ..studies.frontier import figure, frontier as run_frontier, write_table
+        from ..io.files import atomic_write_text
+        from ..io.scenarios import load_scenario
 
-        from .optimal import METHODS
+        from ..studies.optimal import METHODS
 
         if out.exists() and not out.is_dir():
             raise SosmcError(f"--out '{out}' exists and is not a folder")
@@ -185,8 +187,8 @@ def register(app: typer.Typer) -> None:
                 results.append(res)
                 figure(res, out / f"frontier_{scn.name}.png")
                 if tune_delta:
-                    from .simulate import simulate
-                    from .tune import tune
+                    from ..studies.run import simulate
+                    from ..studies.tune import tune
 
                     say(f"{scn.name}: tuning delta")
                     target = simulate(scn, "sosmc", record=False).metrics["path_error_avg_mm"]
@@ -228,8 +230,8 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", "-o", help="the tuned scenario (.toml)"),
     ) -> None:
         """Per-input delta of least effort meeting the error bounds (batched pattern search, fresh re-check)."""
-        from .scenario import load_scenario
-        from .tune import tune as run_tune
+        from ..io.scenarios import load_scenario
+        from ..studies.tune import tune as run_tune
 
         if out.suffix != ".toml":
             raise SosmcError(f"--out '{out}' should end in .toml")

@@ -53,14 +53,15 @@ from typing import Callable
 import jax
 import numpy as np
 
-from . import components as C
-from . import integrate
-from ._jax import jnp
-from .control.smc import smc_force
-from .errors import ConfigError, DivergenceError
-from .plant import nominal_derivative, plant_derivative
-from .reference import RefPoint, reference_point
-from .simulate import closed_loop, tracking_errors
+from ...model import _components as C
+from ...sim import integrators as integrate
+from ..._jax import jnp
+from ...control.smc import smc_force
+from ...errors import ConfigError, DivergenceError
+from ...model.plant import nominal_derivative, plant_derivative
+from ...model.reference import RefPoint, reference_point
+from ...sim.loop import closed_loop
+from ...sim.metrics import tracking_errors
 
 
 # --------------------------------------------------------------------------- the discrete problem
@@ -420,7 +421,7 @@ class OptimalResult:
 
 
 def _problem(scn, dt: float, control_dt: float, q_scale: float, u_scale: float, Q=None, U=None):
-    from .scenario import check_multiple
+    from ...sim.loop import check_multiple
 
     if not dt > 0 or not control_dt > 0:
         raise ConfigError(f"dt and control_dt must be > 0 (got {dt:g}, {control_dt:g})")
@@ -682,7 +683,7 @@ def result_dataset(res: OptimalResult, scn):
 
     veh = scn.vehicle
     n = veh.n_free
-    from .vehicle import ETA_NAMES, NU_NAMES
+    from ...model.terms import ETA_NAMES, NU_NAMES
 
     names = [NU_NAMES[i] for i in veh.free] + [ETA_NAMES[i] for i in veh.free]
     tc = np.arange(res.F.shape[0]) * res.control_dt

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from ._jax import jnp
-from .metrics import METRICS
-from .plant import excitation
-from .scenario import atomic_write
-from .vehicle import ETA_NAMES, ETA_UNITS, NU_NAMES, NU_UNITS
+from .._jax import jnp
+from ..sim.metrics import METRICS
+from ..model.plant import excitation
+from .files import atomic_write
+from ..model.terms import ETA_NAMES, ETA_UNITS, NU_NAMES, NU_UNITS
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 

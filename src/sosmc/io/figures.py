@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..scenario import atomic_write  # noqa: E402
+from .files import atomic_write  # noqa: E402
 
 SMC, SOSMC, DESIRED = "tab:red", "tab:blue", "black"
 

@@ -3,7 +3,7 @@
 The whole run is one ``jax.lax.scan``; the control is computed at the start of each
 step and held over it (zero-order hold). The controller's own state (the windowed
 SOSMC costate) and the running metrics travel in the scan carry, so a run is a pure
-function of its inputs and batches with ``vmap`` (see :mod:`sosmc.batch`).
+function of its inputs and batches with ``vmap`` (see :mod:`sosmc.sim.batch`).
 """
 
 from __future__ import annotations
@@ -15,15 +15,16 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from . import components as C
-from ._jax import jnp
-from .control.smc import Controller, smc_force
-from .control.sosmc import costate_rhs, hamiltonian_gradient, prediction_steps, receding_costate, sosmc_force
-from .errors import DivergenceError
-from .integrate import rk4
-from .plant import Uncertainty, plant_derivative
-from .reference import RefPoint, Reference, reference_point
-from .vehicle import Vehicle
+from ..model import _components as C
+from .._jax import jnp
+from ..control.smc import Controller, smc_force
+from ..control.sosmc import costate_rhs, hamiltonian_gradient, prediction_steps, receding_costate, sosmc_force
+from ..errors import ConfigError
+from ..model.plant import Uncertainty, plant_derivative
+from ..model.reference import RefPoint, Reference, reference_point
+from ..model.vehicle import Vehicle
+from .integrators import rk4
+from .metrics import tracking_errors
 
 THETA_LIMIT_DEG = 89.0
 
@@ -67,16 +68,6 @@ class Outcome(NamedTuple):
     failed: jax.Array
     fail_step: jax.Array
     records: dict | None
-
-
-def tracking_errors(veh: Vehicle, x, rp: RefPoint):
-    """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (§8)."""
-    n = veh.n_free
-    eta, eta_d = C.full(veh, x[n:]), C.full(veh, rp.eta)
-    d = [C.sub(eta[i], eta_d[i]) for i in range(3)]
-    dpsi = C.sub(eta[5], eta_d[5])
-    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
-    return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
 
 
 def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoint, t, ahead=None) -> ControlOut:
@@ -253,106 +244,14 @@ def divergence_message(veh: Vehicle, x, t: float) -> str:
     )
 
 
-# --------------------------------------------------------------------------- the user-level run
-class Run:
-    """One simulated closed loop: its settings, metrics and (optionally) the recorded time series."""
-
-    def __init__(self, scenario, controller: str, costate: str | None, uncertainty: str, seed: int,
-                 dt: float, t_final: float, outcome: Outcome, record_every: int):
-        self.scenario = scenario
-        self.controller = controller
-        self.costate = costate
-        self.uncertainty = uncertainty
-        self.seed = seed
-        self.dt = dt
-        self.t_final = t_final
-        self.outcome = outcome
-        self.record_every = record_every
-        from .metrics import scalar_metrics
-
-        self.metrics = scalar_metrics(outcome.metrics)
-        self.effort_input = np.asarray(outcome.metrics["effort_input"])
-        veh = scenario.vehicle
-        n = veh.n_free
-        xf = jnp.asarray(outcome.x_final)
-        self.final_nu = np.asarray(veh.expand(xf[:n]))
-        self.final_eta = np.asarray(veh.expand(xf[n:]))
-
-    def dataset(self):
-        """The recorded time series as an xarray Dataset with units and every setting as attributes."""
-        from .results import run_dataset
-
-        return run_dataset(self)
-
-    def to_netcdf(self, path) -> None:
-        from .results import write_netcdf
-
-        write_netcdf(self.dataset(), path)
+def check_multiple(value: float, dt: float, name: str) -> None:
+    for v, nm in ((value, name), (dt, "dt")):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
+    k = value / dt
+    if not math.isfinite(k) or k > 1e9:
+        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of dt = {dt:g}; use a larger dt or a shorter run")
+    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+        raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of dt = {dt:g}")
 
 
-class Plan(NamedTuple):
-    """A simulation fully specified: the scenario with its overrides applied and the closed_loop call."""
-
-    scenario: object
-    controller: str
-    costate: str | None
-    args: tuple
-    kwargs: dict
-
-    def compile(self):
-        """Compile ahead of time; this fills the jit cache, so :func:`execute` then only runs."""
-        return closed_loop.lower(*self.args, **self.kwargs).compile()
-
-
-def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
-         seed: int | None = None, dt: float | None = None, t_final: float | None = None,
-         record: bool = True, record_every: int = 1) -> Plan:
-    """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
-    from .errors import ConfigError
-    from .scenario import check_multiple, load_scenario
-
-    scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    if dt is not None:
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ConfigError(f"dt must be a finite number > 0 (got {dt})")
-        scn = scn.replace(dt=float(dt))
-    if t_final is not None:
-        if not (t_final > 0 and math.isfinite(t_final)):
-            raise ConfigError(f"t_final must be a finite number > 0 (got {t_final})")
-        scn = scn.replace(t_final=float(t_final))
-    check_multiple(scn.t_final, scn.dt, "t_final")
-    if uncertainty is not None or seed is not None:
-        scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else int(seed))
-    ctrl = scn.controller(controller, costate)
-    control_every = 1
-    if scn.control_dt is not None:
-        check_multiple(scn.control_dt, scn.dt, "control_dt")
-        control_every = int(round(scn.control_dt / scn.dt))
-    n_steps = scn.n_steps
-    if record and n_steps % record_every:
-        raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
-    args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
-    kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record)
-    return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
-
-
-def execute(p: Plan) -> Run:
-    """Run a :class:`Plan`; a diverged run raises :class:`~sosmc.errors.DivergenceError`."""
-    scn = p.scenario
-    out = closed_loop(*p.args, **p.kwargs)
-    if bool(out.failed):
-        k = int(out.fail_step)
-        raise DivergenceError(divergence_message(scn.vehicle, out.x_final, k * scn.dt))
-    return Run(scn, p.controller, p.costate, scn.uncertainty, scn.seed, scn.dt, scn.t_final, out,
-               p.kwargs["record_every"])
-
-
-def simulate(scenario, controller: str = "sosmc", **options) -> Run:
-    """Simulate a scenario (a :class:`~sosmc.scenario.Scenario` or its name/path) with SMC or SOSMC.
-
-    Options: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
-    with ``seed``), ``dt`` and ``t_final`` (s), ``record`` (keep the time series, default True)
-    and ``record_every``. Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
-    non-finite or |theta| reaches 89 deg.
-    """
-    return execute(plan(scenario, controller, **options))

@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .errors import SosmcError
+from ..errors import SosmcError
 
 app = typer.Typer(
     add_completion=False,
@@ -52,7 +52,7 @@ def user_errors(fn):
 
 
 def metrics_table(title: str, columns: dict[str, dict]) -> Table:
-    from .metrics import METRICS
+    from ..sim.metrics import METRICS
 
     table = Table(title=title)
     table.add_column("metric")
@@ -68,7 +68,7 @@ def metrics_table(title: str, columns: dict[str, dict]) -> Table:
 @user_errors
 def scenarios() -> None:
     """List the built-in scenarios with a one-line description."""
-    from .scenario import builtin_names, load_scenario
+    from ..io.scenarios import builtin_names, load_scenario
 
     for name in builtin_names():
         console.print(f"[bold]{name:<18}[/bold] {load_scenario(name).description}", highlight=False)
@@ -87,8 +87,8 @@ def run(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the time series to this netCDF file"),
 ) -> None:
     """Simulate one scenario, print its metrics and optionally write the time series (netCDF)."""
-    from .scenario import load_scenario
-    from .simulate import simulate
+    from ..io.scenarios import load_scenario
+    from ..studies.run import simulate
 
     for value, name in ((dt, "--dt"), (t_final, "--t-final")):
         if value is not None and not (value > 0 and math.isfinite(value)):
@@ -127,7 +127,7 @@ def reproduce(
     """Run the paper's five scenarios with SMC and SOSMC; write summary.json, figures and the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .reproduce import reproduce as run_all
+    from ..studies.reproduce import reproduce as run_all
 
     if out.exists() and not out.is_dir():
         raise SosmcError(f"--out '{out}' exists and is not a folder")
@@ -152,12 +152,12 @@ def reproduce(
 
 
 # `sosmc montecarlo` (issue 3) lives in montecarlo.py
-from .montecarlo import register_cli as _register_montecarlo  # noqa: E402
+from ..studies.montecarlo import register_cli as _register_montecarlo  # noqa: E402
 
 _register_montecarlo(app)
 
 
-from .cli_study import register as _register_study  # noqa: E402
+from .study import register as _register_study  # noqa: E402
 
 _register_study(app)
 

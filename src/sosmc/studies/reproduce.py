@@ -12,10 +12,11 @@ from typing import Callable
 import jax
 import numpy as np
 
-from . import __version__
-from .metrics import METRICS, effort_improvement
-from .scenario import PAPER_SCENARIOS, atomic_write_text, load_scenario
-from .simulate import Plan, execute, plan
+from .. import __version__
+from ..sim.metrics import METRICS, effort_improvement
+from ..io.scenarios import PAPER_SCENARIOS, load_scenario
+from ..io.files import atomic_write_text
+from .run import Plan, execute, plan
 
 FIGURE_RECORD_DT = 0.05  # s between recorded samples for the figures (metrics use every step)
 
@@ -70,8 +71,8 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
     The distinct configurations are compiled on ``workers`` threads first, then the runs execute.
     ``progress(done, total, label)`` is called as each step finishes.
     """
-    from .report.figures import paper_figures
-    from .report.report import write_report
+    from ..io.figures import paper_figures
+    from ..io.report import write_report
 
     out = Path(out)
     tell = progress or (lambda _done, _total, _label: None)

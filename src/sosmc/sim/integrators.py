@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax
 
-from ._jax import jnp
+from .._jax import jnp
 
 
 def rk4(fun, y, h, stage_args):

@@ -1,6 +1,6 @@
 """The model of SPEC §1-3 written component by component, for the compiled loop.
 
-:mod:`sosmc.vehicle` states the Fossen terms in textbook matrix form; this module computes
+:mod:`sosmc.model.terms` states the Fossen terms in textbook matrix form; this module computes
 the same quantities with every vector a list of its 6 components and every matrix a list of
 lists. A locked DOF's component is the Python number ``0.0``, so the terms it multiplies
 vanish while tracing instead of being computed as zeros. Why: a closed-loop step is a few
@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from ._jax import jnp
+from .._jax import jnp
 
 
 # --------------------------------------------------------------------------- static-aware arithmetic

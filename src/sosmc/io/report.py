@@ -7,8 +7,8 @@ import html
 import math
 from pathlib import Path
 
-from ..metrics import METRICS
-from ..scenario import atomic_write_text
+from ..sim.metrics import METRICS
+from .files import atomic_write_text
 
 LABELS = {
     "effort_improvement_pct": ("effort improvement (Eq. 27)", "%"),

@@ -1,7 +1,7 @@
 """Batched closed loops: B runs as one compiled, vectorised computation (``vmap`` of
-:func:`sosmc.simulate.closed_loop`).
+:func:`sosmc.sim.loop.closed_loop`).
 
-The runs may differ in the plant (an :class:`~sosmc.plant.Uncertainty` per run), the
+The runs may differ in the plant (an :class:`~sosmc.model.plant.Uncertainty` per run), the
 initial state, the gains (``lam``, ``delta``, ``gamma``, ``S1``, ``S2`` and the rest of the
 :class:`~sosmc.control.Controller` arrays) or the reference parameters (lane width,
 spacing, depth, speeds). Each of the four inputs is either shared by every run or carries
@@ -21,13 +21,13 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 import jax
 import numpy as np
 
-from ._jax import jnp
-from .control.smc import Controller, prepare
-from .errors import ConfigError
-from .plant import Uncertainty, with_common_pattern
-from .reference import Reference
-from .simulate import closed_loop
-from .vehicle import Vehicle
+from .._jax import jnp
+from ..control.smc import Controller, prepare
+from ..errors import ConfigError
+from ..model.plant import Uncertainty, with_common_pattern
+from ..model.reference import Reference
+from .loop import closed_loop
+from ..model.vehicle import Vehicle
 
 INPUTS = ("unc", "ref", "ctrl", "x0")
 MODES = ("metrics", "trajectory")
@@ -156,7 +156,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    control_every: int = 1, chunk_size: int | None = None,
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None) -> BatchResult:
-    """Simulate B closed loops at once; each result equals :func:`~sosmc.simulate.closed_loop` on that run's inputs.
+    """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
     ``x0``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`). Runs are
@@ -207,13 +207,13 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
 def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None, uncertainties: Uncertainty | None = None,
                    x0=None, gains: dict | None = None, reference_params=None, t_final: float | None = None,
                    dt: float | None = None, **kwargs) -> BatchResult:
-    """Batch the runs of one :class:`~sosmc.scenario.Scenario`, varying any of plant, x0, gains, reference.
+    """Batch the runs of one :class:`~sosmc.io.scenarios.Scenario`, varying any of plant, x0, gains, reference.
 
     ``uncertainties``: a batched Uncertainty (e.g. ``jax.vmap(draw_random)``); ``x0``: (B, 2n);
     ``gains``: per-run arrays for :func:`with_gains`; ``reference_params``: (B, 3). What is not
     given is the scenario's own. Other keywords go to :func:`simulate_batch`.
     """
-    from .scenario import check_multiple
+    from .loop import check_multiple
 
     dt = float(dt if dt is not None else scn.dt)
     t_final = float(t_final if t_final is not None else scn.t_final)

@@ -7,22 +7,25 @@ writes; ``Scenario.to_toml`` writes one back (``sosmc tune`` uses it).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._jax import jnp
-from .config import Table, diagonal_or_matrix, read_toml
-from .control.smc import COSTATE_MODES, CONTROLLER_KINDS, SURFACES, Controller, prepare
-from .errors import ConfigError
-from .plant import UNCERTAINTY_KINDS, Uncertainty, named_uncertainty
-from .reference import Reference, eta_d, reference_from_table, reference_to_dict
-from .vehicle import Vehicle, load_vehicle
+from .._jax import jnp
+from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SURFACES, Controller, prepare
+from ..errors import ConfigError
+from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
+from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_reference, eta_d, heading_reference,
+                               lawnmower_reference)
+from ..model.vehicle import Vehicle
+from ..sim.loop import check_multiple
+from .files import atomic_write_text
+from .toml import Table, diagonal_or_matrix, read_toml
+from .uncertainty import named_uncertainty
+from .vehicles import load_vehicle
 
 PAPER_SCENARIOS = ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20")
 
@@ -244,17 +247,6 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     return scn
 
 
-def check_multiple(value: float, dt: float, name: str) -> None:
-    for v, nm in ((value, name), (dt, "dt")):
-        if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
-    k = value / dt
-    if not math.isfinite(k) or k > 1e9:
-        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of dt = {dt:g}; use a larger dt or a shorter run")
-    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
-        raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of dt = {dt:g}")
-
-
 def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
     m = vehicle.B.shape[1]
     lam = t.vector("lambda", 6, positive=False, nonnegative=True)
@@ -306,23 +298,30 @@ def dumps_toml(d: dict, prefix: str = "") -> str:
     return out.strip() + "\n" if not prefix else out.strip()
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write(path, lambda p: Path(p).write_text(text))
+# --------------------------------------------------------------------------- the [reference] table
+def reference_from_table(t: Table) -> Reference:
+    """Build a Reference from a scenario's [reference] table."""
+    kind = t.string("kind", choices=REFERENCE_KINDS)
+    if kind == "depth":
+        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), t.number("pitch_deg", 20.0))
+    elif kind == "heading":
+        ref = heading_reference(t.number("x_speed", 0.25), t.number("y_speed", 0.144), t.number("yaw_deg", 30.0))
+    else:
+        ref = lawnmower_reference(
+            t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True),
+            t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
+            int(t.number("terms", 100, positive=True, integer=True)),
+        )
+    t.finish()
+    return ref
 
 
-def atomic_write(path: str | Path, writer) -> None:
-    """Write via a temporary file in the same folder and rename, so a reader never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        writer(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def reference_to_dict(ref: Reference) -> dict:
+    """The inverse of reference_from_table (for writing scenario files)."""
+    p = [float(v) for v in np.asarray(ref.params)]
+    if ref.kind == "depth":
+        return {"kind": "depth", "surge_speed": p[0], "heave_speed": p[1], "pitch_deg": float(np.degrees(p[2]))}
+    if ref.kind == "heading":
+        return {"kind": "heading", "x_speed": p[0], "y_speed": p[1], "yaw_deg": float(np.degrees(p[2]))}
+    return {"kind": "lawnmower", "width": p[0], "spacing": p[1], "depth": p[2], "yaw": ref.yaw,
+            "terms": int(ref.yaw_coeffs.shape[0])}

@@ -6,7 +6,7 @@ Families, all evaluated on the scenario's (uncertain) plant:
 - ``sosmc_<costate>``: the SOSMC of Eq. 26 with the paper's delta scaled, for each costate mode
   (SPEC §6; scale 0 is SMC exactly);
 - ``smc_nominal``, ``sosmc_windowed_nominal``: the same two sweeps on the nominal plant;
-- ``optimal``: the SPEC §7 optimum for Q scaled against U (:mod:`sosmc.optimal`), tracked on the
+- ``optimal``: the SPEC §7 optimum for Q scaled against U (:mod:`sosmc.studies.optimal`), tracked on the
   plant by SMC on the residual; ``optimal_nominal`` is the same history on the nominal model
   (open loop, the model it was optimised on).
 
@@ -32,11 +32,13 @@ from typing import Callable
 import jax
 import numpy as np
 
-from .batch import simulate_batch, stack
-from .errors import ConfigError
-from .reference import RefPoint
-from .scenario import Scenario, atomic_write, check_multiple
-from .simulate import tracking_errors
+from ..sim.batch import simulate_batch, stack
+from ..errors import ConfigError
+from ..model.reference import RefPoint
+from ..io.scenarios import Scenario
+from ..io.files import atomic_write
+from ..sim.loop import check_multiple
+from ..sim.metrics import tracking_errors
 
 DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
 DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
@@ -113,7 +115,7 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
              q_scales=DEFAULT_Q_SCALES, opt_dt: float = 0.1, opt_method: str = "ddp", opt_maxiter: int | None = None,
              opt_polish: int = 0, progress: Callable[[str], None] | None = None) -> FrontierResult:
     """All frontier families of one scenario (see the module docstring); ``dt`` for SMC/SOSMC, ``opt_dt``
-    for the optimum (RK4 step and control grid), solved by ``opt_method`` (:func:`sosmc.optimal.optimal`) with at
+    for the optimum (RK4 step and control grid), solved by ``opt_method`` (:func:`sosmc.studies.optimal.optimal`) with at
     most ``opt_maxiter`` iterations per Q scale (``opt_polish``: L-BFGS only)."""
     import pandas as pd
 

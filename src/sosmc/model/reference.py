@@ -14,10 +14,9 @@ import jax
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
-from . import components as C
-from ._jax import jnp
-from .config import Table
-from .errors import ConfigError
+from .._jax import jnp
+from ..errors import ConfigError
+from . import _components as C
 from .vehicle import Vehicle
 
 REFERENCE_KINDS = ("depth", "heading", "lawnmower")
@@ -165,31 +164,3 @@ def reference_point(veh: Vehicle, ref: Reference, t) -> RefPoint:
     t = jnp.asarray(t, dtype=float)
     (nu, (eta, eta_dot)), (nu_dot, _) = jax.jvp(lambda s: _nu_d(veh, ref, s), (t,), (jnp.ones_like(t),))
     return RefPoint(veh.reduce(eta), veh.reduce(eta_dot), nu, nu_dot)
-
-
-def reference_from_table(t: Table) -> Reference:
-    """Build a Reference from a scenario's [reference] table."""
-    kind = t.string("kind", choices=REFERENCE_KINDS)
-    if kind == "depth":
-        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), t.number("pitch_deg", 20.0))
-    elif kind == "heading":
-        ref = heading_reference(t.number("x_speed", 0.25), t.number("y_speed", 0.144), t.number("yaw_deg", 30.0))
-    else:
-        ref = lawnmower_reference(
-            t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True),
-            t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
-            int(t.number("terms", 100, positive=True, integer=True)),
-        )
-    t.finish()
-    return ref
-
-
-def reference_to_dict(ref: Reference) -> dict:
-    """The inverse of reference_from_table (for writing scenario files)."""
-    p = [float(v) for v in np.asarray(ref.params)]
-    if ref.kind == "depth":
-        return {"kind": "depth", "surge_speed": p[0], "heave_speed": p[1], "pitch_deg": float(np.degrees(p[2]))}
-    if ref.kind == "heading":
-        return {"kind": "heading", "x_speed": p[0], "y_speed": p[1], "yaw_deg": float(np.degrees(p[2]))}
-    return {"kind": "lawnmower", "width": p[0], "spacing": p[1], "depth": p[2], "yaw": ref.yaw,
-            "terms": int(ref.yaw_coeffs.shape[0])}
