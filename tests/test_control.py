@@ -9,7 +9,7 @@ from sosmc._jax import jnp
 from sosmc.control.sosmc import costate_rhs, hamiltonian, hamiltonian_gradient
 from sosmc.model.plant import nominal_derivative
 from sosmc.model.reference import reference_point
-from sosmc.sim.loop import closed_loop
+from sosmc.sim.loop import closed_loop, context_at
 
 rng = np.random.default_rng(1)
 
@@ -105,7 +105,7 @@ def test_windowed_costate_resets_every_window():
 
 def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate():
     """One prediction step: P(t) = h/2 [Q e(t+h) + Q e(t) + h A(t)' Q e(t+h)] with P(t + h) = 0 (Eq. 24)."""
-    from sosmc.control.sosmc import rk4_step
+    from sosmc.sim.integrators import rk4
 
     scn = sosmc.load_scenario("heading")
     veh = scn.vehicle
@@ -115,12 +115,12 @@ def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate
     t = 1.0
     rp0, rp1 = reference_point(veh, scn.reference, t), reference_point(veh, scn.reference, t + h)
     f = sosmc.smc_force(veh, ctrl, x0, rp0).f
-    x1 = rk4_step(lambda s, z: nominal_derivative(veh, z, f), t, x0, h)
+    x1 = rk4(lambda z, _: nominal_derivative(veh, z, f), x0, h, (t, t + h / 2, t + h))
     Q = np.asarray(ctrl.Q)
     e0, e1 = np.asarray(x0 - rp0.x), np.asarray(x1 - rp1.x)
     A0 = np.asarray(jax.jacfwd(lambda z: nominal_derivative(veh, z, jnp.zeros(5), smooth=True))(x0))
     expected = 0.5 * h * (Q @ e1 + Q @ e0 + h * A0.T @ (Q @ e1))
-    P = sosmc.receding_costate(veh, ctrl, scn.reference, x0, t)
+    P = sosmc.receding_costate(veh, ctrl, x0, context_at(veh, scn.reference, ctrl, t))
     np.testing.assert_allclose(np.asarray(P), expected, rtol=1e-9, atol=1e-12)
     assert np.linalg.norm(expected) > 0
 
@@ -150,5 +150,5 @@ def test_receding_costate_over_several_prediction_steps_matches_a_plain_loop():
     for k in range(K - 1, -1, -1):
         g1 = g(k + 1, P)
         P = P + h / 2 * (g1 + g(k, P + h * g1))
-    np.testing.assert_allclose(np.asarray(sosmc.receding_costate(veh, ctrl, scn.reference, x0, t)), P,
+    np.testing.assert_allclose(np.asarray(sosmc.receding_costate(veh, ctrl, x0, context_at(veh, scn.reference, ctrl, t))), P,
                                rtol=1e-8, atol=1e-12)

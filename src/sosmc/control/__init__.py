@@ -1,9 +1,11 @@
-"""Controllers: the sliding mode controller (SMC, §3.1) and its energy sub-optimal step (SOSMC, §3.2)."""
+"""Controllers behind one protocol (:mod:`.protocol`): SMC (§3.1), SOSMC (§3.2) and the optimum tracker."""
 
-from .smc import Controller, SMCParts, prepare, sliding_surface, smc_force, switching
-from .sosmc import costate_rhs, hamiltonian, hamiltonian_gradient, receding_costate, sosmc_force
+from .protocol import Context, Controller, Output
+from .smc import SMC, SMCParts, prepare, sliding_surface, smc_force, switching
+from .sosmc import SOSMC, costate_rhs, hamiltonian, hamiltonian_gradient, receding_costate, sosmc_force
+from .tracker import Tracker
 
 __all__ = [
-    "Controller", "SMCParts", "prepare", "sliding_surface", "smc_force", "switching",
-    "costate_rhs", "hamiltonian", "hamiltonian_gradient", "receding_costate", "sosmc_force",
+    "Context", "Controller", "Output", "SMC", "SMCParts", "prepare", "sliding_surface", "smc_force", "switching",
+    "SOSMC", "costate_rhs", "hamiltonian", "hamiltonian_gradient", "receding_costate", "sosmc_force", "Tracker",
 ]

@@ -2,38 +2,116 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 
-from ..model import _components as C
 from .._jax import jnp
-from ..sim.integrators import rk4
+from ..model.ops import matvec
 from ..model.plant import nominal_derivative
-from ..model.reference import Reference, reference_point
 from ..model.vehicle import Vehicle
-from .smc import Controller, smc_force
+from .protocol import Context, Output
+from .smc import SMC, smc_force
 
 
-def hamiltonian(veh: Vehicle, ctrl: Controller, x, f, P, x_d):
+@dataclasses.dataclass(frozen=True)
+class SOSMC:
+    """SOSMC on the free DOFs: the SMC ``smc`` plus the step ``delta`` (m) of Eq. 26 and the cost weights
+    ``Q`` (2n x 2n), ``U`` (m x m) of Eq. 20 (a pytree; gains batchable with vmap).
+
+    The costate P of Eq. 24 is obtained by the static ``costate`` mode (SPEC §6):
+
+    - ``windowed``: P is the controller's state, integrated forward beside the plant from 0 and
+      reset to 0 every ``window`` seconds;
+    - ``receding``: P(t) from P(t + ``horizon``) = 0 on a prediction of the nominal closed loop
+      under SMC at ``prediction_dt`` (the loop's own step, ``Context.predict``);
+    - ``none``: P = 0, so f = (I - delta U) f_SMC.
+    """
+
+    smc: SMC
+    delta: jax.Array
+    Q: jax.Array
+    U: jax.Array
+    costate: str = dataclasses.field(default="windowed", metadata=dict(static=True))
+    window: float = dataclasses.field(default=1.0, metadata=dict(static=True))
+    horizon: float = dataclasses.field(default=2.0, metadata=dict(static=True))
+    prediction_dt: float = dataclasses.field(default=0.1, metadata=dict(static=True))
+
+    kind = "sosmc"
+    GAINS = SMC.GAINS + ("delta", "Q", "U")
+
+    # the SMC's gains, read through
+    S1 = property(lambda self: self.smc.S1)
+    S2 = property(lambda self: self.smc.S2)
+    lam = property(lambda self: self.smc.lam)
+    gamma = property(lambda self: self.smc.gamma)
+    A = property(lambda self: self.smc.A)
+    K = property(lambda self: self.smc.K)
+    Minv = property(lambda self: self.smc.Minv)
+    surface = property(lambda self: self.smc.surface)
+
+    def replace(self, **changes) -> "SOSMC":
+        """A copy with some fields changed; the SMC's own fields (lam, S1, A, ...) are passed to ``smc``."""
+        inner = {k: changes.pop(k) for k in list(changes) if k in _SMC_FIELDS}
+        if inner:
+            changes["smc"] = changes.get("smc", self.smc).replace(**inner)
+        return dataclasses.replace(self, **changes)
+
+    # -- the controller protocol (sosmc.control.protocol)
+    @property
+    def lookahead(self):
+        return (prediction_steps(self), self.prediction_dt) if self.costate == "receding" else None
+
+    def init(self, veh, x0):
+        return jnp.zeros_like(x0) if self.costate == "windowed" else ()
+
+    def output(self, veh, ctx: Context, x, state) -> Output:
+        parts = smc_force(veh, self.smc, x, ctx.rp)
+        if self.costate == "windowed":
+            P = state
+        elif self.costate == "receding":
+            P = receding_costate(veh, self, x, ctx)
+        else:
+            P = jnp.zeros_like(x)
+        f = sosmc_force(parts.f, hamiltonian_gradient(veh, self, parts.f, P), self.delta)
+        return Output(f, parts.f1, parts.f2, parts.f3, parts.sigma, P)
+
+    def rate(self, veh, x, state, x_d):
+        return costate_rhs(veh, self, x, x_d, state) if self.costate == "windowed" else None
+
+    def update(self, veh, state, k, dt):
+        """The windowed costate restarts from 0 at every multiple of the window (k steps done)."""
+        if self.costate != "windowed":
+            return state
+        w_steps = max(1, int(round(self.window / dt)))
+        return jnp.where(k % w_steps == 0, jnp.zeros_like(state), state)
+
+
+_SMC_FIELDS = {f.name for f in dataclasses.fields(SMC)}
+jax.tree_util.register_dataclass(SOSMC, data_fields=["smc", "delta", "Q", "U"],
+                                 meta_fields=["costate", "window", "horizon", "prediction_dt"])
+
+
+def hamiltonian(veh: Vehicle, ctrl: SOSMC, x, f, P, x_d):
     """H = 1/2 f'Uf + 1/2 (x - x_d)'Q(x - x_d) + P' F(x, f), F with the smoothed drag D_mod (Eq. 22)."""
     e = x - x_d
     return 0.5 * f @ ctrl.U @ f + 0.5 * e @ ctrl.Q @ e + P @ nominal_derivative(veh, x, f, smooth=True)
 
 
-def hamiltonian_gradient(veh: Vehicle, ctrl: Controller, f, P):
-    """dH/df = U f + B' M^-T P1 (Eq. 25); ``ctrl`` must come from ``prepare`` (it holds M_r^-1)."""
+def hamiltonian_gradient(veh: Vehicle, ctrl: SOSMC, f, P):
+    """dH/df = U f + B' M^-T P1 (Eq. 25); ``ctrl`` must be prepared (its SMC holds M_r^-1)."""
     n = veh.n_free
-    Minv_T_P1 = C.mv(ctrl.Minv.T, C.comps(P[:n]))
-    return C.stack(C.vadd(C.mv(ctrl.U, C.comps(f)), C.mv(veh.B_r.T, Minv_T_P1)), f[0])
+    return matvec(ctrl.U, f) + matvec(veh.B_r.T, matvec(ctrl.Minv.T, P[:n]))
 
 
-def costate_rhs(veh: Vehicle, ctrl: Controller, x, x_d, P):
+def costate_rhs(veh: Vehicle, ctrl: SOSMC, x, x_d, P):
     """P' = -dH/dx = -Q (x - x_d) - (dF/dx)' P with f held fixed (Eq. 24); (dF/dx)' P by reverse-mode AD.
 
     F is affine in f with a constant input matrix, so dF/dx does not depend on f.
     """
     f0 = jnp.zeros(veh.B.shape[1])
     _, vjp = jax.vjp(lambda y: nominal_derivative(veh, y, f0, smooth=True), x)
-    return -C.stack(C.mv(ctrl.Q, C.comps(x - x_d)), x[0]) - vjp(P)[0]
+    return -matvec(ctrl.Q, x - x_d) - vjp(P)[0]
 
 
 def sosmc_force(f_smc, grad, delta):
@@ -41,40 +119,20 @@ def sosmc_force(f_smc, grad, delta):
     return f_smc - delta * grad
 
 
-def rk4_step(fun, t, y, h):
-    """One classical Runge-Kutta step of y' = fun(t, y) (:func:`sosmc.sim.integrators.rk4`)."""
-    t = jnp.asarray(t, dtype=float)
-    return rk4(lambda yy, tt: fun(tt, yy), y, h, (t, t + 0.5 * h, t + h))
-
-
-def prediction_steps(ctrl: Controller) -> int:
+def prediction_steps(ctrl: SOSMC) -> int:
     """K = T_h / prediction_dt, the number of prediction steps of the receding costate."""
     return max(1, int(round(ctrl.horizon / ctrl.prediction_dt)))
 
 
-def receding_costate(veh: Vehicle, ctrl: Controller, ref: Reference, x, t, ahead=None):
+def receding_costate(veh: Vehicle, ctrl: SOSMC, x, ctx: Context):
     """P(t) from the boundary condition P(t + T_h) = 0 (SPEC §6, ``receding``).
 
-    Predicts the nominal closed loop under SMC over [t, t + T_h] with RK4 at
-    ``prediction_dt``, then integrates the costate equation (Eq. 24) backward from
-    P(t + T_h) = 0 with Heun's method on the predicted grid. ``ahead(k)``, if given, is the
-    reference at t + k prediction_dt (e.g. read from a table); otherwise it is evaluated.
+    The loop predicts the nominal closed loop under SMC over [t, t + T_h] at ``prediction_dt``
+    (``ctx.predict``, its own RK4 step); the costate equation (Eq. 24) is then integrated
+    backward from P(t + T_h) = 0 with Heun's method on the predicted grid.
     """
     hp = ctrl.prediction_dt
-    K = prediction_steps(ctrl)
-    if ahead is None:
-        ahead = lambda k: reference_point(veh, ref, t + k * hp)  # noqa: E731
-
-    def forward(y, k):
-        tk = t + k * hp
-        rp = ahead(k)
-        f = smc_force(veh, ctrl, y, rp).f
-        y_next = rk4_step(lambda s, z: nominal_derivative(veh, z, f), tk, y, hp)
-        return y_next, (y, rp.x)
-
-    y_end, (ys, xds) = jax.lax.scan(forward, x, jnp.arange(K))
-    ys = jnp.concatenate([ys, y_end[None]], axis=0)
-    xds = jnp.concatenate([xds, ahead(K).x[None]], axis=0)
+    ys, xds = ctx.predict(ctrl.smc, x, prediction_steps(ctrl), hp, ctx.ahead)
 
     def backward(P, k):
         # dP/d(-t) = -P' : step from node k+1 back to node k
@@ -82,5 +140,5 @@ def receding_costate(veh: Vehicle, ctrl: Controller, ref: Reference, x, t, ahead
         g0 = -costate_rhs(veh, ctrl, ys[k], xds[k], P + hp * g1)
         return P + 0.5 * hp * (g1 + g0), None
 
-    P0, _ = jax.lax.scan(backward, jnp.zeros_like(x), jnp.arange(K - 1, -1, -1))
+    P0, _ = jax.lax.scan(backward, jnp.zeros_like(x), jnp.arange(ys.shape[0] - 2, -1, -1))
     return P0

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from .._jax import jnp
-from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SURFACES, Controller, prepare
+from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SMC, SURFACES, prepare
+from ..control.sosmc import SOSMC
 from ..errors import ConfigError
 from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
 from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_reference, eta_d, heading_reference,
@@ -90,8 +91,8 @@ class Scenario:
     def n_steps(self) -> int:
         return int(round(self.t_final / self.dt))
 
-    def controller(self, kind: str = "sosmc", costate: str | None = None) -> Controller:
-        """The prepared controller on the free DOFs (gains of this scenario)."""
+    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC:
+        """The prepared controller on the free DOFs (gains of this scenario): ``smc`` or ``sosmc``."""
         if kind not in CONTROLLER_KINDS:
             raise ConfigError(f"unknown controller '{kind}'; choose one of {', '.join(CONTROLLER_KINDS)}")
         costate = costate or self.gains.costate
@@ -100,21 +101,28 @@ class Scenario:
         veh, g = self.vehicle, self.gains
         free = list(veh.free)
         m = veh.B.shape[1]
+        smc = prepare(veh, SMC(S1=jnp.asarray(g.S1[np.ix_(free, free)]), S2=jnp.asarray(g.S2[np.ix_(free, free)]),
+                               lam=jnp.asarray(np.asarray(g.lam)[free]), gamma=jnp.asarray(g.gamma),
+                               surface=g.surface))
+        if not np.all(np.isfinite(np.asarray(smc.A))):
+            raise ConfigError(f"scenario '{self.name}': S1 M^-1 B is singular; check 'controller.S1'")
+        if kind == "smc":
+            return smc
         delta = np.asarray(g.delta)
         delta = delta[free] if delta.size == 6 and m != 6 else delta
+        Q, U = self.cost_weights()
+        return SOSMC(smc=smc, delta=jnp.asarray(delta), Q=Q, U=U, costate=costate, window=g.window,
+                     horizon=g.horizon, prediction_dt=g.prediction_dt)
+
+    def cost_weights(self):
+        """(Q, U) of Eq. 20 on the free DOFs: Q (2n x 2n) on x = [nu; eta], U (m x m)."""
+        veh, g = self.vehicle, self.gains
+        free = list(veh.free)
+        m = veh.B.shape[1]
         xi = free + [6 + i for i in free]
         U = np.asarray(g.U, dtype=float)
         U = U * np.eye(m) if U.ndim == 0 else (np.diag(U) if U.ndim == 1 else U)
-        ctrl = Controller(
-            S1=jnp.asarray(g.S1[np.ix_(free, free)]), S2=jnp.asarray(g.S2[np.ix_(free, free)]),
-            lam=jnp.asarray(np.asarray(g.lam)[free]), gamma=jnp.asarray(g.gamma), delta=jnp.asarray(delta),
-            Q=jnp.asarray(np.asarray(g.Q)[np.ix_(xi, xi)]), U=jnp.asarray(U), kind=kind, costate=costate,
-            surface=g.surface, window=g.window, horizon=g.horizon, prediction_dt=g.prediction_dt,
-        )
-        ctrl = prepare(veh, ctrl)
-        if not np.all(np.isfinite(np.asarray(ctrl.A))):
-            raise ConfigError(f"scenario '{self.name}': S1 M^-1 B is singular; check 'controller.S1'")
-        return ctrl
+        return jnp.asarray(np.asarray(g.Q)[np.ix_(xi, xi)]), jnp.asarray(U)
 
     # -- files
     def to_dict(self) -> dict:

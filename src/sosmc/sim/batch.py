@@ -22,7 +22,8 @@ import jax
 import numpy as np
 
 from .._jax import jnp
-from ..control.smc import Controller, prepare
+from ..control.protocol import Controller
+from ..control.smc import prepare
 from ..errors import ConfigError
 from ..model.plant import Uncertainty, with_common_pattern
 from ..model.reference import Reference
@@ -75,13 +76,15 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
     ``Q``, ``U``. The other gains are broadcast; A = (S1 M^-1 B)^-1 and K (Eq. 17-19) are
     recomputed for every run.
     """
-    bad = set(gains) - {"lam", "delta", "gamma", "S1", "S2", "Q", "U"}
+    names = getattr(ctrl, "GAINS", ())
+    bad = set(gains) - set(names)
     if bad:
-        raise ConfigError(f"unknown gain(s) {sorted(bad)}; use lam, delta, gamma, S1, S2, Q or U")
+        raise ConfigError(f"unknown gain(s) {sorted(bad)} for {getattr(ctrl, 'kind', 'this controller')}; "
+                          f"use {', '.join(names)}")
     arrays = {k: jnp.asarray(v, dtype=float) for k, v in gains.items()}
     B = batch_size(arrays)
     fields = {}
-    for name in ("S1", "S2", "lam", "gamma", "delta", "Q", "U"):
+    for name in names:
         base = jnp.asarray(getattr(ctrl, name))
         v = arrays.get(name)
         if v is None:

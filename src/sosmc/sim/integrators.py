@@ -27,3 +27,35 @@ def rk4(fun, y, h, stage_args):
     zeros = tm(jnp.zeros_like, y)
     (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), ((coef[:, 0], coef[:, 1]), args))
     return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
+
+
+# Dormand-Prince 5(4), the 6 stages and 5th-order weights of Simulink's fixed-step ode5 (SPEC §11)
+ODE5_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0)
+ODE5_A = (
+    (),
+    (1 / 5,),
+    (3 / 40, 9 / 40),
+    (44 / 45, -56 / 15, 32 / 9),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+)
+ODE5_B = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
+
+
+def ode5(fun, y, h, stage_args):
+    """One fixed step of Dormand-Prince's 5th-order method (Simulink ode5) of y' = fun(y, arg) on a pytree.
+
+    ``stage_args``: the 6 arguments at t + c_i h, c = (0, 1/5, 3/10, 4/5, 8/9, 1) (:data:`ODE5_C`).
+    """
+    tm = jax.tree_util.tree_map
+    ks = []
+    for i, arg in enumerate(stage_args):
+        yi = y
+        for a, k in zip(ODE5_A[i], ks):
+            yi = tm(lambda p, q, a=a: p + (h * a) * q, yi, k)
+        ks.append(fun(yi, arg))
+    out = y
+    for b, k in zip(ODE5_B, ks):
+        if b:
+            out = tm(lambda p, q, b=b: p + (h * b) * q, out, k)
+    return out

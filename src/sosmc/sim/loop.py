@@ -1,29 +1,31 @@
-"""Closed-loop simulation: fixed-step RK4 compiled once per configuration (SPEC §10).
+"""The one closed loop: plant, reference and any controller of :mod:`sosmc.control`, compiled once (SPEC §10).
 
-The whole run is one ``jax.lax.scan``; the control is computed at the start of each
-step and held over it (zero-order hold). The controller's own state (the windowed
-SOSMC costate) and the running metrics travel in the scan carry, so a run is a pure
-function of its inputs and batches with ``vmap`` (see :mod:`sosmc.sim.batch`).
+The whole run is one ``jax.lax.scan`` of fixed steps. Each step evaluates the controller
+through its protocol (:mod:`sosmc.control.protocol`) at the start of the step and holds the
+force over it (zero-order hold), integrates the plant and the controller's own continuous
+state together with RK4, applies the controller's discrete update, and accumulates the §8
+metrics in the carry. A run is a pure function of its inputs and batches with ``vmap``
+(:mod:`sosmc.sim.batch`). The loop knows no controller by name.
 """
 
 from __future__ import annotations
 
 import math
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from ..model import _components as C
 from .._jax import jnp
-from ..control.smc import Controller, smc_force
-from ..control.sosmc import costate_rhs, hamiltonian_gradient, prediction_steps, receding_costate, sosmc_force
+from ..control.protocol import Context, Controller, Output
 from ..errors import ConfigError
-from ..model.plant import Uncertainty, plant_derivative
-from ..model.reference import RefPoint, Reference, reference_point
+from ..model.ops import dot, matvec
+from ..model.plant import Uncertainty, nominal_derivative, plant_derivative
+from ..model.reference import Reference, reference_point
 from ..model.vehicle import Vehicle
-from .integrators import rk4
+from .feedforward import NUMERICS, Derivatives, Numerics, derivative_point, store
+from .integrators import ODE5_C, ode5, rk4
 from .metrics import tracking_errors
 
 THETA_LIMIT_DEG = 89.0
@@ -40,24 +42,18 @@ class Accumulators(NamedTuple):
     yaw_sum: jax.Array
     yaw_max: jax.Array
     x_sum: jax.Array
-
-
-class ControlOut(NamedTuple):
-    f: jax.Array
-    f1: jax.Array
-    f2: jax.Array
-    f3: jax.Array
-    sigma: jax.Array
-    P: jax.Array
+    effort_late: jax.Array   # sum f'f h over the samples with t >= effort_cut (the saving after the start-up)
+    effort_peak: jax.Array   # the largest single sample f'f h
 
 
 class Carry(NamedTuple):
     x: jax.Array
-    P: jax.Array
-    u: ControlOut
+    state: Any          # the controller's own state (its protocol's init)
+    u: Output
     acc: Accumulators
     failed: jax.Array
     fail_step: jax.Array
+    blocks: Any         # the Derivative blocks' stored samples (feed-forward "derivative"), else ()
 
 
 class Outcome(NamedTuple):
@@ -70,25 +66,6 @@ class Outcome(NamedTuple):
     records: dict | None
 
 
-def control_law(veh: Vehicle, ref: Reference, ctrl: Controller, x, P, rp: RefPoint, t, ahead=None) -> ControlOut:
-    """The controller's output at one instant: SMC (Eq. 16-19) or SOSMC (Eq. 26) with the chosen costate.
-
-    ``ahead``: the reference over the receding horizon, see :func:`~sosmc.control.receding_costate`.
-    """
-    parts = smc_force(veh, ctrl, x, rp)
-    zeros = jnp.zeros_like(x)
-    if ctrl.kind == "smc":
-        return ControlOut(parts.f, parts.f1, parts.f2, parts.f3, parts.sigma, zeros)
-    if ctrl.costate == "windowed":
-        P_used = P
-    elif ctrl.costate == "receding":
-        P_used = receding_costate(veh, ctrl, ref, x, t, ahead)
-    else:
-        P_used = zeros
-    f = sosmc_force(parts.f, hamiltonian_gradient(veh, ctrl, parts.f, P_used), ctrl.delta)
-    return ControlOut(f, parts.f1, parts.f2, parts.f3, parts.sigma, P_used)
-
-
 def _valid(veh: Vehicle, x):
     ok = jnp.all(jnp.isfinite(x))
     if 4 in veh.free:
@@ -97,99 +74,205 @@ def _valid(veh: Vehicle, x):
     return ok
 
 
-@partial(jax.jit, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference", "record"))
+def _has_rate(veh: Vehicle, ctrl: Controller, x0) -> bool:
+    """Whether the controller has a continuous state to integrate beside the plant (traced abstractly only)."""
+    probe = jax.eval_shape(lambda x: ctrl.rate(veh, x, ctrl.init(veh, x), x), x0)
+    return probe is not None
+
+
+def zoh_step(rhs, ctrl: Controller, veh: Vehicle, x, state, f, t, h, x_d=None):
+    """One RK4 step of the plant x' = rhs(t, x, f) with f held, and of the controller's state beside it.
+
+    ``x_d``: the reference x_d at t, t + h/2, t + h, needed when the controller has a rate.
+    """
+    if x_d is None:
+        return rk4(lambda y, tt: rhs(tt, y, f), x, h, (t, t + 0.5 * h, t + h)), state
+
+    def aug(z, args):
+        (xx, ss), (tt, xdd) = z, args
+        return rhs(tt, xx, f), ctrl.rate(veh, xx, ss, xdd)
+
+    return rk4(aug, (x, state), h, tuple(zip((t, t + 0.5 * h, t + h), x_d)))
+
+
+def predict(veh: Vehicle, ctrl: Controller, x, steps: int, h: float, ahead):
+    """The loop's own step on the nominal model under ``ctrl`` (no continuous controller state) from x over
+    ``steps`` steps of ``h``; ``ahead(j)`` is the reference at step j. Returns the states at the ``steps + 1``
+    nodes and x_d there (the receding costate's prediction, :class:`~sosmc.control.protocol.Context`)."""
+    rhs = lambda tt, y, f: nominal_derivative(veh, y, f)  # noqa: E731
+
+    def forward(y, j):
+        rp = ahead(j)
+        u = ctrl.output(veh, Context(j, None, rp), y, ctrl.init(veh, y))
+        y_next, _ = zoh_step(rhs, ctrl, veh, y, (), u.f, jnp.asarray(0.0), h)
+        return y_next, (y, rp.x)
+
+    y_end, (ys, xds) = jax.lax.scan(forward, x, jnp.arange(steps))
+    return jnp.concatenate([ys, y_end[None]], axis=0), jnp.concatenate([xds, ahead(steps).x[None]], axis=0)
+
+
+def context_at(veh: Vehicle, ref: Reference, ctrl: Controller, t, k=0) -> Context:
+    """The loop's :class:`~sosmc.control.protocol.Context` at time t with the exact reference (to call a controller
+    outside the loop, e.g. ``ctrl.output(veh, context_at(veh, ref, ctrl, t), x, state)``)."""
+    look_h = ctrl.lookahead[1] if ctrl.lookahead is not None else 0.0
+    t = jnp.asarray(t, dtype=float)
+    return Context(k, t, reference_point(veh, ref, t), lambda j: reference_point(veh, ref, t + j * look_h),
+                   partial(predict, veh))
+
+
+def numerics_of(numerics) -> Numerics:
+    """A :class:`~sosmc.sim.feedforward.Numerics` from its name (``exact`` | ``authors``) or itself."""
+    if isinstance(numerics, Numerics):
+        return numerics
+    if numerics not in NUMERICS:
+        raise ConfigError(f"unknown numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
+    return NUMERICS[numerics]
+
+
+@partial(jax.jit, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference", "record",
+                                   "numerics", "effort_cut"))
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
-                record: bool = True) -> Outcome:
-    """Simulate one closed loop for ``n_steps`` RK4 steps of ``dt`` from ``x0`` (free-DOF state).
+                record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0) -> Outcome:
+    """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
-    ``ctrl`` must come from :func:`sosmc.control.prepare`. With ``record`` the pre-step
-    state, reference, forces and costate are returned every ``record_every`` steps (plus
-    the final instant); the metrics are always accumulated in the loop.
+    ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
+    ``numerics``: ``exact`` (SPEC §10: RK4, the control computed every ``control_every`` steps
+    and held, exact feed-forward; effort = sum over steps of f'f h) or ``authors`` (SPEC §11:
+    ode5 with the controller at every stage and the feed-forward from emulated Simulink
+    Derivative blocks; forces logged at the N + 1 major steps, effort = h sum over them).
+    With ``record`` the pre-step state, reference, forces, costate and the cumulative effort
+    are returned every ``record_every`` steps (plus the final instant); the metrics are always
+    accumulated in the loop (``effort_late``: the effort of the samples with t >= ``effort_cut``).
     """
+    num = numerics_of(numerics)
+    if num.integrator not in ("rk4", "ode5"):
+        raise ConfigError(f"unknown integrator '{num.integrator}'; choose rk4 or ode5")
+    if num.hold and (num.integrator != "rk4" or num.feedforward != "exact"):
+        raise ConfigError("a held control (hold = true) runs with rk4 and the exact feed-forward only")
     n = veh.n_free
     m = veh.B.shape[1]
     h = dt
-    windowed = ctrl.kind == "sosmc" and ctrl.costate == "windowed"
-    w_steps = max(1, int(round(ctrl.window / dt)))
+    state0 = ctrl.init(veh, x0)
+    has_rate = _has_rate(veh, ctrl, x0)
     extra = record_every if record else 0  # frozen steps after the end (see the scan below)
-    # the receding prediction grid t + k prediction_dt lies on the step grid when prediction_dt / dt is whole:
-    # then its reference comes from the table (extended by the horizon) instead of being evaluated in the loop
-    ahead_stride = 0
-    if ctrl.kind == "sosmc" and ctrl.costate == "receding":
-        r = ctrl.prediction_dt / dt
-        ahead_stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
-
-    if precompute_reference and windowed:  # the costate's RK4 needs x_d at the half steps too
-        half = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(2 * (n_steps + extra) + 1) * (0.5 * h))
+    if not num.hold:
+        extra = max(extra, 1)  # the final sample t = N h is logged (and counted in the effort) too
+    blocks0 = Derivatives.empty(n) if num.feedforward == "derivative" else ()
+    # a lookahead grid t + j h_a on the step grid (h_a / dt whole) is read from the table, extended by it
+    stride, look_steps, look_h = 0, 0, 0.0
+    if ctrl.lookahead is not None:
+        look_steps, look_h = ctrl.lookahead
+        r = look_h / dt
+        stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
+    ref_at = jax.vmap(lambda tt: reference_point(veh, ref, tt))
+    if precompute_reference and has_rate:  # the controller state's RK4 needs x_d at the half steps too
+        half = ref_at(jnp.arange(2 * (n_steps + extra + look_steps * stride) + 1) * (0.5 * h))
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], half)  # noqa: E731
-        xd_at_half = lambda j: jnp.concatenate([half.nu[j], half.eta[j]])  # noqa: E731
+        xd_half = lambda j: jnp.concatenate([half.nu[j], half.eta[j]])  # noqa: E731
     elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of the one above
-        rows = n_steps + extra + 1 + (prediction_steps(ctrl) * ahead_stride if ahead_stride else 0)
-        full = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * h)
+        full = ref_at(jnp.arange(n_steps + extra + 1 + look_steps * stride) * h)
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], full)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
-        xd_at_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
+        xd_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
 
-    def control(x, P, k):
-        ahead = (lambda j: rp_at(k + j * ahead_stride)) if ahead_stride and precompute_reference else None
-        return control_law(veh, ref, ctrl, x, P, rp_at(k), k * h, ahead)
+    def context(k):
+        t = k * h
+        if stride and precompute_reference:
+            ahead = lambda j: rp_at(k + j * stride)  # noqa: E731
+        else:
+            ahead = lambda j: reference_point(veh, ref, t + j * look_h)  # noqa: E731
+        return Context(k, t, rp_at(k), ahead, partial(predict, veh))
+
+    rhs = lambda tt, y, f: plant_derivative(veh, unc, tt, y, f)  # noqa: E731
+
+    def held(carry: Carry, k):
+        """SPEC §10: the control at the start of the step, held over it; RK4 on the plant and controller state."""
+        x, s = carry.x, carry.state
+        ctx = context(k)
+        rp, t = ctx.rp, ctx.t
+        if control_every == 1:
+            u = ctrl.output(veh, ctx, x, s)
+        else:
+            u = jax.lax.cond(k % control_every == 0, lambda: ctrl.output(veh, ctx, x, s), lambda: carry.u)
+        x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else None
+        x_next, s_next = zoh_step(rhs, ctrl, veh, x, s, u.f, t, h, x_d)
+        return rp, u, x_next, s_next, carry.blocks
+
+    def every_stage(carry: Carry, k):
+        """SPEC §11: the controller evaluated at every stage of the step, feed-forward from the chosen source."""
+        x, s = carry.x, carry.state
+        t = k * h
+        if num.feedforward == "derivative":
+            point = lambda tt, blocks: derivative_point(veh, ref, blocks, tt)  # noqa: E731
+        else:
+            point = lambda tt, blocks: reference_point(veh, ref, tt)  # noqa: E731
+        rp = point(t, carry.blocks)
+        blocks = store(carry.blocks, t, rp) if num.feedforward == "derivative" else carry.blocks
+
+        def ctx_at(tt, rpi):
+            ahead = lambda j: reference_point(veh, ref, tt + j * look_h)  # noqa: E731
+            return Context(k, tt, rpi, ahead, partial(predict, veh))
+
+        u = ctrl.output(veh, ctx_at(t, rp), x, s)  # the major step's output: the logged sample
+
+        def stage(z, c):
+            (xx, ss), tt = z, t + c * h
+            rpi = point(tt, blocks)
+            ui = ctrl.output(veh, ctx_at(tt, rpi), xx, ss)
+            return rhs(tt, xx, ui.f), (ctrl.rate(veh, xx, ss, rpi.x) if has_rate else ss)
+
+        if num.integrator == "ode5":
+            x_next, s_next = ode5(stage, (x, s), h, ODE5_C)
+        else:
+            x_next, s_next = rk4(stage, (x, s), h, (jnp.asarray(0.0), jnp.asarray(0.5), jnp.asarray(1.0)))
+        return rp, u, x_next, s_next, blocks
 
     def step(carry: Carry, k):
-        x, P = carry.x, carry.P
-        rp = rp_at(k)
-        if control_every == 1:
-            u = control(x, P, k)
-        else:
-            u = jax.lax.cond(k % control_every == 0, lambda: control(x, P, k), lambda: carry.u)
+        x, s = carry.x, carry.state
+        rp, u, x_next, s_next, blocks = (held if num.hold else every_stage)(carry, k)
         f = u.f
-        t = k * h
-        if windowed:
-            xd = (rp.x, xd_at_half(2 * k + 1), xd_at_half(2 * k + 2))
-            ts = (t, t + 0.5 * h, t + h)
-
-            def aug(z, args):
-                xx, PP = z
-                tt, xdd = args
-                return (plant_derivative(veh, unc, tt, xx, f), costate_rhs(veh, ctrl, xx, xdd, PP))
-
-            x_next, P_next = rk4(aug, (x, P), h, tuple(zip(ts, xd)))
-            P_next = jnp.where((k + 1) % w_steps == 0, jnp.zeros_like(P_next), P_next)
-        else:
-            x_next = rk4(lambda y, tt: plant_derivative(veh, unc, tt, y, f), x, h, (t, t + 0.5 * h, t + h))
-            P_next = P
+        s_next = ctrl.update(veh, s_next, k + 1, h)
         frozen = k >= n_steps  # the extra steps after the end only record the final instant
         ok = _valid(veh, x_next) | frozen
         newly = (~carry.failed) & (~ok)
         failed = carry.failed | (~ok)
-        x_next = jnp.where(failed | frozen, x, x_next)
-        P_next = jnp.where(failed | frozen, P, P_next)
+        hold = failed | frozen
+        x_next = jnp.where(hold, x, x_next)
+        s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), s, s_next)
+        blocks = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), carry.blocks, blocks)
         e_path, e_yaw, e_x = tracking_errors(veh, x, rp)
         a = carry.acc
         live = ((~carry.failed) & (~frozen)).astype(float)
+        # a held force counts over its step; logged samples (every stage) count at t = 0, h, ..., N h
+        sampled = live if num.hold else ((~carry.failed) & (k <= n_steps)).astype(float)
+        ff = dot(f, f) * h
         acc = Accumulators(
-            effort=a.effort + live * C.dot(C.comps(f), C.comps(f)) * h,
-            effort_input=a.effort_input + live * f * f * h,
-            work=a.work + live * jnp.abs(C.dot(C.comps(f), C.mv(veh.B_r.T, C.comps(x[:n])))) * h,
+            effort=a.effort + sampled * ff,
+            effort_input=a.effort_input + sampled * f * f * h,
+            work=a.work + live * jnp.abs(dot(f, matvec(veh.B_r.T, x[:n]))) * h,
             path_sum=a.path_sum + live * e_path,
             path_max=jnp.maximum(a.path_max, live * e_path),
             yaw_sum=a.yaw_sum + live * e_yaw,
             yaw_max=jnp.maximum(a.yaw_max, live * e_yaw),
             x_sum=a.x_sum + live * e_x,
+            effort_late=a.effort_late + sampled * (k * h >= effort_cut - 1e-9 * h) * ff,
+            effort_peak=jnp.maximum(a.effort_peak, sampled * ff),
         )
-        new = Carry(x_next, P_next, u, acc, failed, jnp.where(newly, k + 1, carry.fail_step))
+        new = Carry(x_next, s_next, u, acc, failed, jnp.where(newly, k + 1, carry.fail_step), blocks)
         rec = None
         if record:
-            rec = dict(x=x, eta_d=rp.eta, nu_d=rp.nu, f=f, f1=u.f1, f2=u.f2, f3=u.f3, sigma=u.sigma, P=u.P)
+            rec = dict(x=x, eta_d=rp.eta, nu_d=rp.nu, f=f, f1=u.f1, f2=u.f2, f3=u.f3, sigma=u.sigma, P=u.P,
+                       effort_cum=a.effort)
         return new, rec
 
     z = jnp.asarray(0.0)
-    acc0 = Accumulators(z, jnp.zeros(m), z, z, z, z, z, z)
-    u0 = ControlOut(jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(n), jnp.zeros(2 * n))
-    carry0 = Carry(x0, jnp.zeros(2 * n), u0, acc0, jnp.asarray(False), jnp.asarray(-1))
-    # With records, the loop runs record_every "frozen" steps past the end (state, costate and metrics
-    # held): the first of them records the final instant, so the control law is compiled only once.
+    acc0 = Accumulators(z, jnp.zeros(m), z, z, z, z, z, z, z, z)
+    u0 = Output(jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(n), jnp.zeros(2 * n))
+    carry0 = Carry(x0, state0, u0, acc0, jnp.asarray(False), jnp.asarray(-1), blocks0)
+    # With records, the loop runs record_every "frozen" steps past the end (state, controller state and
+    # metrics held): the first of them records the final instant, so the control law is compiled only once.
     steps = jnp.arange(n_steps + extra)
     if record and record_every > 1:
         if n_steps % record_every:
@@ -204,9 +287,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         carry, records = jax.lax.scan(step, carry0, steps)
 
     # final instant: errors for the trapezoidal averages and the last record
-    rpN, rp0 = rp_at(n_steps), rp_at(0)
-    eN = tracking_errors(veh, carry.x, rpN)
-    e0 = tracking_errors(veh, x0, rp0)
+    eN = tracking_errors(veh, carry.x, rp_at(n_steps))
+    e0 = tracking_errors(veh, x0, rp_at(0))
     a = carry.acc
     N = float(n_steps)
     nan = jnp.nan
@@ -221,6 +303,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         yaw_error_max_deg=jnp.where(bad, nan, jnp.degrees(jnp.maximum(a.yaw_max, eN[1]))),
         yaw_error_avg_deg=jnp.degrees(trap(a.yaw_sum, 1)),
         x_error_avg_mm=1e3 * trap(a.x_sum, 2),
+        effort_late=jnp.where(bad, nan, a.effort_late),
+        effort_peak=jnp.where(bad, nan, a.effort_peak),
     )
     return Outcome(carry.x, metrics, carry.failed, carry.fail_step, records if record else None)
 

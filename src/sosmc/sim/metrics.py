@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._jax import jnp
-from ..model import _components as C
+from ..model.ops import pose_errors
 from ..model.reference import RefPoint
 from ..model.vehicle import Vehicle
 
@@ -59,9 +58,4 @@ def metrics_from_series(t, pos, pos_d, psi, psi_d, f, nu_act) -> dict[str, float
 
 def tracking_errors(veh: Vehicle, x, rp: RefPoint):
     """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (§8)."""
-    n = veh.n_free
-    eta, eta_d = C.full(veh, x[n:]), C.full(veh, rp.eta)
-    d = [C.sub(eta[i], eta_d[i]) for i in range(3)]
-    dpsi = C.sub(eta[5], eta_d[5])
-    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
-    return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
+    return pose_errors(veh, x, rp.eta)

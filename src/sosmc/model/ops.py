@@ -1,0 +1,48 @@
+"""The model's small array API for controllers and the loop (Eq. 1-2 on the free DOFs).
+
+Arrays in, arrays out; behind it the component form of :mod:`sosmc.model._components`,
+so a compiled closed loop stays one fused elementwise program (no dot kernels, no
+gathers or scatters: see that module). Vectors are free-DOF arrays of shape (n, ...).
+"""
+
+from __future__ import annotations
+
+from .._jax import jnp
+from . import _components as C
+
+
+def matvec(A, v):
+    """A v for a small matrix array A, entry by entry (no dot kernel)."""
+    return C.stack(C.mv(A, C.comps(v)), v[0])
+
+
+def dot(a, b):
+    """a' b of two vectors, entry by entry."""
+    return C.dot(C.comps(a), C.comps(b))
+
+
+def forces(veh, x, smooth: bool = False):
+    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model on the free DOFs (Eq. 1); ``smooth``: D_mod."""
+    n = veh.n_free
+    return C.stack(C.nominal_terms(veh, C.full(veh, x[:n]), C.full(veh, x[n:]), smooth).n, x[0])
+
+
+def eta_rate(veh, x):
+    """eta' = J(eta) nu on the free DOFs (Eq. 2)."""
+    n = veh.n_free
+    return C.stack(C.free(veh, C.kinematics(C.full(veh, x[n:]), C.full(veh, x[:n]))), x[0])
+
+
+def pose_errors(veh, x, eta_d):
+    """(|p - p_d| in m, wrapped |psi - psi_d| in rad, |x - x_d| in m) at one instant (SPEC §8)."""
+    n = veh.n_free
+    eta, ref = C.full(veh, x[n:]), C.full(veh, eta_d)
+    d = [C.sub(eta[i], ref[i]) for i in range(3)]
+    dpsi = C.sub(eta[5], ref[5])
+    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
+    return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
+
+
+def body_velocity(veh, eta, eta_dot):
+    """nu = J_r(eta)^-1 eta' on the free DOFs (Eq. 2 inverted; J is block diagonal, R and T)."""
+    return jnp.stack(C.inverse_kinematics(veh, C.full(veh, eta), C.full(veh, eta_dot)))
