@@ -82,6 +82,7 @@ def run_dataset(run) -> xr.Dataset:
         "vehicle": veh.name,
         "controller": run.controller,
         "costate": run.costate or "n/a",
+        "numerics": scn.numerics,
         "uncertainty": run.uncertainty,
         "seed": run.seed,
         "dt": run.dt,

@@ -22,6 +22,7 @@ from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
 from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_reference, eta_d, heading_reference,
                                lawnmower_reference)
 from ..model.vehicle import Vehicle
+from ..sim.feedforward import NUMERICS
 from ..sim.loop import check_multiple
 from .files import atomic_write_text
 from .toml import Table, diagonal_or_matrix, read_toml
@@ -66,6 +67,7 @@ class Scenario:
     position0: tuple[float, float, float] | None = (0.0, 0.0, 0.0)
     attitude0_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     control_dt: float | None = None
+    numerics: str = "exact"
     paper: dict = dataclasses.field(default_factory=dict)
     source: str = ""
 
@@ -133,6 +135,8 @@ class Scenario:
         }
         if self.control_dt is not None:
             d["control_dt"] = self.control_dt
+        if self.numerics != "exact":
+            d["numerics"] = self.numerics
         unc: dict[str, Any] = {"kind": self.uncertainty}
         if self.uncertainty == "random":
             unc["seed"] = self.seed
@@ -214,6 +218,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         control_dt = Table({"control_dt": control_dt}, "").number("control_dt", positive=True)
         check_multiple(control_dt, dt, "control_dt")
     check_multiple(t_final, dt, "t_final")
+    numerics = top.string("numerics", "exact", choices=tuple(NUMERICS))
 
     ut = top.table("uncertainty")
     unc_kind = ut.string("kind", "reference", choices=UNCERTAINTY_KINDS)
@@ -249,7 +254,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     scn = Scenario(
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
-        position0=position0, attitude0_deg=attitude0, control_dt=control_dt, paper=pt, source=source,
+        position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     return scn

@@ -45,17 +45,22 @@ ODE5_B = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
 def ode5(fun, y, h, stage_args):
     """One fixed step of Dormand-Prince's 5th-order method (Simulink ode5) of y' = fun(y, arg) on a pytree.
 
-    ``stage_args``: the 6 arguments at t + c_i h, c = (0, 1/5, 3/10, 4/5, 8/9, 1) (:data:`ODE5_C`).
+    ``stage_args``: the 6 arguments at t + c_i h, c = (0, 1/5, 3/10, 4/5, 8/9, 1) (:data:`ODE5_C`), as a
+    sequence or a pytree with a leading axis of 6. The stages run as a ``lax.scan`` over one traced copy
+    of ``fun`` (a sixth of the code to compile); stage i starts from y + h sum_j a_ij k_j.
     """
     tm = jax.tree_util.tree_map
-    ks = []
-    for i, arg in enumerate(stage_args):
-        yi = y
-        for a, k in zip(ODE5_A[i], ks):
-            yi = tm(lambda p, q, a=a: p + (h * a) * q, yi, k)
-        ks.append(fun(yi, arg))
-    out = y
-    for b, k in zip(ODE5_B, ks):
-        if b:
-            out = tm(lambda p, q, b=b: p + (h * b) * q, out, k)
-    return out
+    A = jnp.array([list(row) + [0.0] * (6 - len(row)) for row in ODE5_A])
+    args = tm(lambda *a: jnp.stack([jnp.asarray(v, dtype=float) for v in a]), *stage_args) \
+        if isinstance(stage_args, (list, tuple)) else stage_args
+    ks0 = tm(lambda a: jnp.zeros((6,) + jnp.shape(a), jnp.result_type(a, float)), y)
+
+    def stage(ks, inp):
+        i, arg = inp
+        yi = tm(lambda a, k: a + h * jnp.tensordot(A[i], k, axes=1), y, ks)
+        k = fun(yi, arg)
+        return tm(lambda K, kk: K.at[i].set(kk), ks, k), None
+
+    ks, _ = jax.lax.scan(stage, ks0, (jnp.arange(6), args))
+    b = jnp.asarray(ODE5_B)
+    return tm(lambda a, k: a + h * jnp.tensordot(b, k, axes=1), y, ks)

@@ -16,7 +16,7 @@ from .. import __version__
 from ..sim.metrics import METRICS, effort_improvement
 from ..io.scenarios import PAPER_SCENARIOS, load_scenario
 from ..io.files import atomic_write_text
-from .run import Plan, execute, plan
+from .run import AUTHORS_DT, Plan, execute, plan
 
 FIGURE_RECORD_DT = 0.05  # s between recorded samples for the figures (metrics use every step)
 
@@ -45,6 +45,36 @@ def _entry(run) -> dict:
     return d
 
 
+def scenario_block(scn, smc, sosmc, effort_cut: float = 1.0) -> dict:
+    """One scenario's comparison (the schema of both ``scenarios`` and ``authors_numerics`` in summary.json)."""
+    E0 = smc.metrics["effort"]
+    late = [float(r.outcome.metrics["effort_late"]) for r in (smc, sosmc)]
+    return {
+        "t_final": scn.t_final,
+        "dt": smc.dt,
+        "numerics": smc.scenario.numerics,
+        "smc": _entry(smc),
+        "sosmc": _entry(sosmc),
+        "effort_improvement_pct": effort_improvement(E0, sosmc.metrics["effort"]),
+        # Eq. 27 over the samples with t >= 1 s, and how much of SMC's sum its largest single sample holds
+        "effort_improvement_after_1s_pct": effort_improvement(late[0], late[1]),
+        "first_sample_share_pct": 100.0 * float(smc.outcome.metrics["effort_peak"]) / E0,
+        "paper": dict(scn.paper),
+        "effort_by_input": {"inputs": list(scn.vehicle.inputs),
+                            "smc": [float(v) for v in smc.effort_input],
+                            "sosmc": [float(v) for v in sosmc.effort_input],
+                            "delta": [float(v) for v in np.asarray(scn.controller("sosmc").delta)]},
+    }
+
+
+def force_series(run) -> dict:
+    """The recorded forces and cumulative effort of one run (for the numerics figures)."""
+    rec = run.outcome.records
+    t = np.arange(np.asarray(rec["f"]).shape[0]) * run.dt * run.record_every
+    return dict(t=t, f=np.asarray(rec["f"]), effort_cum=np.asarray(rec["effort_cum"]),
+                inputs=list(run.scenario.vehicle.inputs), dt=run.dt, numerics=run.scenario.numerics)
+
+
 def _signature(p: Plan):
     """What decides a compilation: the static settings and the pytree structure and shapes of the inputs."""
     leaves, tree = jax.tree_util.tree_flatten(p.args)
@@ -61,6 +91,9 @@ def _jobs(scn, coarse_dt: float) -> dict:
     if coarse_dt and coarse_dt != scn.dt:
         jobs["coarse_smc"] = dict(controller="smc", dt=coarse_dt, record=False)
         jobs["coarse_sosmc"] = dict(controller="sosmc", dt=coarse_dt, record=False)
+    # SPEC §11: the authors' Simulink numerics (ode5 at 0.1 s, Derivative-block feed-forward), every sample logged
+    jobs["authors_smc"] = dict(controller="smc", numerics="authors")
+    jobs["authors_sosmc"] = dict(controller="sosmc", numerics="authors")
     return jobs
 
 
@@ -71,7 +104,6 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
     The distinct configurations are compiled on ``workers`` threads first, then the runs execute.
     ``progress(done, total, label)`` is called as each step finishes.
     """
-    from ..io.figures import paper_figures
     from ..io.report import write_report
 
     out = Path(out)
@@ -101,25 +133,25 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
 
     first = loaded[scenarios[0]]
     summary: dict = {"sosmc_version": __version__,
-                     "settings": {"dt": first.dt, "costate": first.gains.costate, "uncertainty": first.uncertainty},
+                     "settings": {"dt": first.dt, "costate": first.gains.costate, "uncertainty": first.uncertainty,
+                                  "authors_numerics": {"dt": AUTHORS_DT, "integrator": "ode5 (Dormand-Prince, 6 stages)",
+                                                       "control": "evaluated at every stage",
+                                                       "feedforward": "emulated Simulink Derivative blocks",
+                                                       "effort": "h * sum over the N + 1 logged samples"}},
                      "scenarios": {}}
+    summary["authors_numerics"] = {}
     ablation: dict = {}
     extras: dict = {}
     datasets: dict = {}
+    series: dict = {}
     for name, scn in loaded.items():
         smc, sosmc = runs[name, "smc"], runs[name, scn.gains.costate]
         E0 = smc.metrics["effort"]
-        summary["scenarios"][name] = {
-            "t_final": scn.t_final,
-            "smc": _entry(smc),
-            "sosmc": _entry(sosmc),
-            "effort_improvement_pct": effort_improvement(E0, sosmc.metrics["effort"]),
-            "paper": dict(scn.paper),
-            "effort_by_input": {"inputs": list(scn.vehicle.inputs),
-                                "smc": [float(v) for v in smc.effort_input],
-                                "sosmc": [float(v) for v in sosmc.effort_input],
-                                "delta": [float(v) for v in np.asarray(scn.controller("sosmc").delta)]},
-        }
+        summary["scenarios"][name] = scenario_block(scn, smc, sosmc)
+        a_smc, a_sos = runs[name, "authors_smc"], runs[name, "authors_sosmc"]
+        summary["authors_numerics"][name] = scenario_block(scn, a_smc, a_sos)
+        series[name] = {"exact": {"smc": force_series(smc), "sosmc": force_series(sosmc)},
+                        "authors": {"smc": force_series(a_smc), "sosmc": force_series(a_sos)}}
         ablation[name] = {
             mode: dict(effort=r.metrics["effort"], improvement=effort_improvement(E0, r.metrics["effort"]),
                        path_avg=r.metrics["path_error_avg_mm"], path_max=r.metrics["path_error_max_mm"],
@@ -138,7 +170,9 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
     out.mkdir(parents=True, exist_ok=True)
     figure_files = []
     if figures:
-        figure_files = paper_figures(datasets, out / "figures")
+        from ..io.figures import numerics_figures, paper_figures
+
+        figure_files = paper_figures(datasets, out / "figures") + numerics_figures(series, out / "figures")
         tell(len(plans) * 2 + 1, total, "figures")
     summary["wall_time_s"] = time.perf_counter() - start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -10,7 +10,10 @@ import numpy as np
 from .._jax import jnp
 from ..errors import ConfigError, DivergenceError
 from ..io.scenarios import load_scenario
+from ..sim.feedforward import NUMERICS
 from ..sim.loop import Outcome, check_multiple, closed_loop, divergence_message
+
+AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (SPEC §11), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
 
 
@@ -65,10 +68,19 @@ class Plan(NamedTuple):
 
 def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
          seed: int | None = None, dt: float | None = None, t_final: float | None = None,
-         record: bool = True, record_every: int = 1) -> Plan:
+         record: bool = True, record_every: int = 1, numerics: str | None = None) -> Plan:
     """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
 
     scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    if numerics is not None:
+        if numerics not in NUMERICS:
+            raise ConfigError(f"unknown numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
+        scn = scn.replace(numerics=numerics)
+    if scn.numerics == "authors":
+        if scn.control_dt is not None:
+            raise ConfigError("numerics 'authors' evaluates the controller at every stage; remove 'control_dt'")
+        if dt is None:
+            dt = AUTHORS_DT  # SPEC §11: the authors' fixed step
     if dt is not None:
         if not (dt > 0 and math.isfinite(dt)):
             raise ConfigError(f"dt must be a finite number > 0 (got {dt})")
@@ -89,7 +101,8 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
-    kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record)
+    kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record,
+                  numerics=scn.numerics)
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
 
 
