@@ -430,8 +430,9 @@ def _problem(scn, dt: float, control_dt: float, q_scale: float, u_scale: float, 
     check_multiple(control_dt, dt, "control_dt")
     check_multiple(scn.t_final, control_dt, "t_final")
     ctrl = scn.controller("smc")
-    Q = ctrl.Q if Q is None else jnp.asarray(Q)
-    U = ctrl.U if U is None else jnp.asarray(U)
+    Q0, U0 = scn.cost_weights()
+    Q = Q0 if Q is None else jnp.asarray(Q)
+    U = U0 if U is None else jnp.asarray(U)
     every = int(round(control_dt / dt))
     K = int(round(scn.t_final / control_dt))
     veh, ref = scn.vehicle, scn.reference
