@@ -241,6 +241,7 @@ def test_control_dt_holds_the_force_for_k_steps(short_scn, every_step_smc):
 
 
 def test_control_dt_equal_to_dt_is_the_every_step_run(short_scn, every_step_smc):
+    """control_dt = dt samples the force at every step: the same states, forces and metrics as no control_dt."""
     run = sosmc.simulate(short_scn.replace(control_dt=short_scn.dt), "smc")
     a, b = _records(run), _records(every_step_smc)
     for key in ("x", "f"):
@@ -271,6 +272,7 @@ def _theta_deg(veh, x):
 
 
 def test_pitch_past_89_deg_stops_the_run_with_a_named_cause():
+    """|theta| >= 89 deg (J's singularity ahead) raises DivergenceError naming the time; the batch flags that run."""
     scn = _steep(load_scenario("depth"))
     with pytest.raises(sosmc.DivergenceError) as err:
         sosmc.simulate(scn, "smc")
@@ -297,3 +299,9 @@ def test_pitch_past_89_deg_stops_the_run_with_a_named_cause():
                  (t, t + 0.5 * h, t + h))
     assert abs(_theta_deg(veh, x_next)) >= 89.0
     assert all(abs(_theta_deg(veh, res.records["x"][0, i])) < 89.0 for i in range(k))
+    # fail_step is the first step whose result crossed: a run ending one step earlier completes, at x_final
+    assert k >= 2
+    ok = sosmc.simulate(scn.replace(t_final=(k - 1) * h), "smc", record=False)
+    np.testing.assert_allclose(np.asarray(ok.outcome.x_final), res.x_final[0], rtol=1e-12, atol=1e-14)
+    with pytest.raises(sosmc.DivergenceError, match="reached 89 deg"):
+        sosmc.simulate(scn.replace(t_final=k * h), "smc", record=False)
