@@ -108,13 +108,14 @@ def with_reference_params(ref: Reference, params) -> Reference:
 # --------------------------------------------------------------------------- compiled kernels
 @functools.lru_cache(maxsize=64)
 def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_every: int, control_every: int,
-            precompute_reference: bool) -> Callable:
+            precompute_reference: bool, numerics="exact") -> Callable:
     """One jitted ``vmap`` of the closed loop per configuration; JAX caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS)
 
     def one(veh, unc, ref, ctrl, x0):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
-                          control_every=control_every, precompute_reference=precompute_reference, record=record)
+                          control_every=control_every, precompute_reference=precompute_reference, record=record,
+                          numerics=numerics)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
     return jax.jit(jax.vmap(one, in_axes=(None,) + axes))
@@ -158,7 +159,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    batched: Iterable[str] = ("unc",), mode: str = "metrics", record_every: int = 1,
                    control_every: int = 1, chunk_size: int | None = None,
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
-                   on_chunk: Callable[[int, int], None] | None = None) -> BatchResult:
+                   on_chunk: Callable[[int, int], None] | None = None, numerics="exact") -> BatchResult:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
@@ -166,8 +167,12 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     processed in chunks of ``chunk_size`` (default: as many as fit ``memory_budget`` bytes,
     at most 4096); every chunk has the same shape, so one compilation serves them all.
     ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
-    ``failed`` and stop only themselves.
+    ``failed`` and stop only themselves. ``numerics``: ``exact`` or ``authors`` (see
+    :func:`~sosmc.sim.loop.closed_loop`).
     """
+    from .loop import numerics_of
+
+    numerics = numerics_of(numerics)
     batched = frozenset(batched)
     if not batched <= set(INPUTS) or not batched:
         raise ConfigError(f"'batched' must name one or more of {', '.join(INPUTS)} (got {sorted(batched)})")
@@ -191,7 +196,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
         raise ConfigError(f"chunk size must be >= 1 (got {chunk_size})")
     size = min(int(chunk_size), B)
     fn = _kernel(batched, float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
-                 bool(precompute_reference))
+                 bool(precompute_reference), numerics)
     pieces = []
     for lo in range(0, B, size):
         hi = min(B, lo + size)
@@ -245,6 +250,7 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     control_every = 1
     if scn.control_dt is not None:
         control_every = int(round(scn.control_dt / dt))
+    kwargs.setdefault("numerics", scn.numerics)
     return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
                           control_every=control_every, **kwargs)
 
