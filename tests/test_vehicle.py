@@ -7,9 +7,16 @@ from scipy.linalg import expm
 
 import sosmc
 from sosmc._jax import jnp
-from sosmc.control.sosmc import rk4_step
 from sosmc.model.plant import Uncertainty, plant_derivative
 from sosmc.model.terms import coriolis_force, euler_rate_transform, rotation
+from sosmc.sim.integrators import rk4
+
+
+def rk4_step(fun, t, y, h):
+    """One classical RK4 step of y' = fun(t, y) (sosmc.sim.integrators.rk4)."""
+    t = jnp.asarray(t, dtype=float)
+    return rk4(lambda yy, tt: fun(tt, yy), y, h, (t, t + 0.5 * h, t + h))
+
 
 rng = np.random.default_rng(0)
 
@@ -75,20 +82,66 @@ def _euler_from_R(R):
     return np.array([np.arctan2(R[2, 1], R[2, 2]), -np.arcsin(R[2, 0]), np.arctan2(R[1, 0], R[0, 0])])
 
 
+def _zyx(phi, theta, psi):
+    """R = Rz(psi) Ry(theta) Rx(phi), the product of three elementary rotations (right-handed, about x, y, z)."""
+    c, s = np.cos, np.sin
+    Rx = np.array([[1, 0, 0], [0, c(phi), -s(phi)], [0, s(phi), c(phi)]])
+    Ry = np.array([[c(theta), 0, s(theta)], [0, 1, 0], [-s(theta), 0, c(theta)]])
+    Rz = np.array([[c(psi), -s(psi), 0], [s(psi), c(psi), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
 @pytest.mark.parametrize("trial", range(4))
 def test_jacobian_matches_finite_differences_of_the_motion(trial):
-    """J(eta) nu equals d eta/dt of the exact rigid motion under constant body velocity."""
+    """J(eta) nu equals d eta/dt of the exact rigid motion under constant body velocity.
+
+    The attitude moves as R(t) = R0 expm(S(omega) t); the Euler angles read off R(t) by central
+    differences give the angle rates, and the position moves at R0 nu_1, with R0 composed here from
+    elementary rotations (not from the package's R).
+    """
     phi, theta, psi = rng.uniform(-1.2, 1.2, 3)
     nu = rng.normal(size=6)
-    R0 = np.asarray(rotation(phi, theta, psi))
+    R0 = _zyx(phi, theta, psi)
+    np.testing.assert_allclose(_euler_from_R(R0), [phi, theta, psi], atol=1e-12)
     h = 1e-5
-    Rp, Rm = R0 @ expm(np.asarray(sosmc.model.terms.skew(jnp.asarray(nu[3:]))) * h), R0 @ expm(
-        -np.asarray(sosmc.model.terms.skew(jnp.asarray(nu[3:]))) * h)
-    ang_rate = (_euler_from_R(Rp) - _euler_from_R(Rm)) / (2 * h)
+    w = nu[3:]
+    Sw = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    ang_rate = (_euler_from_R(R0 @ expm(Sw * h)) - _euler_from_R(R0 @ expm(-Sw * h))) / (2 * h)
     eta = jnp.array([0.0, 0.0, 0.0, phi, theta, psi])
     J = np.asarray(sosmc.jacobian(eta))
     np.testing.assert_allclose(J[3:, 3:] @ nu[3:], ang_rate, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(J[:3, :3] @ nu[:3], R0 @ nu[:3], atol=1e-12)
+    assert np.all(J[:3, 3:] == 0) and np.all(J[3:, :3] == 0)
     np.testing.assert_allclose(np.asarray(sosmc.kinematics(eta, jnp.asarray(nu))), J @ nu, atol=1e-12)
-    np.testing.assert_allclose(R0.T @ R0, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(np.asarray(euler_rate_transform(phi, theta)), J[3:, 3:], atol=0)
+
+
+@pytest.mark.parametrize("trial", range(4))
+def test_rotation_is_a_proper_rotation_and_T_inverts_the_body_rate_map(trial):
+    """R(Theta) is orthonormal with det +1; T(Theta)^-1 = [[1, 0, -s(theta)], [0, c(phi), c(theta)s(phi)],
+    [0, -s(phi), c(theta)c(phi)]] maps Euler-angle rates to body rates (Fossen Eq. 2.28)."""
+    phi, theta, psi = rng.uniform(-1.4, 1.4, 3)
+    R = np.asarray(rotation(phi, theta, psi))
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-14)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-14)
+    sp, cp, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
+    T_inv = np.array([[1.0, 0.0, -st], [0.0, cp, ct * sp], [0.0, -sp, ct * cp]])
+    np.testing.assert_allclose(np.asarray(euler_rate_transform(phi, theta)) @ T_inv, np.eye(3), atol=1e-12)
+    J = np.asarray(sosmc.jacobian(jnp.array([1.0, -2.0, 3.0, phi, theta, psi])))
+    np.testing.assert_allclose(np.linalg.inv(J), np.block([[R.T, np.zeros((3, 3))], [np.zeros((3, 3)), T_inv]]),
+                               atol=1e-10)
+
+
+def test_elementary_rotations_point_the_body_axes_as_ned_expects():
+    """Yaw 90 deg: body x points east (NED y). Pitch up 30 deg: body x climbs (NED z < 0).
+    Roll 30 deg to starboard: body y dips (NED z > 0). Zero angles: R = I and T = I."""
+    q = np.pi / 2
+    np.testing.assert_allclose(np.asarray(rotation(0.0, 0.0, q)) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
+    np.testing.assert_allclose(np.asarray(rotation(0.0, 0.0, q)) @ [0, 1, 0], [-1, 0, 0], atol=1e-15)
+    a = np.radians(30.0)
+    np.testing.assert_allclose(np.asarray(rotation(0.0, a, 0.0)) @ [1, 0, 0], [np.cos(a), 0, -np.sin(a)], atol=1e-15)
+    np.testing.assert_allclose(np.asarray(rotation(a, 0.0, 0.0)) @ [0, 1, 0], [0, np.cos(a), np.sin(a)], atol=1e-15)
+    np.testing.assert_allclose(np.asarray(rotation(0.0, 0.0, 0.0)), np.eye(3), atol=0)
+    np.testing.assert_allclose(np.asarray(euler_rate_transform(0.0, 0.0)), np.eye(3), atol=0)
+    # a pure yaw rate at level attitude turns psi only; a pure pitch rate at 90 deg roll turns psi, not theta
+    np.testing.assert_allclose(np.asarray(euler_rate_transform(0.0, 0.0)) @ [0, 0, 0.3], [0, 0, 0.3], atol=1e-15)
+    np.testing.assert_allclose(np.asarray(euler_rate_transform(q, 0.0)) @ [0, 0.3, 0], [0, 0, 0.3], atol=1e-15)
