@@ -164,16 +164,44 @@ def test_lq_regulator_matches_algebraic_riccati_mid_horizon():
     for k in (50, 100, 150):
         u_lqr = -K @ xs[k]
         assert np.allclose(u_opt[k], u_lqr, atol=1e-6 + 1e-4 * np.abs(u_lqr).max())
-    # and the continuous-time limit: K_d -> U^-1 B' P_c (scipy's CARE) as h -> 0, at first order in h
-    Pc = scipy.linalg.solve_continuous_are(A, B, Q, U)
-    Kc = np.linalg.solve(U, B.T @ Pc)
-    errs = []
-    for hh in (h, h / 2, h / 4):
-        Ph, Gh = _rk4_discrete(A, B, hh)
-        Pd = scipy.linalg.solve_discrete_are(Ph, Gh, hh * Q, hh * U)
-        errs.append(np.max(np.abs(np.linalg.solve(hh * U + Gh.T @ Pd @ Gh, Gh.T @ Pd @ Ph) - Kc)))
-    assert errs[0] < 0.1 * np.max(np.abs(Kc))
-    assert 1.6 < errs[0] / errs[1] < 2.5 and 1.6 < errs[1] / errs[2] < 2.5
+
+
+def test_ddp_optimum_converges_to_the_continuous_time_lq_optimum():
+    """As h -> 0 the package's discrete optimum (DDP on RK4 rollouts, zero-order-hold inputs) tends to the
+    continuous-time finite-horizon LQ optimum u = -U^-1 B' P(t) x, P from the Riccati differential equation
+    (scipy's solve_ivp): J* at second order in h, the feedback at the sample instants at first order (the
+    held input acts half a step late) and at the interval midpoints at second order."""
+    from scipy.integrate import solve_ivp
+
+    A, B, Q, U = _lq_problem()
+    T = 4.0
+    x0 = np.array([1.0, -0.5, 0.2, 0.0])
+    fun = lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u  # noqa: E731
+    Ui = np.linalg.inv(U)
+
+    def riccati(_t, p):
+        P = p.reshape(4, 4)
+        return (-(A.T @ P + P @ A - P @ B @ Ui @ B.T @ P + Q)).ravel()
+
+    sol = solve_ivp(riccati, (T, 0.0), np.zeros(16), rtol=1e-12, atol=1e-14, dense_output=True)
+    K = lambda t: Ui @ B.T @ sol.sol(t).reshape(4, 4)  # noqa: E731
+    J_c = 0.5 * x0 @ sol.sol(0.0).reshape(4, 4) @ x0
+    dJ, e_start, e_mid = [], [], []
+    for h in (0.04, 0.02, 0.01):
+        N = int(round(T / h))
+        u, rep = DDP(fun, h, 1).solve(x0, np.zeros((N, 2)), np.zeros((N + 1, 4)), Q, U, maxiter=10)
+        assert rep.converged
+        xs = np.asarray(rollout(fun, jnp.asarray(x0), jnp.asarray(u), h, 1))
+        dJ.append(abs(rep.J - J_c))
+        e_start.append(max(np.max(np.abs(u[k] + K(k * h) @ xs[k])) for k in range(N)))
+        e_mid.append(max(np.max(np.abs(u[k] + K((k + 0.5) * h) @ (0.5 * (xs[k] + xs[k + 1])))) for k in range(N)))
+    assert dJ[0] < 1e-3 * J_c and e_start[0] < 0.1 * np.abs(u).max()
+    for a, b in zip(dJ, dJ[1:]):
+        assert 3.6 < a / b < 4.4, dJ
+    for a, b in zip(e_start, e_start[1:]):
+        assert 1.8 < a / b < 2.2, e_start
+    for a, b in zip(e_mid, e_mid[1:]):
+        assert 3.5 < a / b < 4.5, e_mid
 
 
 @pytest.mark.slow
