@@ -6,9 +6,31 @@ import numpy as np
 import pytest
 
 import sosmc
-from sosmc.sim.metrics import effort_improvement, metrics_from_series
+from sosmc.sim.metrics import effort_improvement
 from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
 import tomllib
+
+def _trapezoid_mean(y):
+    return float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))
+
+
+def metrics_from_series(t, pos, pos_d, psi, psi_d, f, nu_act) -> dict[str, float]:
+    """The §8 metrics recomputed from recorded samples in plain NumPy, independently of the package
+    (f held over each step; the last sample's f is not integrated)."""
+    h = np.diff(t)
+    d = pos - pos_d
+    e_path = np.sqrt((d**2).sum(-1))
+    e_yaw = np.abs(np.angle(np.exp(1j * (psi - psi_d))))
+    return {
+        "effort": float(((f[:-1] ** 2).sum(-1) * h).sum()),
+        "path_error_max_mm": 1e3 * float(e_path.max()),
+        "path_error_avg_mm": 1e3 * _trapezoid_mean(e_path),
+        "x_error_avg_mm": 1e3 * _trapezoid_mean(np.abs(d[:, 0])),
+        "yaw_error_max_deg": float(np.degrees(e_yaw.max())),
+        "yaw_error_avg_deg": float(np.degrees(_trapezoid_mean(e_yaw))),
+        "mechanical_work_J": float((np.abs((f[:-1] * nu_act[:-1]).sum(-1)) * h).sum()),
+    }
+
 
 
 def test_depth_reaches_27_m_at_75_m_with_20_deg_pitch(paper_runs):

@@ -9,7 +9,7 @@ import numpy as np
 import xarray as xr
 
 from .._jax import jnp
-from ..sim.metrics import METRICS
+from ..sim.metrics import METRICS, error_series
 from ..model.plant import excitation
 from .files import atomic_write
 from ..model.terms import ETA_NAMES, ETA_UNITS, NU_NAMES, NU_UNITS
@@ -38,7 +38,8 @@ def run_dataset(run) -> xr.Dataset:
     eta_d, nu_d = full(rec["eta_d"]), full(rec["nu_d"])
     free_names = [NU_NAMES[i] for i in veh.free]
     d = eta[:, :3] - eta_d[:, :3]
-    e_yaw = np.angle(np.exp(1j * (eta[:, 5] - eta_d[:, 5])))
+    e_path = error_series(veh, x, rec["eta_d"])[0]
+    e_yaw = np.angle(np.exp(1j * (eta[:, 5] - eta_d[:, 5])))  # signed, wrapped to +-180 deg
     unc = scn.plant_uncertainty()
     e = np.asarray(excitation(unc, jnp.asarray(t)))
     payload = float(np.asarray(unc.payload)[0]) * e + float(np.asarray(unc.d_mass)) * e
@@ -51,7 +52,7 @@ def run_dataset(run) -> xr.Dataset:
         "eta": var(eta, ("time", "dof"), "m | rad", "NED pose eta = [x y z phi theta psi]"),
         "nu_d": var(nu_d, ("time", "dof"), "m/s | rad/s", "desired body velocity"),
         "eta_d": var(eta_d, ("time", "dof"), "m | rad", "desired pose"),
-        "path_error": var(1e3 * np.sqrt((d**2).sum(-1)), ("time",), "mm", "path error |p - p_d|"),
+        "path_error": var(1e3 * e_path, ("time",), "mm", "path error |p - p_d|"),
         "position_error": var(1e3 * d, ("time", "axis"), "mm", "p - p_d"),
         "yaw_error": var(np.degrees(e_yaw), ("time",), "deg", "psi - psi_d, wrapped to +-180"),
         "f": var(np.asarray(rec["f"]), ("time", "input"), "N | N m", "applied input f (held over each step)"),

@@ -1,14 +1,15 @@
 """The paper's metrics (SPEC §8): control effort and Eq. 27, path and yaw errors, mechanical work.
 
 The running sums are accumulated inside the compiled loop (:func:`sosmc.sim.loop.closed_loop`);
-this module names them, converts them, and computes the same quantities from a recorded
-time series (used to cross-check the in-loop sums).
+this module names them, converts them, and computes the error metrics of a recorded
+trajectory (:func:`path_statistics`, the one place for them outside the loop).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .._jax import jnp
 from ..model.ops import pose_errors
 from ..model.reference import RefPoint
 from ..model.vehicle import Vehicle
@@ -35,25 +36,31 @@ def scalar_metrics(metrics: dict) -> dict[str, float]:
     return {k: float(np.asarray(metrics[k])) for k in METRICS}
 
 
-def _trapezoid_mean(y: np.ndarray) -> float:
-    return float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))
+def trapezoid_mean(y, t=None) -> float:
+    """Time average of samples y by the trapezoidal rule: at times t, or uniformly spaced when t is None."""
+    y = np.asarray(y, dtype=float)
+    if t is None:
+        return float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))
+    t = np.asarray(t, dtype=float)
+    return float(np.trapezoid(y, t) / (t[-1] - t[0]))
 
 
-def metrics_from_series(t, pos, pos_d, psi, psi_d, f, nu_act) -> dict[str, float]:
-    """The §8 metrics from recorded samples (f held over each step; the last sample's f is not integrated)."""
-    h = np.diff(t)
-    d = pos - pos_d
-    e_path = np.sqrt((d**2).sum(-1))
-    e_yaw = np.abs(np.angle(np.exp(1j * (psi - psi_d))))
-    return {
-        "effort": float(((f[:-1] ** 2).sum(-1) * h).sum()),
-        "path_error_max_mm": 1e3 * float(e_path.max()),
-        "path_error_avg_mm": 1e3 * _trapezoid_mean(e_path),
-        "x_error_avg_mm": 1e3 * _trapezoid_mean(np.abs(d[:, 0])),
-        "yaw_error_max_deg": float(np.degrees(e_yaw.max())),
-        "yaw_error_avg_deg": float(np.degrees(_trapezoid_mean(e_yaw))),
-        "mechanical_work_J": float((np.abs((f[:-1] * nu_act[:-1]).sum(-1)) * h).sum()),
-    }
+def error_series(veh: Vehicle, x, eta_d):
+    """Path error (m), wrapped yaw error (rad) and |x - x_d| (m) at every sample of x (T, 2n), eta_d (T, n)."""
+    import jax
+
+    e = jax.vmap(lambda xx, ee: pose_errors(veh, xx, ee))(jnp.asarray(x), jnp.asarray(eta_d))
+    return tuple(np.asarray(a) for a in e)
+
+
+def path_statistics(veh: Vehicle, x, eta_d, t=None) -> dict[str, float]:
+    """The §8 error metrics of a sampled trajectory (and the RMS path error): trapezoidal averages, maxima."""
+    ep, ey, ex = error_series(veh, x, eta_d)
+    return dict(
+        path_error_rms_mm=1e3 * np.sqrt(trapezoid_mean(ep**2, t)), path_error_avg_mm=1e3 * trapezoid_mean(ep, t),
+        path_error_max_mm=1e3 * float(ep.max()), yaw_error_avg_deg=float(np.degrees(trapezoid_mean(ey, t))),
+        yaw_error_max_deg=float(np.degrees(ey.max())), x_error_avg_mm=1e3 * trapezoid_mean(ex, t),
+    )
 
 
 def tracking_errors(veh: Vehicle, x, rp: RefPoint):
