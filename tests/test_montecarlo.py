@@ -3,6 +3,7 @@ divergence recorded, the Dask path, the CLI's outputs and its clean errors."""
 
 import json
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -11,6 +12,10 @@ from typer.testing import CliRunner
 import sosmc  # noqa: F401
 from sosmc.cli.app import app
 from sosmc.errors import ConfigError
+from sosmc.io.scenarios import load_scenario
+from sosmc.io.uncertainty import random_bounds
+from sosmc.model.plant import draw_random
+from sosmc.sim.loop import closed_loop
 from sosmc.studies.montecarlo import chunk_path, describe, make_spec, run_study
 
 T_FINAL = 0.5
@@ -43,17 +48,42 @@ def test_outputs_and_statistics(reference_table):
                 "diverged"):
         assert col in t
     assert t["payload_u"].nunique() == 5  # each run its own plant
-    imp = (t["smc_effort"] - t["sosmc_effort"]) / t["smc_effort"] * 100
-    np.testing.assert_allclose(t["effort_improvement_pct"], imp, rtol=1e-12)
     s = json.loads((out / "summary.json").read_text())
     st = s["statistics"]["effort_improvement_pct"]
     assert st["n"] == 5 and st["ci95"][0] < st["mean"] < st["ci95"][1]
-    assert st["mean"] == pytest.approx(float(imp.mean()), rel=1e-12)
+    assert st["mean"] == pytest.approx(float(t["effort_improvement_pct"].mean()), rel=1e-12)
     assert s["statistics"]["smc"]["path_error_avg_mm"]["p50"] == pytest.approx(
         float(np.median(t["smc_path_error_avg_mm"])), rel=1e-12)
     assert s["fraction_diverged"]["any"] == 0.0
     assert sorted(p.name for p in (out / "figures").iterdir()) == [
         "effort_vs_path_error.png", "errors_hist.png", "improvement_hist.png"]
+
+
+def test_rows_equal_single_runs_on_the_documented_draws(reference_table):
+    """Run i's row is what two separate closed loops give on the plant draw_random(fold_in(PRNGKey(seed), i))
+    (the module's documented recipe): the drawn parameters, each controller's effort, and Eq. 27's improvement
+    (E_SMC - E_SOSMC) / E_SMC x 100 % from those two efforts."""
+    out, _ = reference_table
+    t = table(out)
+    sp = spec()
+    scn = load_scenario(SCN)
+    n_steps = int(round(T_FINAL / scn.dt))
+    for i in (0, 3):
+        unc = draw_random(jax.random.fold_in(jax.random.PRNGKey(sp.seed), i),
+                          random_bounds(*sp.scale, sp.table2_scale))
+        assert t.loc[i, "payload_u"] == pytest.approx(float(unc.payload[0]), rel=1e-15)
+        effort = {}
+        for kind in ("smc", "sosmc"):
+            run = closed_loop(scn.vehicle, unc, scn.reference, scn.controller(kind), scn.initial_state(), dt=scn.dt,
+                              n_steps=n_steps, record=False)
+            assert not bool(run.failed)
+            effort[kind] = float(run.metrics["effort"])
+            assert t.loc[i, f"{kind}_effort"] == pytest.approx(effort[kind], rel=1e-9)
+            assert t.loc[i, f"{kind}_path_error_avg_mm"] == pytest.approx(float(run.metrics["path_error_avg_mm"]),
+                                                                          rel=1e-9)
+        assert effort["smc"] != pytest.approx(effort["sosmc"], rel=1e-6)  # the two controllers differ
+        want = (effort["smc"] - effort["sosmc"]) / effort["smc"] * 100.0
+        assert t.loc[i, "effort_improvement_pct"] == pytest.approx(want, rel=1e-8, abs=1e-10)
 
 
 def test_same_seed_same_table_other_chunking(reference_table, tmp_path):
