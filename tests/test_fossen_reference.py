@@ -1,8 +1,8 @@
 """The Fossen terms against Fossen's own code: R(Theta), T(Theta), M_RB, C(nu) and g(eta).
 
-The fixture tests/data/fossen_gnc_reference.json holds outputs of Fossen's PythonVehicleSimulator
-lib/gnc.py at 60 random vehicles (Rzyx, Tzyx, m2c, gvect, and H' M_CG H for the rigid-body mass
-about the origin), computed independently of this package. Its vehicles have W != B and r_G, r_B
+The fixture tests/data/fossen_gnc_reference.json: outputs of Fossen's PythonVehicleSimulator lib/gnc.py
+at 60 random vehicles (Rzyx, Tzyx, m2c, gvect, and H' M_CG H for the rigid-body mass about the origin),
+computed independently of this package. Its vehicles have W != B and r_G, r_B
 off the origin in all three axes, so every term of g(eta) (Fossen Eq. 4.6) is exercised; the
 AUV-150 preset (W = B, x_G = x_B = 0) cannot tell a sign error in the (W - B) or x_G terms.
 
