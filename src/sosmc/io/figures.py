@@ -177,3 +177,250 @@ def paper_figures(runs: dict, out: Path) -> list[Path]:
         files += [fig8_lawnmower_path(*runs[lm], out), fig9_lawnmower_errors(*runs[lm], out),
                   fig10_lawnmower_effort(*runs[lm], out), lawnmower_sizes(runs, out)]
     return files
+
+
+# --------------------------------------------------------------------------- exact vs the authors' numerics
+NUMERICS_STYLE = {"exact": dict(ls="-", lw=1.2), "authors": dict(ls="--", lw=1.2)}
+NUMERICS_LABEL = {"exact": "exact (RK4, 0.01 s)", "authors": "authors' (ode5, 0.1 s)"}
+CONTROLLER_COLOR = {"smc": SMC, "sosmc": SOSMC}
+SCENARIO_COLORS = ("tab:purple", "tab:green", "tab:orange", "tab:brown", "tab:cyan", "tab:pink", "tab:olive")
+HEADLINE = "lawnmower_25x15"
+
+
+def effort_total(s: dict) -> float:
+    """Eq. 27's sum Σ f'f h of one run from its recorded series.
+
+    ``effort_cum`` holds the effort up to (not including) each sample. With the exact numerics the
+    last sample is the final instant, after the last held step, so it already holds everything; the
+    authors' numerics also count the sample logged at the final instant.
+    """
+    total = float(s["effort_cum"][-1])
+    if s.get("numerics") == "authors":
+        f = np.asarray(s["f"][-1])
+        total += float(f @ f) * float(s["dt"])
+    return total
+
+
+def saving_after(smc: dict, sosmc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 27 over the samples with t >= t0, for every sample time t0: (t0, saving in %)."""
+    t = np.asarray(smc["t"])
+    late_smc = effort_total(smc) - np.asarray(smc["effort_cum"])
+    late_sos = effort_total(sosmc) - np.asarray(sosmc["effort_cum"])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        saving = 100.0 * (1.0 - late_sos / late_smc)
+    return t, saving
+
+
+def effort_through(s: dict) -> np.ndarray:
+    """Σ f'f h over the steps (exact) or samples (authors) up to and including each sample time."""
+    f = np.asarray(s["f"])
+    through = np.asarray(s["effort_cum"]) + (f * f).sum(-1) * float(s["dt"])
+    through[-1] = effort_total(s)  # exact: the final record is the end instant, not a step
+    return through
+
+
+def saving_accumulated(smc: dict, sosmc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(E_SMC(t) - E_SOSMC(t)) / E_SMC(T) in %: how much of Eq. 27's saving is made up to t."""
+    t = np.asarray(smc["t"])
+    return t, 100.0 * (effort_through(smc) - effort_through(sosmc)) / effort_total(smc)
+
+
+def published_savings(names) -> dict:
+    """The published Eq. 27 saving of each built-in scenario (None where a scenario has none)."""
+    from .scenarios import load_scenario
+
+    papers = {}
+    for name in names:
+        try:
+            papers[name] = load_scenario(name).paper.get("effort_improvement_pct")
+        except Exception:  # not a built-in scenario: nothing published to draw
+            papers[name] = None
+    return papers
+
+
+def _label(name: str) -> str:
+    return name.replace("lawnmower_", "lawn-mower ").replace("x", "\u00d7") if name.startswith("lawnmower") else name
+
+
+def _second_input(runs: dict) -> str:
+    """The input beside surge to show: the one (other than X) with most SMC effort in the first 5 s."""
+    s = runs["authors"]["smc"] if "authors" in runs else next(iter(runs.values()))["smc"]
+    sel = np.asarray(s["t"]) <= 5.0
+    e = (np.asarray(s["f"])[sel] ** 2).sum(0)
+    names = list(s["inputs"])
+    order = [i for i in np.argsort(-e) if names[i] != "X"]
+    return names[order[0]]
+
+
+def numerics_spike(name: str, runs: dict, out: Path, t_max: float = 5.0) -> Path:
+    """The first seconds of the surge force and the main rotational input, SMC and SOSMC, both numerics."""
+    second = _second_input(runs)
+    unit = {"X": "N", "Y": "N", "Z": "N", "K": "N m", "M": "N m", "N": "N m"}
+    what = {"X": "surge X", "Y": "sway Y", "Z": "heave Z", "K": "roll K", "M": "pitch M", "N": "yaw N"}
+    numerics = [k for k in ("exact", "authors") if k in runs]
+    fig, axs = plt.subplots(2, len(numerics), figsize=(6 * len(numerics), 6.5), sharex=True, sharey="row",
+                            squeeze=False)
+    for j, num in enumerate(numerics):
+        for i, inp in enumerate(("X", second)):
+            ax = axs[i, j]
+            for ctrl in ("smc", "sosmc"):
+                s = runs[num][ctrl]
+                t, f = np.asarray(s["t"]), np.asarray(s["f"])
+                sel = t <= t_max + 1e-9
+                k = list(s["inputs"]).index(inp)
+                kw = dict(color=CONTROLLER_COLOR[ctrl], lw=1.1, ls="-" if ctrl == "smc" else "--", label=ctrl.upper())
+                if num == "authors":  # the logged samples
+                    ax.plot(t[sel], f[sel, k], marker="o", ms=2.5, **kw)
+                else:  # the held force of each step, shown at the recorded samples
+                    ax.step(t[sel], f[sel, k], where="post", **kw)
+            peak = max(np.abs(np.asarray(runs[num][c]["f"])[np.asarray(runs[num][c]["t"]) <= t_max + 1e-9,
+                                                         list(runs[num][c]["inputs"]).index(inp)]).max()
+                       for c in ("smc", "sosmc"))
+            ax.set_title(f"{what.get(inp, inp)}, {NUMERICS_LABEL[num]} numerics  (peak |f| {peak:.0f} {unit.get(inp, '')})",
+                         fontsize=9.5)
+            ax.set_ylabel(f"{what.get(inp, inp)} ({unit.get(inp, '')})")
+            ax.grid(alpha=0.3)
+            ax.axhline(0, color="0.5", lw=0.6)
+            if i == 1:
+                ax.set_xlabel("time (s)")
+    axs[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{_label(name)}: the first {t_max:g} s of the forces, exact vs the authors' numerics "
+                 "(the authors' feed-forward starts from 0)", fontsize=11)
+    return _save(fig, out / f"numerics_spike_{name}.png")
+
+
+def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None) -> Path:
+    """Cumulative Σ f'f h against time (log time axis) and how much of the saving is made up to each t."""
+    fig, axs = plt.subplots(1, 2, figsize=(13, 4.8))
+    numerics = [k for k in ("exact", "authors") if k in runs]
+    ax = axs[0]
+    for num in numerics:
+        for ctrl in ("smc", "sosmc"):
+            s = runs[num][ctrl]
+            t, e = np.asarray(s["t"]), effort_through(s)
+            sel = (t > 0) & (e > 0)
+            ax.plot(t[sel], e[sel], color=CONTROLLER_COLOR[ctrl], **NUMERICS_STYLE[num],
+                    label=f"{ctrl.upper()}, {NUMERICS_LABEL[num]}: E(T) = {effort_total(s):.3g}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time t (s, log scale)")
+    ax.set_ylabel("E(t) = \u03a3 f'f h up to t (N\u00b2 s, log scale)")
+    ax.set_title("(a) cumulative effort of each controller", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7.5)
+    ax = axs[1]
+    for num in numerics:
+        t, acc = saving_accumulated(runs[num]["smc"], runs[num]["sosmc"])
+        total = acc[-1]
+        late = saving_after(runs[num]["smc"], runs[num]["sosmc"])[1][np.searchsorted(t, 1.0 - 1e-9)]
+        ax.plot(t[t > 0], acc[t > 0], color="k", **NUMERICS_STYLE[num],
+                label=f"{NUMERICS_LABEL[num]}: Eq. 27 = {total:.2f} % (after 1 s: {late:.2f} %)")
+    if paper is not None:
+        ax.axhline(paper, color="tab:green", lw=1.0, ls=":", label=f"published Eq. 27: {paper:g} %")
+    ax.axvline(1.0, color="0.5", lw=0.6)
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    ax.set_xscale("log")
+    ax.set_xlabel("time t (s, log scale)")
+    ax.set_ylabel("(E_SMC(t) \u2212 E_SOSMC(t)) / E_SMC(T)  (%)")
+    ax.set_title("(b) the part of Eq. 27's saving made up to t (equals Eq. 27 at t = T)", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{_label(name)}: when the effort and the saving are made, exact vs the authors' numerics",
+                 fontsize=11)
+    return _save(fig, out / f"numerics_effort_{name}.png")
+
+
+def _grid(n: int):
+    """Panels for n scenarios, plus a spare axis (for the legend) when the grid has room."""
+    cols = min(3, n)
+    rows = -(-(n + 1) // cols) if n > 1 else 1
+    fig, axs = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
+    for ax in axs.flat[n:]:
+        ax.set_visible(False)
+    spare = axs.flat[n] if axs.size > n else None
+    return fig, list(axs.flat[:n]), spare
+
+
+def _legend(axs, spare, fontsize=8.5):
+    if spare is None:
+        axs[0].legend(fontsize=7)
+        return
+    seen = {}
+    for ax in axs:  # every distinct entry, in the order first drawn
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab, h)
+    handles, labels = list(seen.values()), list(seen)
+    spare.set_visible(True)
+    spare.axis("off")
+    spare.legend(handles, labels, loc="center", fontsize=fontsize, frameon=False)
+
+
+def numerics_power_all(series: dict, out: Path, t_max: float = 5.0) -> Path:
+    """f'f (the integrand of Eq. 27) over the first seconds of every scenario, log scale."""
+    fig, axs, spare = _grid(len(series))
+    for ax, (name, runs) in zip(axs, series.items()):
+        for num in ("exact", "authors"):
+            if num not in runs:
+                continue
+            for ctrl in ("smc", "sosmc"):
+                s = runs[num][ctrl]
+                t, f = np.asarray(s["t"]), np.asarray(s["f"])
+                sel = t <= t_max + 1e-9
+                ff = (f[sel] ** 2).sum(-1)
+                ff = np.where(ff > 0, ff, np.nan)  # log scale: the authors' zero sample at t = 0 is left out
+                ax.plot(t[sel], ff, color=CONTROLLER_COLOR[ctrl], **NUMERICS_STYLE[num],
+                        marker="o" if num == "authors" else None, ms=2,
+                        label=f"{ctrl.upper()}, {NUMERICS_LABEL[num]}")
+        ax.set_yscale("log")
+        ax.set_title(_label(name), fontsize=10)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("f'f (N\u00b2)")
+        ax.grid(alpha=0.3, which="both")
+    _legend(axs, spare)
+    fig.suptitle(f"f'f, the summand of Eq. 27, over the first {t_max:g} s (log scale): under the authors' numerics "
+                 "the t = 0.1 s sample spikes", fontsize=11)
+    return _save(fig, out / "numerics_power_all.png")
+
+
+def numerics_saving_after(series: dict, out: Path, papers: dict | None = None, fraction: float = 0.8) -> Path:
+    """Eq. 27 over [t0, T] as a function of t0, every scenario, both numerics (t0 up to ``fraction`` T)."""
+    papers = papers or {}
+    fig, axs, spare = _grid(len(series))
+    for ax, (name, runs) in zip(axs, series.items()):
+        for num in ("exact", "authors"):
+            if num not in runs:
+                continue
+            t, sav = saving_after(runs[num]["smc"], runs[num]["sosmc"])
+            sel = t <= fraction * t[-1]
+            ax.plot(t[sel], sav[sel], color="k", **NUMERICS_STYLE[num], label=f"{NUMERICS_LABEL[num]} numerics")
+        if papers.get(name) is not None:
+            ax.axhline(papers[name], color="tab:green", lw=1.0, ls=":", label="published Eq. 27 (whole run)")
+        ax.axhline(0, color="0.5", lw=0.6)
+        ax.axvline(1.0, color="0.5", lw=0.6)
+        ax.set_xscale("symlog", linthresh=0.1, linscale=0.4)
+        ax.set_xlim(left=0.0)
+        ax.set_title(_label(name), fontsize=10)
+        ax.set_xlabel("t0 (s; linear below 0.1 s, log above)")
+        ax.set_ylabel("saving over [t0, T] (%)")
+        ax.grid(alpha=0.3, which="both")
+    _legend(axs, spare)
+    fig.suptitle("Eq. 27 over the samples with t \u2265 t0, against t0 (t0 = 0: the whole run; grey: t0 = 1 s)",
+                 fontsize=11)
+    return _save(fig, out / "numerics_saving_after_t0.png")
+
+
+def numerics_figures(series: dict, out: Path, papers: dict | None = None) -> list[Path]:
+    """Exact vs the authors' numerics from ``series[scenario][numerics][controller]`` (see
+    :func:`sosmc.studies.reproduce.force_series`): the start-up spike, where the effort and the
+    saving are made, and the saving over [t0, T] against t0. Returns the written files."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not series:
+        return []
+    head = HEADLINE if HEADLINE in series else next(iter(series))
+    papers = published_savings(series) if papers is None else papers
+    files = [numerics_spike(head, series[head], out),
+             numerics_effort(head, series[head], out, papers.get(head)),
+             numerics_power_all(series, out),
+             numerics_saving_after(series, out, papers)]
+    return files

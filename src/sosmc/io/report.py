@@ -26,30 +26,47 @@ def _fmt(v) -> str:
     return f"{v:.3e}" if v != 0 and (abs(v) >= 1e6 or abs(v) < 1e-2) else f"{v:.4g}"
 
 
+def _versus(ours, published, pp: bool) -> str:
+    if ours is None or published is None:
+        return ""
+    if pp:
+        return f"{ours - published:+.2f} pp"
+    return f"{ours / published:.2f}x" if published else f"{ours - published:+.3g}"
+
+
 def comparison_rows(summary: dict) -> list[list[str]]:
-    """One row per published number: scenario, quantity, controller, paper, this run, difference, ratio."""
+    """One row per published number: scenario, quantity, controller, paper, then the exact numerics and the
+    authors' numerics, each with its difference (pp) or ratio to the paper."""
     rows = []
+    authors = summary.get("authors_numerics") or {}
     for name, s in summary["scenarios"].items():
+        a = authors.get(name)
         for key, published in s.get("paper", {}).items():
             label, unit = LABELS.get(key, (key, ""))
             if key == "effort_improvement_pct":
-                ours = s["effort_improvement_pct"]
+                ours, theirs = s[key], (a[key] if a else None)
                 rows.append([name, f"{label} ({unit})", "SOSMC vs SMC", _fmt(published), _fmt(ours),
-                             f"{ours - published:+.2f} pp", ""])
+                             _versus(ours, published, True), _fmt(theirs) if a else "—",
+                             _versus(theirs, published, True)])
                 continue
             values = published if isinstance(published, list) else [published]
             for ctrl, pub in zip(("smc", "sosmc"), values):
                 ours = s[ctrl][key]
-                rows.append([name, f"{label} ({unit})", ctrl.upper(), _fmt(pub), _fmt(ours), f"{ours - pub:+.3g}",
-                             f"{ours / pub:.2f}x" if pub else ""])
+                theirs = a[ctrl][key] if a else None
+                rows.append([name, f"{label} ({unit})", ctrl.upper(), _fmt(pub), _fmt(ours), _versus(ours, pub, False),
+                             _fmt(theirs) if a else "—", _versus(theirs, pub, False)])
     return rows
 
 
 def metric_rows(summary: dict) -> list[list[str]]:
     rows = []
-    for name, s in summary["scenarios"].items():
-        for ctrl in ("smc", "sosmc"):
-            rows.append([name, ctrl.upper()] + [_fmt(s[ctrl][k]) for k in METRICS])
+    blocks = [("exact", summary["scenarios"])]
+    if summary.get("authors_numerics"):
+        blocks.append(("authors'", summary["authors_numerics"]))
+    for label, block in blocks:
+        for name, s in block.items():
+            for ctrl in ("smc", "sosmc"):
+                rows.append([name, label, ctrl.upper()] + [_fmt(s[ctrl][k]) for k in METRICS])
     return rows
 
 
@@ -62,37 +79,195 @@ def ablation_rows(ablation: dict) -> list[list[str]]:
     return rows
 
 
+MATCH_PP = 3.0  # |authors' numerics - paper| within this many percentage points counts as a match
+EARLY_S = 1.0    # the start-up window of effort_improvement_after_1s_pct
+
+# What is known about the set-up of a scenario that the authors' numerics alone do not reproduce
+# (said only where the scenario misses the published saving by more than MATCH_PP).
+NOT_KNOWN = {
+    "depth": "the authors' Simulink model does not wire the depth run, so it is built here from the paper's §4 "
+             "with the same numerics; whatever set-up gave the published figure is not in the paper",
+    "heading": "the authors' Simulink model does not wire the heading run either (built here from the paper's §4)",
+    "lawnmower_30x20": "the settings the authors used for the 30×20 size are not known; it is run here with "
+                       "the same set-up as the other sizes",
+}
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{v:.2f}"
+
+
+def _mm(v) -> str:
+    return "—" if v is None else f"{v:.1f}"
+
+
+def _pair_of(values, i):
+    if values is None:
+        return None
+    return values[i] if isinstance(values, list) else values
+
+
+def numerics_rows(summary: dict) -> list[list[str]]:
+    """Per scenario: the published numbers, the authors' numerics and the exact numerics side by side."""
+    rows = []
+    authors = summary.get("authors_numerics", {})
+    for name, ex in summary["scenarios"].items():
+        pub = ex.get("paper", {})
+        rows.append([name, "paper", _pct(pub.get("effort_improvement_pct")), "—", "—"]
+                    + [_mm(_pair_of(pub.get(k), i)) for k in ("path_error_max_mm", "path_error_avg_mm")
+                       for i in (0, 1)])
+        for label, block in (("authors' numerics", authors.get(name)), ("exact numerics", ex)):
+            if block is None:
+                continue
+            rows.append([name, label, _pct(block["effort_improvement_pct"]),
+                         _pct(block.get("effort_improvement_after_1s_pct")), _pct(block.get("first_sample_share_pct"))]
+                        + [_mm(block[c][k]) for k in ("path_error_max_mm", "path_error_avg_mm") for c in ("smc", "sosmc")])
+    return rows
+
+
+def _listing(items) -> str:
+    return "; ".join(items)
+
+
+def _open_loop_bound(sc: dict) -> float | None:
+    """Eq. 27 if the SMC force history were scaled by (1 - delta) with no feedback reply (%)."""
+    by = sc.get("effort_by_input")
+    if not by or "delta" not in by or not sum(by["smc"]):
+        return None
+    kept = sum((1 - d) ** 2 * e for d, e in zip(by["delta"], by["smc"])) / sum(by["smc"])
+    return 100 * (1 - kept)
+
+
+def numerics_explanation(summary: dict) -> list[str]:
+    """The mechanism behind the published savings, and how far each scenario is from them, from the summary."""
+    authors = summary.get("authors_numerics") or {}
+    exact = summary["scenarios"]
+    a_set = summary.get("settings", {}).get("authors_numerics", {})
+    h = a_set.get("dt", 0.1)
+    paras = []
+    if authors:
+        share = _listing(f"{n} {b['first_sample_share_pct']:.1f} %" for n, b in authors.items())
+        whole = _listing(f"{n} {b['effort_improvement_pct']:.2f} % (after {EARLY_S:g} s: "
+                         f"{b['effort_improvement_after_1s_pct']:.2f} %)" for n, b in authors.items())
+        deltas = next((b["effort_by_input"] for b in authors.values() if "effort_by_input" in b), None)
+        dtxt = ""
+        if deltas and "X" in deltas["inputs"]:
+            dtxt = f" (δ = {deltas['delta'][deltas['inputs'].index('X')]:g} in surge)"
+        paras.append(
+            "**What the published savings are made of.** The authors' Simulink model takes the feed-forward "
+            "rates (η̇_d, ν̇_d) from Simulink Derivative blocks, and a Derivative block outputs 0 at t = 0 and "
+            "afterwards the difference quotient over the last major step. The model therefore starts with "
+            "η̇_d = ν_d = ν̇_d = 0; over the first step the desired velocity jumps from 0 to its value, its "
+            "difference quotient is a large desired acceleration, and the controller commands a force spike, "
+            f"logged at the t = {h:g} s sample and counted in Eq. 27's sum with the weight h = {h:g} s. "
+            f"This run reproduces those numerics (ode5 at h = {h:g} s, the controller evaluated at every "
+            "stage, the Derivative-block feed-forward, the effort summed over the logged samples). The largest "
+            f"single sample holds this share of SMC's Σ f'f h: {share}. SOSMC's (1 − δ) scaling{dtxt} cuts that "
+            "sample before any feedback can answer, and where the sample is large, that is where most of the "
+            "saving is made. Eq. 27 under the "
+            f"authors' numerics, over the whole run and over the samples with t ≥ {EARLY_S:g} s: {whole}."
+        )
+        verdicts, misses = [], []
+        for name, b in authors.items():
+            pub = b.get("paper", {}).get("effort_improvement_pct")
+            if pub is None:
+                continue
+            d = b["effort_improvement_pct"] - pub
+            ok = abs(d) <= MATCH_PP
+            verdicts.append(f"{name} {b['effort_improvement_pct']:.2f} % against {pub:g} % "
+                            f"({d:+.2f} pp, {'a match' if ok else 'a miss'})")
+            if not ok:
+                misses.append((name, b, d))
+        if verdicts:
+            paras.append(
+                f"**Against the published savings** (within ±{MATCH_PP:g} percentage points counts as a match), "
+                f"under the authors' numerics: {_listing(verdicts)}."
+            )
+        for name, b, d in misses:
+            why = NOT_KNOWN.get(name, "the paper does not give enough of this scenario's set-up to say why")
+            extra = ""
+            by = b.get("effort_by_input")
+            if b["first_sample_share_pct"] < 10 and by and sum(by["smc"]):
+                k = max(range(len(by["smc"])), key=lambda i: by["smc"][i])
+                extra = (f" Here the start-up spike cannot carry the saving: the largest sample holds only "
+                         f"{b['first_sample_share_pct']:.1f} % of SMC's effort, while the {by['inputs'][k]} input "
+                         f"holds {100 * by['smc'][k] / sum(by['smc']):.0f} % of it as a sustained force, so Eq. 27 "
+                         f"({b['effort_improvement_pct']:.2f} %) is close to its steady-state value "
+                         f"({b['effort_improvement_after_1s_pct']:.2f} % after {EARLY_S:g} s).")
+            elif d > 0:
+                extra = (f" The mechanism is the same as on the other lawn-mower sizes (the largest sample holds "
+                         f"{b['first_sample_share_pct']:.1f} % of SMC's effort; after {EARLY_S:g} s the saving "
+                         f"is {b['effort_improvement_after_1s_pct']:.2f} %); the published saving is lower.")
+            paras.append(f"**{name} misses by {d:+.2f} pp, unexplained.** {why[0].upper() + why[1:]}.{extra}")
+        errs = []
+        for name, b in authors.items():
+            pub = b.get("paper", {})
+            if "path_error_max_mm" in pub and "path_error_avg_mm" in pub:
+                errs.append(
+                    f"{name} peak {b['smc']['path_error_max_mm']:.1f} / {b['sosmc']['path_error_max_mm']:.1f} mm "
+                    f"(published {pub['path_error_max_mm'][0]:g} / {pub['path_error_max_mm'][1]:g}), average "
+                    f"{b['smc']['path_error_avg_mm']:.1f} / {b['sosmc']['path_error_avg_mm']:.1f} mm "
+                    f"(published {pub['path_error_avg_mm'][0]:g} / {pub['path_error_avg_mm'][1]:g})")
+        if errs:
+            below = lambda blocks: [n for n in blocks if "path_error_max_mm" in blocks[n].get("paper", {})  # noqa: E731
+                                    and blocks[n]["sosmc"]["path_error_max_mm"] < blocks[n]["smc"]["path_error_max_mm"]]
+            pub_below = [n for n, b in authors.items() if "path_error_max_mm" in b.get("paper", {})
+                         and b["paper"]["path_error_max_mm"][1] < b["paper"]["path_error_max_mm"][0]]
+            yaw = [(n, b["smc"]["yaw_error_max_deg"], b["paper"]["yaw_error_max_deg"][0])
+                   for n, b in authors.items() if "yaw_error_max_deg" in b.get("paper", {})]
+            ytxt = ""
+            if len(yaw) > 1:
+                spread = lambda v: max(v) - min(v)  # noqa: E731
+                ytxt = (" SMC's peak yaw error: " + _listing(f"{n} {y:.2f}° (published {p:g}°)" for n, y, p in yaw)
+                        + f"; from path to path it spreads by {spread([y for _, y, _ in yaw]):.2f}° here and by "
+                        f"{spread([p for _, _, p in yaw]):.2f}° in the paper.")
+            paras.append(
+                "**The tracking errors follow the same numerics.** SMC / SOSMC path errors under the authors' "
+                f"numerics: {_listing(errs)}. SOSMC's peak path error is below SMC's on "
+                f"{len(below(authors))} of {len(errs)} such paths under the authors' numerics, on "
+                f"{len(below(exact))} under the exact numerics, and on {len(pub_below)} in the paper." + ytxt
+            )
+    totals = _listing(f"{n} {b['effort_improvement_pct']:.2f} % (after {EARLY_S:g} s: "
+                      f"{b.get('effort_improvement_after_1s_pct', float('nan')):.2f} %)" for n, b in exact.items())
+    max_share = max((b.get("first_sample_share_pct", 0.0) for b in exact.values()), default=0.0)
+    bounds = _listing(f"{n} {v:.1f} %" for n, b in exact.items() for v in [_open_loop_bound(b)] if v is not None)
+    negative = [n for n, b in exact.items() if b.get("effort_improvement_after_1s_pct", 0.0) < 0]
+    early = [n for n, b in exact.items()
+             if b.get("effort_improvement_after_1s_pct", b["effort_improvement_pct"]) < 0.5 * b["effort_improvement_pct"]]
+    late_authors = ""
+    if authors:
+        la = [b["effort_improvement_after_1s_pct"] for b in authors.values()]
+        late_authors = (f" Over the same samples the authors' numerics give {min(la):.2f} to {max(la):.2f} %: "
+                        "the published savings are the start-up spike plus a steady-state saving of this size.")
+    paras.append(
+        "**The steady-state saving is what the exact numerics measure.** With the feed-forward computed "
+        f"exactly (RK4 at h = {summary.get('settings', {}).get('dt', 0.01):g} s, the exact derivatives of the "
+        f"reference) there is no start-up spike: the largest single step holds at most {max_share:.1f} % of SMC's "
+        f"effort. Eq. 27 is then {totals}. What is left is the saving of the closed loop itself, what SOSMC "
+        "gives up in tracking when every input is scaled by (1 − δ): the SMC feedback wins back most of the force "
+        "it is denied, because the vehicle still needs it. Scaling the SMC force history by (1 − δ) with no "
+        f"feedback reply would save {bounds}; the closed loop keeps only part of that."
+        + (f" On {', '.join(early)} most of what it keeps is made in the first second, where the start from "
+           "rest needs the largest forces." if early else "")
+        + (f" Over the samples with t ≥ {EARLY_S:g} s SOSMC even spends more than SMC on {', '.join(negative)}."
+           if negative else "")
+        + late_authors
+    )
+    return paras
+
+
 def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
     """Paragraphs explaining the gaps, each backed by a number measured in this run."""
-    paras = []
+    paras = numerics_explanation(summary)
     shares = [r["costate_share"] for modes in ablation.values() for m, r in modes.items() if m != "none"]
     spread = max(abs(modes["windowed"]["improvement"] - modes["none"]["improvement"]) for modes in ablation.values()) if ablation else 0.0
     if shares:
         paras.append(
             f"**The costate barely acts.** Across the scenarios the costate part of the SOSMC step, "
-            f"delta (.) B'M^-T P1, is at most {100 * max(shares):.2g} % of the applied force (rms), and the "
+            f"δ ⊙ B'M⁻ᵀP₁, is at most {100 * max(shares):.2g} % of the applied force (rms), and the "
             f"windowed, receding and no-costate variants differ in effort improvement by at most {spread:.2g} "
-            "percentage points. With Q = 2 I and a mass matrix of 500-1800 kg (kg m^2), M^-1 P1 is tiny, so "
-            "SOSMC reduces to f = (I - delta U) f_SMC: its saving is what the closed loop gives up in tracking "
-            "when every input is scaled down by (1 - delta), and the published savings cannot come from the "
-            "costate either."
-        )
-    bounds = []
-    for name, sc in summary["scenarios"].items():
-        by = sc.get("effort_by_input")
-        if by and "delta" in by:
-            kept = sum((1 - d) ** 2 * e for d, e in zip(by["delta"], by["smc"])) / sum(by["smc"])
-            pub = sc.get("paper", {}).get("effort_improvement_pct")
-            bounds.append(f"{name} {sc['effort_improvement_pct']:.1f} / {100 * (1 - kept):.1f}"
-                          + (f" / {pub:g}" if pub is not None else ""))
-    if bounds:
-        paras.append(
-            "**The published savings lie between this run's and the open-loop bound.** Scaling the SMC force history by (1 - delta) "
-            "with no feedback reply would save 1 - sum_i (1 - delta_i)^2 E_i / sum_i E_i of the effort (E_i the "
-            "SMC effort of input i). This run / that bound / the paper, in %: " + "; ".join(bounds) + ". In "
-            "this closed loop the SMC feedback wins back most of the force it is denied (the vehicle still needs "
-            "it to follow the path), so the saving is a fraction of the bound; the published figures lie "
-            "between the two, as if the authors' loop gave back much less of the force it was denied."
+            "percentage points. With Q = 2 I and a mass matrix of 500-1800 kg (kg m²), M⁻¹P₁ is tiny, so "
+            "SOSMC reduces to f = (I − δ U) f_SMC under either numerics."
         )
     depth = summary["scenarios"].get("depth")
     if depth and "M" in depth.get("effort_by_input", {}).get("inputs", []):
@@ -103,31 +278,32 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
         ratio = (math.sin(math.radians(th_sos)) / math.sin(math.radians(th_smc))) ** 2
         saved = 100 * (1 - by["sosmc"][i] / by["smc"][i])
         paras.append(
-            "**Steady-state effort is set by the plant, not the controller.** In depth the pitch moment carries "
-            f"{100 * share:.0f} % of SMC's effort: a sustained moment against the plant's restoring "
-            "(296.1 + 314.2) sin(theta) N m, which both controllers must deliver. SOSMC saves only by settling "
-            f"lower, at theta = {th_sos:.2f} deg against SMC's {th_smc:.2f} deg (target 20 deg), where less "
-            f"moment is needed: (sin ratio)^2 = {ratio:.3f}, i.e. {100 * (1 - ratio):.1f} % less, and the pitch "
-            f"input's measured saving is {saved:.1f} %. A 21.75 % saving would need the vehicle to give up "
-            "several degrees of pitch, which the sliding term with lambda_M = 3 does not allow on this plant."
+            "**In depth the steady-state effort is set by the plant, not the controller.** The pitch moment "
+            f"carries {100 * share:.0f} % of SMC's effort (exact numerics): a sustained moment against the "
+            "plant's restoring (296.1 + 314.2) sin(θ) N m, which both controllers must deliver. SOSMC saves only "
+            f"by settling lower, at θ = {th_sos:.2f}° against SMC's {th_smc:.2f}° (target 20°), where less "
+            f"moment is needed: (sin ratio)² = {ratio:.3f}, i.e. {100 * (1 - ratio):.1f} % less, and the pitch "
+            f"input's measured saving is {saved:.1f} %. A {depth.get('paper', {}).get('effort_improvement_pct', 20):g} % "
+            "saving would need the vehicle to give up "
+            "several degrees of pitch, which the sliding term with λ_M = 3 does not allow on this plant."
         )
     if extras:
         diffs = ", ".join(
-            f"{name} {summary['scenarios'][name]['effort_improvement_pct']:.2f} -> {e['improvement']:.2f} %"
+            f"{name} {summary['scenarios'][name]['effort_improvement_pct']:.2f} → {e['improvement']:.2f} %"
             for name, e in extras.items()
         )
         dt = next(iter(extras.values()))["dt"]
         paras.append(
-            f"**The authors' step h = {dt:g} s does not explain it.** Effort improvement at h = "
-            f"{summary['settings'].get('dt', 0.01):g} s -> h = {dt:g} s: {diffs}."
+            f"**The step alone does not make the saving.** RK4 with exact derivatives at the authors' step "
+            f"h = {dt:g} s instead of {summary['settings'].get('dt', 0.01):g} s changes Eq. 27 only a little: "
+            f"{diffs}. It is the Derivative-block feed-forward at that step that makes the start-up spike."
         )
     paras.append(
-        "**What the paper does not give.** The paper's text omits S2 for depth and lawn-mower (taken as I, "
-        "as for heading), the initial states, the costate's boundary handling, the effort's time base and the "
-        "authors' own plant (they kept roll in M and overwrote phi = p = 0, which shifts sway terms by under "
-        "1 %, SPEC §2). The error figures are reproduced within about a factor of two; the effort savings, "
-        "which hinge on how much tracking accuracy the authors' plant gave away, are not. No constant was "
-        "tuned per scenario to close the gap."
+        "**What the paper does not give.** Beside the set-ups named above, the paper's text omits S₂ for depth and "
+        "lawn-mower (taken as I, as for heading), the initial states, the costate's boundary handling and the "
+        "authors' own plant details (the authors kept roll in a 6-DOF plant and overwrote φ = p = 0; here roll "
+        "is removed, which shifts sway terms by under 1 %). No constant was tuned to match any published "
+        "number."
     )
     return paras
 
@@ -149,32 +325,58 @@ def _md_inline_to_html(text: str) -> str:
     import re
 
     t = html.escape(text)
-    return re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", t)
+    t = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", t)
+    return re.sub(r"(?<![*\w])\*([^*\s][^*]*?)\*(?![*\w])", r"<em>\1</em>", t)
+
+
+def _is_numerics_figure(path) -> bool:
+    return Path(path).stem.startswith("numerics_")
 
 
 def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures: list[Path]) -> None:
     out = Path(out)
-    comp_h = ["scenario", "quantity", "controller", "paper", "this run", "difference", "ratio"]
-    met_h = ["scenario", "controller"] + [f"{k} ({u})" for k, (u, _) in METRICS.items()]
+    comp_h = ["scenario", "quantity", "controller", "paper", "exact numerics", "exact vs paper",
+              "authors' numerics", "authors' vs paper"]
+    num_h = ["scenario", "source", "effort improvement (%)", f"after {EARLY_S:g} s (%)", "first-sample share (%)",
+             "path max SMC (mm)", "path max SOSMC (mm)", "path avg SMC (mm)", "path avg SOSMC (mm)"]
+    met_h = ["scenario", "numerics", "controller"] + [f"{k} ({u})" for k, (u, _) in METRICS.items()]
     abl_h = ["scenario", "costate", "SOSMC effort (N^2 s)", "improvement (%)", "path avg (mm)", "path max (mm)",
              "costate share of f (%)"]
     s = summary["settings"]
+    a = s.get("authors_numerics")
+    numerics_txt = (f"; authors' numerics: {a.get('integrator', 'ode5')}, h = {a.get('dt')} s, control "
+                    f"{a.get('control', '')}, feed-forward from {a.get('feedforward', '')}, effort = "
+                    f"{a.get('effort', '')}" if a else "")
     blocks = [
         ("h1", "sosmc reproduction of Sarkar et al., robust energy efficient AUV controller"),
-        ("p", f"sosmc {summary['sosmc_version']}; RK4, h = {s.get('dt')} s; SOSMC costate "
-              f"'{s.get('costate')}'; plant uncertainty '{s.get('uncertainty')}'; wall time "
-              f"{summary.get('wall_time_s', 0):.1f} s."),
-        ("h2", "Published numbers beside this run"),
+        ("p", f"sosmc {summary['sosmc_version']}; exact numerics: RK4, h = {s.get('dt')} s, exact derivatives of "
+              f"the reference{numerics_txt}; SOSMC costate '{s.get('costate')}'; plant uncertainty "
+              f"'{s.get('uncertainty')}'; wall time {summary.get('wall_time_s', 0):.1f} s."),
+        ("p", "Two numerics run every scenario. *Exact* (the package's default) integrates the closed loop with "
+              "RK4 and feeds forward the exact derivatives of the reference. *Authors'* reproduces the numerics of "
+              "the authors' Simulink model: the Dormand-Prince ode5 solver at its fixed step, the controller "
+              "evaluated at every solver stage, the feed-forward rates from Simulink Derivative blocks and the "
+              "effort summed over the logged samples. Eq. 27 is (E_SMC − E_SOSMC) / E_SMC with E = Σ f'f h; "
+              f"'after {EARLY_S:g} s' is Eq. 27 over the samples with t ≥ {EARLY_S:g} s; 'first-sample share' is "
+              "the share of SMC's Σ f'f h held by its largest single sample (a 0.1 s sample under the authors' "
+              "numerics, one RK4 step under the exact ones)."),
+        ("h2", "Published, authors' numerics and exact numerics"),
+        ("table", (num_h, numerics_rows(summary))),
+        ("h2", "Every published number beside both numerics"),
         ("table", (comp_h, comparison_rows(summary))),
         ("h2", "Every metric of this run"),
         ("table", (met_h, metric_rows(summary))),
-        ("h2", "Costate-mode ablation (SOSMC; improvement against the same SMC run)"),
+        ("h2", "Costate-mode ablation (SOSMC, exact numerics; improvement against the same SMC run)"),
         ("table", (abl_h, ablation_rows(ablation))),
         ("h2", "Why the reproduction differs"),
     ]
     blocks += [("p", p) for p in explanation(summary, ablation, extras)]
-    blocks.append(("h2", "Figures (SMC red, SOSMC blue, desired black)"))
-    blocks += [("img", f) for f in figures]
+    numerics_figs = [f for f in figures if _is_numerics_figure(f)]
+    if numerics_figs:
+        blocks.append(("h3", "Exact vs the authors' numerics (SMC red, SOSMC blue; solid exact, dashed authors')"))
+        blocks += [("img", f) for f in numerics_figs]
+    blocks.append(("h2", "Figures of the paper, exact numerics (SMC red, SOSMC blue, desired black)"))
+    blocks += [("img", f) for f in figures if not _is_numerics_figure(f)]
 
     md, body = [], []
     for kind, content in blocks:
@@ -184,6 +386,9 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
         elif kind == "h2":
             md.append(f"## {content}\n")
             body.append(f"<h2>{html.escape(content)}</h2>")
+        elif kind == "h3":
+            md.append(f"### {content}\n")
+            body.append(f"<h3>{html.escape(content)}</h3>")
         elif kind == "p":
             md.append(content + "\n")
             body.append(f"<p>{_md_inline_to_html(content)}</p>")
