@@ -26,11 +26,11 @@ def test_adjoint_gradient_matches_finite_differences():
     K = 20
     t = np.arange(K * every + 1) * dt
     xd = jax.vmap(lambda tt: reference_point(veh, ref, tt).x)(jnp.asarray(t))
-    ctrl = scn.controller("smc")
+    Q, U = scn.cost_weights()
     fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     x0 = scn.initial_state() + 0.01
     F = jax.random.normal(jax.random.PRNGKey(0), (K, 5)) * 50.0
-    J = jax.jit(lambda F: discrete_cost(fun, x0, F, xd, ctrl.Q, ctrl.U, dt, every))
+    J = jax.jit(lambda F: discrete_cost(fun, x0, F, xd, Q, U, dt, every))
     g = np.asarray(jax.jit(jax.grad(J))(F))
     rng = np.random.default_rng(1)
     for _ in range(3):
@@ -216,8 +216,8 @@ def test_ddp_reaches_a_stationary_point_below_smc():
     assert rep.grad_norm_v < 1e-8 * rep.grad_norm_v0  # the same through the SMC-stabilised rollout
     assert rep.decrement <= 1e-13 * res.J
     # the reported J is the discrete J of the returned open-loop history, recomputed here
-    ctrl = scn.controller("smc")
-    J = ddp_solver(scn).cost(scn.initial_state(), jnp.asarray(res.F), jnp.asarray(res.xd), ctrl.Q, ctrl.U)
+    Q, U = scn.cost_weights()
+    J = ddp_solver(scn).cost(scn.initial_state(), jnp.asarray(res.F), jnp.asarray(res.xd), Q, U)
     assert np.isclose(float(J), res.J, rtol=1e-13)
     # and no direction does better: J rises along random perturbations of the optimum, evenly both ways
     rng = np.random.default_rng(0)
@@ -225,7 +225,7 @@ def test_ddp_reaches_a_stationary_point_below_smc():
         d = rng.standard_normal(res.F.shape)
         d *= 1.0 / np.linalg.norm(d)
         Jp, Jm = (float(ddp_solver(scn).cost(scn.initial_state(), jnp.asarray(res.F + sgn * d), jnp.asarray(res.xd),
-                                             ctrl.Q, ctrl.U)) for sgn in (1.0, -1.0))
+                                             Q, U)) for sgn in (1.0, -1.0))
         assert Jp > res.J and Jm > res.J
         assert abs(Jp - Jm) < 1e-6 * (Jp + Jm - 2 * res.J)  # the odd (gradient) part is nil next to the curvature
 
