@@ -11,7 +11,7 @@ reference) -> ``control`` (the controller protocol, SMC, SOSMC, the optimum trac
 Monte Carlo, optimum, frontier, tune); ``io`` reads and writes files; ``cli`` is the leaf.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 from . import _jax  # noqa: F401  (enables float64 before anything else touches JAX)
 from .control import (

@@ -9,16 +9,11 @@ import numpy as np
 import xarray as xr
 
 from .._jax import jnp
+from .._version import __version__
 from ..sim.metrics import METRICS, error_series
 from ..model.plant import excitation
 from .files import atomic_write
 from ..model.terms import ETA_NAMES, ETA_UNITS, NU_NAMES, NU_UNITS
-
-
-def _version() -> str:
-    from .. import __version__
-
-    return __version__
 
 
 def run_dataset(run) -> xr.Dataset:
@@ -77,7 +72,7 @@ def run_dataset(run) -> xr.Dataset:
     g = scn.gains
     attrs = {
         "title": f"sosmc run: {scn.name} with {run.controller.upper()}",
-        "sosmc_version": _version(),
+        "sosmc_version": __version__,
         "scenario": scn.name,
         "scenario_description": scn.description,
         "vehicle": veh.name,

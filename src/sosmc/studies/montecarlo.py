@@ -24,8 +24,8 @@ from typing import Callable, Optional, Tuple
 import jax
 import numpy as np
 
-from .. import __version__
 from .._jax import jnp
+from .._version import __version__
 from ..errors import ConfigError, SosmcError
 from ..sim.metrics import METRICS
 from ..model.plant import Uncertainty, draw_random
