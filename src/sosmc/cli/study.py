@@ -101,9 +101,10 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
     ) -> None:
         """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history (DDP by default)."""
-        from ..studies.optimal import METHODS, optimal as solve, result_dataset
+        from ..io.results import optimal_dataset
         from ..io.files import atomic_write
         from ..io.scenarios import load_scenario
+        from ..studies.optimal import METHODS, optimal as solve
 
         if method not in METHODS:
             raise SosmcError(f"unknown --method '{method}'; choose from {', '.join(METHODS)}")
@@ -130,7 +131,7 @@ def register(app: typer.Typer) -> None:
         for line in optimum_lines(res):
             console.print(line, highlight=False)
         if path is not None:
-            ds = result_dataset(res, scn)
+            ds = optimal_dataset(res, scn)
             atomic_write(path, lambda p: ds.to_netcdf(p))
             console.print(f"wrote {path}")
 

@@ -1,4 +1,4 @@
-"""Runs as labelled datasets (xarray) written to netCDF atomically."""
+"""Runs and optima as labelled datasets (xarray) written to netCDF atomically."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import xarray as xr
 
 from .._jax import jnp
 from .._version import __version__
-from ..sim.metrics import METRICS, error_series
 from ..model.plant import excitation
-from .files import atomic_write
 from ..model.terms import ETA_NAMES, ETA_UNITS, NU_NAMES, NU_UNITS
+from ..sim.metrics import METRICS, error_series
+from .files import atomic_write
 
 
 def run_dataset(run) -> xr.Dataset:
@@ -100,3 +100,34 @@ def run_dataset(run) -> xr.Dataset:
 def write_netcdf(ds: xr.Dataset, path) -> None:
     """Write a dataset to netCDF-4 through a temporary file, so an existing file is never half-written."""
     atomic_write(Path(path), lambda p: ds.to_netcdf(p, engine="netcdf4"))
+
+
+def optimal_dataset(res, scn) -> xr.Dataset:
+    """The optimum (:class:`sosmc.studies.optimal.OptimalResult` of ``scn``) as an xarray Dataset: nominal
+    trajectory, reference, force history, convergence attributes."""
+    veh = scn.vehicle
+    n = veh.n_free
+    names = [NU_NAMES[i] for i in veh.free] + [ETA_NAMES[i] for i in veh.free]
+    tc = np.arange(res.F.shape[0]) * res.control_dt
+    rep = res.report
+    attrs = dict(
+        scenario=res.scenario, q_scale=res.q_scale, u_scale=res.u_scale, dt=res.dt, control_dt=res.control_dt,
+        J=rep.J, J_smc_history=rep.J0, J_smc_closed_loop=res.J_smc_closed_loop, grad_norm=rep.grad_norm,
+        grad_norm0=rep.grad_norm0, iterations=rep.iterations, evaluations=rep.evaluations, wall_s=rep.wall_s,
+        converged=int(rep.converged), solver_message=rep.message, method=rep.method, newton_decrement=rep.decrement,
+        grad_norm_v=rep.grad_norm_v, model="nominal (SPEC §2), RK4, f held per control step",
+        **{f"nominal_{k}": v for k, v in res.nominal_metrics.items()},
+        **({f"closed_loop_{k}": v for k, v in (res.closed_loop_metrics or {}).items()}),
+    )
+    ds = xr.Dataset(
+        dict(
+            x=(("time", "state"), res.x), x_d=(("time", "state"), res.xd),
+            f=(("control_time", "input"), res.F, dict(units="N or N m", long_name="optimal force history")),
+            f_smc=(("control_time", "input"), res.F_smc, dict(long_name="SMC force history (start)")),
+        ),
+        coords=dict(time=("time", res.t, dict(units="s")), control_time=("control_time", tc, dict(units="s")),
+                    state=names, input=list(veh.inputs)),
+        attrs=attrs,
+    )
+    del n
+    return ds
