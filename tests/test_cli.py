@@ -6,7 +6,7 @@ import pytest
 import xarray as xr
 from typer.testing import CliRunner
 
-from sosmc.cli.app import app
+from sosmc.cli import app
 
 runner = CliRunner()
 

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 import sosmc  # noqa: F401
-from sosmc.cli.app import app
+from sosmc.cli import app
 from sosmc.errors import ConfigError
 from sosmc.io.scenarios import load_scenario
 from sosmc.io.uncertainty import random_bounds

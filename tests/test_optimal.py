@@ -260,7 +260,7 @@ def test_optimum_on_nominal_plant_replays_exactly():
 def test_cli_optimal_bad_method_exit_2():
     from typer.testing import CliRunner
 
-    from sosmc.cli.app import app
+    from sosmc.cli import app
 
     for args, needle in ((["--method", "newton"], "--method"), (["--polish", "10"], "--polish"),
                          (["--method", "lbfgs", "--maxiter", "0"], "--maxiter")):

@@ -5,7 +5,7 @@ import pytest
 from typer.testing import CliRunner
 
 import sosmc
-from sosmc.cli.app import app
+from sosmc.cli import app
 from sosmc.errors import SosmcError
 from sosmc.io.scenarios import load_scenario
 from sosmc.studies.tune import tune

@@ -1,5 +1,24 @@
-"""The ``sosmc`` command line: the typer app and one module per command group (nothing imports cli/)."""
+"""The ``sosmc`` command line: the typer app (:mod:`.app`) and one module per command group.
 
-from .app import main
+Importing this package imports the command modules, which register their commands on the app
+(``@app.command()``); nothing else in sosmc imports cli/ (it is the leaf). The console script
+``sosmc`` is :func:`main`.
+"""
 
-__all__ = ["main"]
+import sys
+
+from ..errors import SosmcError
+# each registers its commands on app, in this order (the order of `sosmc --help`)
+from . import run, montecarlo, optimal, frontier, tune  # noqa: F401
+from .app import app, err_console
+
+__all__ = ["app", "main"]
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except SosmcError as exc:  # errors raised while typer parses
+        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        sys.exit(2)

@@ -1,15 +1,13 @@
-"""The ``sosmc`` command line: it only wires the library together.
+"""The typer app of the ``sosmc`` command line, its consoles and its error handling.
 
+The commands live one module per group (:mod:`.run`, :mod:`.montecarlo`, :mod:`.optimal`,
+:mod:`.frontier`, :mod:`.tune`) and register on :data:`app` when :mod:`sosmc.cli` imports them.
 Every user error (``SosmcError``) becomes one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
 
 import functools
-import math
-import sys
-from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -64,112 +62,7 @@ def metrics_table(title: str, columns: dict[str, dict]) -> Table:
     return table
 
 
-@app.command()
-@user_errors
-def scenarios() -> None:
-    """List the built-in scenarios with a one-line description."""
-    from ..io.scenarios import builtin_names, load_scenario
+if __name__ == "__main__":  # python -m sosmc.cli.app, as before: the app with every command
+    from . import main
 
-    for name in builtin_names():
-        console.print(f"[bold]{name:<18}[/bold] {load_scenario(name).description}", highlight=False)
-
-
-@app.command()
-@user_errors
-def run(
-    scenario: str = typer.Argument(..., help="a built-in scenario name (see 'sosmc scenarios') or a scenario .toml file"),
-    controller: str = typer.Option("sosmc", "--controller", "-c", help="smc | sosmc"),
-    costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none (default: the scenario's)"),
-    uncertainty: Optional[str] = typer.Option(None, help="plant uncertainty: none | reference | table2 | random"),
-    seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),
-    dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
-    t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the time series to this netCDF file"),
-) -> None:
-    """Simulate one scenario, print its metrics and optionally write the time series (netCDF)."""
-    from ..io.scenarios import load_scenario
-    from ..studies.run import simulate
-
-    for value, name in ((dt, "--dt"), (t_final, "--t-final")):
-        if value is not None and not (value > 0 and math.isfinite(value)):
-            raise SosmcError(f"{name} must be a finite number > 0 (got {value:g})")
-    if seed is not None and seed < 0:
-        raise SosmcError(f"--seed must be >= 0 (got {seed})")
-    scn = load_scenario(scenario)
-    if out is not None:
-        if out.suffix not in (".nc", ".nc4", ".netcdf"):
-            raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")
-        if out.is_dir():
-            raise SosmcError(f"--out '{out}' is a folder; give a file name such as '{out / 'run.nc'}'")
-        if not out.resolve().parent.is_dir():
-            raise SosmcError(f"--out '{out}': the folder '{out.parent}' does not exist; create it first")
-    with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
-        r = simulate(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
-                     record=out is not None)
-    label = controller.upper() + (f" ({r.costate})" if r.costate else "")
-    console.print(metrics_table(f"{scn.name}: {label}, uncertainty '{r.uncertainty}', dt = {r.dt:g} s, "
-                                f"t_final = {r.t_final:g} s", {label: r.metrics}))
-    eta = r.final_eta
-    console.print(f"final pose: x = {eta[0]:.3f} m, y = {eta[1]:.3f} m, z = {eta[2]:.3f} m, "
-                  f"theta = {float(eta[4]) * 57.29577951308232:.2f} deg, psi = {float(eta[5]) * 57.29577951308232:.2f} deg",
-                  highlight=False)
-    if out is not None:
-        r.to_netcdf(out)
-        console.print(f"wrote {out}")
-
-
-@app.command()
-@user_errors
-def reproduce(
-    out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder"),
-    no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
-) -> None:
-    """Run the paper's five scenarios with SMC and SOSMC; write summary.json, figures and the report."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from ..studies.reproduce import reproduce as run_all
-
-    if out.exists() and not out.is_dir():
-        raise SosmcError(f"--out '{out}' exists and is not a folder")
-    with Progress(TextColumn("{task.description:<40}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=err_console) as bar:
-        task = bar.add_task("simulating (compiling on first use)", total=None)
-
-        def progress(done, total, label):
-            bar.update(task, completed=done, total=total, description=label)
-
-        summary = run_all(out, progress=progress, figures=not no_figures)
-    table = Table(title="effort improvement (Eq. 27): paper vs this run")
-    for c in ("scenario", "paper (%)", "this run (%)", "SMC path avg (mm)", "SOSMC path avg (mm)"):
-        table.add_column(c, justify="right" if c != "scenario" else "left")
-    for name, s in summary["scenarios"].items():
-        table.add_row(name, f"{s['paper'].get('effort_improvement_pct', float('nan')):.2f}",
-                      f"{s['effort_improvement_pct']:.2f}", f"{s['smc']['path_error_avg_mm']:.2f}",
-                      f"{s['sosmc']['path_error_avg_mm']:.2f}")
-    console.print(table)
-    console.print(f"wrote {out / 'summary.json'}, {out / 'report.md'}, {out / 'report.html'}"
-                  + ("" if no_figures else f" and {out / 'figures'}/"))
-
-
-# `sosmc montecarlo` (issue 3) lives in montecarlo.py
-from ..studies.montecarlo import register_cli as _register_montecarlo  # noqa: E402
-
-_register_montecarlo(app)
-
-
-from .study import register as _register_study  # noqa: E402
-
-_register_study(app)
-
-
-def main() -> None:
-    """Console-script entry point."""
-    try:
-        app()
-    except SosmcError as exc:  # errors raised while typer parses
-        err_console.print(f"error: {exc}", markup=False, highlight=False)
-        sys.exit(2)
-
-
-if __name__ == "__main__":
     main()

@@ -21,24 +21,32 @@ DDP to a Newton decrement at the rounding level of J (each row carries ``converg
 decrement). Each is a local optimum of a nonconvex problem, reached by homotopy from the SMC history,
 so its effort is an upper bound on the true least effort and a gap against it a lower bound on the
 true gap; converged, that bound is no longer loosened by a solver stopped early.
+
+:func:`frontier_study` (``sosmc frontier``) runs several scenarios, tunes delta on each
+(:mod:`sosmc.studies.tune`) and writes the figures, the table, ``report.md`` and ``summary.json``
+through :mod:`sosmc.io.frontier`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+from pathlib import Path
 from typing import Callable
 
 import jax
 import numpy as np
 
-from ..sim.batch import simulate_batch, stack
-from ..errors import ConfigError
+from ..errors import ConfigError, SosmcError
+from ..io.files import atomic_write_text
+from ..io.frontier import figure, report_markdown, write_table
+from ..io.scenarios import Scenario, load_scenario
 from ..model.reference import RefPoint
-from ..io.scenarios import Scenario
-from ..io.files import atomic_write
+from ..sim.batch import simulate_batch, stack
 from ..sim.loop import check_multiple
 from ..sim.metrics import tracking_errors
+from .tune import TuneResult
 
 DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
 DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
@@ -185,53 +193,68 @@ def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCAL
     return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
 
 
-# --------------------------------------------------------------------------- outputs
-STYLE = {"smc": ("tab:red", "o"), "sosmc_windowed": ("tab:blue", "s"), "sosmc_receding": ("tab:cyan", "^"),
-         "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x"),
-         "smc_nominal": ("salmon", "."), "sosmc_windowed_nominal": ("lightblue", ".")}
+# --------------------------------------------------------------------------- the study (``sosmc frontier``)
+@dataclasses.dataclass
+class DeltaTuning:
+    """delta tuned for the paper-delta SOSMC's average path error (``target_mm``) on one scenario:
+    ``result``, or ``error`` (why no delta met the bound)."""
+
+    target_mm: float
+    result: TuneResult | None
+    error: str | None = None
 
 
-def figure(res: FrontierResult, path) -> None:
-    """Effort against RMS path error, max path error and average yaw error; written atomically (PNG)."""
-    import matplotlib
+@dataclasses.dataclass
+class FrontierStudy:
+    """The frontiers of several scenarios, their delta tunings and the files written."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.ticker  # noqa: F401
-
-    tab = res.table
-    metrics = [("path_error_rms_mm", "RMS path error (mm)"), ("path_error_max_mm", "max path error (mm)"),
-               ("yaw_error_avg_deg", "average yaw error (deg)")]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    for ax, (col, label) in zip(axes, metrics):
-        for fam, (colour, marker) in STYLE.items():
-            sub = tab[tab.family == fam].sort_values("scale")
-            if not len(sub):
-                continue
-            name = {"smc": "SMC (lambda scale)", "optimal": "optimum on plant (Q/U)",
-                    "optimal_nominal": "optimum, nominal open loop", "smc_nominal": "SMC, nominal plant",
-                    "sosmc_windowed_nominal": "SOSMC windowed, nominal plant"}.get(
-                fam, f"SOSMC {fam[6:]} (delta scale)")
-            ax.plot(sub[col], sub.effort, marker=marker, color=colour, label=name, lw=1.2, ms=5)
-            one = sub[np.isclose(sub.scale, 1.0)]
-            if len(one) and fam in ("smc", "sosmc_windowed"):
-                ax.plot(one[col], one.effort, marker="*", color=colour, ms=15, ls="none")
-        ax.set_xlabel(label)
-        ax.set_ylabel("effort  (N^2 s)")
-        if (tab[col].dropna() > 0).all():
-            ax.set_xscale("log")
-            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"{res.scenario}: energy-accuracy frontier (stars: the paper's gains)")
-    fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
-    plt.close(fig)
+    out: Path
+    results: list                       # FrontierResult per scenario
+    tunes: dict                         # scenario name -> DeltaTuning (with tune_delta)
+    summary: dict                       # summary.json: scenario -> {"gaps": family -> efficiency gap}
+    files: list
 
 
-def write_table(res_list, path) -> None:
-    import pandas as pd
+def frontier_study(scenarios, out, *, dt: float = 0.05, tune_delta: bool = True, report: bool = True,
+                   progress: Callable[[str], None] | None = None, **options) -> FrontierStudy:
+    """The frontier of each scenario (a :class:`Scenario` or its name/path) in the folder ``out``.
 
-    tab = pd.concat([r.table for r in res_list], ignore_index=True)
-    atomic_write(path, lambda p: tab.to_parquet(p, index=False))
+    Writes ``frontier_<name>.png`` per scenario, ``frontier.parquet``, ``report.md`` (with ``report``) and
+    ``summary.json`` (the efficiency gaps). With ``tune_delta`` it also tunes delta for the paper-delta
+    SOSMC's average path error (:func:`sosmc.studies.tune.tune` at ``dt``) and writes ``<name>_tuned.toml``;
+    a tuning that finds no delta is recorded, not raised. ``options``: the keyword arguments of
+    :func:`frontier` (``delta_scales``, ``q_scales``, ``opt_method``, ...).
+    """
+    from .run import simulate
+    from .tune import tune
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out '{out}' exists and is not a folder")
+    scns = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    say = progress or (lambda msg: None)
+    results, tunes, files = [], {}, []
+    for scn in scns:
+        res = frontier(scn, dt=dt, progress=say, **options)
+        results.append(res)
+        figure(res, out / f"frontier_{scn.name}.png")
+        files.append(out / f"frontier_{scn.name}.png")
+        if tune_delta:
+            say(f"{scn.name}: tuning delta")
+            target = simulate(scn, "sosmc", record=False).metrics["path_error_avg_mm"]
+            try:
+                tr = tune(scn, path_error_mm=target, dt=dt, progress=lambda m, s=scn: say(f"{s.name}: tune: {m}"))
+                tr.scenario.write(out / f"{scn.name}_tuned.toml")
+                files.append(out / f"{scn.name}_tuned.toml")
+                tunes[scn.name] = DeltaTuning(target, tr)
+            except SosmcError as exc:
+                tunes[scn.name] = DeltaTuning(target, None, str(exc))
+    write_table(results, out / "frontier.parquet")
+    files.append(out / "frontier.parquet")
+    summary = {res.scenario: dict(gaps=res.gaps) for res in results}
+    if report:
+        atomic_write_text(out / "report.md", report_markdown(results, tunes))
+        files.append(out / "report.md")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
+    files.append(out / "summary.json")
+    return FrontierStudy(out, results, tunes, summary, files)

@@ -1,0 +1,5 @@
+"""``python -m sosmc.cli``: the ``sosmc`` command."""
+
+from . import main
+
+main()

@@ -1,0 +1,74 @@
+"""``sosmc frontier``: effort-accuracy frontiers and the efficiency gap (:mod:`sosmc.studies.frontier`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from ..control.smc import COSTATE_MODES
+from ..errors import SosmcError
+from ..io.summaries import optimum_lines
+from ..studies.frontier import frontier_study
+from ..studies.optimal import METHODS
+from ._options import parse_floats, progress_bar
+from .app import app, console, user_errors
+
+@app.command(name="frontier")
+@user_errors
+def frontier_command(
+    scenarios: list[str] = typer.Argument(..., help="scenario names or .toml files"),
+    out: Path = typer.Option(Path("frontier"), "--out", "-o", help="output folder"),
+    dt: float = typer.Option(0.05, "--dt", help="RK4 step of the SMC/SOSMC sweeps (s)"),
+    delta_scales: str = typer.Option(",".join(map(str, (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0))), "--delta-scales"),
+    lambda_scales: str = typer.Option("0.5,1,2,4", "--lambda-scales"),
+    q_scales: str = typer.Option("1,100,1000,10000,100000,1000000", "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
+    costates: str = typer.Option("windowed,receding,none", "--costates"),
+    opt_dt: float = typer.Option(0.1, "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
+    opt_method: str = typer.Option("ddp", "--opt-method", help="solver of the optimum: ddp | lbfgs"),
+    opt_maxiter: Optional[int] = typer.Option(None, "--opt-maxiter",
+                                              help="iteration cap per Q scale (default 200 ddp, 300 lbfgs)"),
+    tune_delta: bool = typer.Option(True, "--tune/--no-tune",
+                                    help="also tune delta for the paper-delta SOSMC's average path error"),
+    report: bool = typer.Option(True, "--report/--no-report", help="write DIR/report.md"),
+) -> None:
+    """Effort-accuracy frontiers (SMC, SOSMC per costate mode, optimum) with the efficiency gap; Parquet + PNG."""
+    from ..io.scenarios import load_scenario
+
+    if out.exists() and not out.is_dir():
+        raise SosmcError(f"--out '{out}' exists and is not a folder")
+    if opt_method not in METHODS:
+        raise SosmcError(f"unknown --opt-method '{opt_method}'; choose from {', '.join(METHODS)}")
+    if opt_maxiter is None:
+        opt_maxiter = 200 if opt_method == "ddp" else 300
+    if opt_maxiter < 1:
+        raise SosmcError("--opt-maxiter must be >= 1")
+    ds = parse_floats(delta_scales, "--delta-scales")
+    ls = parse_floats(lambda_scales, "--lambda-scales")
+    qs = parse_floats(q_scales, "--q-scales")
+    if any(v <= 0 for v in ls + qs):
+        raise SosmcError("--lambda-scales and --q-scales must be > 0")
+    cs = tuple(c.strip() for c in costates.split(",") if c.strip())
+    for c in cs:
+        if c not in COSTATE_MODES:
+            raise SosmcError(f"unknown costate mode '{c}'; choose from {', '.join(COSTATE_MODES)}")
+    scns = [load_scenario(s) for s in scenarios]
+    with progress_bar() as bar:
+        task = bar.add_task("starting")
+        study = frontier_study(scns, out, dt=dt, tune_delta=tune_delta, report=report,
+                               progress=lambda msg: bar.update(task, description=msg), delta_scales=ds,
+                               lambda_scales=ls, costates=cs, q_scales=qs, opt_dt=opt_dt, opt_method=opt_method,
+                               opt_maxiter=opt_maxiter)
+    for res in study.results:
+        console.print(f"[bold]{res.scenario}[/bold]: efficiency gap (SOSMC effort / optimal effort at equal "
+                      "RMS path error, paper's delta):", highlight=False)
+        for fam, g in res.gaps.items():
+            console.print(f"  {fam:<16} {g:.3f}" if np.isfinite(g) else
+                          f"  {fam:<16} n/a (RMS error outside the computed optimal frontier)", highlight=False)
+        for o in res.optima:
+            for line in optimum_lines(o):
+                console.print(line, highlight=False)
+    console.print(f"wrote {out / 'frontier.parquet'}, {out}/frontier_*.png"
+                  + (f", {out / 'report.md'}" if report else ""))

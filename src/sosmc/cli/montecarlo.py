@@ -1,0 +1,70 @@
+"""``sosmc montecarlo``: the Monte Carlo robustness study (:mod:`sosmc.studies.montecarlo`)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional, Tuple
+
+import typer
+
+from ..studies.montecarlo import make_spec, run_study
+from .app import app, console, err_console, user_errors
+
+
+@app.command()
+@user_errors
+def montecarlo(
+    scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
+    runs: int = typer.Option(..., "--runs", "-n", help="number of random plants"),
+    seed: int = typer.Option(0, help="seed: run i uses fold_in(PRNGKey(seed), i)"),
+    controller: str = typer.Option("both", "--controller", "-c", help="smc | sosmc | both"),
+    costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none"),
+    uncertainty: str = typer.Option("random", help="random | table2 (only the Table 2 deviations drawn)"),
+    scale: Optional[Tuple[float, float]] = typer.Option(None, help="bounds LO HI of the factor on each "
+                                                        "'reference' coefficient (default: presets)"),
+    table2_scale: Optional[float] = typer.Option(None, "--table2-scale", help="bound of the signed factor "
+                                                 "on each Table 2 deviation"),
+    t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
+    dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
+    out: Path = typer.Option(Path("montecarlo"), "--out", "-o", help="output folder"),
+    scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler"),
+    workers: int = typer.Option(1, "--workers", "-j", help="worker processes on this machine (one core "
+                                "each; ignored with --scheduler)"),
+    resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
+    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="runs per chunk (default 250)"),
+    no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
+) -> None:
+    """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
+                     scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt)
+    t0 = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                  console=err_console, transient=True) as bar:
+        task = bar.add_task(f"{spec.scenario} (first chunk compiles)", total=spec.runs, rate="")
+        first = {}
+
+        def progress(done, total):
+            if "done" not in first:
+                first["done"] = done
+                bar.update(task, completed=done)
+                return
+            new = done - first["done"]
+            el = time.perf_counter() - t0
+            bar.update(task, completed=done, description=spec.scenario, rate=f"{new / el:.1f} runs/s")
+
+        summary = run_study(spec, out, resume=resume, scheduler=scheduler, workers=workers, progress=progress,
+                            figures=not no_figures)
+    st = summary["statistics"]
+    if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
+        d = st["effort_improvement_pct"]
+        console.print(f"effort improvement: mean {d['mean']:.2f} %, 95 % CI [{d['ci95'][0]:.2f}, "
+                      f"{d['ci95'][1]:.2f}] %, 5-95 % [{d['p5']:.2f}, {d['p95']:.2f}] % over {d['n']} runs",
+                      highlight=False)
+    console.print(f"diverged: {summary['fraction_diverged']['any'] * 100:.2f} % of {summary['runs']} runs",
+                  highlight=False)
+    console.print(f"wrote {out / 'runs.parquet'}, {out / 'summary.json'}"
+                  + ("" if no_figures else f" and {out / 'figures'}/"))

@@ -1,0 +1,62 @@
+"""``sosmc optimal``: the open-loop optimum of Eq. 20 (:mod:`sosmc.studies.optimal`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import SosmcError
+from ..io.summaries import optimum_lines
+from ..studies.optimal import METHODS, optimal as solve
+from .app import app, console, user_errors
+
+@app.command()
+@user_errors
+def optimal(
+    scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
+    q: float = typer.Option(1.0, "--q", help="scale on the scenario's Q (state weight of Eq. 20)"),
+    u: float = typer.Option(1.0, "--u", help="scale on the scenario's U (input weight of Eq. 20)"),
+    dt: float = typer.Option(0.1, "--dt", help="RK4 step of the optimisation (s)"),
+    control_dt: Optional[float] = typer.Option(None, "--control-dt", help="force grid (s; default = dt)"),
+    method: str = typer.Option("ddp", "--method",
+                               help="ddp (second-order DDP, the default) | lbfgs (L-BFGS, slow on long horizons)"),
+    maxiter: Optional[int] = typer.Option(None, "--maxiter", help="iteration cap (default 200 for ddp, 1000 for lbfgs)"),
+    polish: Optional[int] = typer.Option(None, "--polish",
+                                         help="lbfgs only: iterations in the plain f coordinates (default 300)"),
+    t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
+) -> None:
+    """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history (DDP by default)."""
+    from ..io.results import optimal_dataset, write_netcdf
+    from ..io.scenarios import load_scenario
+
+    if method not in METHODS:
+        raise SosmcError(f"unknown --method '{method}'; choose from {', '.join(METHODS)}")
+    if method == "ddp" and polish is not None:
+        raise SosmcError("--polish applies to --method lbfgs only (DDP needs no polish)")
+    if maxiter is None:
+        maxiter = 200 if method == "ddp" else 1000
+    polish = (300 if method == "lbfgs" else 0) if polish is None else polish
+    if maxiter < 1 or polish < 0:
+        raise SosmcError("--maxiter must be >= 1 and --polish >= 0")
+    scn = load_scenario(scenario)
+    if t_final is not None:
+        if not t_final > 0:
+            raise SosmcError(f"--t-final must be > 0 (got {t_final:g})")
+        scn = scn.replace(t_final=float(t_final))
+    path = None
+    if out is not None:
+        path = out / f"optimal_{scn.name}.nc" if (out.is_dir() or out.suffix == "") else out
+        if path.suffix not in (".nc", ".nc4"):
+            raise SosmcError(f"--out '{out}' should be a folder or end in .nc (netCDF)")
+    with console.status(f"optimising {scn.name} (compiling, then {method.upper()})") as status:
+        res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt or dt, method=method,
+                    maxiter=maxiter, polish_iter=polish, progress=status.update)
+    for line in optimum_lines(res):
+        console.print(line, highlight=False)
+    if path is not None:
+        write_netcdf(optimal_dataset(res, scn), path)
+        console.print(f"wrote {path}")
+
