@@ -160,7 +160,7 @@ def test_cli_bad_input_one_line_exit_2(args, needle):
 
 
 def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path, monkeypatch):
-    monkeypatch.setattr("sosmc.studies.montecarlo.SCHEDULER_TIMEOUT_S", 2)
+    monkeypatch.setattr("sosmc.studies.montecarlo.cluster.SCHEDULER_TIMEOUT_S", 2)
     r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])
     assert r.exit_code == 2 and "unknown scenario" in r.output
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1", "--t-final", "0.05", "--out", str(tmp_path / "s"),

@@ -1,0 +1,96 @@
+"""A Monte Carlo study's settings: :class:`StudySpec` (what determines its table) and :func:`make_spec`."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ...errors import ConfigError
+from ...io.scenarios import load_scenario
+from ...io.uncertainty import random_bounds
+from ...sim.loop import check_multiple
+
+CONTROLLERS = ("smc", "sosmc")
+MC_UNCERTAINTIES = ("random", "table2")
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySpec:
+    """Everything that determines a study's table (written to ``DIR/chunks/study.json``).
+
+    ``uncertainty``: ``random`` (SPEC §3: every ``reference`` coefficient times U[scale],
+    every Table 2 deviation times U[-table2_scale, table2_scale]) or ``table2`` (only the
+    Table 2 deviations, the ``reference`` terms off).
+    """
+
+    scenario: str
+    runs: int
+    seed: int = 0
+    controllers: tuple[str, ...] = CONTROLLERS
+    costate: str | None = None
+    uncertainty: str = "random"
+    scale: tuple[float, float] = (0.0, 2.0)
+    table2_scale: float = 1.0
+    chunk_size: int = 250
+    t_final: float | None = None
+    dt: float | None = None
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["controllers"] = list(self.controllers)
+        d["scale"] = list(self.scale)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "StudySpec":
+        d = dict(d)
+        d["controllers"] = tuple(d["controllers"])
+        d["scale"] = tuple(d["scale"])
+        return StudySpec(**d)
+
+    @property
+    def n_chunks(self) -> int:
+        return math.ceil(self.runs / self.chunk_size)
+
+    def bounds(self):
+        lo, hi = self.scale if self.uncertainty == "random" else (0.0, 0.0)
+        return random_bounds(lo, hi, self.table2_scale)
+
+
+def make_spec(scenario: str, runs: int, *, seed: int = 0, controller: str = "both", costate: str | None = None,
+              uncertainty: str = "random", scale: tuple[float, float] | None = None,
+              table2_scale: float | None = None, chunk_size: int | None = None, t_final: float | None = None,
+              dt: float | None = None) -> StudySpec:
+    """Validate the study's settings; every error names the option and the fix."""
+    if runs is None or int(runs) < 1:
+        raise ConfigError(f"--runs must be >= 1 (got {runs})")
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0 (got {seed})")
+    if controller not in ("smc", "sosmc", "both"):
+        raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
+    if uncertainty not in MC_UNCERTAINTIES:
+        raise ConfigError(f"--uncertainty '{uncertainty}' cannot be drawn at random; choose random or table2")
+    if chunk_size is not None and chunk_size < 1:
+        raise ConfigError(f"--chunk-size must be >= 1 (got {chunk_size})")
+    for value, name in ((t_final, "--t-final"), (dt, "--dt")):
+        if value is not None and not value > 0:
+            raise ConfigError(f"{name} must be > 0 (got {value:g})")
+    scn = load_scenario(scenario)
+    scn.controller("sosmc", costate)  # validates the costate mode
+    check_multiple(t_final or scn.t_final, dt or scn.dt, "t_final")
+    if scale is None or table2_scale is None:
+        from ...io.toml import Table
+        from ...io.uncertainty import _preset_sets
+
+        rnd = Table(_preset_sets()["random"], "random")
+        scale = tuple(scale if scale is not None else rnd.vector("scale", 2))
+        table2_scale = table2_scale if table2_scale is not None else rnd.number("table2_scale", nonnegative=True)
+    random_bounds(*scale, table2_scale)  # validates the bounds
+    runs = int(runs)
+    chunk = int(chunk_size) if chunk_size is not None else min(runs, 250)
+    return StudySpec(
+        scenario=scenario, runs=runs, seed=int(seed),
+        controllers=CONTROLLERS if controller == "both" else (controller,), costate=costate,
+        uncertainty=uncertainty, scale=(float(scale[0]), float(scale[1])), table2_scale=float(table2_scale),
+        chunk_size=chunk, t_final=None if t_final is None else float(t_final), dt=None if dt is None else float(dt),
+    )
