@@ -1,11 +1,23 @@
-"""Helpers shared by the command modules: lists of numbers, a spinner."""
+"""Helpers shared by the command modules: library defaults as option defaults, lists of numbers, a spinner."""
 
 from __future__ import annotations
+
+import inspect
 
 import numpy as np
 
 from ..errors import SosmcError
 from .app import err_console
+
+
+def defaults(fn) -> dict:
+    """The keyword defaults of a library function: the CLI shows and uses them, never a second copy."""
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
+
+
+def csv(values) -> str:
+    """A default list of numbers or names as an option's text ("0.5,1,2,4")."""
+    return ",".join(map(str, values))
 
 
 def parse_floats(text: str, name: str) -> tuple[float, ...]:

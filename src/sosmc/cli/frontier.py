@@ -11,28 +11,32 @@ import typer
 from ..control.smc import COSTATE_MODES
 from ..errors import SosmcError
 from ..io.summaries import optimum_lines
-from ..studies.frontier import frontier_study
-from ..studies.optimal import METHODS
-from ._options import parse_floats, progress_bar
+from ..studies.frontier import frontier, frontier_study
+from ..studies.optimal import METHODS, SOLVER_DEFAULTS
+from ._options import csv, defaults, parse_floats, progress_bar
 from .app import app, console, user_errors
+
+_F, _S = defaults(frontier), defaults(frontier_study)
+
 
 @app.command(name="frontier")
 @user_errors
 def frontier_command(
     scenarios: list[str] = typer.Argument(..., help="scenario names or .toml files"),
     out: Path = typer.Option(Path("frontier"), "--out", "-o", help="output folder"),
-    dt: float = typer.Option(0.05, "--dt", help="RK4 step of the SMC/SOSMC sweeps (s)"),
-    delta_scales: str = typer.Option(",".join(map(str, (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0))), "--delta-scales"),
-    lambda_scales: str = typer.Option("0.5,1,2,4", "--lambda-scales"),
-    q_scales: str = typer.Option("1,100,1000,10000,100000,1000000", "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
-    costates: str = typer.Option("windowed,receding,none", "--costates"),
-    opt_dt: float = typer.Option(0.1, "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
-    opt_method: str = typer.Option("ddp", "--opt-method", help="solver of the optimum: ddp | lbfgs"),
-    opt_maxiter: Optional[int] = typer.Option(None, "--opt-maxiter",
-                                              help="iteration cap per Q scale (default 200 ddp, 300 lbfgs)"),
-    tune_delta: bool = typer.Option(True, "--tune/--no-tune",
+    dt: float = typer.Option(_S["dt"], "--dt", help="RK4 step of the SMC/SOSMC sweeps (s)"),
+    delta_scales: str = typer.Option(csv(_F["delta_scales"]), "--delta-scales"),
+    lambda_scales: str = typer.Option(csv(_F["lambda_scales"]), "--lambda-scales"),
+    q_scales: str = typer.Option(csv(_F["q_scales"]), "--q-scales", help="Q/U ratios (scale on Q) of the optimum"),
+    costates: str = typer.Option(csv(_F["costates"]), "--costates"),
+    opt_dt: float = typer.Option(_F["opt_dt"], "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
+    opt_method: str = typer.Option(_F["opt_method"], "--opt-method", help="solver of the optimum: ddp | lbfgs"),
+    opt_maxiter: Optional[int] = typer.Option(
+        None, "--opt-maxiter", help=f"iteration cap per Q scale (default {SOLVER_DEFAULTS['ddp'].maxiter} ddp, "
+                                    f"{SOLVER_DEFAULTS['lbfgs'].maxiter} lbfgs)"),
+    tune_delta: bool = typer.Option(_S["tune_delta"], "--tune/--no-tune",
                                     help="also tune delta for the paper-delta SOSMC's average path error"),
-    report: bool = typer.Option(True, "--report/--no-report", help="write DIR/report.md"),
+    report: bool = typer.Option(_S["report"], "--report/--no-report", help="write DIR/report.md"),
 ) -> None:
     """Effort-accuracy frontiers (SMC, SOSMC per costate mode, optimum) with the efficiency gap; Parquet + PNG."""
     from ..io.scenarios import load_scenario
@@ -41,9 +45,7 @@ def frontier_command(
         raise SosmcError(f"--out '{out}' exists and is not a folder")
     if opt_method not in METHODS:
         raise SosmcError(f"unknown --opt-method '{opt_method}'; choose from {', '.join(METHODS)}")
-    if opt_maxiter is None:
-        opt_maxiter = 200 if opt_method == "ddp" else 300
-    if opt_maxiter < 1:
+    if opt_maxiter is not None and opt_maxiter < 1:
         raise SosmcError("--opt-maxiter must be >= 1")
     ds = parse_floats(delta_scales, "--delta-scales")
     ls = parse_floats(lambda_scales, "--lambda-scales")

@@ -8,8 +8,11 @@ from typing import Optional, Tuple
 
 import typer
 
-from ..studies.montecarlo import make_spec, run_study
+from ..studies.montecarlo import DEFAULT_CHUNK_SIZE, make_spec, run_study
+from ._options import defaults
 from .app import app, console, err_console, user_errors
+
+_D, _R = defaults(make_spec), defaults(run_study)
 
 
 @app.command()
@@ -17,10 +20,10 @@ from .app import app, console, err_console, user_errors
 def montecarlo(
     scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
     runs: int = typer.Option(..., "--runs", "-n", help="number of random plants"),
-    seed: int = typer.Option(0, help="seed: run i uses fold_in(PRNGKey(seed), i)"),
-    controller: str = typer.Option("both", "--controller", "-c", help="smc | sosmc | both"),
+    seed: int = typer.Option(_D["seed"], help="seed: run i uses fold_in(PRNGKey(seed), i)"),
+    controller: str = typer.Option(_D["controller"], "--controller", "-c", help="smc | sosmc | both"),
     costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none"),
-    uncertainty: str = typer.Option("random", help="random | table2 (only the Table 2 deviations drawn)"),
+    uncertainty: str = typer.Option(_D["uncertainty"], help="random | table2 (only the Table 2 deviations drawn)"),
     scale: Optional[Tuple[float, float]] = typer.Option(None, help="bounds LO HI of the factor on each "
                                                         "'reference' coefficient (default: presets)"),
     table2_scale: Optional[float] = typer.Option(None, "--table2-scale", help="bound of the signed factor "
@@ -29,10 +32,11 @@ def montecarlo(
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     out: Path = typer.Option(Path("montecarlo"), "--out", "-o", help="output folder"),
     scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler"),
-    workers: int = typer.Option(1, "--workers", "-j", help="worker processes on this machine (one core "
+    workers: int = typer.Option(_R["workers"], "--workers", "-j", help="worker processes on this machine (one core "
                                 "each; ignored with --scheduler)"),
     resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
-    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help="runs per chunk (default 250)"),
+    chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
+                                             help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
 ) -> None:
     """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""

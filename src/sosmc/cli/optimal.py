@@ -9,22 +9,28 @@ import typer
 
 from ..errors import SosmcError
 from ..io.summaries import optimum_lines
-from ..studies.optimal import METHODS, optimal as solve
+from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
+from ._options import defaults
 from .app import app, console, user_errors
+
+_D = defaults(solve)
+_DDP, _LBFGS = SOLVER_DEFAULTS["ddp"], SOLVER_DEFAULTS["lbfgs"]
+
 
 @app.command()
 @user_errors
 def optimal(
     scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
-    q: float = typer.Option(1.0, "--q", help="scale on the scenario's Q (state weight of Eq. 20)"),
-    u: float = typer.Option(1.0, "--u", help="scale on the scenario's U (input weight of Eq. 20)"),
-    dt: float = typer.Option(0.1, "--dt", help="RK4 step of the optimisation (s)"),
+    q: float = typer.Option(_D["q_scale"], "--q", help="scale on the scenario's Q (state weight of Eq. 20)"),
+    u: float = typer.Option(_D["u_scale"], "--u", help="scale on the scenario's U (input weight of Eq. 20)"),
+    dt: float = typer.Option(_D["dt"], "--dt", help="RK4 step of the optimisation (s)"),
     control_dt: Optional[float] = typer.Option(None, "--control-dt", help="force grid (s; default = dt)"),
-    method: str = typer.Option("ddp", "--method",
+    method: str = typer.Option(_D["method"], "--method",
                                help="ddp (second-order DDP, the default) | lbfgs (L-BFGS, slow on long horizons)"),
-    maxiter: Optional[int] = typer.Option(None, "--maxiter", help="iteration cap (default 200 for ddp, 1000 for lbfgs)"),
-    polish: Optional[int] = typer.Option(None, "--polish",
-                                         help="lbfgs only: iterations in the plain f coordinates (default 300)"),
+    maxiter: Optional[int] = typer.Option(
+        None, "--maxiter", help=f"iteration cap (default {_DDP.maxiter} for ddp, {_LBFGS.maxiter} for lbfgs)"),
+    polish: Optional[int] = typer.Option(
+        None, "--polish", help=f"lbfgs only: iterations in the plain f coordinates (default {_LBFGS.polish_iter})"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
 ) -> None:
@@ -36,10 +42,7 @@ def optimal(
         raise SosmcError(f"unknown --method '{method}'; choose from {', '.join(METHODS)}")
     if method == "ddp" and polish is not None:
         raise SosmcError("--polish applies to --method lbfgs only (DDP needs no polish)")
-    if maxiter is None:
-        maxiter = 200 if method == "ddp" else 1000
-    polish = (300 if method == "lbfgs" else 0) if polish is None else polish
-    if maxiter < 1 or polish < 0:
+    if (maxiter is not None and maxiter < 1) or (polish is not None and polish < 0):
         raise SosmcError("--maxiter must be >= 1 and --polish >= 0")
     scn = load_scenario(scenario)
     if t_final is not None:

@@ -10,6 +10,8 @@ import typer
 from rich.table import Table
 
 from ..errors import SosmcError
+from ..studies.run import simulate
+from ._options import defaults
 from .app import app, console, err_console, metrics_table, user_errors
 
 
@@ -27,7 +29,7 @@ def scenarios() -> None:
 @user_errors
 def run(
     scenario: str = typer.Argument(..., help="a built-in scenario name (see 'sosmc scenarios') or a scenario .toml file"),
-    controller: str = typer.Option("sosmc", "--controller", "-c", help="smc | sosmc"),
+    controller: str = typer.Option(defaults(simulate)["controller"], "--controller", "-c", help="smc | sosmc"),
     costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none (default: the scenario's)"),
     uncertainty: Optional[str] = typer.Option(None, help="plant uncertainty: none | reference | table2 | random"),
     seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),
@@ -37,7 +39,6 @@ def run(
 ) -> None:
     """Simulate one scenario, print its metrics and optionally write the time series (netCDF)."""
     from ..io.scenarios import load_scenario
-    from ..studies.run import simulate
 
     for value, name in ((dt, "--dt"), (t_final, "--t-final")):
         if value is not None and not (value > 0 and math.isfinite(value)):

@@ -11,8 +11,11 @@ from ..control.smc import COSTATE_MODES
 from ..errors import SosmcError
 from ..io.summaries import tune_lines
 from ..studies.tune import tune as run_tune
-from ._options import progress_bar
+from ._options import defaults, progress_bar
 from .app import app, console, user_errors
+
+_D = defaults(run_tune)
+
 
 @app.command()
 @user_errors
@@ -21,9 +24,9 @@ def tune(
     path_error_mm: float = typer.Option(..., "--path-error-mm", help="bound on the time-average path error (mm)"),
     peak_path_error_mm: Optional[float] = typer.Option(None, "--peak-path-error-mm", help="bound on the peak (mm)"),
     yaw_error_deg: Optional[float] = typer.Option(None, "--yaw-error-deg", help="bound on the average yaw error"),
-    robust: int = typer.Option(0, "--robust", help="also meet the bounds on N random plants (SPEC §3)"),
+    robust: int = typer.Option(_D["robust"], "--robust", help="also meet the bounds on N random plants (SPEC §3)"),
     costate: Optional[str] = typer.Option(None, "--costate", help="windowed | receding | none"),
-    dt: float = typer.Option(0.05, "--dt",
+    dt: float = typer.Option(_D["dt"], "--dt",
                              help="RK4 step of the search (the result is re-checked at the scenario's)"),
     out: Path = typer.Option(..., "--out", "-o", help="the tuned scenario (.toml)"),
 ) -> None:

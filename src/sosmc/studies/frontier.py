@@ -46,11 +46,15 @@ from ..model.reference import RefPoint
 from ..sim.batch import simulate_batch, stack
 from ..sim.loop import check_multiple
 from ..sim.metrics import tracking_errors
+from .optimal import DEFAULT_DT as DEFAULT_OPT_DT, METHODS
 from .tune import TuneResult
 
+# the defaults of the sweeps (the CLI shows them as written here: "0.5,1,2,4", hence the ints)
+DEFAULT_DT = 0.05
 DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
-DEFAULT_LAMBDA_SCALES = (0.5, 1.0, 2.0, 4.0)
-DEFAULT_Q_SCALES = (1.0, 1e2, 1e3, 1e4, 1e5, 1e6)
+DEFAULT_LAMBDA_SCALES = (0.5, 1, 2, 4)
+DEFAULT_Q_SCALES = (1, 100, 1_000, 10_000, 100_000, 1_000_000)
+DEFAULT_COSTATES = ("windowed", "receding", "none")
 COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
            "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
 
@@ -118,16 +122,17 @@ def efficiency_gap(effort: float, rms_mm: float, frontier_rms, frontier_effort) 
     return float(effort / e_opt)
 
 
-def frontier(scn: Scenario, *, dt: float = 0.05, delta_scales=DEFAULT_DELTA_SCALES,
-             lambda_scales=DEFAULT_LAMBDA_SCALES, costates=("windowed", "receding", "none"),
-             q_scales=DEFAULT_Q_SCALES, opt_dt: float = 0.1, opt_method: str = "ddp", opt_maxiter: int | None = None,
-             opt_polish: int = 0, progress: Callable[[str], None] | None = None) -> FrontierResult:
+def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELTA_SCALES,
+             lambda_scales=DEFAULT_LAMBDA_SCALES, costates=DEFAULT_COSTATES, q_scales=DEFAULT_Q_SCALES,
+             opt_dt: float = DEFAULT_OPT_DT, opt_method: str = "ddp", opt_maxiter: int | None = None,
+             opt_polish: int | None = None, progress: Callable[[str], None] | None = None) -> FrontierResult:
     """All frontier families of one scenario (see the module docstring); ``dt`` for SMC/SOSMC, ``opt_dt``
     for the optimum (RK4 step and control grid), solved by ``opt_method`` (:func:`sosmc.studies.optimal.optimal`) with at
-    most ``opt_maxiter`` iterations per Q scale (``opt_polish``: L-BFGS only)."""
+    most ``opt_maxiter`` iterations per Q scale (``opt_polish``: L-BFGS only); None: the solver's defaults
+    (:data:`sosmc.studies.optimal.SOLVER_DEFAULTS`)."""
     import pandas as pd
 
-    from .optimal import METHODS, ddp_solver, optimal
+    from .optimal import ddp_solver, optimal
 
     if not dt > 0 or not opt_dt > 0:
         raise ConfigError("--dt and --opt-dt must be > 0")
@@ -215,7 +220,7 @@ class FrontierStudy:
     files: list
 
 
-def frontier_study(scenarios, out, *, dt: float = 0.05, tune_delta: bool = True, report: bool = True,
+def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool = True, report: bool = True,
                    progress: Callable[[str], None] | None = None, **options) -> FrontierStudy:
     """The frontier of each scenario (a :class:`Scenario` or its name/path) in the folder ``out``.
 

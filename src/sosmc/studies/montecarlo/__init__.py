@@ -17,11 +17,11 @@ Modules: :mod:`.spec` (the settings), :mod:`.draws` (the plants and one chunk's 
 
 from .cluster import SCHEDULER_TIMEOUT_S, run_chunks
 from .draws import draws, run_chunk
-from .spec import CONTROLLERS, MC_UNCERTAINTIES, StudySpec, make_spec
+from .spec import CONTROLLERS, DEFAULT_CHUNK_SIZE, MC_UNCERTAINTIES, StudySpec, make_spec
 from .statistics import describe, summarize
 from .study import STUDY_FILE, chunk_path, run_study
 
 __all__ = [
-    "CONTROLLERS", "MC_UNCERTAINTIES", "SCHEDULER_TIMEOUT_S", "STUDY_FILE", "StudySpec",
+    "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "MC_UNCERTAINTIES", "SCHEDULER_TIMEOUT_S", "STUDY_FILE", "StudySpec",
     "chunk_path", "describe", "draws", "make_spec", "run_chunk", "run_chunks", "run_study", "summarize",
 ]

@@ -12,6 +12,7 @@ from ...sim.loop import check_multiple
 
 CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
+DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if the study is smaller
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +32,7 @@ class StudySpec:
     uncertainty: str = "random"
     scale: tuple[float, float] = (0.0, 2.0)
     table2_scale: float = 1.0
-    chunk_size: int = 250
+    chunk_size: int = DEFAULT_CHUNK_SIZE
     t_final: float | None = None
     dt: float | None = None
 
@@ -57,11 +58,14 @@ class StudySpec:
         return random_bounds(lo, hi, self.table2_scale)
 
 
-def make_spec(scenario: str, runs: int, *, seed: int = 0, controller: str = "both", costate: str | None = None,
-              uncertainty: str = "random", scale: tuple[float, float] | None = None,
+def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controller: str = "both",
+              costate: str | None = None, uncertainty: str = StudySpec.uncertainty, scale: tuple[float, float] | None = None,
               table2_scale: float | None = None, chunk_size: int | None = None, t_final: float | None = None,
               dt: float | None = None) -> StudySpec:
-    """Validate the study's settings; every error names the option and the fix."""
+    """Validate the study's settings; every error names the option and the fix.
+
+    ``chunk_size`` None: :data:`DEFAULT_CHUNK_SIZE` runs per chunk (or ``runs``, if fewer).
+    """
     if runs is None or int(runs) < 1:
         raise ConfigError(f"--runs must be >= 1 (got {runs})")
     if seed < 0:
@@ -87,7 +91,7 @@ def make_spec(scenario: str, runs: int, *, seed: int = 0, controller: str = "bot
         table2_scale = table2_scale if table2_scale is not None else rnd.number("table2_scale", nonnegative=True)
     random_bounds(*scale, table2_scale)  # validates the bounds
     runs = int(runs)
-    chunk = int(chunk_size) if chunk_size is not None else min(runs, 250)
+    chunk = int(chunk_size) if chunk_size is not None else min(runs, DEFAULT_CHUNK_SIZE)
     return StudySpec(
         scenario=scenario, runs=runs, seed=int(seed),
         controllers=CONTROLLERS if controller == "both" else (controller,), costate=costate,

@@ -41,7 +41,7 @@ residual: f = f*(t) + f_SMC(x; x*) - f_SMC(x*; x*), i.e. the SMC of Eq. 16-19 tr
 optimal trajectory x*(t) instead of x_d(t), with f* as feed-forward. On the nominal plant
 this reproduces f* exactly (the feedback is zero along x*).
 
-Modules: :mod:`.problem` (the discrete problem, :class:`OptimalResult`),
+Modules: :mod:`.problem` (the discrete problem, the solvers' defaults, :class:`OptimalResult`),
 :mod:`.ddp`, :mod:`.lbfgs`, :mod:`.tracking` (the SMC start, the optimum tracked on the plant);
 the optimum as a dataset is :func:`sosmc.io.results.optimal_dataset`.
 """
@@ -60,41 +60,42 @@ from ...model.plant import nominal_derivative
 from ...model.reference import reference_point
 from .ddp import DDP, _ddp_kernels
 from .lbfgs import _solve_lbfgs, lbfgs
-from .problem import (OptimalResult, SolverReport, _cost, _problem, discrete_cost, path_metrics, rk4, rollout,
-                      stabilised_rollout)
+from .problem import (DEFAULT_DT, METHODS, SOLVER_DEFAULTS, OptimalResult, SolverReport, SolverSettings, _cost,
+                      _problem, discrete_cost, path_metrics, rk4, rollout, stabilised_rollout)
 from .tracking import _smc_feedback, _smc_start, closed_loop_tracking, smc_history
 
 __all__ = [
-    "DDP", "DEFAULT_MAXITER", "METHODS", "OptimalResult", "SolverReport", "closed_loop_tracking", "ddp_solver",
-    "discrete_cost", "lbfgs", "optimal", "path_metrics", "rk4", "rollout", "smc_history", "stabilised_rollout",
+    "DDP", "DEFAULT_DT", "METHODS", "OptimalResult", "SOLVER_DEFAULTS", "SolverReport", "SolverSettings",
+    "closed_loop_tracking", "ddp_solver", "discrete_cost", "lbfgs", "optimal", "path_metrics", "rk4", "rollout",
+    "smc_history", "stabilised_rollout",
 ]
 
 
-METHODS = ("ddp", "lbfgs")
-DEFAULT_MAXITER = {"ddp": 200, "lbfgs": 2000}
-
-
-def ddp_solver(scn, dt: float = 0.1, control_dt: float = 0.1) -> DDP:
-    """A :class:`DDP` on the scenario's nominal model; reusable across Q, U and start histories."""
+def ddp_solver(scn, dt: float = DEFAULT_DT, control_dt: float | None = None) -> DDP:
+    """A :class:`DDP` on the scenario's nominal model; reusable across Q, U and start histories
+    (``control_dt`` None: ``dt``)."""
+    control_dt = dt if control_dt is None else control_dt
     every = int(round(control_dt / dt))
     return DDP(nominal_derivative, dt, every, params=scn.vehicle)
 
 
-def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, dt: float = 0.1,
-            control_dt: float = 0.1, method: str = "ddp", maxiter: int | None = None, tol: float = 1e-13,
-            rel_gtol: float = 1e-6, polish_iter: int = 0, F_init=None, closed_loop_check: bool = True,
+def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, dt: float = DEFAULT_DT,
+            control_dt: float | None = None, method: str = "ddp", maxiter: int | None = None, tol: float = 1e-13,
+            rel_gtol: float = 1e-6, polish_iter: int | None = None, F_init=None, closed_loop_check: bool = True,
             solver: DDP | None = None, progress: Callable[[str], None] | None = None) -> OptimalResult:
     """Solve SPEC §7 for a scenario: min over piecewise-constant f of the discrete Eq. 20 (Q, U scaled by
-    ``q_scale``, ``u_scale``), nominal model, RK4 at ``dt``, f on a ``control_dt`` grid, from the SMC history.
+    ``q_scale``, ``u_scale``), nominal model, RK4 at ``dt``, f on a ``control_dt`` grid (None: ``dt``), from
+    the SMC history.
 
     The start is the SMC run's force history (SMC of Eq. 16-19 sampled every ``control_dt`` on the
     nominal plant), or ``F_init`` (K, m), another open-loop history (the frontier's homotopy).
 
     ``method="ddp"`` (default): :class:`DDP` until the Newton decrement is <= ``tol`` |J| (at most
-    ``maxiter`` iterations, default 200); ``solver`` reuses a compiled :func:`ddp_solver`.
+    ``maxiter`` iterations); ``solver`` reuses a compiled :func:`ddp_solver`.
     ``method="lbfgs"``: L-BFGS in SMC-stabilised coordinates f_k = v_k + f_SMC(x(t_k), x_d(t_k))
     (:func:`stabilised_rollout`; v = 0 *is* the SMC history) until max|g| <= ``rel_gtol`` max|g0|,
-    with ``polish_iter`` of its ``maxiter`` (default 2000) iterations spent in the plain f coordinates.
+    with ``polish_iter`` of its ``maxiter`` iterations spent in the plain f coordinates. ``maxiter`` and
+    ``polish_iter`` None: the method's :data:`SOLVER_DEFAULTS`.
     It is kept for comparison: on the 200 s lawn-mower it does not converge in thousands of
     iterations (the problem is too badly conditioned), where DDP converges in tens.
 
@@ -104,7 +105,10 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     """
     if method not in METHODS:
         raise ConfigError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
-    maxiter = DEFAULT_MAXITER[method] if maxiter is None else int(maxiter)
+    control_dt = dt if control_dt is None else control_dt
+    settings = SOLVER_DEFAULTS[method]
+    maxiter = settings.maxiter if maxiter is None else int(maxiter)
+    polish_iter = settings.polish_iter if polish_iter is None else int(polish_iter)
     if maxiter < 1 or polish_iter < 0:
         raise ConfigError(f"maxiter must be >= 1 and polish_iter >= 0 (got {maxiter}, {polish_iter})")
     if method == "ddp" and polish_iter:

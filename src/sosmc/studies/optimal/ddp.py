@@ -12,7 +12,7 @@ import numpy as np
 
 from ..._jax import jnp
 from ...errors import ConfigError, DivergenceError
-from .problem import SolverReport, discrete_cost, rk4, rollout
+from .problem import SOLVER_DEFAULTS, SolverReport, discrete_cost, rk4, rollout
 
 
 @functools.lru_cache(maxsize=32)
@@ -137,7 +137,7 @@ class DDP:
         for name, f in kern.items():
             setattr(self, name, partial(f, params))
 
-    def solve(self, x0, F0, xd, Q, U, *, maxiter: int = 200, tol: float = 1e-13,
+    def solve(self, x0, F0, xd, Q, U, *, maxiter: int = SOLVER_DEFAULTS["ddp"].maxiter, tol: float = 1e-13,
               progress: Callable[[str], None] | None = None) -> tuple[np.ndarray, SolverReport]:
         """DDP from the open-loop history F0 (K, m) until the Newton decrement <= tol |J| (or maxiter).
 

@@ -10,10 +10,11 @@ import jax
 import numpy as np
 
 from ..._jax import jnp
-from .problem import SolverReport, _cost, discrete_cost, rollout, stabilised_rollout
+from .problem import SOLVER_DEFAULTS, SolverReport, _cost, discrete_cost, rollout, stabilised_rollout
 
 
-def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6, maxiter: int = 5000,
+def lbfgs(value_and_grad: Callable, z0: np.ndarray, *, rel_gtol: float = 1e-6,
+          maxiter: int = SOLVER_DEFAULTS["lbfgs"].maxiter,
           history: int = 30) -> tuple[np.ndarray, SolverReport]:
     """Minimise with scipy's L-BFGS-B (no bounds) until max|g| <= rel_gtol * max|g0| (or maxiter)."""
     from scipy.optimize import minimize

@@ -2,8 +2,8 @@
 
 f piecewise constant on the control grid, the state propagated by RK4 with f held over each
 step, the trapezoidal state cost on the RK4 nodes plus the exact input cost of the held f
-(Eq. 20 discretised); the scenario's set-up (x_d on the nodes, Q and U); the solvers' report;
-the metrics of a trajectory and :class:`OptimalResult`.
+(Eq. 20 discretised); the scenario's set-up (x_d on the nodes, Q and U); the solvers' report
+and default settings; the metrics of a trajectory and :class:`OptimalResult`.
 """
 
 from __future__ import annotations
@@ -19,6 +19,24 @@ from ...errors import ConfigError
 from ...model.reference import RefPoint, reference_point
 from ...sim import integrators as integrate
 from ...sim.metrics import tracking_errors
+
+
+# --------------------------------------------------------------------------- the solvers' defaults
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """The default iteration caps of one solver of :func:`sosmc.studies.optimal.optimal` (the library and
+    the CLI's ``--maxiter``, ``--polish``, ``--opt-maxiter`` read them from :data:`SOLVER_DEFAULTS`)."""
+
+    maxiter: int            # iterations in all
+    polish_iter: int = 0    # L-BFGS: of those, the last ones in the plain f coordinates
+
+
+SOLVER_DEFAULTS = {
+    "ddp": SolverSettings(maxiter=200),                     # converges in tens (the lawn-mower: 21)
+    "lbfgs": SolverSettings(maxiter=1000, polish_iter=300),  # kept for comparison; rarely converges
+}
+METHODS = tuple(SOLVER_DEFAULTS)
+DEFAULT_DT = 0.1  # RK4 step (and, by default, force grid) of the optimum (s)
 
 
 # --------------------------------------------------------------------------- the discrete problem
