@@ -6,6 +6,7 @@ every-stage ode5 loop flies the same trajectory as the exact RK4 loop, so what t
 numerics change is the feed-forward, not the flight.
 """
 
+import jax
 import numpy as np
 import pytest
 
@@ -46,10 +47,8 @@ def test_ode5_converges_at_fifth_order():
     f = lambda y, _: jnp.stack([y[1], -jnp.sin(y[0])])  # noqa: E731
 
     def run(h, T=2.0):
-        y = jnp.array([1.0, 0.0])
-        for _ in range(int(round(T / h))):
-            y = ode5(f, y, h, ODE5_C)
-        return np.asarray(y)
+        step = lambda _, y: ode5(f, y, h, ODE5_C)  # noqa: E731
+        return np.asarray(jax.jit(lambda y: jax.lax.fori_loop(0, int(round(T / h)), step, y))(jnp.array([1.0, 0.0])))
 
     fine = run(0.005)
     e = [np.linalg.norm(run(h) - fine) for h in (0.2, 0.1, 0.05)]
