@@ -62,7 +62,7 @@ from .ddp import DDP, _ddp_kernels
 from .lbfgs import _solve_lbfgs, lbfgs
 from .problem import (DEFAULT_DT, METHODS, SOLVER_DEFAULTS, OptimalResult, SolverReport, SolverSettings, _cost,
                       _problem, discrete_cost, path_metrics, rk4, rollout, stabilised_rollout)
-from .tracking import _smc_feedback, _smc_start, closed_loop_tracking, smc_history
+from .tracking import _smc_feedback, closed_loop_tracking, smc_history, smc_start
 
 __all__ = [
     "DDP", "DEFAULT_DT", "METHODS", "OptimalResult", "SOLVER_DEFAULTS", "SolverReport", "SolverSettings",
@@ -123,7 +123,7 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     # J of the SMC closed loop with f updated at every RK4 step (no control-grid hold), same functional
     f_steps, _ = smc_history(scn, dt, control_dt)
     J_cl = float(_ddp_kernels(nominal_derivative, float(dt), 1)["cost"](veh, x0, jnp.asarray(f_steps), xd, Qs, Us))
-    F_smc = _smc_start(veh, ctrl, rps, x0, dt, every)
+    F_smc = smc_start(scn, ctrl, x0, dt, every, K)
     if F_init is not None:
         F_init = jnp.asarray(F_init)
         if F_init.shape != (K, m):
