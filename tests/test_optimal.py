@@ -26,6 +26,7 @@ def test_adjoint_gradient_matches_finite_differences():
     K = 20
     t = np.arange(K * every + 1) * dt
     xd = jax.vmap(lambda tt: reference_point(veh, ref, tt).x)(jnp.asarray(t))
+    ctrl = scn.controller("smc")
     Q, U = scn.cost_weights()
     fun = lambda x, f: nominal_derivative(veh, x, f)  # noqa: E731
     x0 = scn.initial_state() + 0.01

@@ -12,7 +12,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..sim.metrics import METRICS, effort_improvement
 from ..io.scenarios import PAPER_SCENARIOS, load_scenario
 from ..io.files import atomic_write_text
