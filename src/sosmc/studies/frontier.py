@@ -35,17 +35,15 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import jax
 import numpy as np
 
 from ..errors import ConfigError, SosmcError
 from ..io.files import atomic_write_text
 from ..io.frontier import figure, report_markdown, write_table
 from ..io.scenarios import Scenario, load_scenario
-from ..model.reference import RefPoint
 from ..sim.batch import simulate_batch, stack
 from ..sim.loop import check_multiple
-from ..sim.metrics import tracking_errors
+from ..sim.metrics import path_statistics
 from .optimal import DEFAULT_DT as DEFAULT_OPT_DT, METHODS
 from .tune import TuneResult
 
@@ -60,13 +58,10 @@ COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm"
 
 
 def errors_from_records(veh, x, eta_d, dt: float) -> dict:
-    """Path / yaw error statistics from recorded states x (T, 2n) and references eta_d (T, n)."""
-    ep, ey, _ = jax.vmap(lambda xx, e: tracking_errors(veh, xx, RefPoint(e, None, None, None)))(x, eta_d)
-    ep, ey = np.asarray(ep), np.asarray(ey)
-    trap = lambda y: float((y.sum() - 0.5 * (y[0] + y[-1])) / (len(y) - 1))  # noqa: E731
-    return dict(path_error_rms_mm=1e3 * np.sqrt(trap(ep**2)), path_error_avg_mm=1e3 * trap(ep),
-                path_error_max_mm=1e3 * float(ep.max()), yaw_error_avg_deg=float(np.degrees(trap(ey))),
-                yaw_error_max_deg=float(np.degrees(ey.max())))
+    """Path / yaw error statistics from recorded states x (T, 2n) and references eta_d (T, n), uniform samples."""
+    stats = path_statistics(veh, x, eta_d)
+    return {k: stats[k] for k in ("path_error_rms_mm", "path_error_avg_mm", "path_error_max_mm",
+                                  "yaw_error_avg_deg", "yaw_error_max_deg")}
 
 
 def sweep(scn: Scenario, controllers, *, dt: float, unc=None) -> list[dict]:

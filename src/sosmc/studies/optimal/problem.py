@@ -16,9 +16,9 @@ import numpy as np
 
 from ..._jax import jnp
 from ...errors import ConfigError
-from ...model.reference import RefPoint, reference_point
+from ...model.reference import reference_point
 from ...sim import integrators as integrate
-from ...sim.metrics import tracking_errors
+from ...sim.metrics import path_statistics
 
 
 # --------------------------------------------------------------------------- the solvers' defaults
@@ -175,16 +175,5 @@ def _problem(scn, dt: float, control_dt: float, q_scale: float, u_scale: float, 
 
 
 def path_metrics(veh, x, xd_eta, t) -> dict:
-    """Path / yaw errors of a trajectory sampled at nodes ``t`` (trapezoidal averages; RMS included)."""
-    n = veh.n_free
-    rp = RefPoint(eta=xd_eta, eta_dot=xd_eta, nu=xd_eta, nu_dot=xd_eta)
-    ep, ey, ex = jax.vmap(lambda xx, r: tracking_errors(veh, xx, r))(jnp.asarray(x), rp)
-    ep, ey, ex = (np.asarray(a) for a in (ep, ey, ex))
-    T = t[-1] - t[0]
-    trap = lambda y: float(np.trapezoid(y, t) / T)  # noqa: E731
-    del n
-    return dict(
-        path_error_rms_mm=1e3 * np.sqrt(trap(ep**2)), path_error_avg_mm=1e3 * trap(ep),
-        path_error_max_mm=1e3 * float(ep.max()), yaw_error_avg_deg=float(np.degrees(trap(ey))),
-        yaw_error_max_deg=float(np.degrees(ey.max())), x_error_avg_mm=1e3 * trap(ex),
-    )
+    """Path / yaw errors of a trajectory sampled at nodes ``t`` (:func:`sosmc.sim.metrics.path_statistics`)."""
+    return path_statistics(veh, x, xd_eta, t)
