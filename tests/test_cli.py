@@ -71,6 +71,8 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
         (["run", "heading", "--t-final", "1e308", "--dt", "1e-300"], "use a larger dt"),
         (["run", "heading", "--out", "/nonexistent_dir_sosmc/x.nc"], "does not exist; create it first"),
         (["run", "heading", "--dt", "0.03", "--t-final", "1"], "whole multiple of dt"),
+        (["run", "heading", "--numerics", "simulink"], "unknown numerics 'simulink'"),
+        (["montecarlo", "heading", "--runs", "2", "--numerics", "simulink"], "unknown --numerics 'simulink'"),
     ],
 )
 def test_bad_command_line_values(args, needle):
@@ -92,6 +94,7 @@ def test_usage_error_for_a_non_number_is_status_2():
         (lambda s: s.replace("dt = 0.01", "dt = 0.0"), "'dt' must be > 0"),
         (lambda s: s.replace('kind = "heading"', 'kind = "spiral"'), "'reference.kind' = 'spiral' is unknown"),
         (lambda s: s.replace('costate = "windowed"', 'costate = "x"'), "'controller.costate'"),
+        (lambda s: s.replace("t_final = 30.0", 't_final = 30.0\nnumerics = "rk45"'), "'numerics' = 'rk45' is unknown"),
         (lambda s: s.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 2.0]"),
          "'controller.lambda' must have 6 entries"),
         (lambda s: s.replace('vehicle = "auv150"', 'vehicle = "auv999"'), "unknown vehicle 'auv999'"),

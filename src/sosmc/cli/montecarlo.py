@@ -38,12 +38,15 @@ def montecarlo(
     chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
                                              help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
+    numerics: Optional[str] = typer.Option(None, "--numerics", help="exact | authors (ode5 at 0.1 s unless --dt, "
+                                           "Derivative-block feed-forward); default: the scenario's, exact"),
 ) -> None:
     """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
-                     scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt)
+                     scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt,
+                     numerics=numerics)
     t0 = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),

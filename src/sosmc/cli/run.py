@@ -10,6 +10,7 @@ import typer
 from rich.table import Table
 
 from ..errors import SosmcError
+from ..studies.reproduce import reproduce as run_all
 from ..studies.run import simulate
 from ._options import defaults
 from .app import app, console, err_console, metrics_table, user_errors
@@ -36,6 +37,9 @@ def run(
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the time series to this netCDF file"),
+    numerics: Optional[str] = typer.Option(None, "--numerics", help="exact (RK4, exact feed-forward) | authors "
+                                           "(the authors' Simulink numerics: ode5 at 0.1 s unless --dt, Derivative "
+                                           "blocks); default: the scenario's, exact"),
 ) -> None:
     """Simulate one scenario, print its metrics and optionally write the time series (netCDF)."""
     from ..io.scenarios import load_scenario
@@ -55,9 +59,10 @@ def run(
             raise SosmcError(f"--out '{out}': the folder '{out.parent}' does not exist; create it first")
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         r = simulate(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
-                     record=out is not None)
+                     record=out is not None, numerics=numerics)
     label = controller.upper() + (f" ({r.costate})" if r.costate else "")
-    console.print(metrics_table(f"{scn.name}: {label}, uncertainty '{r.uncertainty}', dt = {r.dt:g} s, "
+    console.print(metrics_table(f"{scn.name}: {label}, uncertainty '{r.uncertainty}', {r.scenario.numerics} "
+                                f"numerics, dt = {r.dt:g} s, "
                                 f"t_final = {r.t_final:g} s", {label: r.metrics}))
     eta = r.final_eta
     console.print(f"final pose: x = {eta[0]:.3f} m, y = {eta[1]:.3f} m, z = {eta[2]:.3f} m, "
@@ -73,11 +78,12 @@ def run(
 def reproduce(
     out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
+    numerics: str = typer.Option(defaults(run_all)["numerics"], "--numerics",
+                                 help="both (the exact loop and the authors' numerics, side by side) | exact "
+                                      "(the exact loop only, faster)"),
 ) -> None:
     """Run the paper's five scenarios with SMC and SOSMC; write summary.json, figures and the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from ..studies.reproduce import reproduce as run_all
 
     if out.exists() and not out.is_dir():
         raise SosmcError(f"--out '{out}' exists and is not a folder")
@@ -88,13 +94,16 @@ def reproduce(
         def progress(done, total, label):
             bar.update(task, completed=done, total=total, description=label)
 
-        summary = run_all(out, progress=progress, figures=not no_figures)
+        summary = run_all(out, progress=progress, figures=not no_figures, numerics=numerics)
+    authors = summary.get("authors_numerics", {})
     table = Table(title="effort improvement (Eq. 27): paper vs this run")
-    for c in ("scenario", "paper (%)", "this run (%)", "SMC path avg (mm)", "SOSMC path avg (mm)"):
+    columns = ["scenario", "paper (%)", "exact (%)"] + (["authors' numerics (%)"] if authors else [])
+    for c in columns + ["SMC path avg (mm)", "SOSMC path avg (mm)"]:
         table.add_column(c, justify="right" if c != "scenario" else "left")
     for name, s in summary["scenarios"].items():
+        extra = [f"{authors[name]['effort_improvement_pct']:.2f}"] if authors else []
         table.add_row(name, f"{s['paper'].get('effort_improvement_pct', float('nan')):.2f}",
-                      f"{s['effort_improvement_pct']:.2f}", f"{s['smc']['path_error_avg_mm']:.2f}",
+                      f"{s['effort_improvement_pct']:.2f}", *extra, f"{s['smc']['path_error_avg_mm']:.2f}",
                       f"{s['sosmc']['path_error_avg_mm']:.2f}")
     console.print(table)
     console.print(f"wrote {out / 'summary.json'}, {out / 'report.md'}, {out / 'report.html'}"

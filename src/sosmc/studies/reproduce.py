@@ -15,6 +15,7 @@ import numpy as np
 from .._version import __version__
 from ..sim.metrics import METRICS, effort_improvement
 from ..io.scenarios import PAPER_SCENARIOS, load_scenario
+from ..errors import ConfigError
 from ..io.files import atomic_write_text
 from .run import AUTHORS_DT, Plan, execute, plan
 
@@ -81,7 +82,7 @@ def _signature(p: Plan):
     return tree, tuple(np.shape(x) for x in leaves), tuple(sorted(p.kwargs.items()))
 
 
-def _jobs(scn, coarse_dt: float) -> dict:
+def _jobs(scn, coarse_dt: float, authors: bool = True) -> dict:
     """Every simulation one scenario needs: label -> keyword arguments of :func:`simulate`."""
     rec = _record_every(scn)
     jobs = {"smc": dict(controller="smc", record_every=rec),
@@ -91,26 +92,34 @@ def _jobs(scn, coarse_dt: float) -> dict:
     if coarse_dt and coarse_dt != scn.dt:
         jobs["coarse_smc"] = dict(controller="smc", dt=coarse_dt, record=False)
         jobs["coarse_sosmc"] = dict(controller="sosmc", dt=coarse_dt, record=False)
-    # SPEC §11: the authors' Simulink numerics (ode5 at 0.1 s, Derivative-block feed-forward), every sample logged
-    jobs["authors_smc"] = dict(controller="smc", numerics="authors")
-    jobs["authors_sosmc"] = dict(controller="sosmc", numerics="authors")
+    if authors:  # the authors' Simulink numerics (ode5 at 0.1 s, Derivative-block feed-forward), every sample logged
+        jobs["authors_smc"] = dict(controller="smc", numerics="authors")
+        jobs["authors_sosmc"] = dict(controller="sosmc", numerics="authors")
     return jobs
 
 
+REPRODUCE_NUMERICS = ("both", "exact")
+
+
 def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progress: Callable | None = None,
-              coarse_dt: float = 0.1, figures: bool = True, workers: int = 2) -> dict:
+              coarse_dt: float = 0.1, figures: bool = True, workers: int = 2, numerics: str = "both") -> dict:
     """Run everything, write ``out/summary.json``, ``out/figures/*.png``, ``out/report.md`` and ``out/report.html``.
 
-    The distinct configurations are compiled on ``workers`` threads first, then the runs execute.
-    ``progress(done, total, label)`` is called as each step finishes.
+    ``numerics``: ``both`` (the exact loop, block ``scenarios``, and the authors' numerics, block
+    ``authors_numerics``) or ``exact`` (the exact loop only; faster). The distinct configurations
+    are compiled on ``workers`` threads first, then the runs execute. ``progress(done, total,
+    label)`` is called as each step finishes.
     """
+    if numerics not in REPRODUCE_NUMERICS:
+        raise ConfigError(f"unknown numerics '{numerics}' for reproduce; choose one of {', '.join(REPRODUCE_NUMERICS)}")
+    authors = numerics == "both"
     from ..io.report import write_report
 
     out = Path(out)
     tell = progress or (lambda _done, _total, _label: None)
     start = time.perf_counter()
     loaded = {name: load_scenario(name) for name in scenarios}
-    plans = {(name, label): plan(scn, **kw) for name, scn in loaded.items() for label, kw in _jobs(scn, coarse_dt).items()}
+    plans = {(name, label): plan(scn, **kw) for name, scn in loaded.items() for label, kw in _jobs(scn, coarse_dt, authors).items()}
     total = 2 * len(plans) + 2
     done = 0
     # XLA compiles outside the GIL, so the distinct configurations compile in parallel; runs are
@@ -139,7 +148,10 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
                                                        "feedforward": "emulated Simulink Derivative blocks",
                                                        "effort": "h * sum over the N + 1 logged samples"}},
                      "scenarios": {}}
-    summary["authors_numerics"] = {}
+    if authors:
+        summary["authors_numerics"] = {}
+    else:
+        del summary["settings"]["authors_numerics"]
     ablation: dict = {}
     extras: dict = {}
     datasets: dict = {}
@@ -148,10 +160,11 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
         smc, sosmc = runs[name, "smc"], runs[name, scn.gains.costate]
         E0 = smc.metrics["effort"]
         summary["scenarios"][name] = scenario_block(scn, smc, sosmc)
-        a_smc, a_sos = runs[name, "authors_smc"], runs[name, "authors_sosmc"]
-        summary["authors_numerics"][name] = scenario_block(scn, a_smc, a_sos)
-        series[name] = {"exact": {"smc": force_series(smc), "sosmc": force_series(sosmc)},
-                        "authors": {"smc": force_series(a_smc), "sosmc": force_series(a_sos)}}
+        if authors:
+            a_smc, a_sos = runs[name, "authors_smc"], runs[name, "authors_sosmc"]
+            summary["authors_numerics"][name] = scenario_block(scn, a_smc, a_sos)
+            series[name] = {"exact": {"smc": force_series(smc), "sosmc": force_series(sosmc)},
+                            "authors": {"smc": force_series(a_smc), "sosmc": force_series(a_sos)}}
         ablation[name] = {
             mode: dict(effort=r.metrics["effort"], improvement=effort_improvement(E0, r.metrics["effort"]),
                        path_avg=r.metrics["path_error_avg_mm"], path_max=r.metrics["path_error_max_mm"],
@@ -172,7 +185,9 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
     if figures:
         from ..io.figures import numerics_figures, paper_figures
 
-        figure_files = paper_figures(datasets, out / "figures") + numerics_figures(series, out / "figures")
+        figure_files = paper_figures(datasets, out / "figures")
+        if series:
+            figure_files += numerics_figures(series, out / "figures")
         tell(len(plans) * 2 + 1, total, "figures")
     summary["wall_time_s"] = time.perf_counter() - start
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -63,7 +63,7 @@ def run_chunk(spec_dict: dict, chunk: int):
 
     spec = StudySpec.from_dict(spec_dict)
     scn = load_scenario(spec.scenario)
-    dt = spec.dt or scn.dt
+    dt = spec.step or scn.dt
     t_final = spec.t_final or scn.t_final
     n_steps = int(round(t_final / dt))
     lo = chunk * spec.chunk_size
@@ -77,7 +77,8 @@ def run_chunk(spec_dict: dict, chunk: int):
     for kind in spec.controllers:
         ctrl = scn.controller(kind, spec.costate)
         res = simulate_batch(veh, unc, scn.reference, ctrl, scn.initial_state(), dt=dt, n_steps=n_steps,
-                             batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every)
+                             batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
+                             numerics=spec.numerics)
         for key in METRICS:
             rows[f"{kind}_{key}"] = np.asarray(res.metrics[key])[: hi - lo]
         eff = np.asarray(res.metrics["effort_input"])[: hi - lo]

@@ -8,10 +8,13 @@ import math
 from ...errors import ConfigError
 from ...io.scenarios import load_scenario
 from ...io.uncertainty import random_bounds
+from ...sim.feedforward import NUMERICS
 from ...sim.loop import check_multiple
+from ..run import AUTHORS_DT
 
 CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
+
 DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if the study is smaller
 
 
@@ -35,6 +38,12 @@ class StudySpec:
     chunk_size: int = DEFAULT_CHUNK_SIZE
     t_final: float | None = None
     dt: float | None = None
+    numerics: str = "exact"
+
+    @property
+    def step(self) -> float | None:
+        """The step the runs use when ``dt`` is not given: the scenario's, or the authors' 0.1 s with their numerics."""
+        return self.dt if self.dt is not None else (AUTHORS_DT if self.numerics == "authors" else None)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -61,7 +70,7 @@ class StudySpec:
 def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controller: str = "both",
               costate: str | None = None, uncertainty: str = StudySpec.uncertainty, scale: tuple[float, float] | None = None,
               table2_scale: float | None = None, chunk_size: int | None = None, t_final: float | None = None,
-              dt: float | None = None) -> StudySpec:
+              dt: float | None = None, numerics: str | None = None) -> StudySpec:
     """Validate the study's settings; every error names the option and the fix.
 
     ``chunk_size`` None: :data:`DEFAULT_CHUNK_SIZE` runs per chunk (or ``runs``, if fewer).
@@ -81,7 +90,13 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
             raise ConfigError(f"{name} must be > 0 (got {value:g})")
     scn = load_scenario(scenario)
     scn.controller("sosmc", costate)  # validates the costate mode
-    check_multiple(t_final or scn.t_final, dt or scn.dt, "t_final")
+    numerics = scn.numerics if numerics is None else numerics
+    if numerics not in NUMERICS:
+        raise ConfigError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
+    if numerics == "authors" and scn.control_dt is not None:
+        raise ConfigError("numerics 'authors' evaluates the controller at every stage; the scenario's control_dt "
+                          "cannot apply")
+    check_multiple(t_final or scn.t_final, dt or (AUTHORS_DT if numerics == "authors" else scn.dt), "t_final")
     if scale is None or table2_scale is None:
         from ...io.toml import Table
         from ...io.uncertainty import _preset_sets
@@ -97,4 +112,5 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         controllers=CONTROLLERS if controller == "both" else (controller,), costate=costate,
         uncertainty=uncertainty, scale=(float(scale[0]), float(scale[1])), table2_scale=float(table2_scale),
         chunk_size=chunk, t_final=None if t_final is None else float(t_final), dt=None if dt is None else float(dt),
+        numerics=numerics,
     )
