@@ -71,7 +71,8 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
         (["run", "heading", "--t-final", "1e308", "--dt", "1e-300"], "use a larger dt"),
         (["run", "heading", "--out", "/nonexistent_dir_sosmc/x.nc"], "does not exist; create it first"),
         (["run", "heading", "--dt", "0.03", "--t-final", "1"], "whole multiple of dt"),
-        (["run", "heading", "--numerics", "simulink"], "unknown numerics 'simulink'"),
+        (["run", "heading", "--numerics", "simulink"], "unknown --numerics 'simulink'"),
+        (["reproduce", "--numerics", "authors"], "unknown --numerics 'authors'"),
         (["montecarlo", "heading", "--runs", "2", "--numerics", "simulink"], "unknown --numerics 'simulink'"),
     ],
 )

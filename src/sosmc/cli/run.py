@@ -10,7 +10,8 @@ import typer
 from rich.table import Table
 
 from ..errors import SosmcError
-from ..studies.reproduce import reproduce as run_all
+from ..sim.feedforward import NUMERICS
+from ..studies.reproduce import REPRODUCE_NUMERICS, reproduce as run_all
 from ..studies.run import simulate
 from ._options import defaults
 from .app import app, console, err_console, metrics_table, user_errors
@@ -49,6 +50,8 @@ def run(
             raise SosmcError(f"{name} must be a finite number > 0 (got {value:g})")
     if seed is not None and seed < 0:
         raise SosmcError(f"--seed must be >= 0 (got {seed})")
+    if numerics is not None and numerics not in NUMERICS:
+        raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
     scn = load_scenario(scenario)
     if out is not None:
         if out.suffix not in (".nc", ".nc4", ".netcdf"):
@@ -87,6 +90,8 @@ def reproduce(
 
     if out.exists() and not out.is_dir():
         raise SosmcError(f"--out '{out}' exists and is not a folder")
+    if numerics not in REPRODUCE_NUMERICS:
+        raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(REPRODUCE_NUMERICS)}")
     with Progress(TextColumn("{task.description:<40}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console) as bar:
         task = bar.add_task("simulating (compiling on first use)", total=None)
@@ -99,7 +104,7 @@ def reproduce(
     table = Table(title="effort improvement (Eq. 27): paper vs this run")
     columns = ["scenario", "paper (%)", "exact (%)"] + (["authors' numerics (%)"] if authors else [])
     for c in columns + ["SMC path avg (mm)", "SOSMC path avg (mm)"]:
-        table.add_column(c, justify="right" if c != "scenario" else "left")
+        table.add_column(c, justify="right" if c != "scenario" else "left", no_wrap=c == "scenario")
     for name, s in summary["scenarios"].items():
         extra = [f"{authors[name]['effort_improvement_pct']:.2f}"] if authors else []
         table.add_row(name, f"{s['paper'].get('effort_improvement_pct', float('nan')):.2f}",

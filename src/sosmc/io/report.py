@@ -299,7 +299,8 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
             f"{diffs}. It is the Derivative-block feed-forward at that step that makes the start-up spike."
         )
     paras.append(
-        "**What the paper does not give.** Beside the set-ups named above, the paper's text omits S₂ for depth and "
+        "**What the paper does not give.** " + ("Beside the set-ups named above, the" if summary.get("authors_numerics")
+                                                 else "The") + " paper's text omits S₂ for depth and "
         "lawn-mower (taken as I, as for heading), the initial states, the costate's boundary handling and the "
         "authors' own plant details (the authors kept roll in a 6-DOF plant and overwrote φ = p = 0; here roll "
         "is removed, which shifts sway terms by under 1 %). No constant was tuned to match any published "
@@ -352,7 +353,8 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
         ("p", f"sosmc {summary['sosmc_version']}; exact numerics: RK4, h = {s.get('dt')} s, exact derivatives of "
               f"the reference{numerics_txt}; SOSMC costate '{s.get('costate')}'; plant uncertainty "
               f"'{s.get('uncertainty')}'; wall time {summary.get('wall_time_s', 0):.1f} s."),
-        ("p", "Two numerics run every scenario. *Exact* (the package's default) integrates the closed loop with "
+        ("p", ("Two numerics run every scenario. " if a else "This run used the exact numerics only "
+               "(`--numerics exact`); `sosmc reproduce` without it adds the authors'. ") + "*Exact* (the package's default) integrates the closed loop with "
               "RK4 and feeds forward the exact derivatives of the reference. *Authors'* reproduces the numerics of "
               "the authors' Simulink model: the Dormand-Prince ode5 solver at its fixed step, the controller "
               "evaluated at every solver stage, the feed-forward rates from Simulink Derivative blocks and the "
@@ -360,9 +362,9 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
               f"'after {EARLY_S:g} s' is Eq. 27 over the samples with t ≥ {EARLY_S:g} s; 'first-sample share' is "
               "the share of SMC's Σ f'f h held by its largest single sample (a 0.1 s sample under the authors' "
               "numerics, one RK4 step under the exact ones)."),
-        ("h2", "Published, authors' numerics and exact numerics"),
+        ("h2", "Published, authors' numerics and exact numerics" if a else "Published and exact numerics"),
         ("table", (num_h, numerics_rows(summary))),
-        ("h2", "Every published number beside both numerics"),
+        ("h2", "Every published number beside both numerics" if a else "Every published number"),
         ("table", (comp_h, comparison_rows(summary))),
         ("h2", "Every metric of this run"),
         ("table", (met_h, metric_rows(summary))),
@@ -375,8 +377,10 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
     if numerics_figs:
         blocks.append(("h3", "Exact vs the authors' numerics (SMC red, SOSMC blue; solid exact, dashed authors')"))
         blocks += [("img", f) for f in numerics_figs]
-    blocks.append(("h2", "Figures of the paper, exact numerics (SMC red, SOSMC blue, desired black)"))
-    blocks += [("img", f) for f in figures if not _is_numerics_figure(f)]
+    paper_figs = [f for f in figures if not _is_numerics_figure(f)]
+    if paper_figs:
+        blocks.append(("h2", "Figures of the paper, exact numerics (SMC red, SOSMC blue, desired black)"))
+        blocks += [("img", f) for f in paper_figs]
 
     md, body = [], []
     for kind, content in blocks:
