@@ -150,6 +150,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         raise ConfigError(f"unknown integrator '{num.integrator}'; choose rk4 or ode5")
     if num.hold and (num.integrator != "rk4" or num.feedforward != "exact"):
         raise ConfigError("a held control (hold = true) runs with rk4 and the exact feed-forward only")
+    if not num.hold and control_every != 1:
+        raise ConfigError("a controller evaluated at every stage has no control_dt; use control_every = 1")
     n = veh.n_free
     m = veh.B.shape[1]
     h = dt
