@@ -15,7 +15,7 @@ from ._version import __version__
 
 from . import _jax  # noqa: F401  (enables float64 before anything else touches JAX)
 from .control import (
-    Controller, SMCParts, costate_rhs, hamiltonian, hamiltonian_gradient, prepare, receding_costate,
+    SMC, SOSMC, Context, Controller, Output, SMCParts, Tracker, costate_rhs, hamiltonian, hamiltonian_gradient, prepare, receding_costate,
     sliding_surface, smc_force, sosmc_force, switching,
 )
 from .errors import ConfigError, DivergenceError, SosmcError
@@ -31,7 +31,7 @@ from .sim.metrics import effort_improvement
 from .studies.run import Run, simulate
 
 __all__ = [
-    "__version__", "Controller", "SMCParts", "costate_rhs", "hamiltonian", "hamiltonian_gradient", "prepare",
+    "__version__", "SMC", "SOSMC", "Context", "Controller", "Output", "SMCParts", "Tracker", "costate_rhs", "hamiltonian", "hamiltonian_gradient", "prepare",
     "receding_costate", "sliding_surface", "smc_force", "sosmc_force", "switching", "ConfigError",
     "DivergenceError", "SosmcError", "effort_improvement", "Uncertainty", "named_uncertainty",
     "nominal_derivative", "nominal_forces", "plant_derivative", "RefPoint", "Reference", "eta_d",
