@@ -168,6 +168,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         r = look_h / dt
         stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
     ref_at = jax.vmap(lambda tt: reference_point(veh, ref, tt))
+    # the every-stage numerics evaluate their feed-forward in the step; only a held control reads a table
+    precompute_reference = precompute_reference and num.hold
     if precompute_reference and has_rate:  # the controller state's RK4 needs x_d at the half steps too
         half = ref_at(jnp.arange(2 * (n_steps + extra + look_steps * stride) + 1) * (0.5 * h))
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], half)  # noqa: E731
