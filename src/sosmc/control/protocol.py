@@ -39,7 +39,8 @@ class Output(NamedTuple):
 class Context(NamedTuple):
     """What the loop tells a controller at one evaluation.
 
-    ``k`` step index, ``t`` time, ``rp`` the reference at t; ``ahead(j)`` the reference at
+    ``k`` step index, ``t`` time (``None`` inside a prediction, whose steps are counted from 0),
+    ``rp`` the reference at t; ``ahead(j)`` the reference at
     t + j h of the controller's ``lookahead``; ``predict(ctrl, x, steps, h, ahead)`` runs the
     loop's own step on the *nominal* model under ``ctrl`` and returns the states at the
     ``steps + 1`` nodes and the reference x_d there (the receding costate's prediction).

@@ -7,6 +7,7 @@ trajectory (:func:`path_statistics`, the one place for them outside the loop).
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from .._jax import jnp
@@ -47,8 +48,6 @@ def trapezoid_mean(y, t=None) -> float:
 
 def error_series(veh: Vehicle, x, eta_d):
     """Path error (m), wrapped yaw error (rad) and |x - x_d| (m) at every sample of x (T, 2n), eta_d (T, n)."""
-    import jax
-
     e = jax.vmap(lambda xx, ee: pose_errors(veh, xx, ee))(jnp.asarray(x), jnp.asarray(eta_d))
     return tuple(np.asarray(a) for a in e)
 
