@@ -222,19 +222,25 @@ def test_imports_respect_the_layers():
     assert not bad, "imports against the layers:\n" + "\n".join(bad)
 
 
+def _cycle_report(edges: dict[tuple[str, str], list[str]], what: str) -> list[str]:
+    """Each strongly connected component of the import graph ``edges``, with the imports that close it."""
+    graph: dict[str, set[str]] = {}
+    for a, b in edges:
+        graph.setdefault(a, set()).add(b)
+    bad = []
+    for comp in _strongly_connected(graph):
+        bad.append(f"{what} {', '.join(sorted(comp))}:")
+        bad += [f"  {w}" for (a, b), ws in sorted(edges.items()) if a in comp and b in comp for w in ws]
+    return bad
+
+
 def test_no_cycle_between_top_level_subpackages():
     edges: dict[tuple[str, str], list[str]] = {}
     for mod, line, target, rel, _ in imports():
         a, b = group(mod), group(target)
         if a != b:
             edges.setdefault((a, b), []).append(_where(rel, line, mod, target, f"{a} -> {b}"))
-    graph: dict[str, set[str]] = {}
-    for a, b in edges:
-        graph.setdefault(a, set()).add(b)
-    bad = []
-    for comp in _strongly_connected(graph):
-        bad.append(f"cycle between {', '.join(sorted(comp))}:")
-        bad += [f"  {w}" for (a, b), ws in sorted(edges.items()) if a in comp and b in comp for w in ws]
+    bad = _cycle_report(edges, "cycle between")
     assert not bad, "\n".join(bad)
 
 
@@ -243,11 +249,5 @@ def test_no_import_time_cycle_between_modules():
     for mod, line, target, rel, eager in imports():
         if eager and mod != target:
             edges.setdefault((mod, target), []).append(_where(rel, line, mod, target, "at import time"))
-    graph: dict[str, set[str]] = {}
-    for a, b in edges:
-        graph.setdefault(a, set()).add(b)
-    bad = []
-    for comp in _strongly_connected(graph):
-        bad.append(f"modules importing each other at import time: {', '.join(sorted(comp))}:")
-        bad += [f"  {w}" for (a, b), ws in sorted(edges.items()) if a in comp and b in comp for w in ws]
+    bad = _cycle_report(edges, "modules importing each other at import time:")
     assert not bad, "\n".join(bad)

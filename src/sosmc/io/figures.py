@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..errors import SosmcError  # noqa: E402
 from .files import atomic_write  # noqa: E402
 
 SMC, SOSMC, DESIRED = "tab:red", "tab:blue", "black"
@@ -188,17 +189,8 @@ HEADLINE = "lawnmower_25x15"
 
 
 def effort_total(s: dict) -> float:
-    """Eq. 27's sum Σ f'f h of one run from its recorded series.
-
-    ``effort_cum`` holds the effort up to (not including) each sample. With the exact numerics the
-    last sample is the final instant, after the last held step, so it already holds everything; the
-    authors' numerics also count the sample logged at the final instant.
-    """
-    total = float(s["effort_cum"][-1])
-    if s.get("numerics") == "authors":
-        f = np.asarray(s["f"][-1])
-        total += float(f @ f) * float(s["dt"])
-    return total
+    """Eq. 27's sum Σ f'f h of one run (the loop's own metric, carried in the series)."""
+    return float(s["effort"])
 
 
 def saving_after(smc: dict, sosmc: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -212,11 +204,8 @@ def saving_after(smc: dict, sosmc: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def effort_through(s: dict) -> np.ndarray:
-    """Σ f'f h over the steps (exact) or samples (authors) up to and including each sample time."""
-    f = np.asarray(s["f"])
-    through = np.asarray(s["effort_cum"]) + (f * f).sum(-1) * float(s["dt"])
-    through[-1] = effort_total(s)  # exact: the final record is the end instant, not a step
-    return through
+    """Σ f'f h through each recorded sample: the effort up to the next record, and the total at the last."""
+    return np.append(np.asarray(s["effort_cum"])[1:], effort_total(s))
 
 
 def saving_accumulated(smc: dict, sosmc: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -233,7 +222,7 @@ def published_savings(names) -> dict:
     for name in names:
         try:
             papers[name] = load_scenario(name).paper.get("effort_improvement_pct")
-        except Exception:  # not a built-in scenario: nothing published to draw
+        except SosmcError:  # not a built-in scenario: nothing published to draw
             papers[name] = None
     return papers
 
@@ -289,6 +278,16 @@ def numerics_spike(name: str, runs: dict, out: Path, t_max: float = 5.0) -> Path
     return _save(fig, out / f"numerics_spike_{name}.png")
 
 
+def _log_time_panel(ax, ylabel: str, title: str, legend_size: float) -> None:
+    """A panel against time on a log axis: labels, title, grid and legend."""
+    ax.set_xscale("log")
+    ax.set_xlabel("time t (s, log scale)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=legend_size)
+
+
 def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None) -> Path:
     """Cumulative Σ f'f h against time (log time axis) and how much of the saving is made up to each t."""
     fig, axs = plt.subplots(1, 2, figsize=(13, 4.8))
@@ -301,13 +300,9 @@ def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None
             sel = (t > 0) & (e > 0)
             ax.plot(t[sel], e[sel], color=CONTROLLER_COLOR[ctrl], **NUMERICS_STYLE[num],
                     label=f"{ctrl.upper()}, {NUMERICS_LABEL[num]}: E(T) = {effort_total(s):.3g}")
-    ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("time t (s, log scale)")
-    ax.set_ylabel("E(t) = \u03a3 f'f h up to t (N\u00b2 s, log scale)")
-    ax.set_title("(a) cumulative effort of each controller", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7.5)
+    _log_time_panel(ax, "E(t) = \u03a3 f'f h up to t (N\u00b2 s, log scale)", "(a) cumulative effort of each controller",
+                    7.5)
     ax = axs[1]
     for num in numerics:
         t, acc = saving_accumulated(runs[num]["smc"], runs[num]["sosmc"])
@@ -319,12 +314,8 @@ def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None
         ax.axhline(paper, color="tab:green", lw=1.0, ls=":", label=f"published Eq. 27: {paper:g} %")
     ax.axvline(1.0, color="0.5", lw=0.6)
     ax.axhline(0.0, color="0.5", lw=0.6)
-    ax.set_xscale("log")
-    ax.set_xlabel("time t (s, log scale)")
-    ax.set_ylabel("(E_SMC(t) \u2212 E_SOSMC(t)) / E_SMC(T)  (%)")
-    ax.set_title("(b) the part of Eq. 27's saving made up to t (equals Eq. 27 at t = T)", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    _log_time_panel(ax, "(E_SMC(t) \u2212 E_SOSMC(t)) / E_SMC(T)  (%)",
+                    "(b) the part of Eq. 27's saving made up to t (equals Eq. 27 at t = T)", 8)
     fig.suptitle(f"{_label(name)}: when the effort and the saving are made, exact vs the authors' numerics",
                  fontsize=11)
     return _save(fig, out / f"numerics_effort_{name}.png")

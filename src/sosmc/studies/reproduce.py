@@ -72,7 +72,7 @@ def force_series(run) -> dict:
     """The recorded forces and cumulative effort of one run (for the numerics figures)."""
     rec = run.outcome.records
     t = np.arange(np.asarray(rec["f"]).shape[0]) * run.dt * run.record_every
-    return dict(t=t, f=np.asarray(rec["f"]), effort_cum=np.asarray(rec["effort_cum"]),
+    return dict(t=t, f=np.asarray(rec["f"]), effort_cum=np.asarray(rec["effort_cum"]), effort=run.metrics["effort"],
                 inputs=list(run.scenario.vehicle.inputs), dt=run.dt, numerics=run.scenario.numerics)
 
 
