@@ -57,7 +57,7 @@ def numpy_baseline(n_steps: int) -> dict:
     """The SMC closed loop (Eq. 16-19) on the reference-uncertainty plant, one step at a time in NumPy.
 
     The reference is tabulated beforehand with sosmc's own (exact, AD) reference points, as the
-    compiled loop does; the loop itself is plain NumPy: RK4, the plant of SPEC §3, the SMC force.
+    compiled loop does; the loop itself is plain NumPy: RK4, the plant of docs/uncertainty.md, the SMC force.
     """
     import jax
     import numpy as np

@@ -73,7 +73,7 @@ def test_batched_gains_x0_and_reference_equal_unbatched(scn):
 
 
 def test_delta_zero_batch_gives_smc(scn):
-    """delta = 0 in a gain batch reproduces SMC exactly (SPEC §6), also under vmap."""
+    """delta = 0 in a gain batch reproduces SMC exactly (docs/control.md), also under vmap."""
     base = scn.controller("sosmc")
     ctrls = with_gains(scn.vehicle, base, delta=np.zeros((2, 5)))
     res = simulate_batch(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrls, scn.initial_state(),

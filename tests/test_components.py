@@ -69,7 +69,7 @@ def test_small_and_spd_solves(n):
 
 
 def matrix_form_plant(veh, unc, t, x, f):
-    """SPEC §3 in matrix form: M(t) nu' = B f - C_c(nu) nu - dC(nu) nu - D_c(nu) nu - g_c(eta) - extra."""
+    """The plant of docs/uncertainty.md in matrix form: M(t) nu' = B f - C_c(nu) nu - dC(nu) nu - D_c(nu) nu - g_c(eta) - extra."""
     n = veh.n_free
     nu, eta = veh.expand(x[:n]), veh.expand(x[n:])
     e = excitation(unc, t)
@@ -102,7 +102,7 @@ def test_plant_matches_matrix_form(auv150, kind):
 
 def test_coriolis_pattern_is_the_nonzero_entries():
     ref = named_uncertainty("reference")
-    assert len(ref.coriolis_terms) == 24  # the 24 linear terms of SPEC §3's Delta C
+    assert len(ref.coriolis_terms) == 24  # the 24 linear terms of Delta C (docs/uncertainty.md)
     T = np.asarray(ref.d_coriolis)
     assert all(T[i, j, k] != 0 for i, j, k in ref.coriolis_terms)
     assert np.count_nonzero(T) == len(ref.coriolis_terms)

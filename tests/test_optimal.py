@@ -1,4 +1,4 @@
-"""SPEC §7 optimum: discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
+"""The optimum (docs/studies.md): discrete adjoint vs finite differences, LQ vs Riccati (L-BFGS, DDP), DDP stationary, J* <= J_SMC."""
 
 from types import SimpleNamespace
 

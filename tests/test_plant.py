@@ -1,4 +1,4 @@
-"""The plant's uncertainty sets (SPEC §3) are what the spec writes."""
+"""The plant's uncertainty sets (docs/uncertainty.md) are what docs/uncertainty.md writes."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Reference trajectories (SPEC §4): exact derivatives and the yaw series."""
+"""Reference trajectories (docs/scenarios.md): exact derivatives and the yaw series."""
 
 import numpy as np
 import pytest

@@ -15,7 +15,7 @@ def _trapezoid_mean(y):
 
 
 def metrics_from_series(t, pos, pos_d, psi, psi_d, f, nu_act) -> dict[str, float]:
-    """The §8 metrics recomputed from recorded samples in plain NumPy, independently of the package
+    """The metrics (docs/metrics.md) recomputed from recorded samples in plain NumPy, independently of the package
     (f held over each step; the last sample's f is not integrated)."""
     h = np.diff(t)
     d = pos - pos_d
@@ -38,7 +38,7 @@ def test_depth_reaches_27_m_at_75_m_with_20_deg_pitch(paper_runs):
         eta = paper_runs["depth", c].final_eta
         assert eta[0] == pytest.approx(75.0, abs=0.05)
         assert eta[2] == pytest.approx(27.0, abs=0.05)
-        # the unknown extra restoring moment (SPEC §3) leaves a steady pitch lag of a couple of degrees
+        # the unknown extra restoring moment (docs/uncertainty.md) leaves a steady pitch lag of a couple of degrees
         assert np.degrees(eta[4]) == pytest.approx(20.0, abs=2.5)
 
 

@@ -1,4 +1,4 @@
-"""Physics of the Fossen model (SPEC §1-2)."""
+"""Physics of the Fossen model (docs/model.md)."""
 
 import jax
 import numpy as np

@@ -1,4 +1,4 @@
-"""JAX set-up shared by every module: float64 everywhere (SPEC §10), and one XLA option for speed.
+"""JAX set-up shared by every module: float64 everywhere (docs/numerics.md), and one XLA option for speed.
 
 XLA's CPU runtime launches every fused kernel of a loop body separately (about 100 ns each);
 a closed-loop step is a few hundred such kernels but only a few thousand flops. XLA can

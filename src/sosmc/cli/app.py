@@ -9,20 +9,43 @@ from __future__ import annotations
 
 import functools
 
+from typing import Optional
+
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from .._version import __version__
 from ..errors import SosmcError
 
+DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
+
+# rich_markup_mode=None: click's plain help layout. Typer's rich panels print a type tag such as
+# "<bool>" beside every flag, although a flag takes no value; the plain layout shows "--flag / --no-flag".
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    help="Simulate the AUV-150 (or your vehicle) and compare SMC with the energy sub-optimal SOSMC.",
+    rich_markup_mode=None,
+    help="Simulate the AUV-150 (or your vehicle) and compare SMC with the energy sub-optimal SOSMC. "
+         f"Documentation: {DOCS}.",
 )
 console = Console()
 err_console = Console(stderr=True)
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"sosmc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Optional[bool] = typer.Option(None, "--version", callback=_print_version, is_eager=True,
+                                           help="print the version ('sosmc X.Y.Z') and exit"),
+) -> None:
+    """Simulate the AUV-150 (or your vehicle) and compare SMC with the energy sub-optimal SOSMC."""
 
 
 def fail(message: str) -> None:

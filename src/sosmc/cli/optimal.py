@@ -17,7 +17,7 @@ _D = defaults(solve)
 _DDP, _LBFGS = SOLVER_DEFAULTS["ddp"], SOLVER_DEFAULTS["lbfgs"]
 
 
-@app.command()
+@app.command(short_help="The open-loop force history of least cost J on the nominal model (DDP by default).")
 @user_errors
 def optimal(
     scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
@@ -34,7 +34,7 @@ def optimal(
     t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
 ) -> None:
-    """The open-loop optimum of Eq. 20 on the nominal model (SPEC §7), from the SMC history (DDP by default)."""
+    """The open-loop force history of least cost J (paper Eq. 20) on the nominal model, from the SMC history (DDP by default)."""
     from ..io.results import optimal_dataset, write_netcdf
     from ..io.scenarios import load_scenario
 

@@ -24,7 +24,7 @@ def tune(
     path_error_mm: float = typer.Option(..., "--path-error-mm", help="bound on the time-average path error (mm)"),
     peak_path_error_mm: Optional[float] = typer.Option(None, "--peak-path-error-mm", help="bound on the peak (mm)"),
     yaw_error_deg: Optional[float] = typer.Option(None, "--yaw-error-deg", help="bound on the average yaw error"),
-    robust: int = typer.Option(_D["robust"], "--robust", help="also meet the bounds on N random plants (SPEC §3)"),
+    robust: int = typer.Option(_D["robust"], "--robust", help="also meet the bounds on N random plants (the 'random' set, docs/uncertainty.md)"),
     costate: Optional[str] = typer.Option(None, "--costate", help="windowed | receding | none"),
     dt: float = typer.Option(_D["dt"], "--dt",
                              help="RK4 step of the search (the result is re-checked at the scenario's)"),

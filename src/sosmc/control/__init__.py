@@ -1,4 +1,4 @@
-"""Controllers behind one protocol (:mod:`.protocol`): SMC (§3.1), SOSMC (§3.2) and the optimum tracker."""
+"""Controllers behind one protocol (:mod:`.protocol`): SMC (paper §3.1), SOSMC (paper §3.2) and the optimum tracker."""
 
 from .protocol import Context, Controller, Output
 from .smc import SMC, SMCParts, prepare, sliding_surface, smc_force, switching

@@ -1,4 +1,4 @@
-"""Sliding mode controller with smooth switching (paper §3.1, Eq. 4-19; SPEC §5)."""
+"""Sliding mode controller with smooth switching (paper §3.1, Eq. 4-19; docs/control.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Energy sub-optimal SMC: one steepest-descent step on the Hamiltonian (paper §3.2, Eq. 20-26; SPEC §6)."""
+"""Energy sub-optimal SMC: one steepest-descent step on the Hamiltonian (paper §3.2, Eq. 20-26; docs/control.md)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ class SOSMC:
     """SOSMC on the free DOFs: the SMC ``smc`` plus the step ``delta`` (m) of Eq. 26 and the cost weights
     ``Q`` (2n x 2n), ``U`` (m x m) of Eq. 20 (a pytree; gains batchable with vmap).
 
-    The costate P of Eq. 24 is obtained by the static ``costate`` mode (SPEC §6):
+    The costate P of Eq. 24 is obtained by the static ``costate`` mode (docs/control.md):
 
     - ``windowed``: P is the controller's state, integrated forward beside the plant from 0 and
       reset to 0 every ``window`` seconds;
@@ -125,7 +125,7 @@ def prediction_steps(ctrl: SOSMC) -> int:
 
 
 def receding_costate(veh: Vehicle, ctrl: SOSMC, x, ctx: Context):
-    """P(t) from the boundary condition P(t + T_h) = 0 (SPEC §6, ``receding``).
+    """P(t) from the boundary condition P(t + T_h) = 0 (docs/control.md, ``receding``).
 
     The loop predicts the nominal closed loop under SMC over [t, t + T_h] at ``prediction_dt``
     (``ctx.predict``, its own RK4 step); the costate equation (Eq. 24) is then integrated

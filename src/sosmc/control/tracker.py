@@ -1,4 +1,4 @@
-"""The optimum tracker: an open-loop optimum (SPEC §7) flown on the uncertain plant with SMC on the residual."""
+"""The optimum tracker: an open-loop optimum (docs/studies.md) flown on the uncertain plant with SMC on the residual."""
 
 from __future__ import annotations
 

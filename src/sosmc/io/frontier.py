@@ -90,7 +90,7 @@ def report_markdown(results, tunes: dict) -> str:
             lines.append(f"| {r.family} | {r.scale:g} | {r.effort:.6g} | {r.path_error_rms_mm:.2f} | "
                          f"{r.path_error_avg_mm:.2f} | {r.path_error_max_mm:.1f} | {r.yaw_error_avg_deg:.3f} | "
                          + (f"{gap:.3f} |" if np.isfinite(gap) else "– |"))
-        lines += ["", "Optima (SPEC §7):", "", "```"]
+        lines += ["", "Optima (docs/studies.md):", "", "```"]
         for o in res.optima:
             lines += optimum_lines(o)
         lines += ["```", ""]

@@ -115,7 +115,7 @@ def optimal_dataset(res, scn) -> xr.Dataset:
         J=rep.J, J_smc_history=rep.J0, J_smc_closed_loop=res.J_smc_closed_loop, grad_norm=rep.grad_norm,
         grad_norm0=rep.grad_norm0, iterations=rep.iterations, evaluations=rep.evaluations, wall_s=rep.wall_s,
         converged=int(rep.converged), solver_message=rep.message, method=rep.method, newton_decrement=rep.decrement,
-        grad_norm_v=rep.grad_norm_v, model="nominal (SPEC §2), RK4, f held per control step",
+        grad_norm_v=rep.grad_norm_v, model="nominal (docs/model.md), RK4, f held per control step",
         **{f"nominal_{k}": v for k, v in res.nominal_metrics.items()},
         **({f"closed_loop_{k}": v for k, v in (res.closed_loop_metrics or {}).items()}),
     )

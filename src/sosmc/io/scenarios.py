@@ -1,4 +1,4 @@
-"""Scenarios: vehicle + uncertainty + reference + controller gains + horizon, as TOML (SPEC §4, §9).
+"""Scenarios: vehicle + uncertainty + reference + controller gains + horizon, as TOML (docs/scenarios.md).
 
 The built-in scenarios in ``sosmc/scenarios/*.toml`` are in exactly the format a user
 writes; ``Scenario.to_toml`` writes one back (``sosmc tune`` uses it).

@@ -1,4 +1,4 @@
-"""Uncertainty files: the named sets of SPEC §3 (presets/uncertainty.toml) and the linear-form parser."""
+"""Uncertainty files: the named sets of docs/uncertainty.md (presets/uncertainty.toml) and the linear-form parser."""
 
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ def _preset_sets() -> dict[str, Any]:
 
 def named_uncertainty(kind: str, *, seed: int = 0, amplitude: float = 1.0,
                       scale: tuple[float, float] | None = None, table2_scale: float | None = None) -> Uncertainty:
-    """The named sets of SPEC §3: ``none``, ``reference``, ``table2`` (times ``amplitude``), ``random`` (``seed``)."""
+    """The named sets of docs/uncertainty.md: ``none``, ``reference``, ``table2`` (times ``amplitude``), ``random`` (``seed``)."""
     if kind not in UNCERTAINTY_KINDS:
         raise ConfigError(f"unknown uncertainty '{kind}'; choose one of {', '.join(UNCERTAINTY_KINDS)}")
     if kind == "none":

@@ -1,4 +1,4 @@
-"""The model of SPEC §1-3 written component by component, for the compiled loop.
+"""The model of docs/model.md and docs/uncertainty.md written component by component, for the compiled loop.
 
 :mod:`sosmc.model.terms` states the Fossen terms in textbook matrix form; this module computes
 the same quantities with every vector a list of its 6 components and every matrix a list of

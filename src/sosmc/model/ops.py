@@ -34,7 +34,7 @@ def eta_rate(veh, x):
 
 
 def pose_errors(veh, x, eta_d):
-    """(|p - p_d| in m, wrapped |psi - psi_d| in rad, |x - x_d| in m) at one instant (SPEC §8)."""
+    """(|p - p_d| in m, wrapped |psi - psi_d| in rad, |x - x_d| in m) at one instant (docs/metrics.md)."""
     n = veh.n_free
     eta, ref = C.full(veh, x[n:]), C.full(veh, eta_d)
     d = [C.sub(eta[i], ref[i]) for i in range(3)]

@@ -1,6 +1,6 @@
-"""The simulated plant: the vehicle plus a parametric uncertainty the controller does not know (SPEC §3).
+"""The simulated plant: the vehicle plus a parametric uncertainty the controller does not know (docs/uncertainty.md).
 
-The plant's state is the free-DOF part of x = [nu; eta] (SPEC §1, §2: locked DOFs
+The plant's state is the free-DOF part of x = [nu; eta] (docs/model.md: locked DOFs
 stay 0 and their rows and columns are removed). The named sets are read by
 :mod:`sosmc.io.uncertainty`.
 """
@@ -89,7 +89,7 @@ def coriolis_terms_of(T) -> tuple[tuple[int, int, int], ...]:
 
 
 def coriolis_force_deviation(unc: Uncertainty, nu: list) -> list:
-    """Delta C(nu) nu, component i = sum_jk T_ijk nu_k nu_j (SPEC §3); ``nu`` as 6 components."""
+    """Delta C(nu) nu, component i = sum_jk T_ijk nu_k nu_j (docs/uncertainty.md); ``nu`` as 6 components."""
     if unc.coriolis_terms is None:
         vec = C.stack(nu, unc.d_coriolis[0, 0, 0])
         return list(jnp.einsum("ijk,k...,j...->i...", unc.d_coriolis, vec, vec))
@@ -101,7 +101,7 @@ def coriolis_force_deviation(unc: Uncertainty, nu: list) -> list:
 
 # --------------------------------------------------------------------------- plant equations
 def excitation(unc: Uncertainty, t):
-    """e(t) = amplitude |sin(frequency t)| (SPEC §3; Fig. 3's payload profile)."""
+    """e(t) = amplitude |sin(frequency t)| (docs/uncertainty.md; Fig. 3's payload profile)."""
     return unc.amplitude * jnp.abs(jnp.sin(unc.frequency * t))
 
 
@@ -118,7 +118,7 @@ def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
 
 
 def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Terms:
-    """M(t) and n(nu, eta, t) of the true plant (SPEC §3), in component form (:mod:`sosmc.model._components`).
+    """M(t) and n(nu, eta, t) of the true plant (docs/uncertainty.md), in component form (:mod:`sosmc.model._components`).
 
     M_c = M_RB(m + dm e, r_G + dr_G e, I_o + dI e) + M_A + dM_A e; M = M_c + payload e;
     n = C_{M_c}(nu) nu + Delta C(nu) nu + (D_L + diag((d + dd) |nu|)) nu + g(W + dm e g0, r_G + dr_G e)

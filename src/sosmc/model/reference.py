@@ -1,4 +1,4 @@
-"""Reference trajectories t -> eta_d(t) with exact derivatives (SPEC §4).
+"""Reference trajectories t -> eta_d(t) with exact derivatives (docs/scenarios.md).
 
 eta_d' and eta_d'' come from forward-mode automatic differentiation, never finite
 differences; the desired body velocity is nu_d = J(eta_d)^-1 eta_d' on the free DOFs.
@@ -47,7 +47,7 @@ jax.tree_util.register_dataclass(Reference, data_fields=["params", "yaw_coeffs"]
 
 
 def lawnmower_yaw_coefficients(terms: int = 100) -> np.ndarray:
-    """a_n of psi_d(t) = sum_n a_n sin(n t / 20) (SPEC §4, the authors' form, radians)."""
+    """a_n of psi_d(t) = sum_n a_n sin(n t / 20) (docs/scenarios.md, the authors' form, radians)."""
     n = np.arange(1, terms + 1, dtype=float)
     return (
         ((64 * np.pi**2 / (5 * n) - 40 * np.pi / n) * np.sin(n * np.pi / 10) - (32 * np.pi / n**2) * np.cos(n * np.pi / 10))
@@ -120,7 +120,7 @@ def _lawnmower_xy(p, t):
 
 
 def eta_d(ref: Reference, t):
-    """Desired NED pose eta_d(t) = [x, y, z, phi, theta, psi] (SPEC §4)."""
+    """Desired NED pose eta_d(t) = [x, y, z, phi, theta, psi] (docs/scenarios.md)."""
     p = ref.params
     t = jnp.asarray(t, dtype=float)
     zero = 0.0 * t

@@ -1,4 +1,4 @@
-"""The 6-DOF Fossen model terms in readable matrix form (SPEC §1-2): M_RB, C(nu), D(nu), g(eta), J(eta).
+"""The 6-DOF Fossen model terms in readable matrix form (docs/model.md): M_RB, C(nu), D(nu), g(eta), J(eta).
 
 One function per textbook symbol, after Fossen's *Handbook of Marine Craft Hydrodynamics
 and Motion Control* (2011), cited as (Fossen Eq. N); the paper's Eq. 1-2 combine them as
@@ -102,7 +102,7 @@ def coriolis_force(N, nu):
 
 
 def damping_matrix(D_L, d_quad, nu, smooth: bool = False):
-    """D(nu) = D_L + diag(d_i |nu_i|) (SPEC §1); ``smooth`` gives the paper's D_mod, |nu_i| -> nu_i tanh(nu_i)."""
+    """D(nu) = D_L + diag(d_i |nu_i|) (docs/model.md); ``smooth`` gives the paper's D_mod, |nu_i| -> nu_i tanh(nu_i)."""
     mag = nu * jnp.tanh(nu) if smooth else jnp.abs(nu)
     return D_L + jnp.diag(d_quad * mag)
 

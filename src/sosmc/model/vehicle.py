@@ -1,4 +1,4 @@
-"""The vehicle: an immutable pytree of the model's parameters, with its locked-DOF bookkeeping (SPEC §2)."""
+"""The vehicle: an immutable pytree of the model's parameters, with its locked-DOF bookkeeping (docs/model.md)."""
 
 from __future__ import annotations
 

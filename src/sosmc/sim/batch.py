@@ -9,7 +9,7 @@ a leading batch axis on every array leaf (name it in ``batched``).
 
 Large batches run in chunks of one fixed size (the last one padded), so a single
 compiled function serves every chunk; the chunk size follows a memory budget. Two
-output modes: ``"metrics"`` (the §8 running sums accumulated inside the loop, memory
+output modes: ``"metrics"`` (the running sums of docs/metrics.md accumulated inside the loop, memory
 independent of the run length) and ``"trajectory"`` (every ``record_every``-th step).
 """
 
@@ -98,7 +98,7 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
 
 
 def with_reference_params(ref: Reference, params) -> Reference:
-    """A batched reference: ``ref`` with per-run ``params`` (B, 3), e.g. lawn-mower [W, S, depth] (SPEC §4)."""
+    """A batched reference: ``ref`` with per-run ``params`` (B, 3), e.g. lawn-mower [W, S, depth] (docs/scenarios.md)."""
     p = jnp.asarray(params, dtype=float)
     if p.ndim != 2 or p.shape[1] != ref.params.shape[0]:
         raise ConfigError(f"reference params must have shape (runs, {ref.params.shape[0]}) (got {tuple(p.shape)})")

@@ -1,6 +1,6 @@
-"""Where the controller's feed-forward comes from: the exact reference, or the authors' Simulink blocks (SPEC §11).
+"""Where the controller's feed-forward comes from: the exact reference, or the authors' Simulink blocks (docs/numerics.md).
 
-``exact`` (SPEC §4, §10): eta_d', nu_d and nu_d' from forward-mode AD, tabulated on the step grid.
+``exact`` (docs/scenarios.md, docs/numerics.md): eta_d', nu_d and nu_d' from forward-mode AD, tabulated on the step grid.
 
 ``derivative``: what the authors' Simulink model computes. eta_d' is a ``Derivative`` block of
 eta_d(t); nu_d = J(eta_d)^-1 eta_d' at the desired angles; nu_d' is a ``Derivative`` block of
@@ -75,6 +75,6 @@ class Numerics:
 
 
 NUMERICS = {
-    "exact": Numerics("rk4", True, "exact"),          # SPEC §10: the package's default
-    "authors": Numerics("ode5", False, "derivative"),  # SPEC §11: the authors' Simulink model
+    "exact": Numerics("rk4", True, "exact"),          # docs/numerics.md: the package's default
+    "authors": Numerics("ode5", False, "derivative"),  # docs/numerics.md: the authors' Simulink model
 }

@@ -1,4 +1,4 @@
-"""Classical fourth-order Runge-Kutta, the one integrator of the compiled loops (SPEC §10)."""
+"""Classical fourth-order Runge-Kutta, the one integrator of the compiled loops (docs/numerics.md)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def rk4(fun, y, h, stage_args):
     return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
 
 
-# Dormand-Prince 5(4), the 6 stages and 5th-order weights of Simulink's fixed-step ode5 (SPEC §11)
+# Dormand-Prince 5(4), the 6 stages and 5th-order weights of Simulink's fixed-step ode5 (docs/numerics.md)
 ODE5_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0)
 ODE5_A = (
     (),

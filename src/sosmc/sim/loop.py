@@ -1,9 +1,9 @@
-"""The one closed loop: plant, reference and any controller of :mod:`sosmc.control`, compiled once (SPEC §10).
+"""The one closed loop: plant, reference and any controller of :mod:`sosmc.control`, compiled once (docs/numerics.md).
 
 The whole run is one ``jax.lax.scan`` of fixed steps. Each step evaluates the controller
 through its protocol (:mod:`sosmc.control.protocol`) at the start of the step and holds the
 force over it (zero-order hold), integrates the plant and the controller's own continuous
-state together with RK4, applies the controller's discrete update, and accumulates the §8
+state together with RK4, applies the controller's discrete update, and accumulates the docs/metrics.md
 metrics in the carry. A run is a pure function of its inputs and batches with ``vmap``
 (:mod:`sosmc.sim.batch`). The loop knows no controller by name.
 """
@@ -32,7 +32,7 @@ THETA_LIMIT_DEG = 89.0
 
 
 class Accumulators(NamedTuple):
-    """Running sums of the §8 metrics, updated inside the loop (memory independent of run length)."""
+    """Running sums of the metrics (docs/metrics.md), updated inside the loop (memory independent of run length)."""
 
     effort: jax.Array        # sum f'f h                 (Eq. 27 integrand)
     effort_input: jax.Array  # per input: sum f_i^2 h
@@ -137,8 +137,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
     ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
-    ``numerics``: ``exact`` (SPEC §10: RK4, the control computed every ``control_every`` steps
-    and held, exact feed-forward; effort = sum over steps of f'f h) or ``authors`` (SPEC §11:
+    ``numerics``: ``exact`` (docs/numerics.md: RK4, the control computed every ``control_every`` steps
+    and held, exact feed-forward; effort = sum over steps of f'f h) or ``authors`` (docs/numerics.md:
     ode5 with the controller at every stage and the feed-forward from emulated Simulink
     Derivative blocks; forces logged at the N + 1 major steps, effort = h sum over them).
     With ``record`` the pre-step state, reference, forces, costate and the cumulative effort
@@ -192,7 +192,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     rhs = lambda tt, y, f: plant_derivative(veh, unc, tt, y, f)  # noqa: E731
 
     def held(carry: Carry, k):
-        """SPEC §10: the control at the start of the step, held over it; RK4 on the plant and controller state."""
+        """docs/numerics.md: the control at the start of the step, held over it; RK4 on the plant and controller state."""
         x, s = carry.x, carry.state
         ctx = context(k)
         rp, t = ctx.rp, ctx.t
@@ -205,7 +205,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         return rp, u, x_next, s_next, carry.blocks
 
     def every_stage(carry: Carry, k):
-        """SPEC §11: the controller evaluated at every stage of the step, feed-forward from the chosen source."""
+        """docs/numerics.md: the controller evaluated at every stage of the step, feed-forward from the chosen source."""
         x, s = carry.x, carry.state
         t = k * h
         if num.feedforward == "derivative":

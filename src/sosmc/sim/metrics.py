@@ -1,4 +1,4 @@
-"""The paper's metrics (SPEC §8): control effort and Eq. 27, path and yaw errors, mechanical work.
+"""The paper's metrics (docs/metrics.md): control effort and Eq. 27, path and yaw errors, mechanical work.
 
 The running sums are accumulated inside the compiled loop (:func:`sosmc.sim.loop.closed_loop`);
 this module names them, converts them, and computes the error metrics of a recorded
@@ -53,7 +53,7 @@ def error_series(veh: Vehicle, x, eta_d):
 
 
 def path_statistics(veh: Vehicle, x, eta_d, t=None) -> dict[str, float]:
-    """The §8 error metrics of a sampled trajectory (and the RMS path error): trapezoidal averages, maxima."""
+    """The error metrics (docs/metrics.md) of a sampled trajectory (and the RMS path error): trapezoidal averages, maxima."""
     ep, ey, ex = error_series(veh, x, eta_d)
     return dict(
         path_error_rms_mm=1e3 * np.sqrt(trapezoid_mean(ep**2, t)), path_error_avg_mm=1e3 * trapezoid_mean(ep, t),
@@ -63,5 +63,5 @@ def path_statistics(veh: Vehicle, x, eta_d, t=None) -> dict[str, float]:
 
 
 def tracking_errors(veh: Vehicle, x, rp: RefPoint):
-    """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (§8)."""
+    """(path error |p - p_d| in m, wrapped yaw error in rad, |x - x_d| in m) at one instant (docs/metrics.md)."""
     return pose_errors(veh, x, rp.eta)

@@ -4,9 +4,9 @@ Families, all evaluated on the scenario's (uncertain) plant:
 
 - ``smc``: the SMC of Eq. 16-19 with its switching gains lambda scaled (scale 1 = the paper's point);
 - ``sosmc_<costate>``: the SOSMC of Eq. 26 with the paper's delta scaled, for each costate mode
-  (SPEC §6; scale 0 is SMC exactly);
+  (docs/control.md; scale 0 is SMC exactly);
 - ``smc_nominal``, ``sosmc_windowed_nominal``: the same two sweeps on the nominal plant;
-- ``optimal``: the SPEC §7 optimum for Q scaled against U (:mod:`sosmc.studies.optimal`), tracked on the
+- ``optimal``: the optimum (docs/studies.md) for Q scaled against U (:mod:`sosmc.studies.optimal`), tracked on the
   plant by SMC on the residual; ``optimal_nominal`` is the same history on the nominal model
   (open loop, the model it was optimised on).
 

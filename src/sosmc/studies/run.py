@@ -13,7 +13,7 @@ from ..io.scenarios import load_scenario
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import Outcome, check_multiple, closed_loop, divergence_message
 
-AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (SPEC §11), used by numerics "authors"
+AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
 
 
@@ -80,7 +80,7 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if scn.control_dt is not None:
             raise ConfigError("numerics 'authors' evaluates the controller at every stage; remove 'control_dt'")
         if dt is None:
-            dt = AUTHORS_DT  # SPEC §11: the authors' fixed step
+            dt = AUTHORS_DT  # docs/numerics.md: the authors' fixed step
     if dt is not None:
         if not (dt > 0 and math.isfinite(dt)):
             raise ConfigError(f"dt must be a finite number > 0 (got {dt})")

@@ -2,7 +2,7 @@
 
 minimise  E(delta) = ∫ f'f dt   over delta in [0, delta_max]^m
 subject to  path_error_avg <= E_b,  [path_error_max <= P_b],  [yaw_error_avg <= A_b]
-on the scenario's plant and, with ``robust = N``, also on N random plants (SPEC §3 ``random``,
+on the scenario's plant and, with ``robust = N``, also on N random plants (docs/uncertainty.md ``random``,
 seeds 1..N); the effort minimised is the mean over those plants.
 
 Method: a derivative-free, batched pattern search. Each generation is one ``vmap``-ed closed loop

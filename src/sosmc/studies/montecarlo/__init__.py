@@ -1,4 +1,4 @@
-"""Monte Carlo robustness study: N random plants, SMC and SOSMC on the same draws (SPEC §3 ``random``, §8).
+"""Monte Carlo robustness study: N random plants, SMC and SOSMC on the same draws (docs/uncertainty.md ``random``, docs/metrics.md).
 
 Run ``i`` of a study with seed ``s`` uses the plant ``draw_random(fold_in(PRNGKey(s), i))``,
 so a run's plant depends only on (seed, i): the same seed gives the same table whatever

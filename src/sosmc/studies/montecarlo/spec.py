@@ -22,7 +22,7 @@ DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if 
 class StudySpec:
     """Everything that determines a study's table (written to ``DIR/chunks/study.json``).
 
-    ``uncertainty``: ``random`` (SPEC §3: every ``reference`` coefficient times U[scale],
+    ``uncertainty``: ``random`` (docs/uncertainty.md: every ``reference`` coefficient times U[scale],
     every Table 2 deviation times U[-table2_scale, table2_scale]) or ``table2`` (only the
     Table 2 deviations, the ``reference`` terms off).
     """

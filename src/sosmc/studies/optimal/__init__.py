@@ -1,4 +1,4 @@
-"""The optimal reference (SPEC §7): the open-loop force history minimising the paper's cost.
+"""The optimal reference (docs/studies.md): the open-loop force history minimising the paper's cost.
 
 J = 1/2 ∫ (x - x_d)' Q (x - x_d) + f' U f dt            (Eq. 20)
 
@@ -83,7 +83,7 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
             control_dt: float | None = None, method: str = "ddp", maxiter: int | None = None, tol: float = 1e-13,
             rel_gtol: float = 1e-6, polish_iter: int | None = None, F_init=None, closed_loop_check: bool = True,
             solver: DDP | None = None, progress: Callable[[str], None] | None = None) -> OptimalResult:
-    """Solve SPEC §7 for a scenario: min over piecewise-constant f of the discrete Eq. 20 (Q, U scaled by
+    """Solve the optimal-reference problem (docs/studies.md) for a scenario: min over piecewise-constant f of the discrete Eq. 20 (Q, U scaled by
     ``q_scale``, ``u_scale``), nominal model, RK4 at ``dt``, f on a ``control_dt`` grid (None: ``dt``), from
     the SMC history.
 

@@ -50,7 +50,7 @@ def closed_loop_tracking(scn, res: OptimalResult, uncertainty: str | None = None
     """Run the optimum on the scenario's (uncertain) plant with the :class:`~sosmc.control.Tracker`:
     f = f* + f_SMC(x; x*) - f_SMC(x*; x*), the SMC (Eq. 16-19, the scenario's gains) tracking x*(t).
 
-    RK4 at the optimum's ``dt``, f held per step. Returns the §8 metrics (and RMS path error) against the
+    RK4 at the optimum's ``dt``, f held per step. Returns the metrics of docs/metrics.md (and RMS path error) against the
     scenario's reference x_d.
     """
     veh = scn.vehicle
