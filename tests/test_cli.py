@@ -45,11 +45,13 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
     r = invoke("run", "heading", "--controller", "sosmc", "--t-final", "2", "--out", out)
     assert r.exit_code == 0, r.output
     assert "effort" in r.output and "path_error_avg_mm" in r.output
-    ds = xr.open_dataset(out)
+    ds = xr.open_dataset(out, decode_times=False)
     assert ds.attrs["controller"] == "sosmc" and ds.attrs["costate"] == "windowed"
     assert ds.attrs["t_final"] == 2.0 and ds.attrs["dt"] == 0.01 and ds.attrs["uncertainty"] == "reference"
-    assert ds.time.attrs["units"] == "s" and ds.f.attrs["units"]
-    for v in ("eta", "nu", "eta_d", "nu_d", "path_error", "yaw_error", "f", "f1", "f2", "f3", "costate"):
+    assert ds.time.attrs["units"].startswith("seconds since") and ds.time.values[-1] == 2.0
+    assert ds.f_X.attrs["units"] == "N" and ds.f_N.attrs["units"] == "N m"
+    for v in ("x", "psi", "u", "r", "x_d", "psi_d", "u_d", "r_d", "path_error", "yaw_error", "f_X", "f1_Y", "f2_N",
+              "f3_X", "sigma_r", "costate_u", "costate_psi"):
         assert v in ds, v
     assert ds.sizes["time"] == 201
     ds.close()

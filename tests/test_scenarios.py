@@ -8,6 +8,7 @@ import pytest
 import sosmc
 from sosmc.sim.metrics import effort_improvement
 from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
+from sosmc.io.results import inputs, pose, velocity
 import tomllib
 
 def _trapezoid_mean(y):
@@ -74,9 +75,9 @@ def test_in_loop_metrics_equal_the_metrics_of_the_recorded_series():
     ds = r.dataset()
     veh = r.scenario.vehicle
     t = ds.time.values
-    nu_act = ds.nu.values[:, list(veh.free)] @ np.asarray(veh.B_r)
-    ref = metrics_from_series(t, ds.eta.values[:, :3], ds.eta_d.values[:, :3], ds.eta.values[:, 5],
-                              ds.eta_d.values[:, 5], ds.f.values, nu_act)
+    eta, eta_d = pose(ds), pose(ds, desired=True)
+    nu_act = velocity(ds)[:, list(veh.free)] @ np.asarray(veh.B_r)
+    ref = metrics_from_series(t, eta[:, :3], eta_d[:, :3], eta[:, 5], eta_d[:, 5], inputs(ds), nu_act)
     for k, v in ref.items():
         assert r.metrics[k] == pytest.approx(v, rel=1e-9, abs=1e-9), k
     assert float(np.asarray(r.outcome.metrics["effort_input"]).sum()) == pytest.approx(r.metrics["effort"], rel=1e-12)

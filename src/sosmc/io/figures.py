@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 
 from ..errors import SosmcError  # noqa: E402
 from .files import atomic_write  # noqa: E402
+from .results import POSE, inputs  # noqa: E402
 
 SMC, SOSMC, DESIRED = "tab:red", "tab:blue", "black"
 
@@ -36,15 +37,15 @@ def _pair(ax, ds_smc, ds_sosmc, get, desired=None, ylabel="", title=""):
 
 
 def _eta(i, scale=1.0):
-    return lambda ds: scale * ds.eta.values[:, i]
+    return lambda ds: scale * ds[POSE[i][0]].values
 
 
 def _eta_d(i, scale=1.0):
-    return lambda ds: scale * ds.eta_d.values[:, i]
+    return lambda ds: scale * ds[POSE[i][0] + "_d"].values
 
 
 def _force(name):
-    return lambda ds: ds.f.sel(input=name).values
+    return lambda ds: ds[f"f_{name}"].values
 
 
 def fig3_payload(ds, out: Path) -> Path:
@@ -61,7 +62,7 @@ def fig3_payload(ds, out: Path) -> Path:
 def fig4_depth(smc, sosmc, out: Path) -> Path:
     fig, axs = plt.subplots(2, 2, figsize=(10, 7))
     _pair(axs[0, 0], smc, sosmc, _eta(0), _eta_d(0), "x (m)", "(a) surge")
-    _pair(axs[0, 1], smc, sosmc, lambda d: d.position_error.sel(axis="x").values, None, "x - x_d (mm)",
+    _pair(axs[0, 1], smc, sosmc, lambda d: d.x_error.values, None, "x - x_d (mm)",
           "(b) X-positional error")
     _pair(axs[1, 0], smc, sosmc, _eta(2), _eta_d(2), "z (m)", "(c) heave (depth)")
     _pair(axs[1, 1], smc, sosmc, _eta(4, 180 / np.pi), _eta_d(4, 180 / np.pi), "theta (deg)", "(d) pitch")
@@ -104,11 +105,11 @@ def fig7_heading_effort(smc, sosmc, out: Path) -> Path:
 def fig8_lawnmower_path(smc, sosmc, out: Path, others: dict | None = None) -> Path:
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     ax = axs[0]
-    ax.plot(smc.eta_d.values[:, 1], smc.eta_d.values[:, 0], color=DESIRED, lw=1.5, label="desired")
-    ax.plot(smc.eta.values[:, 1], smc.eta.values[:, 0], color=SMC, lw=1.0, label="SMC")
-    ax.plot(sosmc.eta.values[:, 1], sosmc.eta.values[:, 0], color=SOSMC, lw=1.0, ls="--", label="SOSMC")
+    ax.plot(smc.y_d.values, smc.x_d.values, color=DESIRED, lw=1.5, label="desired")
+    ax.plot(smc.y.values, smc.x.values, color=SMC, lw=1.0, label="SMC")
+    ax.plot(sosmc.y.values, sosmc.x.values, color=SOSMC, lw=1.0, ls="--", label="SOSMC")
     for name, ds in (others or {}).items():
-        ax.plot(ds.eta_d.values[:, 1], ds.eta_d.values[:, 0], lw=0.8, alpha=0.5, label=f"desired {name}")
+        ax.plot(ds.y_d.values, ds.x_d.values, lw=0.8, alpha=0.5, label=f"desired {name}")
     ax.set_xlabel("Y (m, east)")
     ax.set_ylabel("X (m, north)")
     ax.set_title("(a) lawn-mower path in the X-Y plane", fontsize=10)
@@ -135,7 +136,7 @@ def fig10_lawnmower_effort(smc, sosmc, out: Path, transient_s: float = 30.0) -> 
     ax = axs[1, 1]
     for ds, c, ls, lab in ((smc, SMC, "-", "SMC"), (sosmc, SOSMC, "--", "SOSMC")):
         sel = ds.time.values <= transient_s
-        ax.plot(ds.time.values[sel], (ds.f.values[sel] ** 2).sum(-1), color=c, ls=ls, label=lab)
+        ax.plot(ds.time.values[sel], (inputs(ds)[sel] ** 2).sum(-1), color=c, ls=ls, label=lab)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("f'f (N^2)")
     ax.set_title(f"(d) total transient effort, first {transient_s:g} s", fontsize=10)
@@ -152,9 +153,9 @@ def lawnmower_sizes(runs: dict, out: Path) -> Path:
     for j, name in enumerate(names):
         smc, sosmc = runs[name]
         ax = axs[0, j]
-        ax.plot(smc.eta_d.values[:, 1], smc.eta_d.values[:, 0], color=DESIRED, lw=1.5)
-        ax.plot(smc.eta.values[:, 1], smc.eta.values[:, 0], color=SMC, lw=1.0)
-        ax.plot(sosmc.eta.values[:, 1], sosmc.eta.values[:, 0], color=SOSMC, lw=1.0, ls="--")
+        ax.plot(smc.y_d.values, smc.x_d.values, color=DESIRED, lw=1.5)
+        ax.plot(smc.y.values, smc.x.values, color=SMC, lw=1.0)
+        ax.plot(sosmc.y.values, sosmc.x.values, color=SOSMC, lw=1.0, ls="--")
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("Y (m)")
         ax.set_ylabel("X (m)")
