@@ -7,6 +7,7 @@ import pytest
 import sosmc
 from sosmc.studies.frontier import delta_sweep, efficiency_gap, figure, frontier, write_table
 from sosmc.io.scenarios import load_scenario
+from sosmc.io.tables import field_metadata
 
 
 def test_delta_sweep_matches_single_runs():
@@ -62,3 +63,5 @@ def test_frontier_outputs(tmp_path):
     assert (tmp_path / "f.png").stat().st_size > 1000
     back = pd.read_parquet(tmp_path / "t.parquet")
     assert len(back) == len(res.table)
+    meta = field_metadata(tmp_path / "t.parquet")  # every column of a real frontier described
+    assert set(meta) == set(back.columns) and all(m["description"] and "units" in m for m in meta.values())

@@ -44,7 +44,7 @@ def test_outputs_and_statistics(reference_table):
     t = table(out)
     assert t["run"].tolist() == list(range(5)) and (t["seed"] == 3).all()
     for col in ("smc_effort", "sosmc_effort", "smc_path_error_avg_mm", "sosmc_yaw_error_max_deg", "payload_u",
-                "coriolis_uq_w", "mass", "effort_improvement_pct", "smc_diverged", "sosmc_divergence_time_s",
+                "d_coriolis_uq_w", "d_mass", "effort_improvement_pct", "smc_diverged", "sosmc_divergence_time_s",
                 "diverged"):
         assert col in t
     assert t["payload_u"].nunique() == 5  # each run its own plant

@@ -10,6 +10,7 @@ import numpy as np
 
 from .files import atomic_write
 from .summaries import optimum_lines, tune_lines
+from .tables import TEXT, write_parquet
 
 STYLE = {"smc": ("tab:red", "o"), "sosmc_windowed": ("tab:blue", "s"), "sosmc_receding": ("tab:cyan", "^"),
          "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x"),
@@ -55,12 +56,44 @@ def figure(res, path) -> None:
     plt.close(fig)
 
 
+_OPT = " (optimal rows; NaN elsewhere)"
+FIELDS = {
+    "scenario": (TEXT, "scenario name"),
+    "family": (TEXT, "point family: smc (SMC, lambda scaled), sosmc_<costate> (SOSMC, delta scaled), optimal (the "
+                     "open-loop optimum tracked on the plant with SMC feedback), optimal_nominal (the optimum's own "
+                     "trajectory on the nominal vehicle); *_nominal: on the nominal plant"),
+    "scale": ("1", "factor on the family's gain: lambda (smc*), delta (sosmc*), Q against U (optimal*)"),
+    "plant": (TEXT, "plant the point ran on: scenario (the scenario's uncertainty) or none (the nominal vehicle)"),
+    "effort": ("N2 s", "control effort: integral of f'f dt (each input in its SI number, N or N m)"),
+    "path_error_rms_mm": ("mm", "RMS path error |p - p_d|"),
+    "path_error_avg_mm": ("mm", "time-average path error"),
+    "path_error_max_mm": ("mm", "maximum path error"),
+    "yaw_error_avg_deg": ("degree", "time-average yaw error |psi - psi_d| (wrapped)"),
+    "yaw_error_max_deg": ("degree", "maximum yaw error |psi - psi_d| (wrapped)"),
+    "failed": ("1", "true if the run diverged (its metrics are NaN)"),
+    "dt": ("s", "integration step of the point (RK4; for the optimum also its input grid)"),
+    "J": ("N2 s", "cost J = integral of (f'Uf + e'Qe)/2 dt of the optimum on the nominal vehicle" + _OPT),
+    "J_smc": ("N2 s", "J of the SMC input history the optimiser started from" + _OPT),
+    "grad_norm": ("N s", "|dJ/dF| at the optimum by the exact discrete adjoint" + _OPT),
+    "grad_norm0": ("N s", "|dJ/dF| at the SMC input history" + _OPT),
+    "grad_norm_v": ("N s", "|dJ/dv| at the optimum in the SMC-stabilised coordinates f = v + f_SMC(x)" + _OPT),
+    "grad_norm_v0": ("N s", "|dJ/dv| at the SMC input history" + _OPT),
+    "decrement": ("N2 s", "Newton decrement at the returned point (DDP; NaN for L-BFGS)" + _OPT),
+    "method": (TEXT, "optimiser: ddp or lbfgs" + _OPT),
+    "iterations": ("1", "optimiser iterations" + _OPT),
+    "converged": ("1", "true if the optimiser met its tolerance" + _OPT),
+    "solver_wall_s": ("s", "optimiser wall time" + _OPT),
+    "efficiency_gap": ("1", "effort over the optimal effort at the same RMS path error, interpolated log-log on the "
+                            "optimum-on-plant frontier (smc/sosmc rows; NaN outside its range)"),
+}
+
+
 def write_table(res_list, path) -> None:
-    """The tables of several frontiers as one Parquet file."""
+    """The tables of several frontiers as one Parquet file, each column with its units and description."""
     import pandas as pd
 
     tab = pd.concat([r.table for r in res_list], ignore_index=True)
-    atomic_write(path, lambda p: tab.to_parquet(p, index=False))
+    write_parquet(tab, path, FIELDS)
 
 
 def report_markdown(results, tunes: dict) -> str:
@@ -90,7 +123,7 @@ def report_markdown(results, tunes: dict) -> str:
             lines.append(f"| {r.family} | {r.scale:g} | {r.effort:.6g} | {r.path_error_rms_mm:.2f} | "
                          f"{r.path_error_avg_mm:.2f} | {r.path_error_max_mm:.1f} | {r.yaw_error_avg_deg:.3f} | "
                          + (f"{gap:.3f} |" if np.isfinite(gap) else "– |"))
-        lines += ["", "Optima (SPEC §7):", "", "```"]
+        lines += ["", "Optima:", "", "```"]
         for o in res.optima:
             lines += optimum_lines(o)
         lines += ["```", ""]

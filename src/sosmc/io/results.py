@@ -34,6 +34,7 @@ from .._version import __version__
 from ..model.plant import excitation
 from ..sim.metrics import METRICS, error_series
 from .files import atomic_write
+from .tables import udunits
 
 CONVENTIONS = "CF-1.10"
 TIME_UNITS = "seconds since 1970-01-01 00:00:00"
@@ -132,11 +133,6 @@ def _input_vars(veh, part, F, dims=("time",)):
     return out
 
 
-def _units(u: str) -> str:
-    """A METRICS unit in UDUNITS spelling."""
-    return {"deg": "degree", "N^2 s": "N2 s"}.get(u, u)
-
-
 def _history(what: str) -> str:
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     return f"{now} sosmc {__version__}: {what}"
@@ -226,7 +222,7 @@ def run_dataset(run) -> xr.Dataset:
     })
     for k, (unit, _) in METRICS.items():
         attrs[f"metric_{k}"] = run.metrics[k]
-        attrs[f"metric_{k}_units"] = _units(unit)
+        attrs[f"metric_{k}_units"] = udunits(unit)
     return xr.Dataset(data_vars, coords={"time": _time(t)}, attrs=attrs)
 
 

@@ -42,17 +42,90 @@ def _param_columns(spec: StudySpec):
             continue  # not drawn: identically zero
         base = np.asarray(getattr(b.reference if from_reference else b.table2, field))
         flat = base.reshape(-1)
-        name = field[2:] if field.startswith("d_") else field
         for j in np.flatnonzero(flat):
             if labels is None:
-                col = name
+                col = field
             elif labels == "coriolis":
                 r, c, k = np.unravel_index(j, base.shape)
-                col = f"coriolis_{_NU[r]}{_NU[c]}_{_NU[k]}"
+                col = f"{field}_{_NU[r]}{_NU[c]}_{_NU[k]}"
             else:
-                col = f"{name}_{labels[j]}"
+                col = f"{field}_{labels[j]}"
             cols.append((col, field, int(j)))
     return cols
+
+
+def _units(exponents: dict) -> str:
+    """UDUNITS string of a product of powers, e.g. {"N": 1, "s": 2, "m": -1} -> "N s2 m-1"."""
+    parts = [f"{u}{'' if e == 1 else e}" for u, e in exponents.items() if e != 0]
+    return " ".join(parts) or "1"
+
+
+def _force_units(i: int) -> dict:
+    """The generalised force of DOF i: N (surge, sway, heave) or N m (roll, pitch, yaw)."""
+    return {"N": 1, "m": 1 if i >= 3 else 0}
+
+
+def _over_velocity(ex: dict, j: int) -> dict:
+    """ex divided by the units of the body velocity nu_j (m s-1 or rad s-1)."""
+    ex = dict(ex)
+    key = "m" if j < 3 else "rad"
+    ex[key] = ex.get(key, 0) - 1
+    ex["s"] = ex.get("s", 0) + 1
+    return ex
+
+
+_E = "at e(t) = 1; the plant's is this times e(t) = amplitude |sin(frequency t)|"
+
+
+def _param_field(col: str, field: str, j: int) -> tuple[str, str]:
+    """(units, description) of the draw-parameter column ``col`` (entry ``j`` of Uncertainty.``field``)."""
+    if field == "payload":
+        return ("kg" if j < 3 else "kg m2"), f"payload added to the mass matrix entry M_{_NU[j]}{_NU[j]} {_E}"
+    if field == "d_quad":
+        return (_units(_over_velocity(_over_velocity(_force_units(j), j), j)),
+                f"extra quadratic drag coefficient d_{_NU[j]} (damping force d |{_NU[j]}| {_NU[j]}), constant")
+    if field == "d_restoring":
+        return "N m", ("extra metacentric restoring moment c (roll moment c cos(theta) sin(phi), pitch moment "
+                       "c sin(theta)), constant")
+    if field == "d_coriolis":
+        r, c, k = np.unravel_index(j, (6, 6, 6))
+        return (_units(_over_velocity(_over_velocity(_force_units(int(r)), int(c)), int(k))),
+                f"coefficient of {_NU[k]} in entry ({_NU[r]}, {_NU[c]}) of the extra Coriolis matrix Delta C(nu), "
+                "constant")
+    if field == "d_mass":
+        return "kg", f"deviation of the rigid-body mass (changes the weight, not the buoyancy) {_E}"
+    if field == "d_r_G":
+        return "m", f"deviation of the centre of gravity's {_XYZ[j]} coordinate (body frame) {_E}"
+    if field == "d_inertia":
+        return "kg m2", f"deviation of the moment of inertia I_{_XYZ[j]}{_XYZ[j]} about the body origin {_E}"
+    if field == "d_added_mass":
+        return ("kg" if j < 3 else "kg m2"), f"deviation of the added-mass entry M_A {_NU[j]}{_NU[j]} {_E}"
+    raise ValueError(f"no description for the draw parameter {field}")
+
+
+def table_fields(spec: StudySpec) -> dict[str, tuple[str, str]]:
+    """(units, description) of every column of a study's table (``runs.parquet`` and its chunks)."""
+    from ...io.results import input_units
+    from ...io.tables import udunits
+
+    veh = load_scenario(spec.scenario).vehicle
+    fields = {"run": ("1", "run index i; its plant is draw_random(fold_in(PRNGKey(seed), i))"),
+              "seed": ("1", "seed of the study")}
+    for col, field, j in _param_columns(spec):
+        fields[col] = _param_field(col, field, j)
+    for kind in spec.controllers:
+        name = kind.upper()
+        for key, (unit, text) in METRICS.items():
+            fields[f"{kind}_{key}"] = (udunits(unit), f"{name}: {text} (NaN if the run diverged)")
+        for inp, unit in zip(veh.inputs, input_units(veh)):
+            fields[f"{kind}_effort_{inp}"] = ("N2 s" if unit == "N" else "N2 m2 s",
+                                              f"{name}: effort of input {inp}, integral of {inp}^2 dt (NaN if the run diverged)")
+        fields[f"{kind}_diverged"] = ("1", f"{name}: true if the run diverged (its state left the range where the model is valid)")
+        fields[f"{kind}_divergence_time_s"] = ("s", f"{name}: time the run diverged (NaN if it did not)")
+    fields["effort_improvement_pct"] = ("percent", "(effort SMC - effort SOSMC) / effort SMC x 100 (Eq. 27); NaN "
+                                        "where either diverged")
+    fields["diverged"] = ("1", "true if any controller's run diverged")
+    return fields
 
 
 def run_chunk(spec_dict: dict, chunk: int):

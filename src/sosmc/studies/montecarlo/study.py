@@ -10,9 +10,11 @@ from typing import Callable
 
 from ..._version import __version__
 from ...errors import ConfigError
-from ...io.files import atomic_write, atomic_write_text
+from ...io.files import atomic_write_text
 from ...io.montecarlo_figures import write_figures
+from ...io.tables import write_parquet
 from .cluster import run_chunks
+from .draws import table_fields
 from .spec import StudySpec
 from .statistics import json_default, summarize
 
@@ -44,8 +46,8 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool) -> list[int]:
     return [c for c in range(spec.n_chunks) if not (resume and chunk_path(out, c).exists())]
 
 
-def _write_chunk(out: Path, chunk: int, df) -> None:
-    atomic_write(chunk_path(out, chunk), lambda p: df.to_parquet(p, index=False))
+def _write_chunk(out: Path, chunk: int, df, fields: dict) -> None:
+    write_parquet(df, chunk_path(out, chunk), fields)
 
 
 def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, scheduler: str | None = None,
@@ -73,9 +75,11 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     tell(done, spec.runs)
     start = time.perf_counter()
 
+    fields = table_fields(spec)
+
     def finished(c, df):
         nonlocal done
-        _write_chunk(out, c, df)
+        _write_chunk(out, c, df, fields)
         done += len(df)
         tell(done, spec.runs)
 
@@ -86,7 +90,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         return {"complete": False, "chunks_missing": len(missing)}
     table = pd.concat([pd.read_parquet(chunk_path(out, c)) for c in range(spec.n_chunks)], ignore_index=True)
     table = table.sort_values("run", kind="stable").reset_index(drop=True)
-    atomic_write(out / "runs.parquet", lambda p: table.to_parquet(p, index=False))
+    write_parquet(table, out / "runs.parquet", fields)
     summary = summarize(table, spec)
     summary["wall_time_s"] = wall
     ran = sum(size(c) for c in todo)

@@ -1,0 +1,194 @@
+"""Self-describing outputs: the netCDF files of ``run --out`` and ``optimal --out`` pass the CF-1.10 checker
+(compliance-checker, offline: it ships the CF standard name table), every variable has UDUNITS units, the
+values read back are the run's, the variables are compressed; Parquet tables carry units and descriptions."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import xarray as xr
+from typer.testing import CliRunner
+
+import sosmc
+from sosmc.cli import app
+from sosmc.io.frontier import write_table
+from sosmc.io.results import inputs, optimal_dataset, pose, velocity, write_netcdf
+from sosmc.io.scenarios import load_scenario
+from sosmc.io.tables import field_metadata, write_parquet
+from sosmc.studies.frontier import COLUMNS
+from sosmc.studies.montecarlo import chunk_path, draws, make_spec, run_study
+from sosmc.studies.optimal.problem import OptimalResult, SolverReport
+
+cf_units = pytest.importorskip("cf_units")
+
+CASES = {"smc": "depth", "sosmc": "heading"}  # both controllers, two sets of free DOFs
+T_FINAL = 2.0
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """(the Run, the file ``sosmc run --out`` wrote with the same settings) per controller."""
+    out = {}
+    folder = tmp_path_factory.mktemp("runs")
+    for ctrl, scn in CASES.items():
+        path = folder / f"{ctrl}.nc"
+        r = CliRunner().invoke(app, ["run", scn, "--controller", ctrl, "--t-final", str(T_FINAL), "--out", str(path)])
+        assert r.exit_code == 0, r.output
+        out[ctrl] = (sosmc.simulate(scn, ctrl, t_final=T_FINAL), path)
+    return out
+
+
+def cf_check(path, tmp_path) -> dict:
+    """The compliance checker's cf:1.10 report of a file (its JSON)."""
+    pytest.importorskip("compliance_checker")
+    from compliance_checker.runner import CheckSuite, ComplianceChecker
+
+    CheckSuite.load_all_available_checkers()
+    report = tmp_path / f"{path.stem}_cf.json"
+    ComplianceChecker.run_checker(str(path), ["cf:1.10"], 0, "normal", output_filename=str(report),
+                                  output_format="json")
+    return json.loads(report.read_text())["cf:1.10"]
+
+
+def messages(rep, level):
+    return [m for c in rep[f"{level}_priorities"] for m in c["msgs"]]
+
+
+@pytest.mark.parametrize("ctrl", list(CASES))
+def test_run_file_passes_the_cf_checker(runs, ctrl, tmp_path):
+    rep = cf_check(runs[ctrl][1], tmp_path)
+    assert rep["high_count"] == 0, messages(rep, "high")
+    assert rep["medium_count"] == 0, messages(rep, "medium")
+    assert rep["scored_points"] == rep["possible_points"]
+
+
+@pytest.mark.parametrize("ctrl", list(CASES))
+def test_every_variable_has_udunits_units_and_a_long_name(runs, ctrl):
+    with xr.open_dataset(runs[ctrl][1], decode_times=False) as ds:
+        assert ds.attrs["Conventions"] == "CF-1.10"
+        for k in ("title", "institution", "source", "history", "references", "scenario_toml"):
+            assert ds.attrs[k], k
+        assert "SPEC" not in json.dumps({k: str(v) for k, v in ds.attrs.items()})
+        for name, v in ds.variables.items():
+            assert v.attrs.get("long_name"), name
+            cf_units.Unit(v.attrs["units"])  # raises if UDUNITS cannot parse it
+        # units that follow from the physics, not from a table lookup in the test
+        assert cf_units.Unit(ds.u.units).is_convertible("m s-1") and cf_units.Unit(ds.q.units).is_convertible("s-1")
+        assert cf_units.Unit(ds.theta.units).is_convertible("degree") and ds.z.units == "m"
+        assert ds.f_X.units == "N" and ds.f_N.units == "N m" and ds.yaw_error.units == "degree"
+        assert ds.psi.standard_name == "platform_yaw_fore_starboard"
+        assert "dof" not in ds.dims and set(ds.dims) == {"time"}
+        if ctrl == "sosmc":
+            # P1 f-gradient: B' M^-T P1 is a force, so P1 of u is N kg = kg2 m s-2
+            assert cf_units.Unit(ds.costate_u.units).is_convertible("kg2 m s-2")
+            assert cf_units.Unit(ds.costate_x.units).is_convertible("kg2 m s-3")
+        else:
+            assert not any(k.startswith("costate") for k in ds.data_vars)
+
+
+@pytest.mark.parametrize("ctrl", list(CASES))
+def test_values_read_back_are_the_runs(runs, ctrl):
+    run, path = runs[ctrl]
+    with xr.open_dataset(path, decode_times=False) as ds:
+        np.testing.assert_allclose(pose(ds)[-1], run.final_eta, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(velocity(ds)[-1], run.final_nu, rtol=1e-12, atol=1e-15)
+        assert ds.time.values[0] == 0.0 and ds.time.values[-1] == T_FINAL and ds.sizes["time"] == 201
+        f = inputs(ds)
+        assert f.shape == (201, len(run.scenario.vehicle.inputs))
+        np.testing.assert_allclose(f, np.asarray(run.outcome.records["f"]), rtol=1e-14, atol=0)
+        # the effort the run reports is the integral of the recorded inputs (held over each step)
+        assert float((f[:-1] ** 2).sum() * run.dt) == pytest.approx(run.metrics["effort"], rel=1e-9)
+        np.testing.assert_allclose(ds.path_error.values[-1],
+                                   1e3 * np.linalg.norm(pose(ds)[-1, :3] - pose(ds, desired=True)[-1, :3]),
+                                   rtol=1e-12)
+        for k in ("x", "y", "z"):
+            np.testing.assert_allclose(ds[f"{k}_error"].values, 1e3 * (ds[k].values - ds[f"{k}_d"].values),
+                                       rtol=1e-12, atol=1e-12)
+        assert ds.attrs["metric_effort"] == run.metrics["effort"] and ds.attrs["controller"] == ctrl
+
+
+@pytest.mark.parametrize("ctrl", list(CASES))
+def test_every_variable_is_compressed(runs, ctrl):
+    with xr.open_dataset(runs[ctrl][1], decode_times=False) as ds:
+        for name, v in ds.variables.items():
+            assert v.encoding.get("zlib") and v.encoding.get("complevel") == 4, name
+
+
+def test_optimum_file_passes_the_cf_checker(tmp_path):
+    """The optimum's dataset (same writer as ``optimal --out``) on a small synthetic optimum."""
+    scn = load_scenario("depth")
+    veh = scn.vehicle
+    rng = np.random.default_rng(0)
+    n, m, K = veh.n_free, len(veh.inputs), 20
+    rep = SolverReport(J0=2.0, J=1.0, grad_norm0=3.0, grad_norm=1e-9, iterations=4, evaluations=9, wall_s=0.1,
+                       converged=True, message="ok", decrement=1e-14, method="ddp")
+    res = OptimalResult(scenario="depth", q_scale=1.0, u_scale=1.0, dt=0.1, control_dt=0.1,
+                        t=np.arange(K + 1) * 0.1, x=rng.normal(size=(K + 1, 2 * n)), xd=rng.normal(size=(K + 1, 2 * n)),
+                        F=rng.normal(size=(K, m)), F_smc=rng.normal(size=(K, m)), report=rep, J_smc_closed_loop=2.5,
+                        nominal_metrics={"effort": 1.0}, closed_loop_metrics={"effort": 1.1})
+    path = tmp_path / "opt.nc"
+    write_netcdf(optimal_dataset(res, scn), path)
+    cf = cf_check(path, tmp_path)
+    assert cf["high_count"] == 0 and cf["medium_count"] == 0, messages(cf, "high") + messages(cf, "medium")
+    with xr.open_dataset(path, decode_times=False) as ds:
+        assert "SPEC" not in ds.attrs["model"]
+        np.testing.assert_array_equal(inputs(ds, "f"), res.F)
+        np.testing.assert_array_equal(inputs(ds, "f_smc"), res.F_smc)
+        np.testing.assert_array_equal(pose(ds)[:, list(veh.free)], res.x[:, n:])
+        np.testing.assert_array_equal(velocity(ds, desired=True)[:, list(veh.free)], res.xd[:, :n])
+
+
+def _described(path):
+    meta = field_metadata(path)
+    cols = pq_columns(path)
+    assert set(meta) == set(cols)
+    for c in cols:
+        assert meta[c].get("description"), c
+        assert "units" in meta[c], c
+        if meta[c]["units"]:  # "" marks a text column
+            cf_units.Unit(meta[c]["units"])
+    return meta
+
+
+def pq_columns(path):
+    import pyarrow.parquet as pq
+
+    return pq.read_schema(path).names
+
+
+def test_montecarlo_tables_carry_units_and_descriptions(tmp_path):
+    spec = make_spec("lawnmower_25x15", runs=3, seed=1, chunk_size=2, t_final=0.3)
+    run_study(spec, tmp_path / "mc", figures=False)
+    for path in (tmp_path / "mc" / "runs.parquet", chunk_path(tmp_path / "mc", 0), chunk_path(tmp_path / "mc", 1)):
+        meta = _described(path)
+        assert meta["d_mass"]["units"] == "kg" and meta["smc_effort_N"]["units"] == "N2 m2 s"
+        assert meta["smc_effort_X"]["units"] == "N2 s" and meta["sosmc_yaw_error_max_deg"]["units"] == "degree"
+        assert meta["payload_u"]["units"] == "kg" and meta["d_inertia_z"]["units"] == "kg m2"
+    t = pd.read_parquet(tmp_path / "mc" / "runs.parquet")
+    assert "mass" not in t
+    # d_mass is the drawn rigid-body mass deviation of each run (kg, within Table 2's +-20 kg)
+    np.testing.assert_array_equal(t["d_mass"].values, np.asarray(draws(spec, 0, 3).d_mass))
+    assert (np.abs(t["d_mass"]) <= 20.0).all() and t["d_mass"].nunique() == 3
+    # a quadratic drag coefficient times a speed squared is a force; a Coriolis coefficient times two speeds too
+    meta = field_metadata(tmp_path / "mc" / "runs.parquet")
+    assert cf_units.Unit(meta["d_quad_u"]["units"]).is_convertible("N s2 m-2")
+    assert cf_units.Unit(meta["d_coriolis_uq_w"]["units"]) * cf_units.Unit("rad s-1") * cf_units.Unit("m s-1") \
+        == cf_units.Unit("N")
+
+
+def test_frontier_table_carries_units_and_descriptions(tmp_path):
+    class Res:
+        table = pd.DataFrame([{c: 1.0 for c in COLUMNS} | dict(scenario="depth", family="smc", plant="scenario",
+                                                              failed=False, efficiency_gap=1.5)])
+
+    write_table([Res], tmp_path / "f.parquet")
+    meta = _described(tmp_path / "f.parquet")
+    assert meta["effort"]["units"] == "N2 s" and meta["family"]["units"] == ""
+    assert pd.read_parquet(tmp_path / "f.parquet").equals(Res.table)
+
+
+def test_a_column_without_a_description_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="unlisted"):
+        write_parquet(pd.DataFrame({"a": [1.0], "unlisted": [2.0]}), tmp_path / "x.parquet", {"a": ("m", "a length")})
+    assert not (tmp_path / "x.parquet").exists()
