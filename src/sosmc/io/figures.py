@@ -1,4 +1,8 @@
-"""The paper's Figs. 3-10 regenerated from recorded runs: SMC red, SOSMC blue, desired black."""
+"""The paper's Figs. 3-10 regenerated from recorded runs: SMC red, SOSMC blue, desired black.
+
+Each figure carries its caption, one sentence saying what it shows, in the PNG's ``Description``
+text chunk (read back by :func:`caption`); the report prints it under the figure.
+"""
 
 from __future__ import annotations
 
@@ -14,13 +18,42 @@ from ..errors import SosmcError  # noqa: E402
 from .files import atomic_write  # noqa: E402
 
 SMC, SOSMC, DESIRED = "tab:red", "tab:blue", "black"
+FTF = r"$f^{\mathsf{T}} f$"  # the summand of Eq. 27, in mathtext
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+CAPTION_KEY = "Description"
+
+
+def _save(fig, path: Path, caption: str) -> Path:
+    """Write ``fig`` as PNG (atomically) with ``caption`` in its text chunk, and close it."""
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png", metadata={CAPTION_KEY: caption}))
     plt.close(fig)
     return path
+
+
+def caption(path) -> str | None:
+    """The caption stored in a figure written here (None for a PNG without one)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return (getattr(im, "text", None) or {}).get(CAPTION_KEY)
+
+
+def _figure(*args, **kwargs):
+    """A figure whose layout leaves room for a shared legend below the panels."""
+    return plt.subplots(*args, layout="constrained", **kwargs)
+
+
+def _shared_legend(fig, axs, fontsize=9) -> None:
+    """One legend for every panel (desired / SMC / SOSMC ...): each distinct label, in the order first drawn."""
+    seen = {}
+    for ax in np.ravel(axs):
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab, h)
+    fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=min(len(seen), 6),
+               fontsize=fontsize, frameon=False)
 
 
 def _pair(ax, ds_smc, ds_sosmc, get, desired=None, ylabel="", title=""):
@@ -35,6 +68,11 @@ def _pair(ax, ds_smc, ds_sosmc, get, desired=None, ylabel="", title=""):
     ax.grid(alpha=0.3)
 
 
+def _unpanelled(title: str) -> str:
+    """A panel's title without its "(a) " tag, as its axis label."""
+    return title.split(") ", 1)[1] if title.startswith("(") else title
+
+
 def _eta(i, scale=1.0):
     return lambda ds: scale * ds.eta.values[:, i]
 
@@ -47,120 +85,154 @@ def _force(name):
     return lambda ds: ds.f.sel(input=name).values
 
 
+DEG = 180 / np.pi
+
+
 def fig3_payload(ds, out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6, 3))
     sel = ds.time.values <= 30
     ax.plot(ds.time.values[sel], ds.payload.values[sel], color="k")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("payload (kg)")
-    ax.set_title("Fig. 3  |sinusoidal| payload variation m_p(t)", fontsize=10)
+    ax.set_title("Fig. 3  |sinusoidal| payload variation $m_p(t)$", fontsize=10)
     ax.grid(alpha=0.3)
-    return _save(fig, out / "fig03_payload.png")
+    return _save(fig, out / "fig03_payload.png",
+                 "Fig. 3. The payload mass m_p(t) carried in the depth run, a rectified sine, over its first 30 s: "
+                 "the plant change both controllers must ride out.")
 
 
 def fig4_depth(smc, sosmc, out: Path) -> Path:
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    fig, axs = _figure(2, 2, figsize=(10, 7))
     _pair(axs[0, 0], smc, sosmc, _eta(0), _eta_d(0), "x (m)", "(a) surge")
-    _pair(axs[0, 1], smc, sosmc, lambda d: d.position_error.sel(axis="x").values, None, "x - x_d (mm)",
+    _pair(axs[0, 1], smc, sosmc, lambda d: d.position_error.sel(axis="x").values, None, "$x - x_d$ (mm)",
           "(b) X-positional error")
     _pair(axs[1, 0], smc, sosmc, _eta(2), _eta_d(2), "z (m)", "(c) heave (depth)")
-    _pair(axs[1, 1], smc, sosmc, _eta(4, 180 / np.pi), _eta_d(4, 180 / np.pi), "theta (deg)", "(d) pitch")
-    axs[0, 0].legend(fontsize=8)
+    _pair(axs[1, 1], smc, sosmc, _eta(4, DEG), _eta_d(4, DEG), "θ (deg)", "(d) pitch")
     fig.suptitle("Fig. 4  depth control with surge and pitch")
-    return _save(fig, out / "fig04_depth_tracking.png")
+    _shared_legend(fig, axs)
+    return _save(fig, out / "fig04_depth_tracking.png",
+                 "Fig. 4. Depth control, SMC against SOSMC: (a) the surge position x, (b) its error x − x_d, "
+                 "(c) the depth z and (d) the pitch angle θ, each beside the desired trajectory.")
 
 
-def _effort_row(smc, sosmc, panels, title, path: Path) -> Path:
-    fig, axs = plt.subplots(1, len(panels), figsize=(13, 3.6))
+def _effort_row(smc, sosmc, panels, title, path: Path, text: str) -> Path:
+    fig, axs = _figure(1, len(panels), figsize=(13, 3.9))
     for ax, (name, lab) in zip(axs, panels):
-        _pair(ax, smc, sosmc, _force(name), None, lab, lab)
-    axs[0].legend(fontsize=8)
+        _pair(ax, smc, sosmc, _force(name), None, _unpanelled(lab), lab)
     fig.suptitle(title)
-    return _save(fig, path)
+    _shared_legend(fig, axs)
+    return _save(fig, path, text)
 
 
 def fig5_depth_effort(smc, sosmc, out: Path) -> Path:
     panels = [("X", "(a) surge X (N)"), ("Z", "(b) heave Z (N)"), ("M", "(c) pitch M (N m)")]
-    return _effort_row(smc, sosmc, panels, "Fig. 5  control effort, depth control", out / "fig05_depth_effort.png")
+    return _effort_row(smc, sosmc, panels, "Fig. 5  control effort, depth control", out / "fig05_depth_effort.png",
+                       "Fig. 5. The control inputs of the depth run, SMC against SOSMC: the surge force X, "
+                       "the heave force Z and the pitch moment M.")
 
 
 def fig6_heading(smc, sosmc, out: Path) -> Path:
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    fig, axs = _figure(2, 2, figsize=(10, 7))
     _pair(axs[0, 0], smc, sosmc, _eta(0), _eta_d(0), "x (m)", "(a) surge")
     _pair(axs[0, 1], smc, sosmc, _eta(1), _eta_d(1), "y (m)", "(b) sway")
-    _pair(axs[1, 0], smc, sosmc, _eta(5, 180 / np.pi), _eta_d(5, 180 / np.pi), "psi (deg)", "(c) yaw")
+    _pair(axs[1, 0], smc, sosmc, _eta(5, DEG), _eta_d(5, DEG), "ψ (deg)", "(c) yaw")
     _pair(axs[1, 1], smc, sosmc, lambda d: d.path_error.values, None, "path error (mm)", "(d) path error")
-    axs[0, 0].legend(fontsize=8)
-    fig.suptitle("Fig. 6  30 deg heading step with surge and sway")
-    return _save(fig, out / "fig06_heading_tracking.png")
+    fig.suptitle("Fig. 6  30° heading step with surge and sway")
+    _shared_legend(fig, axs)
+    return _save(fig, out / "fig06_heading_tracking.png",
+                 "Fig. 6. The 30° heading step, SMC against SOSMC: (a) the surge position x, (b) the sway "
+                 "position y and (c) the yaw angle ψ beside the desired trajectory, and (d) the path error.")
 
 
 def fig7_heading_effort(smc, sosmc, out: Path) -> Path:
     panels = [("X", "(a) surge X (N)"), ("Y", "(b) sway Y (N)"), ("N", "(c) yaw N (N m)")]
     return _effort_row(smc, sosmc, panels, "Fig. 7  control effort, heading control",
-                       out / "fig07_heading_effort.png")
+                       out / "fig07_heading_effort.png",
+                       "Fig. 7. The control inputs of the heading run, SMC against SOSMC: the surge force X, "
+                       "the sway force Y and the yaw moment N.")
+
+
+def _xy(ax, ds, **kw):
+    """A horizontal path, north X up and east Y across."""
+    ax.plot(ds.eta.values[:, 1], ds.eta.values[:, 0], **kw)
 
 
 def fig8_lawnmower_path(smc, sosmc, out: Path, others: dict | None = None) -> Path:
-    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axs = _figure(1, 2, figsize=(12, 4.9))
     ax = axs[0]
     ax.plot(smc.eta_d.values[:, 1], smc.eta_d.values[:, 0], color=DESIRED, lw=1.5, label="desired")
-    ax.plot(smc.eta.values[:, 1], smc.eta.values[:, 0], color=SMC, lw=1.0, label="SMC")
-    ax.plot(sosmc.eta.values[:, 1], sosmc.eta.values[:, 0], color=SOSMC, lw=1.0, ls="--", label="SOSMC")
+    _xy(ax, smc, color=SMC, lw=1.0, label="SMC")
+    _xy(ax, sosmc, color=SOSMC, lw=1.0, ls="--", label="SOSMC")
     for name, ds in (others or {}).items():
-        ax.plot(ds.eta_d.values[:, 1], ds.eta_d.values[:, 0], lw=0.8, alpha=0.5, label=f"desired {name}")
+        ax.plot(ds.eta_d.values[:, 1], ds.eta_d.values[:, 0], lw=0.8, alpha=0.5, label=f"desired {_label(name)}")
     ax.set_xlabel("Y (m, east)")
     ax.set_ylabel("X (m, north)")
     ax.set_title("(a) lawn-mower path in the X-Y plane", fontsize=10)
-    ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    _pair(axs[1], smc, sosmc, _eta(5, 180 / np.pi), _eta_d(5, 180 / np.pi), "psi (deg)", "(b) yaw")
-    fig.suptitle(f"Fig. 8  lawn-mower path {smc.attrs['scenario']}")
-    return _save(fig, out / "fig08_lawnmower_path.png")
+    _pair(axs[1], smc, sosmc, _eta(5, DEG), _eta_d(5, DEG), "ψ (deg)", "(b) yaw")
+    name = _label(smc.attrs["scenario"])
+    fig.suptitle(f"Fig. 8  {name} path")
+    _shared_legend(fig, axs)
+    return _save(fig, out / "fig08_lawnmower_path.png",
+                 f"Fig. 8. The {name} run, SMC against SOSMC: (a) the path in the horizontal plane "
+                 "(north X against east Y) and (b) the yaw angle ψ, each beside the desired one.")
 
 
 def fig9_lawnmower_errors(smc, sosmc, out: Path) -> Path:
-    fig, axs = plt.subplots(1, 2, figsize=(12, 3.8))
+    fig, axs = _figure(1, 2, figsize=(12, 4.1))
     _pair(axs[0], smc, sosmc, lambda d: d.path_error.values, None, "path error (mm)", "(a) path error")
     _pair(axs[1], smc, sosmc, lambda d: np.abs(d.yaw_error.values), None, "|yaw error| (deg)", "(b) yaw error")
-    axs[0].legend(fontsize=8)
-    fig.suptitle(f"Fig. 9  tracking errors, {smc.attrs['scenario']}")
-    return _save(fig, out / "fig09_lawnmower_errors.png")
+    name = _label(smc.attrs["scenario"])
+    fig.suptitle(f"Fig. 9  tracking errors, {name}")
+    _shared_legend(fig, axs)
+    return _save(fig, out / "fig09_lawnmower_errors.png",
+                 f"Fig. 9. The tracking errors of the {name} run, SMC against SOSMC: (a) the path error "
+                 "|p − p_d| and (b) the magnitude of the yaw error.")
 
 
 def fig10_lawnmower_effort(smc, sosmc, out: Path, transient_s: float = 30.0) -> Path:
-    fig, axs = plt.subplots(2, 2, figsize=(11, 7))
+    fig, axs = _figure(2, 2, figsize=(11, 7.3))
     for ax, (name, lab) in zip(axs.flat[:3], [("X", "(a) surge X (N)"), ("Y", "(b) sway Y (N)"), ("N", "(c) yaw N (N m)")]):
-        _pair(ax, smc, sosmc, _force(name), None, lab, lab)
+        _pair(ax, smc, sosmc, _force(name), None, _unpanelled(lab), lab)
     ax = axs[1, 1]
     for ds, c, ls, lab in ((smc, SMC, "-", "SMC"), (sosmc, SOSMC, "--", "SOSMC")):
         sel = ds.time.values <= transient_s
         ax.plot(ds.time.values[sel], (ds.f.values[sel] ** 2).sum(-1), color=c, ls=ls, label=lab)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("f'f (N^2)")
+    ax.set_ylabel(f"{FTF} (N²)")
     ax.set_title(f"(d) total transient effort, first {transient_s:g} s", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.suptitle(f"Fig. 10  control effort, {smc.attrs['scenario']}")
-    return _save(fig, out / "fig10_lawnmower_effort.png")
+    name = _label(smc.attrs["scenario"])
+    fig.suptitle(f"Fig. 10  control effort, {name}")
+    _shared_legend(fig, axs)
+    return _save(fig, out / "fig10_lawnmower_effort.png",
+                 f"Fig. 10. The control inputs of the {name} run, SMC against SOSMC: (a) the surge force X, "
+                 f"(b) the sway force Y, (c) the yaw moment N and (d) the instantaneous effort fᵀf over the "
+                 f"first {transient_s:g} s.")
 
 
 def lawnmower_sizes(runs: dict, out: Path) -> Path:
     """Extra: the three lawn-mower sizes side by side (paths and path errors)."""
     names = [k for k in runs if k.startswith("lawnmower")]
-    fig, axs = plt.subplots(2, len(names), figsize=(5 * len(names), 7), squeeze=False)
+    fig, axs = _figure(2, len(names), figsize=(5 * len(names), 7.3), squeeze=False)
     for j, name in enumerate(names):
         smc, sosmc = runs[name]
         ax = axs[0, j]
-        ax.plot(smc.eta_d.values[:, 1], smc.eta_d.values[:, 0], color=DESIRED, lw=1.5)
-        ax.plot(smc.eta.values[:, 1], smc.eta.values[:, 0], color=SMC, lw=1.0)
-        ax.plot(sosmc.eta.values[:, 1], sosmc.eta.values[:, 0], color=SOSMC, lw=1.0, ls="--")
-        ax.set_title(name, fontsize=10)
-        ax.set_xlabel("Y (m)")
-        ax.set_ylabel("X (m)")
+        ax.plot(smc.eta_d.values[:, 1], smc.eta_d.values[:, 0], color=DESIRED, lw=1.5, label="desired")
+        _xy(ax, smc, color=SMC, lw=1.0, label="SMC")
+        _xy(ax, sosmc, color=SOSMC, lw=1.0, ls="--", label="SOSMC")
+        ax.set_title(_label(name), fontsize=10)
+        ax.set_xlabel("Y (m, east)")
+        ax.set_ylabel("X (m, north)")
         ax.grid(alpha=0.3)
-        _pair(axs[1, j], smc, sosmc, lambda d: d.path_error.values, None, "path error (mm)", "path error")
-    return _save(fig, out / "lawnmower_sizes.png")
+        _pair(axs[1, j], smc, sosmc, lambda d: d.path_error.values, None, "path error (mm)",
+              f"path error, {_label(name)}")
+    fig.suptitle("The lawn-mower sizes side by side")
+    _shared_legend(fig, axs)
+    sizes = ", ".join(_label(n).removeprefix("lawn-mower ") for n in names)
+    return _save(fig, out / "lawnmower_sizes.png",
+                 f"The lawn-mower sizes side by side ({sizes}), SMC against SOSMC: each path in the "
+                 "horizontal plane beside the desired one (top) and its path error (bottom).")
 
 
 def paper_figures(runs: dict, out: Path) -> list[Path]:
@@ -246,9 +318,11 @@ def numerics_spike(name: str, runs: dict, out: Path, t_max: float = 5.0) -> Path
     second = _second_input(runs)
     unit = {"X": "N", "Y": "N", "Z": "N", "K": "N m", "M": "N m", "N": "N m"}
     what = {"X": "surge X", "Y": "sway Y", "Z": "heave Z", "K": "roll K", "M": "pitch M", "N": "yaw N"}
+    long = {"X": "surge force X", "Y": "sway force Y", "Z": "heave force Z", "K": "roll moment K",
+            "M": "pitch moment M", "N": "yaw moment N"}
     numerics = [k for k in ("exact", "authors") if k in runs]
-    fig, axs = plt.subplots(2, len(numerics), figsize=(6 * len(numerics), 6.5), sharex=True, sharey="row",
-                            squeeze=False)
+    fig, axs = _figure(2, len(numerics), figsize=(6 * len(numerics), 6.8), sharex=True, sharey="row",
+                       squeeze=False)
     for j, num in enumerate(numerics):
         for i, inp in enumerate(("X", second)):
             ax = axs[i, j]
@@ -272,10 +346,16 @@ def numerics_spike(name: str, runs: dict, out: Path, t_max: float = 5.0) -> Path
             ax.axhline(0, color="0.5", lw=0.6)
             if i == 1:
                 ax.set_xlabel("time (s)")
-    axs[0, 0].legend(fontsize=8)
     fig.suptitle(f"{_label(name)}: the first {t_max:g} s of the forces, exact vs the authors' numerics "
                  "(the authors' feed-forward starts from 0)", fontsize=11)
-    return _save(fig, out / f"numerics_spike_{name}.png")
+    _shared_legend(fig, axs)
+    cols = ("under the exact numerics (left) and the authors' numerics (right)" if len(numerics) == 2
+            else f"under the {NUMERICS_LABEL[numerics[0]]} numerics")
+    return _save(fig, out / f"numerics_spike_{name}.png",
+                 f"The first {t_max:g} s of the surge force X and the {long.get(second, second)} of the "
+                 f"{_label(name)} run, SMC against SOSMC, {cols}: "
+                 "the authors' Derivative-block feed-forward starts from 0, and the jump of the desired velocity "
+                 "over the first step commands a force spike at the first logged sample.")
 
 
 def _log_time_panel(ax, ylabel: str, title: str, legend_size: float) -> None:
@@ -301,8 +381,8 @@ def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None
             ax.plot(t[sel], e[sel], color=CONTROLLER_COLOR[ctrl], **NUMERICS_STYLE[num],
                     label=f"{ctrl.upper()}, {NUMERICS_LABEL[num]}: E(T) = {effort_total(s):.3g}")
     ax.set_yscale("log")
-    _log_time_panel(ax, "E(t) = \u03a3 f'f h up to t (N\u00b2 s, log scale)", "(a) cumulative effort of each controller",
-                    7.5)
+    _log_time_panel(ax, "$E(t) = h\\,\\Sigma\\, f^{\\mathsf{T}} f$ up to t (N² s, log scale)",
+                    "(a) cumulative effort of each controller", 7.5)
     ax = axs[1]
     for num in numerics:
         t, acc = saving_accumulated(runs[num]["smc"], runs[num]["sosmc"])
@@ -314,11 +394,14 @@ def numerics_effort(name: str, runs: dict, out: Path, paper: float | None = None
         ax.axhline(paper, color="tab:green", lw=1.0, ls=":", label=f"published Eq. 27: {paper:g} %")
     ax.axvline(1.0, color="0.5", lw=0.6)
     ax.axhline(0.0, color="0.5", lw=0.6)
-    _log_time_panel(ax, "(E_SMC(t) \u2212 E_SOSMC(t)) / E_SMC(T)  (%)",
+    _log_time_panel(ax, r"$(E_{\rm SMC}(t) - E_{\rm SOSMC}(t))\,/\,E_{\rm SMC}(T)$  (%)",
                     "(b) the part of Eq. 27's saving made up to t (equals Eq. 27 at t = T)", 8)
     fig.suptitle(f"{_label(name)}: when the effort and the saving are made, exact vs the authors' numerics",
                  fontsize=11)
-    return _save(fig, out / f"numerics_effort_{name}.png")
+    return _save(fig, out / f"numerics_effort_{name}.png",
+                 f"When the effort and the saving of the {_label(name)} run are made, both numerics: (a) the "
+                 "cumulative effort E(t) = h Σ fᵀf of each controller up to t and (b) the part of Eq. 27's saving "
+                 "made up to t, (E_SMC(t) − E_SOSMC(t)) / E_SMC(T), beside the published saving (log time axis).")
 
 
 def _grid(n: int):
@@ -365,12 +448,14 @@ def numerics_power_all(series: dict, out: Path, t_max: float = 5.0) -> Path:
         ax.set_yscale("log")
         ax.set_title(_label(name), fontsize=10)
         ax.set_xlabel("time (s)")
-        ax.set_ylabel("f'f (N\u00b2)")
+        ax.set_ylabel(f"{FTF} (N²)")
         ax.grid(alpha=0.3, which="both")
     _legend(axs, spare)
-    fig.suptitle(f"f'f, the summand of Eq. 27, over the first {t_max:g} s (log scale): under the authors' numerics "
+    fig.suptitle(f"{FTF}, the summand of Eq. 27, over the first {t_max:g} s (log scale): under the authors' numerics "
                  "the t = 0.1 s sample spikes", fontsize=11)
-    return _save(fig, out / "numerics_power_all.png")
+    return _save(fig, out / "numerics_power_all.png",
+                 f"The instantaneous effort fᵀf of every scenario over the first {t_max:g} s (log scale), SMC "
+                 "against SOSMC under both numerics: under the authors' numerics the sample at t = 0.1 s spikes.")
 
 
 def numerics_saving_after(series: dict, out: Path, papers: dict | None = None, fraction: float = 0.8) -> Path:
@@ -391,13 +476,16 @@ def numerics_saving_after(series: dict, out: Path, papers: dict | None = None, f
         ax.set_xscale("symlog", linthresh=0.1, linscale=0.4)
         ax.set_xlim(left=0.0)
         ax.set_title(_label(name), fontsize=10)
-        ax.set_xlabel("t0 (s; linear below 0.1 s, log above)")
-        ax.set_ylabel("saving over [t0, T] (%)")
+        ax.set_xlabel("$t_0$ (s; linear below 0.1 s, log above)")
+        ax.set_ylabel("saving over $[t_0, T]$ (%)")
         ax.grid(alpha=0.3, which="both")
     _legend(axs, spare)
-    fig.suptitle("Eq. 27 over the samples with t \u2265 t0, against t0 (t0 = 0: the whole run; grey: t0 = 1 s)",
+    fig.suptitle("Eq. 27 over the samples with $t \\geq t_0$, against $t_0$ ($t_0 = 0$: the whole run; grey: $t_0$ = 1 s)",
                  fontsize=11)
-    return _save(fig, out / "numerics_saving_after_t0.png")
+    return _save(fig, out / "numerics_saving_after_t0.png",
+                 "Eq. 27 recomputed over the samples with t ≥ t₀, against t₀, for every scenario under both "
+                 "numerics: the saving left once the start-up is left out (t₀ = 0 is the whole run; dotted green, "
+                 "the published whole-run saving).")
 
 
 def numerics_figures(series: dict, out: Path, papers: dict | None = None) -> list[Path]:

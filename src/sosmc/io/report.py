@@ -5,19 +5,35 @@ from __future__ import annotations
 import base64
 import html
 import math
+import re
 from pathlib import Path
 
 from ..sim.metrics import METRICS
 from .files import atomic_write_text
 
 LABELS = {
+    "effort": ("effort", "N²\u00a0s"),
     "effort_improvement_pct": ("effort improvement (Eq. 27)", "%"),
     "path_error_max_mm": ("path error max", "mm"),
     "path_error_avg_mm": ("path error avg", "mm"),
     "x_error_avg_mm": ("x-error avg", "mm"),
     "yaw_error_max_deg": ("yaw error max", "deg"),
     "yaw_error_avg_deg": ("yaw error avg", "deg"),
+    "mechanical_work_J": ("mechanical work", "J"),
 }
+
+
+def _header(key: str) -> str:
+    """A column or row label with its unit once: "path error max (mm)"."""
+    label, unit = LABELS.get(key, (key.replace("_", " "), METRICS.get(key, ("",))[0]))
+    return f"{label} ({_pretty(unit)})" if unit else label
+
+
+def _pretty(text: str) -> str:
+    """Plain-text maths in readable Unicode: f'f -> fᵀf, N^2 -> N², h * sum -> h Σ."""
+    for a, b in (("f'f", "fᵀf"), ("B'", "Bᵀ"), ("^2 s", "²\u00a0s"), ("^2", "²"), ("h * sum", "h Σ"), (" * ", " · ")):
+        text = text.replace(a, b)
+    return text
 
 
 def _fmt(v) -> str:
@@ -26,35 +42,45 @@ def _fmt(v) -> str:
     return f"{v:.3e}" if v != 0 and (abs(v) >= 1e6 or abs(v) < 1e-2) else f"{v:.4g}"
 
 
-def _versus(ours, published, pp: bool) -> str:
-    if ours is None or published is None:
-        return ""
-    if pp:
-        return f"{ours - published:+.2f} pp"
-    return f"{ours / published:.2f}x" if published else f"{ours - published:+.3g}"
+def _ratio(ours, published) -> str:
+    return "—" if ours is None or not published else f"{ours / published:.2f}"
+
+
+def _pp(ours, published) -> str:
+    return "—" if ours is None or published is None else f"{ours - published:+.2f}"
+
+
+def saving_rows(summary: dict) -> list[list[str]]:
+    """Per scenario with a published Eq. 27: the paper, the exact numerics and the authors' numerics (%),
+    each numerics with its difference to the paper (percentage points)."""
+    rows = []
+    authors = summary.get("authors_numerics") or {}
+    for name, s in summary["scenarios"].items():
+        published = s.get("paper", {}).get("effort_improvement_pct")
+        if published is None:
+            continue
+        ours = s["effort_improvement_pct"]
+        theirs = authors[name]["effort_improvement_pct"] if name in authors else None
+        rows.append([name, _pct(published), _pct(ours), _pp(ours, published), _pct(theirs), _pp(theirs, published)])
+    return rows
 
 
 def comparison_rows(summary: dict) -> list[list[str]]:
-    """One row per published number: scenario, quantity, controller, paper, then the exact numerics and the
-    authors' numerics, each with its difference (pp) or ratio to the paper."""
+    """One row per published tracking number: scenario, quantity (with its unit), controller, paper, then the
+    exact numerics and the authors' numerics, each with its ratio to the paper."""
     rows = []
     authors = summary.get("authors_numerics") or {}
     for name, s in summary["scenarios"].items():
         a = authors.get(name)
         for key, published in s.get("paper", {}).items():
-            label, unit = LABELS.get(key, (key, ""))
             if key == "effort_improvement_pct":
-                ours, theirs = s[key], (a[key] if a else None)
-                rows.append([name, f"{label} ({unit})", "SOSMC vs SMC", _fmt(published), _fmt(ours),
-                             _versus(ours, published, True), _fmt(theirs) if a else "—",
-                             _versus(theirs, published, True)])
-                continue
+                continue  # in saving_rows
             values = published if isinstance(published, list) else [published]
             for ctrl, pub in zip(("smc", "sosmc"), values):
                 ours = s[ctrl][key]
                 theirs = a[ctrl][key] if a else None
-                rows.append([name, f"{label} ({unit})", ctrl.upper(), _fmt(pub), _fmt(ours), _versus(ours, pub, False),
-                             _fmt(theirs) if a else "—", _versus(theirs, pub, False)])
+                rows.append([name, _header(key), ctrl.upper(), _fmt(pub), _fmt(ours), _ratio(ours, pub),
+                             _fmt(theirs), _ratio(theirs, pub)])
     return rows
 
 
@@ -162,7 +188,7 @@ def numerics_explanation(summary: dict) -> list[str]:
             f"logged at the t = {h:g} s sample and counted in Eq. 27's sum with the weight h = {h:g} s. "
             f"This run reproduces those numerics (ode5 at h = {h:g} s, the controller evaluated at every "
             "stage, the Derivative-block feed-forward, the effort summed over the logged samples). The largest "
-            f"single sample holds this share of SMC's Σ f'f h: {share}. SOSMC's (1 − δ) scaling{dtxt} cuts that "
+            f"single sample holds this share of SMC's h Σ fᵀf: {share}. SOSMC's (1 − δ) scaling{dtxt} cuts that "
             "sample before any feedback can answer, and where the sample is large, that is where most of the "
             "saving is made. Eq. 27 under the "
             f"authors' numerics, over the whole run and over the samples with t ≥ {EARLY_S:g} s: {whole}."
@@ -264,9 +290,9 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
     if shares:
         paras.append(
             f"**The costate barely acts.** Across the scenarios the costate part of the SOSMC step, "
-            f"δ ⊙ B'M⁻ᵀP₁, is at most {100 * max(shares):.2g} % of the applied force (rms), and the "
+            f"δ ⊙ BᵀM⁻ᵀP₁, is at most {100 * max(shares):.2g} % of the applied force (rms), and the "
             f"windowed, receding and no-costate variants differ in effort improvement by at most {spread:.2g} "
-            "percentage points. With Q = 2 I and a mass matrix of 500-1800 kg (kg m²), M⁻¹P₁ is tiny, so "
+            "percentage points. With Q = 2 I and a mass matrix of 500–1800 kg (kg m²), M⁻¹P₁ is tiny, so "
             "SOSMC reduces to f = (I − δ U) f_SMC under either numerics."
         )
     depth = summary["scenarios"].get("depth")
@@ -310,6 +336,35 @@ def explanation(summary: dict, ablation: dict, extras: dict) -> list[str]:
 
 
 # --------------------------------------------------------------------------- rendering
+STYLE = """
+:root{color-scheme:light}
+body{font:15px/1.55 system-ui,-apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,sans-serif;color:#1d2430;
+  background:#fff;max-width:1040px;margin:2.5em auto;padding:0 1.25em}
+h1{font-size:1.7em;line-height:1.25;margin:0 0 .6em}
+h2{font-size:1.3em;margin:2em 0 .5em;padding-bottom:.2em;border-bottom:1px solid #dde2ea}
+h3{font-size:1.1em;margin:1.6em 0 .4em}
+p{margin:.6em 0}
+code{font:13px ui-monospace,SFMono-Regular,Menlo,Consolas,monospace;background:#f2f4f7;padding:0 .25em;
+  border-radius:3px}
+.eq{text-align:center;font-size:1.08em;margin:1em 0;font-family:"Cambria Math","STIX Two Math",
+  "Latin Modern Math","DejaVu Serif",Georgia,serif}
+.table{overflow-x:auto;margin:.8em 0 1.4em}
+table{border-collapse:collapse;font-size:13px;font-variant-numeric:tabular-nums}
+th,td{border:1px solid #d5dae2;padding:4px 9px;text-align:left;vertical-align:top}
+td{white-space:nowrap}
+td.num{text-align:right}
+thead th{background:#eef1f5;font-weight:600;vertical-align:bottom}
+tbody tr:nth-child(even){background:#f8f9fb}
+tbody tr:hover{background:#eef4ff}
+figure{margin:1.8em 0;text-align:center}
+figure img{max-width:100%;height:auto;border:1px solid #e6e9ee}
+figcaption{max-width:820px;margin:.5em auto 0;font-size:13.5px;color:#465062;text-align:left}
+"""
+
+_NUMBER = re.compile(r"^[+−-]?(\d[\d.,]*(e[+-]?\d+)?|—)$")
+_SUBSCRIPT = re.compile(r"(?<![\w\u0307])([A-Za-zηνλδθψ]\u0307?)_([A-Za-z0-9]+)")
+
+
 def _md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -318,33 +373,45 @@ def _md_table(header, rows) -> str:
 
 def _html_table(header, rows) -> str:
     h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+    body = "".join("<tr>" + "".join(f'<td class="num">{html.escape(c)}</td>' if _NUMBER.match(c)
+                                    else f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<div class="table"><table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
 def _md_inline_to_html(text: str) -> str:
-    import re
-
+    """**bold**, *italic*, `code` and x_sub (one-letter symbols with a subscript: E_SMC, η̇_d) as HTML."""
     t = html.escape(text)
+    t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
     t = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", t)
-    return re.sub(r"(?<![*\w])\*([^*\s][^*]*?)\*(?![*\w])", r"<em>\1</em>", t)
+    t = re.sub(r"(?<![*\w])\*([^*\s][^*]*?)\*(?![*\w])", r"<em>\1</em>", t)
+    return _SUBSCRIPT.sub(r"\1<sub>\2</sub>", t)
 
 
 def _is_numerics_figure(path) -> bool:
     return Path(path).stem.startswith("numerics_")
 
 
+def figure_caption(path) -> str:
+    """What a figure shows: the caption stored in the PNG by :mod:`sosmc.io.figures`, else a plain fallback."""
+    from .figures import caption
+
+    return caption(path) or f"Figure {Path(path).stem.replace('_', ' ')}."
+
+
 def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures: list[Path]) -> None:
     out = Path(out)
-    comp_h = ["scenario", "quantity", "controller", "paper", "exact numerics", "exact vs paper",
-              "authors' numerics", "authors' vs paper"]
-    num_h = ["scenario", "source", "effort improvement (%)", f"after {EARLY_S:g} s (%)", "first-sample share (%)",
-             "path max SMC (mm)", "path max SOSMC (mm)", "path avg SMC (mm)", "path avg SOSMC (mm)"]
-    met_h = ["scenario", "numerics", "controller"] + [f"{k} ({u})" for k, (u, _) in METRICS.items()]
-    abl_h = ["scenario", "costate", "SOSMC effort (N^2 s)", "improvement (%)", "path avg (mm)", "path max (mm)",
-             "costate share of f (%)"]
     s = summary["settings"]
     a = s.get("authors_numerics")
+    sav_h = ["scenario", "paper (%)", "exact numerics (%)", "exact − paper (pp)"] + (
+        ["authors' numerics (%)", "authors' − paper (pp)"] if a else [])
+    comp_h = ["scenario", "quantity", "controller", "paper", "exact numerics", "exact / paper"] + (
+        ["authors' numerics", "authors' / paper"] if a else [])
+    num_h = ["scenario", "source", "effort improvement (%)", f"after {EARLY_S:g} s (%)", "first-sample share (%)",
+             "path max SMC (mm)", "path max SOSMC (mm)", "path avg SMC (mm)", "path avg SOSMC (mm)"]
+    met_h = ["scenario", "numerics", "controller"] + [_header(k) for k in METRICS]
+    abl_h = ["scenario", "costate", "SOSMC effort (N²\u00a0s)", "improvement (%)", "path avg (mm)", "path max (mm)",
+             "costate share of f (%)"]
+    width = len(comp_h)
     numerics_txt = (f"; authors' numerics: {a.get('integrator', 'ode5')}, h = {a.get('dt')} s, control "
                     f"{a.get('control', '')}, feed-forward from {a.get('feedforward', '')}, effort = "
                     f"{a.get('effort', '')}" if a else "")
@@ -358,14 +425,20 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
               "RK4 and feeds forward the exact derivatives of the reference. *Authors'* reproduces the numerics of "
               "the authors' Simulink model: the Dormand-Prince ode5 solver at its fixed step, the controller "
               "evaluated at every solver stage, the feed-forward rates from Simulink Derivative blocks and the "
-              "effort summed over the logged samples. Eq. 27 is (E_SMC − E_SOSMC) / E_SMC with E = Σ f'f h; "
-              f"'after {EARLY_S:g} s' is Eq. 27 over the samples with t ≥ {EARLY_S:g} s; 'first-sample share' is "
-              "the share of SMC's Σ f'f h held by its largest single sample (a 0.1 s sample under the authors' "
-              "numerics, one RK4 step under the exact ones)."),
+              "effort summed over the logged samples. The energy saving of SOSMC over SMC is the paper's Eq. 27,"),
+        ("eq", "ΔE = (E_SMC − E_SOSMC) / E_SMC × 100 %,   E = h Σₖ fₖᵀ fₖ,"),
+        ("p", "the sum running over the steps (exact) or the logged samples (authors'), f the applied forces and "
+              f"moments and h the step. 'After {EARLY_S:g} s' is ΔE over the samples with t ≥ {EARLY_S:g} s "
+              "only; 'first-sample share' is the share of SMC's E held by its largest single sample (a 0.1 s "
+              "sample under the authors' numerics, one RK4 step under the exact ones)."),
+        ("h2", "The published savings beside both numerics" if a else "The published savings beside this run"),
+        ("table", (sav_h, [r[:len(sav_h)] for r in saving_rows(summary)])),
         ("h2", "Published, authors' numerics and exact numerics" if a else "Published and exact numerics"),
         ("table", (num_h, numerics_rows(summary))),
-        ("h2", "Every published number beside both numerics" if a else "Every published number"),
-        ("table", (comp_h, comparison_rows(summary))),
+        ("h2", "Every published tracking number beside both numerics" if a else "Every published tracking number"),
+        ("p", "Each row's unit is in its quantity; the last columns are the ratio of this run's value to the "
+              "paper's."),
+        ("table", (comp_h, [r[:width] for r in comparison_rows(summary)])),
         ("h2", "Every metric of this run"),
         ("table", (met_h, metric_rows(summary))),
         ("h2", "Costate-mode ablation (SOSMC, exact numerics; improvement against the same SMC run)"),
@@ -375,40 +448,36 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
     blocks += [("p", p) for p in explanation(summary, ablation, extras)]
     numerics_figs = [f for f in figures if _is_numerics_figure(f)]
     if numerics_figs:
-        blocks.append(("h3", "Exact vs the authors' numerics (SMC red, SOSMC blue; solid exact, dashed authors')"))
+        blocks.append(("h2", "Exact against the authors' numerics"))
         blocks += [("img", f) for f in numerics_figs]
     paper_figs = [f for f in figures if not _is_numerics_figure(f)]
     if paper_figs:
-        blocks.append(("h2", "Figures of the paper, exact numerics (SMC red, SOSMC blue, desired black)"))
+        blocks.append(("h2", "The paper's figures, exact numerics"))
         blocks += [("img", f) for f in paper_figs]
 
     md, body = [], []
     for kind, content in blocks:
-        if kind == "h1":
-            md.append(f"# {content}\n")
-            body.append(f"<h1>{html.escape(content)}</h1>")
-        elif kind == "h2":
-            md.append(f"## {content}\n")
-            body.append(f"<h2>{html.escape(content)}</h2>")
-        elif kind == "h3":
-            md.append(f"### {content}\n")
-            body.append(f"<h3>{html.escape(content)}</h3>")
+        if kind in ("h1", "h2", "h3"):
+            md.append("#" * int(kind[1]) + f" {content}\n")
+            body.append(f"<{kind}>{html.escape(content)}</{kind}>")
         elif kind == "p":
-            md.append(content + "\n")
-            body.append(f"<p>{_md_inline_to_html(content)}</p>")
+            md.append(_pretty(content) + "\n")
+            body.append(f"<p>{_md_inline_to_html(_pretty(content))}</p>")
+        elif kind == "eq":
+            md.append(f"> {content}\n")
+            body.append(f'<p class="eq">{_md_inline_to_html(content)}</p>')
         elif kind == "table":
             md.append(_md_table(*content) + "\n")
             body.append(_html_table(*content))
         elif kind == "img":
             rel = Path(content).relative_to(out).as_posix()
-            md.append(f"![{Path(content).stem}]({rel})\n")
+            text = figure_caption(content)
+            md.append(f"![{text}]({rel})\n\n*{text}*\n")
             data = base64.b64encode(Path(content).read_bytes()).decode()
-            body.append(f'<figure><img alt="{html.escape(Path(content).stem)}" src="data:image/png;base64,{data}">'
-                        f"<figcaption>{html.escape(Path(content).stem)}</figcaption></figure>")
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-             "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px}"
-             "th{background:#f3f3f3}img{max-width:100%}figcaption{font-size:12px;color:#666}")
-    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>sosmc reproduction</title>"
-            f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")
+            body.append(f'<figure><img alt="{html.escape(text)}" src="data:image/png;base64,{data}">'
+                        f"<figcaption>{_md_inline_to_html(text)}</figcaption></figure>")
+    page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+            f"<meta name='viewport' content='width=device-width, initial-scale=1'><title>sosmc reproduction</title>"
+            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>\n")
     atomic_write_text(out / "report.md", "\n".join(md))
     atomic_write_text(out / "report.html", page)
