@@ -27,30 +27,30 @@ def figure(res, path) -> None:
     tab = res.table
     metrics = [("path_error_rms_mm", "RMS path error (mm)"), ("path_error_max_mm", "max path error (mm)"),
                ("yaw_error_avg_deg", "average yaw error (deg)")]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), layout="constrained")
     for ax, (col, label) in zip(axes, metrics):
         for fam, (colour, marker) in STYLE.items():
             sub = tab[tab.family == fam].sort_values("scale")
             if not len(sub):
                 continue
-            name = {"smc": "SMC (lambda scale)", "optimal": "optimum on plant (Q/U)",
+            name = {"smc": "SMC (λ scale)", "optimal": "optimum on plant (Q/U)",
                     "optimal_nominal": "optimum, nominal open loop", "smc_nominal": "SMC, nominal plant",
                     "sosmc_windowed_nominal": "SOSMC windowed, nominal plant"}.get(
-                fam, f"SOSMC {fam[6:]} (delta scale)")
+                fam, f"SOSMC {fam[6:]} (δ scale)")
             ax.plot(sub[col], sub.effort, marker=marker, color=colour, label=name, lw=1.2, ms=5)
             one = sub[np.isclose(sub.scale, 1.0)]
             if len(one) and fam in ("smc", "sosmc_windowed"):
                 ax.plot(one[col], one.effort, marker="*", color=colour, ms=15, ls="none")
         ax.set_xlabel(label)
-        ax.set_ylabel("effort  (N^2 s)")
+        ax.set_ylabel("effort (N² s)")
         if (tab[col].dropna() > 0).all():
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=7)
     fig.suptitle(f"{res.scenario}: energy-accuracy frontier (stars: the paper's gains)")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()  # the same families on every panel: one key for all
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), fontsize=8, frameon=False)
     atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)
 

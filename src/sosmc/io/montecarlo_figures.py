@@ -37,7 +37,7 @@ def write_figures(table, spec, folder: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 4))
         v = table["effort_improvement_pct"].to_numpy()[ok]
         ax.hist(v[np.isfinite(v)], bins=40, color="tab:purple")
-        ax.set_xlabel("effort improvement (Eq. 27) [%]")
+        ax.set_xlabel("effort improvement (Eq. 27) (%)")
         ax.set_ylabel("runs")
         ax.set_title(f"{spec.scenario}: {ok.sum()} of {len(table)} runs ({spec.uncertainty} plants)")
         fig.tight_layout()
@@ -52,7 +52,7 @@ def write_figures(table, spec, folder: Path) -> list[Path]:
         for k, v in vals.items():
             if v.size:
                 ax.hist(v, bins=edges, alpha=0.6, color=COLORS[k], label=k.upper())
-        ax.set_xlabel(f"{key.rsplit('_', 1)[0].replace('_', ' ')} [{METRICS[key][0]}]")
+        ax.set_xlabel(f"{key.rsplit('_', 1)[0].replace('_', ' ')} ({METRICS[key][0]})")
         ax.legend()
     fig.suptitle(f"{spec.scenario}: tracking errors over {len(table)} plants")
     fig.tight_layout()
@@ -61,8 +61,8 @@ def write_figures(table, spec, folder: Path) -> list[Path]:
     for k in spec.controllers:
         ax.scatter(table[f"{k}_path_error_avg_mm"], table[f"{k}_effort"], s=6, alpha=0.6, color=COLORS[k],
                    label=k.upper())
-    ax.set_xlabel("average path error [mm]")
-    ax.set_ylabel("effort [N^2 s]")
+    ax.set_xlabel("average path error (mm)")
+    ax.set_ylabel("effort (N² s)")
     ax.legend()
     ax.set_title(f"{spec.scenario}: effort against path error, per run")
     fig.tight_layout()
