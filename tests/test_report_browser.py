@@ -221,10 +221,16 @@ def _browser() -> str:
                 "install Debian's chromium-headless-shell to run the browser checks")
 
 
-def _chromium(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
-    cmd = [_browser(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+@pytest.fixture(scope="module")
+def browser() -> str:
+    """The Chromium binary (skips before the report is built when there is none)."""
+    return _browser()
+
+
+def _chromium(browser: str, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    cmd = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
            f"--user-data-dir={tmp_path / 'profile'}", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
 
 
 CHECK = """<script>
@@ -239,40 +245,39 @@ window.addEventListener('load', () => {
 </script>"""
 
 
-def _image_check(tmp_path: Path, page: Path) -> dict:
+def _image_check(browser: str, tmp_path: Path, page: Path) -> dict:
     probe = tmp_path / f"probe_{page.name}"
     probe.write_text(page.read_text(encoding="utf-8").replace("</body>", CHECK + "</body>"), encoding="utf-8")
-    res = _chromium(tmp_path, "--dump-dom", "--virtual-time-budget=5000", probe.as_uri())
+    res = _chromium(browser, tmp_path, "--dump-dom", "--virtual-time-budget=5000", probe.as_uri())
     m = re.search(r'<pre id="image-check">loaded=(\d+) broken=(\d+) widths=([\d,]*)</pre>', res.stdout)
     assert m, f"the page did not report its images (exit {res.returncode}): {res.stderr[-800:]}"
     return {"loaded": int(m[1]), "broken": int(m[2]), "widths": [int(w) for w in m[3].split(",") if w]}
 
 
-def test_every_image_loads_in_headless_chromium(report, tmp_path):
+def test_every_image_loads_in_headless_chromium(browser, report, tmp_path):
     from PIL import Image
 
-    _browser()
-    seen = _image_check(tmp_path, report["out"] / "report.html")
+    seen = _image_check(browser, tmp_path, report["out"] / "report.html")
     assert seen["broken"] == 0
     assert seen["loaded"] == len(report["files"])
     assert seen["widths"] == [Image.open(f).width for f in report["files"]]  # decoded, at their own size
 
 
-def test_the_image_check_sees_a_broken_image(report, tmp_path):
-    _browser()
+def test_the_image_check_sees_a_broken_image(browser, report, tmp_path):
     page = (report["out"] / "report.html").read_text(encoding="utf-8")
     broken = tmp_path / "broken.html"
     broken.write_text(page.replace('src="data:image/png;base64,', 'src="data:image/png;base64,AAAA', 1),
                       encoding="utf-8")
-    seen = _image_check(tmp_path, broken)
+    seen = _image_check(browser, tmp_path, broken)
     assert seen["broken"] == 1 and seen["loaded"] == len(report["files"]) - 1
 
 
-def test_the_screenshot_is_a_rendered_page(report, tmp_path):
+def test_the_screenshot_is_a_rendered_page(browser, report, tmp_path):
     from PIL import Image
 
     shot = tmp_path / "report.png"
-    res = _chromium(tmp_path, f"--screenshot={shot}", "--window-size=1280,2400", (report["out"] / "report.html").as_uri())
+    res = _chromium(browser, tmp_path, f"--screenshot={shot}", "--window-size=1280,2400",
+                    (report["out"] / "report.html").as_uri())
     assert shot.is_file(), res.stderr[-800:]
     im = Image.open(shot).convert("L")
     assert im.size == (1280, 2400)

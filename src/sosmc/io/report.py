@@ -426,7 +426,7 @@ def write_report(out: Path, summary: dict, ablation: dict, extras: dict, figures
               "the authors' Simulink model: the Dormand-Prince ode5 solver at its fixed step, the controller "
               "evaluated at every solver stage, the feed-forward rates from Simulink Derivative blocks and the "
               "effort summed over the logged samples. The energy saving of SOSMC over SMC is the paper's Eq. 27,"),
-        ("eq", "ΔE = (E_SMC − E_SOSMC) / E_SMC × 100 %,   E = h Σₖ fₖᵀ fₖ,"),
+        ("eq", "ΔE = (E_SMC − E_SOSMC) / E_SMC × 100 %,\u2003\u2003E = h Σₖ fₖᵀ fₖ,"),
         ("p", "the sum running over the steps (exact) or the logged samples (authors'), f the applied forces and "
               f"moments and h the step. 'After {EARLY_S:g} s' is ΔE over the samples with t ≥ {EARLY_S:g} s "
               "only; 'first-sample share' is the share of SMC's E held by its largest single sample (a 0.1 s "
