@@ -10,7 +10,7 @@ import sys
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
 from . import run, montecarlo, optimal, frontier, tune  # noqa: F401
-from .app import app, err_console
+from .app import app, err_console, interrupted
 
 __all__ = ["app", "main"]
 
@@ -22,3 +22,5 @@ def main() -> None:
     except SosmcError as exc:  # errors raised while typer parses
         err_console.print(f"error: {exc}", markup=False, highlight=False)
         sys.exit(2)
+    except KeyboardInterrupt:  # a Ctrl-C while typer parses, outside any command
+        interrupted()

@@ -8,6 +8,9 @@ Every user error (``SosmcError``) becomes one line on stderr and exit status 2.
 from __future__ import annotations
 
 import functools
+import os
+import signal
+import sys
 
 import typer
 from rich.console import Console
@@ -31,11 +34,61 @@ def fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+INTERRUPTED = "interrupted; outputs already written are complete, nothing was left half-written"
+
+
+def interrupted() -> None:
+    """Ctrl-C: print the one line and end the process now, with status 2.
+
+    A KeyboardInterrupt reaches Python while XLA still works in its own threads: jaxlib's compile
+    and its device-to-host copy poll for signals and return early, leaving the compilation (or the
+    computation) running in XLA's thread pool. A normal interpreter exit then tears down the
+    modules, JAX's backends and C++ statics under those threads, which segfaulted (rc -11, after
+    the line was printed) or waited for the abandoned run to end. Every ``finally``/``with`` block
+    (atomic writes delete their temporary file, progress bars stop, a Dask cluster closes) has run
+    by the time the exception reaches here, so the process ends with ``os._exit``: no teardown
+    left to race with XLA's threads.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the exit itself
+    try:
+        err_console.print(f"error: {INTERRUPTED}", markup=False, highlight=False, soft_wrap=True)
+    finally:
+        mp = sys.modules.get("multiprocessing")
+        if mp is not None:  # what multiprocessing's exit handler would do for its worker processes
+            for child in mp.active_children():
+                child.terminate()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(2)
+
+
+def _unraisable(hook):
+    """A Ctrl-C that lands in a callback whose exceptions Python ignores (JAX's ``gc`` callback) is not lost:
+    instead of an "Exception ignored in ..." traceback, the interrupt is raised again in the main program."""
+
+    def unraisable(info):
+        if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):
+            import _thread
+
+            # from another thread, so the interrupt lands after this hook (where it would be ignored again)
+            _thread.start_new_thread(_thread.interrupt_main, ())
+            return
+        hook(info)
+
+    unraisable.sosmc = True
+    return unraisable
+
+
 def user_errors(fn):
     """Turn SosmcError (and a Ctrl-C) into a one-line message and exit status 2, never a traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        if not getattr(sys.unraisablehook, "sosmc", False):
+            sys.unraisablehook = _unraisable(sys.unraisablehook)
         try:
             return fn(*args, **kwargs)
         except SosmcError as exc:
@@ -44,7 +97,7 @@ def user_errors(fn):
             where = f" '{exc.filename}'" if getattr(exc, "filename", None) else ""
             fail(f"cannot write or read{where}: {exc.strerror or exc}; check the path and its permissions")
         except KeyboardInterrupt:
-            fail("interrupted; outputs already written are complete, nothing was left half-written")
+            interrupted()
 
     return wrapper
 
