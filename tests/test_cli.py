@@ -149,7 +149,7 @@ def test_divergence_is_a_clean_error_and_leaves_an_existing_output_untouched(tmp
     out = tmp_path / "run.nc"
     out.write_bytes(b"previous results")
     r = invoke("run", "heading", "--controller", "smc", "--dt", "1.0", "--out", out)
-    assert_clean_error(r, "simulation diverged at t =")
+    assert_clean_error(r, "simulation diverged in the step from t =")
     assert out.read_bytes() == b"previous results"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.nc"]
 

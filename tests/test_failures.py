@@ -114,3 +114,113 @@ def test_ctrl_c_inside_an_ignored_callback_still_interrupts(tmp_path):
     assert "finished" not in p.stdout
     assert p.stderr.strip().splitlines() == ["error: interrupted; outputs already written are complete, nothing was "
                                              "left half-written"], p.stderr
+
+
+def builtin_text(name):
+    import importlib.resources as res
+
+    return (res.files("sosmc") / "scenarios" / f"{name}.toml").read_text()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["run", "heading", "--uncertainty", "random", "--seed", str(2**63)], "0 <= seed < 2**63"),
+    (["run", "heading", "--uncertainty", "random", "--seed", str(2**64 + 5)], "0 <= seed < 2**63"),
+    (["run", "depth", "--dt", "75", "--t-final", "75"], "a run needs at least 2 steps"),
+    (["run", "heading", "--out", "/proc/x.nc"], "cannot write in the folder '/proc'"),
+    (["reproduce", "--out", "/proc/results"], "cannot write in '/proc'"),
+    (["optimal", "heading", "--out", "/proc/o.nc"], "cannot write in the folder '/proc'"),
+    (["tune", "heading", "--path-error-mm", "5", "--out", "/proc/t.toml"], "cannot write in the folder '/proc'"),
+    (["run", "heading", "--record-every", "3"], "--record-every applies to a recorded run"),
+    (["run", "heading", "--t-final", "2", "--record-every", "3", "--out", "/tmp/never.nc"], "must divide the 200 steps"),
+])
+def test_bad_run_values_end_in_one_line(args, needle):
+    assert_clean_error(invoke(*args), needle)
+
+
+@pytest.mark.parametrize("edit,needle", [
+    (lambda s: s.replace("delta = [0.2, 0.3, 0.27, 0.0, 0.1, 0.1]", "delta = [5.0, 0.3, 0.27, 0.0, 0.1, 0.1]"),
+     "'controller.delta' = [5.0"),
+    (lambda s: s.replace("delta = [0.2, 0.3, 0.27, 0.0, 0.1, 0.1]", "delta = [1.0, 0.3, 0.27, 0.0, 0.1, 0.1]"),
+     "must be in [0, 1)"),
+    (lambda s: s.replace("U = 1.0 ", "U = 4.0 "), "I - diag(delta) U has an eigenvalue"),
+    (lambda s: s.replace("U = 1.0 ", "U = 0.0 "), "'controller.U' must be symmetric positive definite"),
+    (lambda s: s.replace("U = 1.0 ", "U = [1.0, -1.0, 1.0, 1.0, 1.0] "), "'controller.U' must be symmetric positive"),
+    (lambda s: s.replace("Q = 2.0 ", "Q = -2.0 "), "'controller.Q' must be symmetric positive semi-definite"),
+    (lambda s: s.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 1.0, 0.0, 1.0, 3.0, 1.0]"),
+     "'controller.lambda'"),
+    (lambda s: s.replace("gamma = 1.5 ", "gamma = 0.0 "), "'controller.gamma' must be > 0"),
+    (lambda s: s.replace("S1 = 1.0 ", "S1 = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0] "), "'controller.S1' is singular"),
+    (lambda s: s.replace("S2 = 1.0", "S2 = -1.0"), "S1^-1 S2 has an eigenvalue"),
+    (lambda s: s.replace("window = 1.0 ", "window = 0.0 "), "'controller.window' must be > 0"),
+    (lambda s: s.replace("prediction_dt = 0.1 ", "prediction_dt = 3.0 "), "'controller.prediction_dt' = 3 s must be <="),
+    (lambda s: s.replace("prediction_dt = 0.1 ", "prediction_dt = 0.3 "), "whole multiple of controller.prediction_dt"),
+    (lambda s: s.replace('surface = "ned"', 'surface = "wing"'), "'controller.surface' = 'wing' is unknown"),
+    (lambda s: s.replace("t_final = 30.0", "t_final = 30.0\ndt = 30.0").replace("dt = 0.01\n", ""),
+     "a run needs at least 2 steps"),
+    (lambda s: s.replace('kind = "reference"', 'kind = "random"\nseed = 9223372036854775808'),
+     "'uncertainty.seed' = 9223372036854775808 is out of range"),
+    (lambda s: s.replace('kind = "reference"', 'kind = "random"\nseed = 1.5'), "'uncertainty.seed' must be a whole"),
+    (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 90.0, 0.0]"), "pitch = 90 deg"),
+])
+def test_gains_out_of_what_the_equations_allow_are_named(tmp_path, edit, needle):
+    text = builtin_text("heading")
+    bad = edit(text)
+    assert bad != text, "the edit did not apply"
+    path = tmp_path / "bad.toml"
+    path.write_text(bad)
+    assert_clean_error(invoke("run", path), needle)
+
+
+def test_the_largest_seed_runs_and_a_whole_float_seed_is_accepted():
+    from sosmc.io.scenarios import check_seed
+
+    assert check_seed(2**63 - 1) == 2**63 - 1 and check_seed(3.0) == 3
+    r = invoke("run", "heading", "--uncertainty", "random", "--seed", str(2**63 - 1), "--t-final", "0.5")
+    assert r.exit_code == 0, r.output
+
+
+def test_a_one_step_divergence_names_the_step_not_a_contradictory_cause():
+    """dt = t_final / 2 on depth diverges in its first step; the message used to say |theta| reached 89 deg
+    next to the (valid, all-zero) initial state."""
+    r = invoke("run", "depth", "--dt", "37.5", "--t-final", "75")
+    assert_clean_error(r, "in the step from t = 0 s to t = 37.5 s", "the initial state (t = 0 s)")
+    assert "|theta| reached 89 deg, where" not in r.output
+
+
+def test_a_run_too_large_for_the_memory_is_refused_before_compiling(tmp_path):
+    out = tmp_path / "x.nc"
+    r = invoke("run", "heading", "--t-final", "1e6", "--out", out)
+    assert_clean_error(r, "of memory", "is available", "--t-final", "--dt")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_memory_estimate_bounds_what_xla_allocates():
+    """The estimate covers XLA's own account of the compiled run (temporaries + outputs), within a factor 2."""
+    from sosmc.studies.run import memory_estimate, plan
+
+    for record in (False, True):
+        p = plan("heading", "sosmc", t_final=200.0, record=record)
+        stats = p.compile().memory_analysis()
+        xla = stats.temp_size_in_bytes + stats.output_size_in_bytes
+        est = memory_estimate(p)["total"]
+        assert xla <= est <= 2.5 * xla, (record, xla, est)
+
+
+def test_refusal_suggests_a_record_every_that_fits():
+    from sosmc.studies.run import check_memory, memory_estimate, plan
+
+    p = plan("heading", "sosmc", t_final=1000.0, record=True)
+    est = memory_estimate(p)
+    with pytest.raises(sosmc.SosmcError, match="--record-every N") as exc:
+        check_memory(p, available=est["table"] + 0.3 * est["records"])
+    n = int(str(exc.value).split("N >= ")[1].split(",")[0])
+    fits = plan("heading", "sosmc", t_final=1000.0, record=True, record_every=[k for k in (4, 5, 8, 10) if k >= n][0])
+    check_memory(fits, available=est["table"] + 0.3 * est["records"])
+
+
+def test_tune_searches_delta_below_one_only():
+    from sosmc.io.scenarios import load_scenario
+    from sosmc.studies.tune import tune
+
+    with pytest.raises(ConfigError, match=r"delta_max must be in \(0, 1\)"):
+        tune(load_scenario("heading"), path_error_mm=5.0, delta_max=1.0)

@@ -102,6 +102,49 @@ def user_errors(fn):
     return wrapper
 
 
+def _can_write_in(folder) -> bool:
+    """Whether a file can be created in ``folder`` (tried, not guessed from permission bits: root, ACLs, /proc)."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".sosmc-probe-"):
+            return True
+    except OSError:
+        return False
+
+
+def check_output_file(path, option: str = "--out") -> None:
+    """Before any work: ``path`` is not a folder, its folder exists and can be written in."""
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        raise SosmcError(f"{option} '{path}' is a folder; give a file name inside it")
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise SosmcError(f"{option} '{path}': the folder '{path.parent}' does not exist; create it first")
+    if not _can_write_in(parent):
+        raise SosmcError(f"{option} '{path}': cannot write in the folder '{path.parent}'; choose another "
+                         "folder or fix its permissions")
+
+
+def check_output_folder(path, option: str = "--out") -> None:
+    """Before any work: ``path`` is a folder (or can be made one) that can be written in."""
+    from pathlib import Path
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise SosmcError(f"{option} '{path}' exists and is not a folder")
+    existing = path.resolve()
+    while not existing.exists():  # the nearest folder that exists must let us create the rest
+        existing = existing.parent
+    if not existing.is_dir():
+        raise SosmcError(f"{option} '{path}': '{existing}' is a file, so the folder cannot be made")
+    if not _can_write_in(existing):
+        raise SosmcError(f"{option} '{path}': cannot write in '{existing}'; choose another folder or fix "
+                         "its permissions")
+
+
 def metrics_table(title: str, columns: dict[str, dict]) -> Table:
     from ..sim.metrics import METRICS
 

@@ -11,7 +11,7 @@ from ..errors import SosmcError
 from ..io.summaries import optimum_lines
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
 from ._options import defaults
-from .app import app, console, user_errors
+from .app import app, check_output_file, check_output_folder, console, user_errors
 
 _D = defaults(solve)
 _DDP, _LBFGS = SOLVER_DEFAULTS["ddp"], SOLVER_DEFAULTS["lbfgs"]
@@ -54,6 +54,10 @@ def optimal(
         path = out / f"optimal_{scn.name}.nc" if (out.is_dir() or out.suffix == "") else out
         if path.suffix not in (".nc", ".nc4"):
             raise SosmcError(f"--out '{out}' should be a folder or end in .nc (netCDF)")
+        if path is not out:
+            check_output_folder(out)
+        else:
+            check_output_file(path)
     with console.status(f"optimising {scn.name} (compiling, then {method.upper()})") as status:
         res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt or dt, method=method,
                     maxiter=maxiter, polish_iter=polish, progress=status.update)

@@ -12,9 +12,9 @@ from rich.table import Table
 from ..errors import SosmcError
 from ..sim.feedforward import NUMERICS
 from ..studies.reproduce import REPRODUCE_NUMERICS, reproduce as run_all
-from ..studies.run import simulate
+from ..studies.run import check_memory, execute, plan, simulate
 from ._options import defaults
-from .app import app, console, err_console, metrics_table, user_errors
+from .app import app, check_output_file, check_output_folder, console, err_console, metrics_table, user_errors
 
 
 @app.command()
@@ -38,6 +38,9 @@ def run(
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the time series to this netCDF file"),
+    record_every: int = typer.Option(1, "--record-every", min=1,
+                                     help="with --out, record every N-th step (N divides the step count; "
+                                          "a long run's records then fit in memory)"),
     numerics: Optional[str] = typer.Option(None, "--numerics", help="exact (RK4, exact feed-forward) | authors "
                                            "(the authors' Simulink numerics: ode5 at 0.1 s unless --dt, Derivative "
                                            "blocks); default: the scenario's, exact"),
@@ -48,8 +51,8 @@ def run(
     for value, name in ((dt, "--dt"), (t_final, "--t-final")):
         if value is not None and not (value > 0 and math.isfinite(value)):
             raise SosmcError(f"{name} must be a finite number > 0 (got {value:g})")
-    if seed is not None and seed < 0:
-        raise SosmcError(f"--seed must be >= 0 (got {seed})")
+    if seed is not None and not 0 <= seed < 2**63:
+        raise SosmcError(f"--seed must be a whole number 0 <= seed < 2**63 (jax.random's int64 key; got {seed})")
     if numerics is not None and numerics not in NUMERICS:
         raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
     scn = load_scenario(scenario)
@@ -58,11 +61,14 @@ def run(
             raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")
         if out.is_dir():
             raise SosmcError(f"--out '{out}' is a folder; give a file name such as '{out / 'run.nc'}'")
-        if not out.resolve().parent.is_dir():
-            raise SosmcError(f"--out '{out}': the folder '{out.parent}' does not exist; create it first")
+        check_output_file(out)
+    elif record_every != 1:
+        raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
+    p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
+             record=out is not None, record_every=record_every, numerics=numerics)
+    check_memory(p)  # before compiling: a run too large for the memory is refused with the fix
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
-        r = simulate(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
-                     record=out is not None, numerics=numerics)
+        r = execute(p)
     label = controller.upper() + (f" ({r.costate})" if r.costate else "")
     console.print(metrics_table(f"{scn.name}: {label}, uncertainty '{r.uncertainty}', {r.scenario.numerics} "
                                 f"numerics, dt = {r.dt:g} s, "
@@ -88,8 +94,7 @@ def reproduce(
     """Run the paper's five scenarios with SMC and SOSMC; write summary.json, figures and the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    if out.exists() and not out.is_dir():
-        raise SosmcError(f"--out '{out}' exists and is not a folder")
+    check_output_folder(out)
     if numerics not in REPRODUCE_NUMERICS:
         raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(REPRODUCE_NUMERICS)}")
     with Progress(TextColumn("{task.description:<40}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),

@@ -12,7 +12,7 @@ from ..errors import SosmcError
 from ..io.summaries import tune_lines
 from ..studies.tune import tune as run_tune
 from ._options import defaults, progress_bar
-from .app import app, console, user_errors
+from .app import app, check_output_file, console, user_errors
 
 _D = defaults(run_tune)
 
@@ -35,6 +35,7 @@ def tune(
 
     if out.suffix != ".toml":
         raise SosmcError(f"--out '{out}' should end in .toml")
+    check_output_file(out)
     if costate is not None and costate not in COSTATE_MODES:
         raise SosmcError(f"unknown costate mode '{costate}'; choose from {', '.join(COSTATE_MODES)}")
     scn = load_scenario(scenario)

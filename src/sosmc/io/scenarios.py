@@ -23,7 +23,7 @@ from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_refe
                                lawnmower_reference)
 from ..model.vehicle import Vehicle
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import check_multiple
+from ..sim.loop import THETA_LIMIT_DEG, check_multiple
 from .files import atomic_write_text
 from .toml import Table, diagonal_or_matrix, read_toml
 from .uncertainty import named_uncertainty
@@ -218,11 +218,14 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         control_dt = Table({"control_dt": control_dt}, "").number("control_dt", positive=True)
         check_multiple(control_dt, dt, "control_dt")
     check_multiple(t_final, dt, "t_final")
+    if int(round(t_final / dt)) < 2:
+        raise ConfigError(f"'dt' = {dt:g} s leaves {int(round(t_final / dt))} step in 't_final' = {t_final:g} s; "
+                          "a run needs at least 2 steps (dt <= t_final / 2; the scenarios use dt = 0.01 s)")
     numerics = top.string("numerics", "exact", choices=tuple(NUMERICS))
 
     ut = top.table("uncertainty")
     unc_kind = ut.string("kind", "reference", choices=UNCERTAINTY_KINDS)
-    seed = int(ut.number("seed", 0, nonnegative=True, integer=True))
+    seed = check_seed(ut.raw("seed", 0), "uncertainty.seed")
     amplitude = ut.number("amplitude", 1.0, nonnegative=True)
     ut.finish()
 
@@ -240,6 +243,9 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         position0 = tuple(it.vector("position", 3, [0.0] * 3))
         attitude0 = tuple(it.vector("attitude_deg", 3, [0.0] * 3))
     it.finish()
+    if abs(attitude0[1]) >= THETA_LIMIT_DEG:
+        raise ConfigError(f"'initial.attitude_deg' pitch = {attitude0[1]:g} deg must be within +-{THETA_LIMIT_DEG:g} "
+                          "deg (J(eta) is singular at 90 deg)")
     if any(abs(nu0[i]) > 0 for i in vehicle.locked):
         raise ConfigError("'initial.nu' must be 0 on the vehicle's locked DOFs")
     if any(abs(attitude0[i - 3]) > 0 for i in vehicle.locked if i >= 3):
@@ -260,10 +266,34 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     return scn
 
 
+def check_seed(value, name: str = "seed") -> int:
+    """A seed of the random plant: a whole number 0 <= seed < 2**63 (jax.random.PRNGKey takes an int64)."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2.0**53:
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"'{name}' must be a whole number 0 <= seed < 2**63 (got {value!r})")
+    if not 0 <= value < SEED_LIMIT:
+        raise ConfigError(f"'{name}' = {value} is out of range: a seed must be 0 <= seed < 2**63 "
+                          "(= 9223372036854775808, the int64 key of jax.random)")
+    return value
+
+
+SEED_LIMIT = 2**63
+
+
 def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
+    """The [controller] table, each gain checked against what the equations allow (the error names key and why)."""
     m = vehicle.B.shape[1]
+    free = list(vehicle.free)
+    w = t._name
     lam = t.vector("lambda", 6, positive=False, nonnegative=True)
+    if np.any(lam[free] <= 0):
+        raise ConfigError(f"'{w('lambda')}' = {lam.tolist()} must be > 0 on every free DOF (X, Y, Z, K, M, N; "
+                          "a zero switching gain leaves that sliding variable unforced, Eq. 11)")
     delta = t.vector("delta", (6, m) if m != 6 else 6, nonnegative=True)
+    if np.any(delta >= 1):
+        raise ConfigError(f"'{w('delta')}' = {delta.tolist()} must be in [0, 1) per entry: a step delta >= 1 "
+                          "reverses the force it is meant to reduce, f = (1 - delta U) f_SMC (Eq. 26)")
     S1 = diagonal_or_matrix(t, "S1", 6, 1.0)
     S2 = diagonal_or_matrix(t, "S2", 6, 1.0)
     gamma = t.number("gamma", 1.5, positive=True)
@@ -275,9 +305,35 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
     prediction_dt = t.number("prediction_dt", 0.1, positive=True)
     surface = t.string("surface", "ned", choices=SURFACES)
     t.finish()
-    for nm, W in (("Q", Q), ("U", U)):
-        if not np.allclose(W, W.T) or np.any(np.linalg.eigvalsh(0.5 * (W + W.T)) < -1e-12):
-            raise ConfigError(f"'controller.{nm}' must be symmetric positive semi-definite")
+    if not np.allclose(Q, Q.T) or np.any(np.linalg.eigvalsh(0.5 * (Q + Q.T)) < -1e-12):
+        raise ConfigError(f"'{w('Q')}' must be symmetric positive semi-definite (Q >= 0: the state cost "
+                          "(x - x_d)' Q (x - x_d) of Eq. 20 must not reward an error)")
+    if not np.allclose(U, U.T) or np.any(np.linalg.eigvalsh(0.5 * (U + U.T)) <= 1e-12):
+        raise ConfigError(f"'{w('U')}' must be symmetric positive definite (U > 0: the input cost f' U f of "
+                          "Eq. 20 and the step delta U f of Eq. 26 need it; got eigenvalues "
+                          f"{np.round(np.linalg.eigvalsh(0.5 * (U + U.T)), 6).tolist()})")
+    d = delta[free] if delta.size == 6 and m != 6 else delta
+    step = np.linalg.eigvals(np.eye(m) - d[:, None] * U)
+    if np.any(step.real <= 0):
+        raise ConfigError(f"'{w('delta')}' with '{w('U')}': I - diag(delta) U has an eigenvalue "
+                          f"{float(step.real.min()):.3g} <= 0, so the step of Eq. 26 reverses the force; "
+                          "use a smaller delta or U")
+    S1r, S2r = S1[np.ix_(free, free)], S2[np.ix_(free, free)]
+    if np.linalg.cond(S1r) > 1e12:
+        raise ConfigError(f"'{w('S1')}' is singular on the free DOFs; S1 must be invertible "
+                          "(sigma = S1 (nu - nu_d) + S2 (eta - eta_d) is solved for nu, Eq. 17)")
+    poles = np.linalg.eigvals(np.linalg.solve(S1r, S2r))
+    if np.any(poles.real <= 0):
+        raise ConfigError(f"'{w('S2')}' with '{w('S1')}': S1^-1 S2 has an eigenvalue with real part "
+                          f"{float(poles.real.min()):.3g} <= 0, so on sigma = 0 the error "
+                          "eta - eta_d does not decay (Eq. 4); use S1^-1 S2 with eigenvalues > 0")
+    if prediction_dt > horizon:
+        raise ConfigError(f"'{w('prediction_dt')}' = {prediction_dt:g} s must be <= '{w('horizon')}' = "
+                          f"{horizon:g} s (the receding prediction takes horizon / prediction_dt steps)")
+    check_multiple(horizon, prediction_dt, w("horizon"), step_name=w("prediction_dt"))
+    if horizon / prediction_dt > 10_000:
+        raise ConfigError(f"'{w('horizon')}' / '{w('prediction_dt')}' = {horizon / prediction_dt:.3g} "
+                          "prediction steps per control step; use at most 10000 (a larger prediction_dt)")
     return Gains(tuple(lam), tuple(delta), S1, S2, gamma, Q, U, costate, window, horizon, prediction_dt, surface)
 
 
@@ -316,7 +372,11 @@ def reference_from_table(t: Table) -> Reference:
     """Build a Reference from a scenario's [reference] table."""
     kind = t.string("kind", choices=REFERENCE_KINDS)
     if kind == "depth":
-        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), t.number("pitch_deg", 20.0))
+        pitch = t.number("pitch_deg", 20.0)
+        if abs(pitch) >= THETA_LIMIT_DEG:
+            raise ConfigError(f"'{t._name('pitch_deg')}' = {pitch:g} deg must be within +-{THETA_LIMIT_DEG:g} deg "
+                              "(J(eta) is singular at 90 deg; the run stops at 89 deg)")
+        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), pitch)
     elif kind == "heading":
         ref = heading_reference(t.number("x_speed", 0.25), t.number("y_speed", 0.144), t.number("yaw_deg", 30.0))
     else:

@@ -313,33 +313,39 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     return Outcome(carry.x, metrics, carry.failed, carry.fail_step, records if record else None)
 
 
-def divergence_message(veh: Vehicle, x, t: float) -> str:
-    """Name the time, the state and the likely cause of a run that left the model's validity."""
+def divergence_message(veh: Vehicle, x, t: float, dt: float | None = None) -> str:
+    """Name the step, the last valid state and the likely causes of a run that left the model's validity.
+
+    ``x`` is the state the loop kept: the last *valid* one, at the start of the failing step that ends at
+    ``t``. The failing state itself is not kept, so the cause is not read from ``x`` (a valid state is
+    finite and has |theta| < 89 deg: reading it gave "|theta| reached 89 deg" beside a pose of zeros).
+    """
     n = veh.n_free
     x = np.asarray(x)
     nu, eta = np.asarray(veh.expand(jnp.asarray(x[:n]))), np.asarray(veh.expand(jnp.asarray(x[n:])))
-    if not np.all(np.isfinite(x)):
-        cause = "the state became non-finite (the controller or the plant blew up)"
-    else:
-        cause = f"|theta| reached {THETA_LIMIT_DEG:g} deg, where J(eta) is singular"
     state = ", ".join(f"{k}={v:.3g}" for k, v in zip(("u", "v", "w", "p", "q", "r"), nu))
     pose = ", ".join(
         f"{k}={v:.3g}" for k, v in zip(("x", "y", "z", "phi", "theta", "psi"), [*eta[:3], *np.degrees(eta[3:])])
     )
+    start = t - dt if dt is not None else None
+    where = f"in the step from t = {start:.4g} s to t = {t:.4g} s" if dt is not None else f"at t = {t:.2f} s"
+    first = dt is not None and start <= 0.5 * dt
     return (
-        f"simulation diverged at t = {t:.2f} s: {cause}; last valid state {state}; pose {pose} (angles in deg). "
+        f"simulation diverged {where}: the state became non-finite or |theta| reached {THETA_LIMIT_DEG:g} deg "
+        f"(where J(eta) is singular); {'the initial' if first else 'last valid'} state"
+        f"{'' if start is None else f' (t = {start:.4g} s)'} {state}; pose {pose} (angles in deg). "
         "Try a smaller dt, smaller gains (delta, lambda) or a milder uncertainty"
     )
 
 
-def check_multiple(value: float, dt: float, name: str) -> None:
-    for v, nm in ((value, name), (dt, "dt")):
+def check_multiple(value: float, dt: float, name: str, step_name: str = "dt") -> None:
+    """``value`` (named ``name``) must be a whole multiple of the step ``dt`` (named ``step_name``)."""
+    for v, nm in ((value, name), (dt, step_name)):
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
     k = value / dt
     if not math.isfinite(k) or k > 1e9:
-        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of dt = {dt:g}; use a larger dt or a shorter run")
+        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of {step_name} = {dt:g}; use a larger "
+                          f"{step_name} or a shorter run")
     if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
-        raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of dt = {dt:g}")
-
-
+        raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of {step_name} = {dt:g}")

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import NamedTuple
 
 import numpy as np
 
-from .._jax import jnp
-from ..errors import ConfigError, DivergenceError
-from ..io.scenarios import load_scenario
+from .._jax import jax, jnp
+from ..errors import ConfigError, DivergenceError, SosmcError
+from ..io.scenarios import check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import Outcome, check_multiple, closed_loop, divergence_message
 
@@ -90,14 +91,19 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
             raise ConfigError(f"t_final must be a finite number > 0 (got {t_final})")
         scn = scn.replace(t_final=float(t_final))
     check_multiple(scn.t_final, scn.dt, "t_final")
+    check_steps(scn.t_final, scn.dt)
+    if seed is not None:
+        seed = check_seed(seed, "seed")
     if uncertainty is not None or seed is not None:
-        scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else int(seed))
+        scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else seed)
     ctrl = scn.controller(controller, costate)
     control_every = 1
     if scn.control_dt is not None:
         check_multiple(scn.control_dt, scn.dt, "control_dt")
         control_every = int(round(scn.control_dt / scn.dt))
     n_steps = scn.n_steps
+    if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
+        raise ConfigError(f"record_every must be a whole number >= 1 (got {record_every!r})")
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
@@ -106,13 +112,113 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
 
 
+MIN_STEPS = 2
+
+
+def check_steps(t_final: float, dt: float) -> None:
+    """A run needs at least MIN_STEPS steps: dt = t_final is one RK4 step across the whole manoeuvre."""
+    n = int(round(t_final / dt))
+    if n < MIN_STEPS:
+        raise ConfigError(f"dt = {dt:g} s leaves {n} step in t_final = {t_final:g} s; a run needs at least "
+                          f"{MIN_STEPS} steps (dt <= t_final / {MIN_STEPS}; the scenarios use dt = 0.01 s)")
+
+
+FLOAT = 8  # bytes of a float64
+TABLE_MARGIN = 1.6  # XLA's temporaries while it tabulates the reference (measured 488 B/step for 320 B of table)
+RECORD_COPIES = 2  # the records on the device, then their NumPy/xarray copy for the netCDF file
+
+
+def memory_estimate(p: Plan) -> dict:
+    """Bytes a :class:`Plan` needs at its peak: the tabulated reference and the records (see the constants).
+
+    The loop tabulates the reference at every step (twice per step when the controller has a continuous
+    state, for RK4's half steps) and, with ``record``, stacks ~(4n + 3m + 2n + 1) floats per record.
+    """
+    veh, ctrl, x0 = p.args[0], p.args[3], p.args[4]
+    kw = p.kwargs
+    n, m = veh.n_free, veh.B.shape[1]
+    n_steps, every = kw["n_steps"], kw["record_every"]
+    num = NUMERICS[kw["numerics"]] if isinstance(kw["numerics"], str) else kw["numerics"]
+    has_rate = jax.eval_shape(lambda x: ctrl.rate(veh, x, ctrl.init(veh, x), x), x0) is not None
+    look = ctrl.lookahead[0] if ctrl.lookahead is not None else 0
+    rows = 0
+    if num.hold:
+        rows = (2 if has_rate else 1) * (n_steps + every + look + 1)
+    table = rows * 4 * n * FLOAT * TABLE_MARGIN
+    records = 0.0
+    if kw["record"]:
+        fields = 2 * n + 2 * n + 4 * m + n + 2 * n + 1  # x, eta_d + nu_d, f f1 f2 f3, sigma, P, effort_cum
+        records = (n_steps // every + 1) * fields * FLOAT * RECORD_COPIES
+    return dict(table=table, records=records, total=table + records, n_steps=n_steps,
+                n_records=n_steps // every + 1 if kw["record"] else 0)
+
+
+def available_memory() -> float | None:
+    """Bytes of memory available now: MemAvailable of /proc/meminfo, else the free physical pages."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gb(b: float) -> str:
+    return f"{b / 1e9:.3g} GB"
+
+
+def check_memory(p: Plan, available: float | None = None) -> dict:
+    """Refuse a :class:`Plan` whose estimated peak memory exceeds the memory available, naming the fix."""
+    est = memory_estimate(p)
+    avail = available_memory() if available is None else available
+    if avail is not None and est["total"] > avail:
+        scn = p.scenario
+        fix = []
+        room = avail - est["table"]
+        if est["records"] > 0 and room > 0:
+            every = math.ceil(est["records"] / room)
+            fix.append(f"--record-every N (N >= {every}, dividing the {est['n_steps']} steps)")
+        fix += ["a shorter --t-final", f"a larger --dt (now {scn.dt:g} s)"]
+        parts = f"reference table {_gb(est['table'])}"
+        if est["records"]:
+            parts += f", {est['n_records']} records {_gb(est['records'])}"
+        raise SosmcError(
+            f"this run needs about {_gb(est['total'])} of memory ({est['n_steps']} steps: {parts}) but "
+            f"{_gb(avail)} is "
+            f"available; use {', '.join(fix[:-1])} or {fix[-1]}")
+    return est
+
+
+def _xla_failure(exc: Exception, p: Plan) -> SosmcError:
+    """A failure inside XLA as one line: out of memory names the fix, anything else its first line."""
+    text = str(exc)
+    first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+    if "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower():
+        est = memory_estimate(p)
+        return SosmcError(f"the computation ran out of memory ({est['n_steps']} steps, about {_gb(est['total'])} "
+                          "estimated); use --record-every N, a shorter --t-final or a larger --dt")
+    return SosmcError(f"the computation failed inside XLA ({first[:300]}); try a smaller dt or milder gains, "
+                      "and report it if it persists")
+
+
 def execute(p: Plan) -> Run:
-    """Run a :class:`Plan`; a diverged run raises :class:`~sosmc.errors.DivergenceError`."""
+    """Run a :class:`Plan`; a diverged run raises :class:`~sosmc.errors.DivergenceError`, a run that does not
+    fit in memory (or fails inside XLA) a one-line :class:`~sosmc.errors.SosmcError`."""
     scn = p.scenario
-    out = closed_loop(*p.args, **p.kwargs)
-    if bool(out.failed):
+    check_memory(p)
+    try:
+        out = closed_loop(*p.args, **p.kwargs)
+        failed = bool(out.failed)
+    except jax.errors.JaxRuntimeError as exc:
+        raise _xla_failure(exc, p) from None
+    if failed:
         k = int(out.fail_step)
-        raise DivergenceError(divergence_message(scn.vehicle, out.x_final, k * scn.dt))
+        raise DivergenceError(divergence_message(scn.vehicle, out.x_final, k * scn.dt, scn.dt))
     return Run(scn, p.controller, p.costate, scn.uncertainty, scn.seed, scn.dt, scn.t_final, out,
                p.kwargs["record_every"])
 

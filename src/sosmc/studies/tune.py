@@ -1,6 +1,7 @@
 """delta tuning: the per-input SOSMC step (Eq. 26) of least effort that meets accuracy bounds.
 
-minimise  E(delta) = ∫ f'f dt   over delta in [0, delta_max]^m
+minimise  E(delta) = ∫ f'f dt   over delta in [0, delta_max]^m, delta_max < 1 (a step delta >= 1 reverses
+the force it is meant to reduce: f = (1 - delta U) f_SMC)
 subject to  path_error_avg <= E_b,  [path_error_max <= P_b],  [yaw_error_avg <= A_b]
 on the scenario's plant and, with ``robust = N``, also on N random plants (SPEC §3 ``random``,
 seeds 1..N); the effort minimised is the mean over those plants.
@@ -143,7 +144,7 @@ def _fresh(scn: Scenario, costate) -> dict:
 
 def tune(scn: Scenario, *, path_error_mm: float, peak_path_error_mm: float | None = None,
          yaw_error_deg: float | None = None, robust: int = 0, costate: str | None = None, dt: float = 0.05,
-         delta_max: float = 1.0, population: int = 16, generations: int = 6, retries: int = 2, seed: int = 0,
+         delta_max: float = 0.99, population: int = 16, generations: int = 6, retries: int = 2, seed: int = 0,
          progress: Callable[[str], None] | None = None) -> TuneResult:
     """Find the per-input delta of least effort meeting the bounds (module docstring); re-checked fresh."""
     from .run import simulate
@@ -154,8 +155,11 @@ def tune(scn: Scenario, *, path_error_mm: float, peak_path_error_mm: float | Non
             raise ConfigError(f"{nm} must be > 0 (got {v})")
     if robust < 0:
         raise ConfigError(f"--robust must be >= 0 (got {robust})")
-    if not dt > 0 or not delta_max > 0:
-        raise ConfigError("dt and delta_max must be > 0")
+    if not dt > 0:
+        raise ConfigError(f"dt must be > 0 (got {dt})")
+    if not 0 < delta_max < 1:
+        raise ConfigError(f"delta_max must be in (0, 1) (got {delta_max}): a step delta >= 1 reverses the force "
+                          "it is meant to reduce (Eq. 26)")
     say = progress or (lambda msg: None)
     t0 = time.perf_counter()
     bounds = Bounds(float(path_error_mm), peak_path_error_mm, yaw_error_deg)
