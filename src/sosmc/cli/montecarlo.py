@@ -9,6 +9,7 @@ from typing import Optional, Tuple
 import typer
 
 from ..studies.montecarlo import DEFAULT_CHUNK_SIZE, make_spec, run_study
+from ..studies.montecarlo.study import WARN_HOURS
 from ._options import defaults
 from .app import app, console, err_console, user_errors
 
@@ -38,6 +39,9 @@ def montecarlo(
     chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
                                              help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
+    max_hours: float = typer.Option(_R["max_hours"], "--max-hours", help="refuse a study estimated (from its "
+                                    "first chunk) to take longer than this many hours; one over "
+                                    f"{WARN_HOURS:g} h gets a warning"),
     numerics: Optional[str] = typer.Option(None, "--numerics", help="exact | authors (ode5 at 0.1 s unless --dt, "
                                            "Derivative-block feed-forward); default: the scenario's, exact"),
 ) -> None:
@@ -64,7 +68,8 @@ def montecarlo(
             bar.update(task, completed=done, description=spec.scenario, rate=f"{new / el:.1f} runs/s")
 
         summary = run_study(spec, out, resume=resume, scheduler=scheduler, workers=workers, progress=progress,
-                            figures=not no_figures)
+                            figures=not no_figures, max_hours=max_hours,
+                            note=lambda m: err_console.print(m, markup=False, highlight=False, soft_wrap=True))
     st = summary["statistics"]
     if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
         d = st["effort_improvement_pct"]

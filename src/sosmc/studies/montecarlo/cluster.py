@@ -1,57 +1,207 @@
-"""Where the chunks of a study run: in this process, on local worker processes or on a Dask cluster."""
+"""Where the chunks of a study run: in this process, on local worker processes or on a Dask cluster.
+
+A cluster never hangs a study: with no worker for :data:`NO_WORKER_TIMEOUT_S` seconds (the last one
+was lost) or no scheduler for :data:`SCHEDULER_LOST_TIMEOUT_S` seconds, the study stops with one line
+that says which was lost and that ``--resume`` continues it (the finished chunks are on disk). Dask's
+own logging is silenced while the study runs, so that line is all a user sees. The local cluster of
+``--workers`` listens on the loopback interface only (scheduler and workers) and has no dashboard.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from typing import Callable
+import math
+import time
+from typing import Callable, NamedTuple
 
 from ...errors import SosmcError
+from ..extras import require
 from .draws import run_chunk
 
 SCHEDULER_TIMEOUT_S = 20  # seconds to reach a --scheduler before giving up
+NO_WORKER_TIMEOUT_S = 60  # a cluster without any worker for this long stops the study
+SCHEDULER_LOST_TIMEOUT_S = 10  # a scheduler unreachable for this long stops the study
+POLL_S = 0.25  # how often the cluster's state is looked at
+LOOPBACK = "127.0.0.1"
+
+# JAX's compile-time events (seconds): tracing, lowering and XLA compilation of a jitted function
+_COMPILE_EVENTS = frozenset({"/jax/core/compile/jaxpr_trace_duration",
+                             "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                             "/jax/core/compile/backend_compile_duration"})
+_compile_s = [0.0]
+_listening = [False]
+
+
+class Timing(NamedTuple):
+    """How long one chunk took where it ran: ``wall_s`` in all, ``compile_s`` of it compiling, on a cluster of
+    ``workers`` workers at the time (1 in this process)."""
+
+    wall_s: float
+    compile_s: float
+    workers: int
+
+
+def _on_event(name: str, seconds: float, **_kw) -> None:
+    if name in _COMPILE_EVENTS:
+        _compile_s[0] += seconds
+
+
+def timed_chunk(spec_dict: dict, chunk: int):
+    """``run_chunk`` and (wall time, compile time) of it in this process (runs on any worker)."""
+    if not _listening[0]:
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(_on_event)
+        _listening[0] = True
+    c0, t0 = _compile_s[0], time.perf_counter()
+    df = run_chunk(spec_dict, chunk)
+    return df, time.perf_counter() - t0, _compile_s[0] - c0
+
+
+_NOISY = ("distributed", "tornado", "asyncio", "bokeh")
+
+
+@contextlib.contextmanager
+def quiet_dask():
+    """Silence Dask's (and its event loop's) logging for the duration: a failure is reported in one line."""
+    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in _NOISY] + list(_NOISY)
+    saved = {}
+    for n in names:
+        lg = logging.getLogger(n)
+        saved[n] = (lg.level, lg.disabled)
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for n, (level, disabled) in saved.items():
+            lg = logging.getLogger(n)
+            lg.setLevel(level)
+            lg.disabled = disabled
+
+
+def local_cluster(n_workers: int):
+    """A Dask ``LocalCluster`` of ``n_workers`` single-threaded worker processes, listening on 127.0.0.1 only
+    (scheduler, workers and nannies), without a dashboard."""
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
+                        dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL)
 
 
 def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, scheduler: str | None = None,
                workers: int = 1) -> None:
-    """Run the chunks ``todo`` of a study; ``finished(chunk, table)`` as each one ends (in any order).
+    """Run the chunks ``todo`` of a study; ``finished(chunk, table, timing)`` as each one ends (in any order).
 
     ``scheduler``: address of a running ``dask.distributed`` scheduler (each chunk becomes one task).
     Without it, ``workers = 1`` runs the chunks here and ``workers > 1`` starts that many single-threaded
-    worker processes on this machine (a Dask ``LocalCluster``; a compiled simulation loop runs on one core).
+    worker processes on this machine (:func:`local_cluster`; a compiled simulation loop runs on one core).
+    An exception raised by ``finished`` stops the study (the chunks still running are cancelled).
     """
-    cluster = None
-    if not scheduler and workers > 1 and len(todo) > 1:
-        from distributed import LocalCluster
-
-        cluster = LocalCluster(n_workers=min(workers, len(todo)), threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=logging.ERROR)  # any free port: studies can run side by side
-        scheduler = cluster.scheduler_address
-    if not scheduler:
+    if scheduler or workers > 1:
+        require("distributed", "--scheduler" if scheduler else f"--workers {workers}")
+    if not scheduler and (workers == 1 or len(todo) <= 1):
         for c in todo:
-            finished(c, run_chunk(spec_dict, c))
+            df, wall, comp = timed_chunk(spec_dict, c)
+            finished(c, df, Timing(wall, comp, 1))
         return
+    if not todo:
+        return
+    with quiet_dask():
+        _run_on_cluster(spec_dict, todo, finished, scheduler, workers)
+
+
+def _run_on_cluster(spec_dict, todo, finished, scheduler, workers) -> None:
+    from distributed import Client
+
+    cluster = None
+    where = f"the Dask scheduler at '{scheduler}'"
     try:
-        from distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - dask[distributed] is a dependency
-        raise SosmcError("--scheduler needs dask.distributed; pip install 'dask[distributed]'") from None
-    try:
-        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
-    except (OSError, TimeoutError, ValueError) as exc:
-        if cluster is not None:
-            cluster.close()
-        raise SosmcError(f"cannot reach the Dask scheduler at '{scheduler}' ({exc}); check --scheduler") from None
-    try:
-        futures = {client.submit(run_chunk, spec_dict, c, pure=False): c for c in todo}
-        for fut in as_completed(futures):
+        if not scheduler:
             try:
-                df = fut.result()
-            except SosmcError:
-                raise
-            except Exception as exc:  # a worker without sosmc, out of memory, killed, ...
-                raise SosmcError(f"a Dask worker failed on chunk {futures[fut]} ({type(exc).__name__}: {exc}); "
-                                 "check that the workers have sosmc installed, then rerun with --resume") from None
-            finished(futures[fut], df)
+                cluster = local_cluster(min(workers, len(todo)))
+            except Exception as exc:
+                raise SosmcError(f"cannot start {workers} local Dask workers ({type(exc).__name__}: {exc}); "
+                                 "rerun with --workers 1") from None
+            scheduler = cluster.scheduler_address
+            where = f"the local Dask scheduler ({scheduler})"
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SosmcError(f"cannot reach {where} ({exc}); check --scheduler") from None
+        try:
+            _watch(client, spec_dict, todo, finished, where)
+        finally:
+            with contextlib.suppress(Exception):
+                client.close(timeout=5)
     finally:
-        client.close()
         if cluster is not None:
-            cluster.close()
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=10)
+
+
+def _n_workers(client) -> int | None:
+    """The number of workers the scheduler knows (None when it does not answer)."""
+    try:
+        return len(client.scheduler_info()["workers"])
+    except Exception:
+        return None
+
+
+def _watch(client, spec_dict, todo, finished, where) -> None:
+    """Submit the chunks, hand each result to ``finished`` and stop on a lost scheduler or workers."""
+    futures = {client.submit(timed_chunk, spec_dict, c, pure=False, key=f"sosmc-chunk-{c}-{time.time_ns()}"): c
+               for c in todo}
+    pending = dict(futures)
+    no_scheduler_since = no_worker_since = None
+    last_check = -math.inf
+    n_workers = 1
+    try:
+        while pending:
+            now = time.monotonic()
+            if client.status != "running":
+                no_scheduler_since = no_scheduler_since or now
+                if now - no_scheduler_since > SCHEDULER_LOST_TIMEOUT_S:
+                    raise SosmcError(f"lost {where} (unreachable for {SCHEDULER_LOST_TIMEOUT_S} s); the finished "
+                                     "chunks are saved: restart the scheduler and its workers, then rerun with "
+                                     "--resume")
+                time.sleep(POLL_S)
+                continue
+            no_scheduler_since = None
+            for fut in [f for f in pending if f.done()]:
+                c = pending.pop(fut)
+                if fut.status == "finished":
+                    df, wall, comp = fut.result()
+                    finished(c, df, Timing(wall, comp, max(1, n_workers)))
+                    continue
+                if fut.status == "cancelled" or client.status != "running":
+                    raise SosmcError(f"{where} cancelled chunk {c} (the scheduler restarted or was lost); the "
+                                     "finished chunks are saved: rerun with --resume")
+                exc = fut.exception()
+                if isinstance(exc, SosmcError):
+                    raise exc
+                if type(exc).__name__ == "KilledWorker":
+                    raise SosmcError(f"chunk {c} lost its Dask worker several times (the worker died: out of "
+                                     "memory or killed); the finished chunks are saved: rerun with --resume, "
+                                     "with fewer --workers or a smaller --chunk-size") from None
+                raise SosmcError(f"a Dask worker failed on chunk {c} ({type(exc).__name__}: {exc}); check that "
+                                 "the workers have sosmc installed, then rerun with --resume") from None
+            if pending and now - last_check >= 1.0:
+                last_check = now
+                n = _n_workers(client)
+                if n is not None:
+                    n_workers = n
+                if n == 0:
+                    no_worker_since = no_worker_since or now
+                    if now - no_worker_since > NO_WORKER_TIMEOUT_S:
+                        raise SosmcError(f"lost the Dask workers: {where} has had no worker for "
+                                         f"{NO_WORKER_TIMEOUT_S} s; the finished chunks are saved: start workers, "
+                                         "then rerun with --resume")
+                else:
+                    no_worker_since = None
+            if pending:
+                time.sleep(POLL_S)
+    finally:
+        if pending:
+            with contextlib.suppress(Exception):
+                client.cancel(list(pending), force=True)

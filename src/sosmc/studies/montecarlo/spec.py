@@ -16,6 +16,8 @@ CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
 
 DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if the study is smaller
+SEED_BOUND = 2**63  # seeds are 0 <= seed < SEED_BOUND: jax.random.PRNGKey takes a signed 64-bit integer
+RUNS_BOUND = 2**32  # runs are 1 <= runs <= RUNS_BOUND: fold_in folds the run index in as 32 bits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +79,12 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
     """
     if runs is None or int(runs) < 1:
         raise ConfigError(f"--runs must be >= 1 (got {runs})")
-    if seed < 0:
-        raise ConfigError(f"--seed must be >= 0 (got {seed})")
+    if int(runs) > RUNS_BOUND:
+        raise ConfigError(f"--runs must be <= 2**32 = {RUNS_BOUND} (got {runs}): the run index is folded into "
+                          "the seed's key as 32 bits; split the study over several --seed values")
+    if not 0 <= seed < SEED_BOUND:
+        raise ConfigError(f"--seed must be an integer with 0 <= seed < 2**63 = {SEED_BOUND} (got {seed}); "
+                          "choose a smaller seed")
     if controller not in ("smc", "sosmc", "both"):
         raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
     if uncertainty not in MC_UNCERTAINTIES:

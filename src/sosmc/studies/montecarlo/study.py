@@ -3,31 +3,82 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
+import os
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable
 
 from ..._version import __version__
-from ...errors import ConfigError
+from ...errors import ConfigError, SosmcError
 from ...io.files import atomic_write, atomic_write_text
 from ...io.montecarlo_figures import write_figures
-from .cluster import run_chunks
+from ..extras import require
+from .cluster import Timing, run_chunks
 from .spec import StudySpec
 from .statistics import json_default, summarize
 
 STUDY_FILE = "study.json"
+WARN_HOURS = 1.0  # a study estimated to take longer gets a warning
+DEFAULT_MAX_HOURS = 24.0  # a study estimated to take longer is refused (run_study's max_hours, --max-hours)
 
 
 def chunk_path(out: Path, chunk: int) -> Path:
     return out / "chunks" / f"chunk_{chunk:05d}.parquet"
 
 
-def _prepare_out(out: Path, spec: StudySpec, resume: bool) -> list[int]:
-    """Check (or write) the study file; return the chunks still to run."""
-    study = out / "chunks" / STUDY_FILE
+def _check_writable(out: Path) -> list[Path]:
+    """Make ``out`` (and ``out/chunks``) if needed and try a file in each; return the folders made here."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
+    made = []
+    for folder in (out, out / "chunks"):
+        try:
+            if not folder.exists():
+                for p in reversed([folder, *folder.parents]):
+                    if not p.exists():
+                        p.mkdir()
+                        made.append(p)
+            fd, probe = tempfile.mkstemp(prefix=".sosmc-write-test.", dir=folder)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as exc:
+            _remove_made(made)
+            raise ConfigError(f"--out '{out}' is not writable ({exc.strerror or exc}); choose another --out or "
+                              "fix its permissions (nothing was computed)") from None
+    return made
+
+
+def _remove_made(made: list[Path]) -> None:
+    for p in reversed(made):
+        with contextlib.suppress(OSError):
+            p.rmdir()  # only if still empty
+
+
+def _chunk_ok(out: Path, spec: StudySpec, chunk: int) -> str | None:
+    """None if chunk ``chunk``'s file holds its runs; otherwise why not."""
+    import pandas as pd
+
+    lo = chunk * spec.chunk_size
+    want = list(range(lo, min(spec.runs, lo + spec.chunk_size)))
+    try:
+        runs = pd.read_parquet(chunk_path(out, chunk), columns=["run"])["run"].tolist()
+    except Exception as exc:  # a truncated or foreign file: pyarrow's ArrowInvalid, OSError, ...
+        return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'unreadable'}"
+    return None if runs == want else f"holds runs other than {lo}..{want[-1]}"
+
+
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None]) -> tuple[list[int], bool]:
+    """Check (or write) the study file; return the chunks still to run and whether the study file is new.
+
+    With ``resume``, a chunk file that cannot be read (truncated, say) is recomputed, with a note: chunks are
+    deterministic in the seed, so the recomputed one is what the damaged one held.
+    """
+    study = out / "chunks" / STUDY_FILE
     if study.exists():
         try:
             old = json.loads(study.read_text())
@@ -39,18 +90,66 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool) -> list[int]:
             diff = sorted(k for k in spec.to_dict() if old.get("spec", {}).get(k) != spec.to_dict()[k])
             raise ConfigError(f"--resume: the study in '{out}' was started with other settings ({', '.join(diff)}); "
                               "repeat its options or choose another --out")
+        new = False
     else:
         atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict()}, indent=2) + "\n")
-    return [c for c in range(spec.n_chunks) if not (resume and chunk_path(out, c).exists())]
+        new = True
+    todo = []
+    for c in range(spec.n_chunks):
+        path = chunk_path(out, c)
+        if not (resume and path.exists()):
+            todo.append(c)
+            continue
+        why = _chunk_ok(out, spec, c)
+        if why is not None:
+            note(f"chunk file '{path}' is damaged ({why}); recomputing that chunk")
+            path.unlink()
+            todo.append(c)
+    return todo, new
 
 
 def _write_chunk(out: Path, chunk: int, df) -> None:
     atomic_write(chunk_path(out, chunk), lambda p: df.to_parquet(p, index=False))
 
 
+def _duration(seconds: float) -> str:
+    for unit, size, least in (("years", 365.25 * 86400, 2), ("days", 86400, 2), ("h", 3600, 1), ("min", 60, 1)):
+        if seconds >= least * size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.2g} s"
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _estimate(spec: StudySpec, timing: Timing, chunks_left: int, elapsed: float, max_hours: float | None,
+              note: Callable[[str], None]) -> None:
+    """From the first chunk's timing: say how long the study takes, warn beyond WARN_HOURS, refuse beyond
+    ``max_hours`` (a ConfigError)."""
+    w = max(1, timing.workers)
+    run_s = max(timing.wall_s - timing.compile_s, 0.0)  # a chunk on a worker that has compiled
+    total = elapsed + math.ceil(chunks_left / w) * run_s
+    how = (f"{spec.n_chunks} chunks of {spec.chunk_size} runs, {run_s:.3g} s each after {timing.compile_s:.3g} s "
+           f"compiling, on {w} worker{'s' if w > 1 else ''}")
+    if max_hours is not None and total > max_hours * 3600:
+        raise _Refused(f"--runs {spec.runs} would take about {_duration(total)} ({how}), over --max-hours "
+                       f"{max_hours:g}; lower --runs, add --workers, or raise --max-hours (nothing was kept)")
+    if total > WARN_HOURS * 3600:
+        note(f"warning: this study will take about {_duration(total)} ({how}); Ctrl-C stops it and --resume "
+             "continues it")
+    else:
+        note(f"estimate: about {_duration(total)} in all ({how})")
+
+
+class _Refused(ConfigError):
+    """A study refused for its estimated time."""
+
+
 def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, scheduler: str | None = None,
               workers: int = 1, progress: Callable[[int, int], None] | None = None, figures: bool = True,
-              max_chunks: int | None = None) -> dict:
+              max_chunks: int | None = None, max_hours: float | None = DEFAULT_MAX_HOURS,
+              note: Callable[[str], None] | None = None) -> dict:
     """Run (or continue) a study; write ``runs.parquet``, ``summary.json`` and the figures; return the summary.
 
     ``scheduler``: address of a running ``dask.distributed`` scheduler (each chunk becomes one
@@ -58,28 +157,58 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     starts that many single-threaded worker processes on this machine (a Dask ``LocalCluster``;
     a compiled simulation loop runs on one core). ``progress(runs_done, runs_total)`` after
     each chunk. ``max_chunks`` stops after that many new chunks (an interrupted study, for tests).
+
+    Before any work the output folder is checked writable (and the extras installed). The first chunk
+    to finish times the study (its compile time apart): ``note`` gets a one-line estimate (a warning
+    beyond :data:`WARN_HOURS`), and a study estimated beyond ``max_hours`` (None: no limit) is refused.
+    A study that fails or is refused before it has saved a chunk leaves nothing behind, so the same
+    command can simply be run again; one that fails later continues with ``resume``. ``note`` (default:
+    stderr) also hears of a damaged chunk file found on ``resume``, which is recomputed.
     """
     import pandas as pd
 
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1 (got {workers})")
+    if max_hours is not None and not max_hours > 0:
+        raise ConfigError(f"--max-hours must be > 0 (got {max_hours:g})")
+    require("pyarrow", "sosmc montecarlo (its Parquet tables)")
+    if scheduler or workers > 1:
+        require("distributed", "--scheduler" if scheduler else f"--workers {workers}")
+    say = note or _stderr
     out = Path(out)
-    todo = _prepare_out(out, spec, resume)
+    made = _check_writable(out)
+    try:
+        todo, new = _prepare_out(out, spec, resume, say)
+    except BaseException:
+        _remove_made(made)
+        raise
     if max_chunks is not None:
         todo = todo[:max_chunks]
     size = lambda c: min(spec.runs, (c + 1) * spec.chunk_size) - c * spec.chunk_size  # noqa: E731
-    done = sum(size(c) for c in range(spec.n_chunks) if chunk_path(out, c).exists())
+    done = sum(size(c) for c in range(spec.n_chunks) if chunk_path(out, c).exists() and c not in todo)
     tell = progress or (lambda _d, _t: None)
     tell(done, spec.runs)
     start = time.perf_counter()
+    written: list[int] = []
 
-    def finished(c, df):
+    def finished(c, df, timing: Timing):
         nonlocal done
         _write_chunk(out, c, df)
+        written.append(c)
         done += len(df)
         tell(done, spec.runs)
+        if len(written) == 1 and len(todo) > 1:
+            _estimate(spec, timing, len(todo) - 1, time.perf_counter() - start, max_hours, say)
 
-    run_chunks(spec.to_dict(), todo, finished, scheduler=scheduler, workers=workers)
+    try:
+        run_chunks(spec.to_dict(), todo, finished, scheduler=scheduler, workers=workers)
+    except BaseException as exc:
+        if new and (isinstance(exc, _Refused) or not written):  # nothing worth resuming: leave no trace
+            for c in written:
+                chunk_path(out, c).unlink(missing_ok=True)
+            (out / "chunks" / STUDY_FILE).unlink(missing_ok=True)
+            _remove_made(made)
+        raise
     wall = time.perf_counter() - start
     missing = [c for c in range(spec.n_chunks) if not chunk_path(out, c).exists()]
     if missing:
