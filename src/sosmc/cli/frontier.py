@@ -40,7 +40,9 @@ def frontier_command(
 ) -> None:
     """Effort-accuracy frontiers (SMC, SOSMC per costate mode, optimum) with the efficiency gap; Parquet + PNG."""
     from ..io.scenarios import load_scenario
+    from ..studies.extras import require
 
+    require("pyarrow", "sosmc frontier (frontier.parquet)")
     if out.exists() and not out.is_dir():
         raise SosmcError(f"--out '{out}' exists and is not a folder")
     if opt_method not in METHODS:

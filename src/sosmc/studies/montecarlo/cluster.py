@@ -82,11 +82,15 @@ def quiet_dask():
 
 def local_cluster(n_workers: int):
     """A Dask ``LocalCluster`` of ``n_workers`` single-threaded worker processes, listening on 127.0.0.1 only
-    (scheduler, workers and nannies), without a dashboard."""
+    (scheduler, nannies, workers and their HTTP endpoints), without a dashboard.
+
+    The scheduler's HTTP server (health and metrics routes) always starts: it gets a free loopback port
+    rather than the default 8787, so studies can run side by side."""
     from distributed import LocalCluster
 
     return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
-                        dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL)
+                        dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL,
+                        scheduler_kwargs={"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"})
 
 
 def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, scheduler: str | None = None,

@@ -84,7 +84,7 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
                           "the seed's key as 32 bits; split the study over several --seed values")
     if not 0 <= seed < SEED_BOUND:
         raise ConfigError(f"--seed must be an integer with 0 <= seed < 2**63 = {SEED_BOUND} (got {seed}); "
-                          "choose a smaller seed")
+                          "choose a seed in that range")
     if controller not in ("smc", "sosmc", "both"):
         raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
     if uncertainty not in MC_UNCERTAINTIES:

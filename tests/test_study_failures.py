@@ -1,0 +1,327 @@
+"""The Monte Carlo study fails cleanly: a bad seed, a damaged chunk on --resume, a lost Dask worker or
+scheduler, a study too long for --max-hours, an unwritable output folder and a missing extra each end in
+one line (exit status 2) and leave nothing that blocks a rerun; the local cluster listens on loopback only;
+``run`` never imports the optional packages.
+
+The Dask tests use only 127.0.0.1, bound every wait and kill every process they start.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from sosmc.cli import app
+from sosmc.errors import ConfigError, SosmcError
+from sosmc.studies.montecarlo import STUDY_FILE, chunk_path, make_spec, run_study
+from sosmc.studies.montecarlo import cluster as mc_cluster
+from sosmc.studies.montecarlo import study as mc_study
+from sosmc.studies.montecarlo.cluster import Timing
+from sosmc.studies.montecarlo.spec import SEED_BOUND
+
+SCN = "lawnmower_25x15"
+T_FINAL = 0.3
+
+
+def spec(**kw):
+    base = dict(runs=5, seed=3, chunk_size=2, t_final=T_FINAL)
+    base.update(kw)
+    return make_spec(SCN, **base)
+
+
+def one_line(text: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in text, text
+    return lines[0]
+
+
+def cli(*args, env_prelude: str = "", timeout: float = 120) -> subprocess.CompletedProcess:
+    """``sosmc ARGS`` in a fresh interpreter (after ``env_prelude``), its stdout and stderr apart."""
+    code = env_prelude + "\nfrom sosmc.cli import main\nmain()\n"
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+# --- the seed -----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [SEED_BOUND, 2**64 + 5, -1])
+def test_seed_out_of_range_is_one_line_and_leaves_nothing(tmp_path, seed):
+    out = tmp_path / "s"
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "2", "--seed", str(seed), "--out", str(out)])
+    assert r.exit_code == 2
+    assert "--seed" in one_line(r.output) and "2**63" in r.output
+    assert not out.exists()  # the plain rerun with a good seed is not blocked
+
+
+def test_largest_seed_is_a_valid_distinct_key():
+    """Every seed below 2**63 is accepted and gives its own key (PRNGKey takes a signed 64-bit integer)."""
+    import jax
+
+    assert make_spec(SCN, runs=1, seed=SEED_BOUND - 1).seed == SEED_BOUND - 1
+    keys = {tuple(int(k) for k in jax.random.PRNGKey(s)) for s in (0, 2**32 - 1, 2**32, SEED_BOUND - 1)}
+    assert len(keys) == 4
+    with pytest.raises(ConfigError, match="--seed"):
+        make_spec(SCN, runs=1, seed=SEED_BOUND)
+    with pytest.raises(ConfigError, match="--runs"):
+        make_spec(SCN, runs=2**32 + 1)
+
+
+# --- a damaged chunk on --resume -------------------------------------------------------------------------
+
+
+def test_truncated_chunk_is_recomputed_on_resume(tmp_path):
+    """A chunk file cut in half (pyarrow's ArrowInvalid when read) is recomputed with a one-line note, and the
+    table is the one an uninterrupted study gives (chunks are deterministic in the seed)."""
+    whole = tmp_path / "whole"
+    run_study(spec(), whole, figures=False, note=lambda _m: None)
+    part = tmp_path / "part"
+    assert run_study(spec(), part, figures=False, max_chunks=2, note=lambda _m: None)["complete"] is False
+    bad = chunk_path(part, 1)
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(Exception):
+        pd.read_parquet(bad)  # the damage is real
+    notes = []
+    done = []
+    run_study(spec(), part, resume=True, figures=False, note=notes.append, progress=lambda d, t: done.append(d))
+    damaged = [n for n in notes if "damaged" in n]
+    assert len(damaged) == 1 and str(bad) in damaged[0] and "recomputing" in damaged[0]
+    assert "\n" not in damaged[0]
+    assert done[0] == 2  # only chunk 0 counted as done: chunk 1 was recomputed
+    pd.testing.assert_frame_equal(pd.read_parquet(part / "runs.parquet"), pd.read_parquet(whole / "runs.parquet"))
+
+
+# --- estimated time, --max-hours, writability --------------------------------------------------------------
+
+
+def test_estimate_arithmetic_warns_and_refuses():
+    """The estimate is the elapsed time plus the remaining chunks shared over the workers at the compiled
+    speed (wall minus compile time); a warning beyond an hour, a refusal beyond max_hours with the numbers."""
+    s = make_spec(SCN, runs=10_000, chunk_size=100, t_final=T_FINAL)
+    timing = Timing(wall_s=130.0, compile_s=10.0, workers=4)  # 120 s per chunk once compiled
+    notes = []
+    mc_study._estimate(s, timing, 99, 130.0, 100.0, notes.append)
+    want_s = 130.0 + math.ceil(99 / 4) * 120.0  # 3130 s: under an hour
+    assert notes == [f"estimate: about {want_s / 60:.3g} min in all (100 chunks of 100 runs, 120 s each after "
+                     "10 s compiling, on 4 workers)"]
+    notes.clear()
+    mc_study._estimate(s, timing._replace(workers=1), 99, 130.0, 100.0, notes.append)
+    one_worker = f"{(130.0 + 99 * 120.0) / 3600:.3g} h"  # 3.34 h
+    assert len(notes) == 1 and notes[0].startswith("warning: ") and f"about {one_worker} (" in notes[0]
+    with pytest.raises(ConfigError, match=rf"about {one_worker} .*over --max-hours 2;.*raise --max-hours"):
+        mc_study._estimate(s, timing._replace(workers=1), 99, 130.0, 2.0, notes.append)
+
+
+def test_billion_runs_refused_after_one_chunk_nothing_kept(tmp_path):
+    out = tmp_path / "big"
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1000000000", "--t-final", str(T_FINAL),
+                                 "--controller", "smc", "--out", str(out), "--no-figures"])
+    assert r.exit_code == 2
+    line = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(line) == 1 and "Traceback" not in r.output
+    assert "--runs 1000000000 would take about" in line[0] and "4000000 chunks of 250 runs" in line[0]
+    assert "--max-hours 24" in line[0]
+    assert not out.exists()  # a rerun with fewer runs is not blocked by a study.json
+
+
+def test_unwritable_out_found_before_any_work(tmp_path, monkeypatch):
+    def no_work(*_a, **_k):
+        raise AssertionError("a chunk ran before the output folder was checked")
+
+    monkeypatch.setattr(mc_cluster, "timed_chunk", no_work)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "3", "--t-final", "0.1", "--out",
+                                 str(blocker / "sub")])
+    assert r.exit_code == 2 and "is not writable" in one_line(r.output) and "--out" in r.output
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = mc_study.tempfile.mkstemp
+
+    def read_only(*a, dir=None, **k):  # what a read-only file system (EROFS) answers, even to root
+        if Path(dir).is_relative_to(ro):
+            raise OSError(30, "Read-only file system")
+        return real(*a, dir=dir, **k)
+
+    monkeypatch.setattr(mc_study.tempfile, "mkstemp", read_only)
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "3", "--t-final", "0.1", "--out", str(ro)])
+    assert r.exit_code == 2 and "Read-only file system" in one_line(r.output)
+    assert list(ro.iterdir()) == []
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes through permission bits")
+def test_read_only_folder_by_permissions(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        with pytest.raises(ConfigError, match="not writable"):
+            run_study(spec(), ro, figures=False)
+    finally:
+        ro.chmod(0o755)
+
+
+# --- the optional packages -------------------------------------------------------------------------------
+
+
+def test_run_imports_no_optional_package(tmp_path):
+    code = ("import sys\nfrom sosmc.cli import main\nsys.argv = ['sosmc', 'run', 'depth', '--t-final', '1']\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "print(sorted(m for m in ('dask', 'distributed', 'pyarrow') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize("missing,args,extra", [
+    ("distributed", ["montecarlo", SCN, "--runs", "4", "--chunk-size", "2", "--workers", "2"], "sosmc[dask]"),
+    ("distributed", ["montecarlo", SCN, "--runs", "4", "--scheduler", "tcp://127.0.0.1:1"], "sosmc[dask]"),
+    ("pyarrow", ["montecarlo", SCN, "--runs", "2"], "sosmc[parquet]"),
+    ("pyarrow", ["frontier", SCN], "sosmc[parquet]"),
+])
+def test_missing_extra_is_named_in_one_line(tmp_path, missing, args, extra):
+    r = cli(*args, "--out", tmp_path / "o", env_prelude=f"import sys\nsys.modules[{missing!r}] = None")
+    assert r.returncode == 2, r.stderr
+    line = one_line(r.stderr)
+    assert missing in line and f"pip install '{extra}'" in line
+    assert not (tmp_path / "o").exists()
+
+
+# --- Dask: loopback only, lost workers, lost scheduler, failed start --------------------------------------
+
+
+@pytest.fixture
+def distributed():
+    return pytest.importorskip("distributed")
+
+# the study in a subprocess, with short watchdog limits
+FAST = ("import sosmc.studies.montecarlo.cluster as c\nc.NO_WORKER_TIMEOUT_S = 3\nc.SCHEDULER_LOST_TIMEOUT_S = 2\n")
+
+
+def _listening(pid: int) -> list[str]:
+    psutil = pytest.importorskip("psutil")
+    conns = psutil.Process(pid).net_connections(kind="inet")
+    return [c.laddr.ip for c in conns if c.status == psutil.CONN_LISTEN]
+
+
+def test_local_cluster_listens_on_loopback_only(distributed):
+    with mc_cluster.local_cluster(2) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        with distributed.Client(cluster, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+            info = client.scheduler_info()
+            assert len(info["workers"]) == 2
+            for addr, w in info["workers"].items():
+                assert addr.startswith("tcp://127.0.0.1:") and w["nanny"].startswith("tcp://127.0.0.1:")
+            pids = [os.getpid()] + list(client.run(os.getpid).values())
+        for pid in pids:  # the sockets bound by this process (scheduler, nannies) and the worker processes
+            ips = _listening(pid)
+            assert ips and all(ip == "127.0.0.1" for ip in ips), (pid, ips)
+        assert info["services"].get("dashboard") != 8787  # the scheduler's HTTP server: a free port, not 8787
+
+
+def _spawn(*args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+def _stop(*procs) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=30)
+
+
+def _wait_processing(client, deadline_s: float = 120) -> None:
+    """Until a chunk is running on a worker."""
+    t0 = time.monotonic()
+    while not any(client.processing().values()):
+        assert time.monotonic() - t0 < deadline_s, "no chunk started on the worker"
+        time.sleep(0.2)
+
+
+def _worker(scheduler_file) -> subprocess.Popen:
+    return _spawn("distributed.cli.dask_worker", "--scheduler-file", str(scheduler_file), "--no-nanny",
+                  "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard")
+
+
+def _study(out, address) -> subprocess.Popen:
+    code = FAST + "from sosmc.cli import main\nmain()\n"
+    return subprocess.Popen([sys.executable, "-c", code, "montecarlo", SCN, "--runs", "4", "--chunk-size", "2",
+                             "--t-final", str(T_FINAL), "--controller", "smc", "--no-figures", "--out", str(out),
+                             "--scheduler", address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_killed_worker_stops_the_study_pointing_to_resume(tmp_path, distributed):
+    """The only worker of a LocalCluster's scheduler is killed mid-chunk: the study stops within the watchdog's
+    NO_WORKER_TIMEOUT_S (3 s here) plus polling, in one line naming the lost workers and --resume."""
+    worker = study = None
+    with mc_cluster.local_cluster(0) as cluster, distributed.Client(cluster, timeout=30) as client:
+        sfile = tmp_path / "scheduler.json"
+        sfile.write_text(json.dumps({"address": cluster.scheduler_address}))
+        try:
+            worker = _worker(sfile)
+            client.wait_for_workers(1, timeout=120)
+            study = _study(tmp_path / "mc", cluster.scheduler_address)
+            _wait_processing(client)
+            os.killpg(worker.pid, signal.SIGKILL)
+            killed = time.monotonic()
+            _, err = study.communicate(timeout=60)
+            took = time.monotonic() - killed
+        finally:
+            _stop(worker, study)
+    assert study.returncode == 2, err
+    line = one_line(err)
+    assert "lost the Dask workers" in line and "--resume" in line
+    assert took < 3 + 15, took
+    assert not (tmp_path / "mc" / "chunks" / STUDY_FILE).exists()  # no chunk saved: nothing blocks a rerun
+
+
+def test_killed_scheduler_stops_the_study_blaming_the_scheduler(tmp_path, distributed):
+    sfile = tmp_path / "scheduler.json"
+    scheduler = worker = study = None
+    try:
+        scheduler = _spawn("distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                           "--no-dashboard", "--scheduler-file", str(sfile))
+        t0 = time.monotonic()
+        while not sfile.exists():
+            assert time.monotonic() - t0 < 60 and scheduler.poll() is None, "the scheduler did not start"
+            time.sleep(0.2)
+        time.sleep(0.5)  # the file is written whole before the scheduler accepts clients
+        address = json.loads(sfile.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        worker = _worker(sfile)
+        with distributed.Client(address, timeout=30) as client:
+            client.wait_for_workers(1, timeout=120)
+            study = _study(tmp_path / "mc", address)
+            _wait_processing(client)
+        os.killpg(scheduler.pid, signal.SIGKILL)
+        killed = time.monotonic()
+        _, err = study.communicate(timeout=60)
+        took = time.monotonic() - killed
+    finally:
+        _stop(scheduler, worker, study)
+    assert study.returncode == 2, err
+    line = one_line(err)
+    assert "lost the Dask scheduler" in line and "--resume" in line and "worker" not in line.split(";")[0]
+    assert took < 2 + 15, took
+
+
+def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed):
+    monkeypatch.setattr(mc_cluster, "SCHEDULER_TIMEOUT_S", 2)
+    out = tmp_path / "u"
+    with pytest.raises(SosmcError, match="cannot reach the Dask scheduler"):
+        run_study(spec(runs=2), out, scheduler="tcp://127.0.0.1:1", figures=False)
+    assert not out.exists()
