@@ -40,7 +40,7 @@ def spec(**kw):
 
 
 def one_line(text: str) -> str:
-    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    lines = text.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in text, text
     return lines[0]
 
@@ -126,11 +126,11 @@ def test_estimate_arithmetic_warns_and_refuses():
 def test_billion_runs_refused_after_one_chunk_nothing_kept(tmp_path):
     out = tmp_path / "big"
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1000000000", "--t-final", str(T_FINAL),
-                                 "--controller", "smc", "--out", str(out), "--no-figures"])
+                                 "--chunk-size", "2", "--out", str(out), "--no-figures"])  # spec()'s compiled shape
     assert r.exit_code == 2
     line = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(line) == 1 and "Traceback" not in r.output
-    assert "--runs 1000000000 would take about" in line[0] and "4000000 chunks of 250 runs" in line[0]
+    assert "--runs 1000000000 would take about" in line[0] and "500000000 chunks of 2 runs" in line[0]
     assert "--max-hours 24" in line[0]
     assert not out.exists()  # a rerun with fewer runs is not blocked by a study.json
 

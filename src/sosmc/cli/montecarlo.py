@@ -8,8 +8,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from ..studies.montecarlo import DEFAULT_CHUNK_SIZE, make_spec, run_study
-from ..studies.montecarlo.study import WARN_HOURS
+from ..studies.montecarlo import DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
 from ._options import defaults
 from .app import app, console, err_console, user_errors
 
@@ -21,7 +20,7 @@ _D, _R = defaults(make_spec), defaults(run_study)
 def montecarlo(
     scenario: str = typer.Argument(..., help="a built-in scenario name or a scenario .toml file"),
     runs: int = typer.Option(..., "--runs", "-n", help="number of random plants"),
-    seed: int = typer.Option(_D["seed"], help="seed: run i uses fold_in(PRNGKey(seed), i)"),
+    seed: int = typer.Option(_D["seed"], help="seed, 0 <= seed < 2**63: run i uses fold_in(PRNGKey(seed), i)"),
     controller: str = typer.Option(_D["controller"], "--controller", "-c", help="smc | sosmc | both"),
     costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none"),
     uncertainty: str = typer.Option(_D["uncertainty"], help="random | table2 (only the Table 2 deviations drawn)"),
@@ -32,9 +31,11 @@ def montecarlo(
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     out: Path = typer.Option(Path("montecarlo"), "--out", "-o", help="output folder"),
-    scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler"),
+    scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler "
+                                            "(needs pip install 'sosmc[dask]')"),
     workers: int = typer.Option(_R["workers"], "--workers", "-j", help="worker processes on this machine (one core "
-                                "each; ignored with --scheduler)"),
+                                "each, loopback only; ignored with --scheduler; > 1 needs pip install "
+                                "'sosmc[dask]')"),
     resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
     chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
                                              help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
@@ -54,7 +55,7 @@ def montecarlo(
     t0 = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                  console=err_console, transient=True) as bar:
+                  console=err_console, transient=True, disable=not err_console.is_terminal) as bar:
         task = bar.add_task(f"{spec.scenario} (first chunk compiles)", total=spec.runs, rate="")
         first = {}
 

@@ -11,17 +11,27 @@ controller, diverged flags and divergence times), ``DIR/summary.json`` (statisti
 ``DIR/figures/*.png`` (:mod:`sosmc.io.montecarlo_figures`).
 
 Modules: :mod:`.spec` (the settings), :mod:`.draws` (the plants and one chunk's table),
-:mod:`.cluster` (where the chunks run; its ``SCHEDULER_TIMEOUT_S`` is the one read),
-:mod:`.statistics` (summary.json), :mod:`.study` (the output folder, resume, the whole study).
+:mod:`.cluster` (where the chunks run; its ``SCHEDULER_TIMEOUT_S``, ``NO_WORKER_TIMEOUT_S`` and
+``SCHEDULER_LOST_TIMEOUT_S`` are the ones read), :mod:`.statistics` (summary.json), :mod:`.study` (the
+output folder, resume, the time estimate, the whole study).
+
+A study never hangs and never leaves a traceback: the output folder is checked writable before any work;
+the first chunk to finish times the study (a one-line estimate, a warning beyond ``WARN_HOURS``, a refusal
+beyond ``max_hours``/``--max-hours``); a lost Dask worker or scheduler stops it in one line that points to
+``--resume``; a start that fails before a chunk is saved leaves nothing behind; a damaged chunk file met on
+``--resume`` is recomputed. Seeds are ``0 <= seed < SEED_BOUND`` (2**63). The Dask parts need the
+``sosmc[dask]`` extra and the Parquet tables ``sosmc[parquet]`` (:mod:`sosmc.studies.extras`).
 """
 
-from .cluster import SCHEDULER_TIMEOUT_S, run_chunks
+from .cluster import NO_WORKER_TIMEOUT_S, SCHEDULER_LOST_TIMEOUT_S, SCHEDULER_TIMEOUT_S, run_chunks
 from .draws import draws, run_chunk
-from .spec import CONTROLLERS, DEFAULT_CHUNK_SIZE, MC_UNCERTAINTIES, StudySpec, make_spec
+from .spec import CONTROLLERS, DEFAULT_CHUNK_SIZE, MC_UNCERTAINTIES, RUNS_BOUND, SEED_BOUND, StudySpec, make_spec
 from .statistics import describe, summarize
-from .study import STUDY_FILE, chunk_path, run_study
+from .study import DEFAULT_MAX_HOURS, STUDY_FILE, WARN_HOURS, chunk_path, run_study
 
 __all__ = [
-    "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "MC_UNCERTAINTIES", "SCHEDULER_TIMEOUT_S", "STUDY_FILE", "StudySpec",
-    "chunk_path", "describe", "draws", "make_spec", "run_chunk", "run_chunks", "run_study", "summarize",
+    "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_HOURS", "MC_UNCERTAINTIES", "NO_WORKER_TIMEOUT_S",
+    "RUNS_BOUND", "SCHEDULER_LOST_TIMEOUT_S", "SCHEDULER_TIMEOUT_S", "SEED_BOUND", "STUDY_FILE", "StudySpec",
+    "WARN_HOURS", "chunk_path", "describe", "draws", "make_spec", "run_chunk", "run_chunks", "run_study",
+    "summarize",
 ]

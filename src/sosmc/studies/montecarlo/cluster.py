@@ -153,14 +153,24 @@ def _n_workers(client) -> int | None:
 
 
 def _watch(client, spec_dict, todo, finished, where) -> None:
-    """Submit the chunks, hand each result to ``finished`` and stop on a lost scheduler or workers."""
-    futures = {client.submit(timed_chunk, spec_dict, c, pure=False, key=f"sosmc-chunk-{c}-{time.time_ns()}"): c
-               for c in todo}
-    pending = dict(futures)
+    """Submit the chunks (a few per worker in flight, so a huge study is not queued whole), hand each result to
+    ``finished`` and stop on a lost scheduler or lost workers."""
+    chunks = iter(todo)
+    pending: dict = {}
     no_scheduler_since = no_worker_since = None
     last_check = -math.inf
     n_workers = 1
+
+    def top_up():
+        while len(pending) < 2 * max(1, n_workers) + 1:
+            c = next(chunks, None)
+            if c is None:
+                return
+            fut = client.submit(timed_chunk, spec_dict, c, pure=False, key=f"sosmc-chunk-{c}-{time.time_ns()}")
+            pending[fut] = c
+
     try:
+        top_up()
         while pending:
             now = time.monotonic()
             if client.status != "running":
@@ -190,6 +200,7 @@ def _watch(client, spec_dict, todo, finished, where) -> None:
                                      "with fewer --workers or a smaller --chunk-size") from None
                 raise SosmcError(f"a Dask worker failed on chunk {c} ({type(exc).__name__}: {exc}); check that "
                                  "the workers have sosmc installed, then rerun with --resume") from None
+            top_up()
             if pending and now - last_check >= 1.0:
                 last_check = now
                 n = _n_workers(client)

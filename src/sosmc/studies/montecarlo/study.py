@@ -4,9 +4,11 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -72,7 +74,25 @@ def _chunk_ok(out: Path, spec: StudySpec, chunk: int) -> str | None:
     return None if runs == want else f"holds runs other than {lo}..{want[-1]}"
 
 
-def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None]) -> tuple[list[int], bool]:
+class Chunks:
+    """The chunks still to run, in order: 0 .. n-1 but ``done``, at most ``limit`` of them. Lazy: a study may
+    have millions of chunks (it is refused after its first one if it cannot fit)."""
+
+    def __init__(self, n: int, done: frozenset = frozenset(), limit: int | None = None):
+        self.n, self.done, self.limit = n, done, limit
+
+    def __len__(self) -> int:
+        left = self.n - len(self.done)
+        return left if self.limit is None else min(left, self.limit)
+
+    def __iter__(self):
+        return itertools.islice((c for c in range(self.n) if c not in self.done), self.limit)
+
+    def first(self, limit: int) -> "Chunks":
+        return Chunks(self.n, self.done, limit if self.limit is None else min(limit, self.limit))
+
+
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None]) -> tuple[Chunks, bool]:
     """Check (or write) the study file; return the chunks still to run and whether the study file is new.
 
     With ``resume``, a chunk file that cannot be read (truncated, say) is recomputed, with a note: chunks are
@@ -94,17 +114,19 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
     else:
         atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict()}, indent=2) + "\n")
         new = True
-    todo = []
-    for c in range(spec.n_chunks):
-        path = chunk_path(out, c)
-        if not (resume and path.exists()):
-            todo.append(c)
-            continue
-        why = _chunk_ok(out, spec, c)
-        if why is not None:
-            note(f"chunk file '{path}' is damaged ({why}); recomputing that chunk")
-            path.unlink()
-            todo.append(c)
+    kept = set()
+    if resume:
+        for path in sorted((out / "chunks").glob("chunk_*.parquet")):
+            m = re.fullmatch(r"chunk_(\d+)\.parquet", path.name)
+            if not m or int(m.group(1)) >= spec.n_chunks:
+                continue
+            why = _chunk_ok(out, spec, int(m.group(1)))
+            if why is None:
+                kept.add(int(m.group(1)))
+            else:
+                note(f"chunk file '{path}' is damaged ({why}); recomputing that chunk")
+                path.unlink()
+    todo = Chunks(spec.n_chunks, frozenset(kept))
     return todo, new
 
 
@@ -183,19 +205,21 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         _remove_made(made)
         raise
     if max_chunks is not None:
-        todo = todo[:max_chunks]
+        todo = todo.first(max_chunks)
     size = lambda c: min(spec.runs, (c + 1) * spec.chunk_size) - c * spec.chunk_size  # noqa: E731
-    done = sum(size(c) for c in range(spec.n_chunks) if chunk_path(out, c).exists() and c not in todo)
+    done = sum(size(c) for c in todo.done)
     tell = progress or (lambda _d, _t: None)
     tell(done, spec.runs)
     start = time.perf_counter()
     written: list[int] = []
+    ran = 0
 
     def finished(c, df, timing: Timing):
-        nonlocal done
+        nonlocal done, ran
         _write_chunk(out, c, df)
         written.append(c)
         done += len(df)
+        ran += len(df)
         tell(done, spec.runs)
         if len(written) == 1 and len(todo) > 1:
             _estimate(spec, timing, len(todo) - 1, time.perf_counter() - start, max_hours, say)
@@ -218,7 +242,6 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     atomic_write(out / "runs.parquet", lambda p: table.to_parquet(p, index=False))
     summary = summarize(table, spec)
     summary["wall_time_s"] = wall
-    ran = sum(size(c) for c in todo)
     summary["runs_per_s"] = ran / wall if ran and wall > 0 else None
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False, default=json_default)
                       + "\n")
