@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..._version import __version__
-from ...errors import ConfigError, SosmcError
+from ...errors import ConfigError
 from ...io.files import atomic_write, atomic_write_text
 from ...io.montecarlo_figures import write_figures
 from ..extras import require
