@@ -4,25 +4,9 @@ import importlib.resources as res
 
 import pytest
 import xarray as xr
-from typer.testing import CliRunner
-
-from sosmc.cli import app
-
-runner = CliRunner()
 
 
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_clean_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    text = result.output.strip()
-    assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), text
-    for n in needles:
-        assert n in text, text
+from clihelp import assert_clean_error, invoke
 
 
 def builtin_text(name):

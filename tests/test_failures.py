@@ -9,28 +9,13 @@ import time
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
 import sosmc
-from sosmc.cli import app
 from sosmc.errors import ConfigError
 
-runner = CliRunner()
+from clihelp import assert_clean_error, invoke
+
 SRC = str(Path(sosmc.__file__).resolve().parents[1])
-
-
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_clean_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    text = result.output.strip()
-    assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), text
-    for n in needles:
-        assert n in text, text
 
 
 def _threads(pid: int) -> int:
