@@ -16,6 +16,7 @@ nav:
   - Metrics: metrics.md
   - Modelling decisions: decisions.md
   - Studies beyond the paper: studies.md
+  - Output files: outputs.md
   - Command line: cli.md
   - Python API: api.md
 hooks:
