@@ -18,6 +18,16 @@ from clihelp import assert_clean_error, invoke
 SRC = str(Path(sosmc.__file__).resolve().parents[1])
 
 
+def _default_sigint() -> None:
+    """In the child: SIGINT back to its default, so that Python installs its KeyboardInterrupt handler.
+
+    A shell without job control starts background jobs with SIGINT ignored, and a Python started with
+    SIGINT ignored keeps ignoring it (``_thread.interrupt_main`` then does nothing): without this, the
+    tests would pass or fail with how the test runner itself was started.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _threads(pid: int) -> int:
     try:
         with open(f"/proc/{pid}/status") as fh:
@@ -41,7 +51,7 @@ def test_ctrl_c_while_computing_ends_in_one_line_and_status_2(tmp_path):
     for delay in (1.0, 4.0, 7.0, 10.0):  # after XLA starts: compiling, then running (about 5 to 20 s here)
         p = subprocess.Popen([sys.executable, "-c", "from sosmc.cli import main; main()", "run", "depth",
                               "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
-                             cwd=tmp_path)
+                             cwd=tmp_path, preexec_fn=_default_sigint)
         start = time.monotonic()
         while p.poll() is None and _threads(p.pid) <= 4 and time.monotonic() - start < 120:
             time.sleep(0.02)  # until JAX has started XLA's CPU client (its worker threads)
@@ -94,7 +104,8 @@ def test_ctrl_c_inside_an_ignored_callback_still_interrupts(tmp_path):
     """A SIGINT that lands in JAX's gc callback was printed as "Exception ignored in ..." with a traceback
     and lost: the run went on to the end and wrote its output."""
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.run([sys.executable, "-c", GC_INTERRUPT], capture_output=True, text=True, env=env, timeout=120)
+    p = subprocess.run([sys.executable, "-c", GC_INTERRUPT], capture_output=True, text=True, env=env, timeout=120,
+                       preexec_fn=_default_sigint)
     assert p.returncode == 2, (p.returncode, p.stdout, p.stderr)
     assert "finished" not in p.stdout
     assert p.stderr.strip().splitlines() == ["error: interrupted; outputs already written are complete, nothing was "
