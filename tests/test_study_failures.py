@@ -102,6 +102,22 @@ def test_truncated_chunk_is_recomputed_on_resume(tmp_path):
     pd.testing.assert_frame_equal(pd.read_parquet(part / "runs.parquet"), pd.read_parquet(whole / "runs.parquet"))
 
 
+def test_chunk_of_an_older_table_layout_is_recomputed_on_resume(tmp_path):
+    """A chunk written by an earlier sosmc (its column 'd_mass' still called 'mass') is not mixed into the
+    table: it is recomputed with a one-line note, and the table is the uninterrupted study's."""
+    whole = tmp_path / "whole"
+    run_study(spec(), whole, figures=False, note=lambda _m: None)
+    part = tmp_path / "part"
+    run_study(spec(), part, figures=False, max_chunks=2, note=lambda _m: None)
+    old = chunk_path(part, 0)
+    pd.read_parquet(old).rename(columns={"d_mass": "mass"}).to_parquet(old, index=False)
+    notes = []
+    run_study(spec(), part, resume=True, figures=False, note=notes.append)
+    stale = [n for n in notes if "recomputing" in n]
+    assert len(stale) == 1 and str(old) in stale[0] and "mass" in stale[0], notes
+    pd.testing.assert_frame_equal(pd.read_parquet(part / "runs.parquet"), pd.read_parquet(whole / "runs.parquet"))
+
+
 # --- estimated time, --max-hours, writability --------------------------------------------------------------
 
 

@@ -63,16 +63,20 @@ def _remove_made(made: list[Path]) -> None:
             p.rmdir()  # only if still empty
 
 
-def _chunk_ok(out: Path, spec: StudySpec, chunk: int) -> str | None:
-    """None if chunk ``chunk``'s file holds its runs; otherwise why not."""
+def _chunk_ok(out: Path, spec: StudySpec, chunk: int, fields: dict) -> str | None:
+    """None if chunk ``chunk``'s file holds its runs in the columns of ``fields``; otherwise why not."""
     import pandas as pd
+    import pyarrow.parquet as pq
 
     lo = chunk * spec.chunk_size
     want = list(range(lo, min(spec.runs, lo + spec.chunk_size)))
     try:
         runs = pd.read_parquet(chunk_path(out, chunk), columns=["run"])["run"].tolist()
+        unknown = [c for c in pq.read_schema(chunk_path(out, chunk)).names if c not in fields]
     except Exception as exc:  # a truncated or foreign file: pyarrow's ArrowInvalid, OSError, ...
         return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'unreadable'}"
+    if unknown:  # written by an earlier sosmc whose table had other columns (e.g. 'mass', now 'd_mass')
+        return f"its columns {', '.join(unknown[:3])} are not this version's table"
     return None if runs == want else f"holds runs other than {lo}..{want[-1]}"
 
 
@@ -94,7 +98,8 @@ class Chunks:
         return Chunks(self.n, self.done, limit if self.limit is None else min(limit, self.limit))
 
 
-def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None]) -> tuple[Chunks, bool]:
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None],
+                 fields: dict) -> tuple[Chunks, bool]:
     """Check (or write) the study file; return the chunks still to run and whether the study file is new.
 
     With ``resume``, a chunk file that cannot be read (truncated, say) is recomputed, with a note: chunks are
@@ -122,7 +127,7 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
             m = re.fullmatch(r"chunk_(\d+)\.parquet", path.name)
             if not m or int(m.group(1)) >= spec.n_chunks:
                 continue
-            why = _chunk_ok(out, spec, int(m.group(1)))
+            why = _chunk_ok(out, spec, int(m.group(1)), fields)
             if why is None:
                 kept.add(int(m.group(1)))
             else:
@@ -201,8 +206,9 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     say = note or _stderr
     out = Path(out)
     made = _check_writable(out)
+    fields = table_fields(spec)
     try:
-        todo, new = _prepare_out(out, spec, resume, say)
+        todo, new = _prepare_out(out, spec, resume, say, fields)
     except BaseException:
         _remove_made(made)
         raise
@@ -215,8 +221,6 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     start = time.perf_counter()
     written: list[int] = []
     ran = 0
-
-    fields = table_fields(spec)
 
     def finished(c, df, timing: Timing):
         nonlocal done, ran
