@@ -12,7 +12,7 @@ from rich.table import Table
 from ..errors import SosmcError
 from ..sim.feedforward import NUMERICS
 from ..studies.reproduce import REPRODUCE_NUMERICS, reproduce as run_all
-from ..studies.run import check_memory, execute, plan, simulate
+from ..studies.run import execute, plan, simulate
 from ._options import defaults
 from .app import app, check_output_file, check_output_folder, console, err_console, metrics_table, user_errors
 
@@ -66,7 +66,6 @@ def run(
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
              record=out is not None, record_every=record_every, numerics=numerics)
-    check_memory(p)  # before compiling: a run too large for the memory is refused with the fix
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         r = execute(p)
     label = controller.upper() + (f" ({r.costate})" if r.costate else "")
