@@ -125,11 +125,12 @@ def _state_vars(nu, eta, dims=("time",), suffix="", what=""):
     return out
 
 
-def _input_vars(veh, part, F, dims=("time",)):
+def _input_vars(veh, part, F, dims=("time",), text=None):
+    """One variable ``<part>_<input>`` per input; ``text`` (default: the part's) names it, with {i} the input."""
     out = {}
     for j, (key, name, units) in enumerate(zip(input_keys(veh), veh.inputs, input_units(veh))):
         label = f"{name} ({_INPUT_LONG[name]})" if name in _INPUT_LONG else name
-        out[f"{part}_{key}"] = _var(dims, F[:, j], units, _PARTS[part].format(i=label), input=name)
+        out[f"{part}_{key}"] = _var(dims, F[:, j], units, (text or _PARTS[part]).format(i=label), input=name)
     return out
 
 
@@ -181,16 +182,13 @@ def run_dataset(run) -> xr.Dataset:
                                           comment=SIGMA_COMMENT)
     if run.controller == "sosmc":
         P = np.asarray(rec["P"])
-        for k, i in enumerate(veh.free):
-            name, long_name, units, _ = VELOCITY[i]
-            data_vars[f"costate_{name}"] = _var(
-                T, P[:, k], "N2 s2 m-1" if i < 3 else "N2 s2 rad-1",
-                f"costate P1 of {long_name.split(' (')[0]} (SOSMC)", comment=COSTATE_COMMENT)
-        for k, i in enumerate(veh.free):
-            name, long_name, units, _ = POSE[i]
-            data_vars[f"costate_{name}"] = _var(
-                T, P[:, n + k], "N2 s m-1" if i < 3 else "N2 s rad-1",
-                f"costate P2 of {long_name.split(' (')[0]} (SOSMC)", comment=COSTATE_COMMENT)
+        # P1 (of the velocities, N2 s2 per unit) in columns 0..n-1, P2 (of the pose, N2 s per unit) in n..2n-1
+        for block, dofs, per_s, part in ((0, VELOCITY, "N2 s2", "P1"), (n, POSE, "N2 s", "P2")):
+            for k, i in enumerate(veh.free):
+                name, long_name, _, _ = dofs[i]
+                data_vars[f"costate_{name}"] = _var(
+                    T, P[:, block + k], f"{per_s} {'m-1' if i < 3 else 'rad-1'}",
+                    f"costate {part} of {long_name.split(' (')[0]} (SOSMC)", comment=COSTATE_COMMENT)
     data_vars["payload"] = _var(T, payload, "kg", "increase of the plant's mass over the nominal vehicle's")
 
     g = scn.gains
@@ -263,10 +261,7 @@ def optimal_dataset(res, scn) -> xr.Dataset:
     C = ("control_time",)
     data_vars = {**_state_vars(full(x[:, :n]), full(x[:, n:]), what="optimal trajectory: "),
                  **_state_vars(full(xd[:, :n]), full(xd[:, n:]), suffix="_d", what="desired ")}
-    data_vars.update(_input_vars(veh, "f", np.asarray(res.F), C))
-    for k in data_vars:
-        if k.startswith("f_"):
-            data_vars[k].attrs["long_name"] = data_vars[k].attrs["long_name"].replace("applied input", "optimal input")
+    data_vars.update(_input_vars(veh, "f", np.asarray(res.F), C, text="optimal input {i} (held over each control step)"))
     data_vars.update(_input_vars(veh, "f_smc", np.asarray(res.F_smc), C))
     attrs = _cf_attrs(
         f"sosmc optimum: {res.scenario}",

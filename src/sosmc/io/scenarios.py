@@ -23,7 +23,7 @@ from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_refe
                                lawnmower_reference)
 from ..model.vehicle import Vehicle
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import THETA_LIMIT_DEG, check_multiple
+from ..sim.loop import THETA_LIMIT_DEG, check_multiple, check_steps
 from .files import atomic_write_text
 from .toml import Table, diagonal_or_matrix, read_toml
 from .uncertainty import named_uncertainty
@@ -218,9 +218,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         control_dt = Table({"control_dt": control_dt}, "").number("control_dt", positive=True)
         check_multiple(control_dt, dt, "control_dt")
     check_multiple(t_final, dt, "t_final")
-    if int(round(t_final / dt)) < 2:
-        raise ConfigError(f"'dt' = {dt:g} s leaves {int(round(t_final / dt))} step in 't_final' = {t_final:g} s; "
-                          "a run needs at least 2 steps (dt <= t_final / 2; the scenarios use dt = 0.01 s)")
+    check_steps(t_final, dt)
     numerics = top.string("numerics", "exact", choices=tuple(NUMERICS))
 
     ut = top.table("uncertainty")

@@ -12,7 +12,7 @@ from .._jax import jax, jnp
 from ..errors import ConfigError, DivergenceError, SosmcError
 from ..io.scenarios import check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import Outcome, check_multiple, closed_loop, divergence_message
+from ..sim.loop import Outcome, check_multiple, check_steps, closed_loop, divergence_message
 
 AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
@@ -110,17 +110,6 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record,
                   numerics=scn.numerics)
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
-
-
-MIN_STEPS = 2
-
-
-def check_steps(t_final: float, dt: float) -> None:
-    """A run needs at least MIN_STEPS steps: dt = t_final is one RK4 step across the whole manoeuvre."""
-    n = int(round(t_final / dt))
-    if n < MIN_STEPS:
-        raise ConfigError(f"dt = {dt:g} s leaves {n} step in t_final = {t_final:g} s; a run needs at least "
-                          f"{MIN_STEPS} steps (dt <= t_final / {MIN_STEPS}; the scenarios use dt = 0.01 s)")
 
 
 FLOAT = 8  # bytes of a float64

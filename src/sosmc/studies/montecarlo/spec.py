@@ -6,7 +6,7 @@ import dataclasses
 import math
 
 from ...errors import ConfigError
-from ...io.scenarios import load_scenario
+from ...io.scenarios import SEED_LIMIT, check_seed, load_scenario
 from ...io.uncertainty import random_bounds
 from ...sim.feedforward import NUMERICS
 from ...sim.loop import check_multiple
@@ -16,7 +16,7 @@ CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
 
 DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if the study is smaller
-SEED_BOUND = 2**63  # seeds are 0 <= seed < SEED_BOUND: jax.random.PRNGKey takes a signed 64-bit integer
+SEED_BOUND = SEED_LIMIT  # seeds are 0 <= seed < SEED_BOUND (2**63): jax.random.PRNGKey takes an int64
 RUNS_BOUND = 2**32  # runs are 1 <= runs <= RUNS_BOUND: fold_in folds the run index in as 32 bits
 
 
@@ -82,9 +82,7 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
     if int(runs) > RUNS_BOUND:
         raise ConfigError(f"--runs must be <= 2**32 = {RUNS_BOUND} (got {runs}): the run index is folded into "
                           "the seed's key as 32 bits; split the study over several --seed values")
-    if not 0 <= seed < SEED_BOUND:
-        raise ConfigError(f"--seed must be an integer with 0 <= seed < 2**63 = {SEED_BOUND} (got {seed}); "
-                          "choose a seed in that range")
+    seed = check_seed(seed, "--seed")
     if controller not in ("smc", "sosmc", "both"):
         raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
     if uncertainty not in MC_UNCERTAINTIES:
