@@ -22,6 +22,7 @@ import pytest
 from typer.testing import CliRunner
 
 from sosmc.cli import app
+from sosmc.io import files
 from sosmc.errors import ConfigError, SosmcError
 from sosmc.studies.montecarlo import STUDY_FILE, chunk_path, make_spec, run_study
 from sosmc.studies.montecarlo import cluster as mc_cluster
@@ -164,14 +165,14 @@ def test_unwritable_out_found_before_any_work(tmp_path, monkeypatch):
 
     ro = tmp_path / "ro"
     ro.mkdir()
-    real = mc_study.tempfile.mkstemp
+    real = files.tempfile.TemporaryFile
 
     def read_only(*a, dir=None, **k):  # what a read-only file system (EROFS) answers, even to root
         if Path(dir).is_relative_to(ro):
             raise OSError(30, "Read-only file system")
         return real(*a, dir=dir, **k)
 
-    monkeypatch.setattr(mc_study.tempfile, "mkstemp", read_only)
+    monkeypatch.setattr(files.tempfile, "TemporaryFile", read_only)
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "3", "--t-final", "0.1", "--out", str(ro)])
     assert r.exit_code == 2 and "Read-only file system" in one_line(r.output)
     assert list(ro.iterdir()) == []

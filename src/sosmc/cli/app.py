@@ -20,6 +20,7 @@ from rich.table import Table
 
 from .._version import __version__
 from ..errors import SosmcError
+from ..io.files import write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
 
@@ -125,17 +126,6 @@ def user_errors(fn):
     return wrapper
 
 
-def _can_write_in(folder) -> bool:
-    """Whether a file can be created in ``folder`` (tried, not guessed from permission bits: root, ACLs, /proc)."""
-    import tempfile
-
-    try:
-        with tempfile.TemporaryFile(dir=folder, prefix=".sosmc-probe-"):
-            return True
-    except OSError:
-        return False
-
-
 def check_output_file(path, option: str = "--out") -> None:
     """Before any work: ``path`` is not a folder, its folder exists and can be written in."""
     from pathlib import Path
@@ -146,7 +136,7 @@ def check_output_file(path, option: str = "--out") -> None:
     parent = path.resolve().parent
     if not parent.is_dir():
         raise SosmcError(f"{option} '{path}': the folder '{path.parent}' does not exist; create it first")
-    if not _can_write_in(parent):
+    if write_problem(parent):
         raise SosmcError(f"{option} '{path}': cannot write in the folder '{path.parent}'; choose another "
                          "folder or fix its permissions")
 
@@ -163,7 +153,7 @@ def check_output_folder(path, option: str = "--out") -> None:
         existing = existing.parent
     if not existing.is_dir():
         raise SosmcError(f"{option} '{path}': '{existing}' is a file, so the folder cannot be made")
-    if not _can_write_in(existing):
+    if write_problem(existing):
         raise SosmcError(f"{option} '{path}': cannot write in '{existing}'; choose another folder or fix "
                          "its permissions")
 

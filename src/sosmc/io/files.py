@@ -27,3 +27,13 @@ def atomic_write(path: str | Path, writer) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_problem(folder: str | Path) -> str | None:
+    """Why no file can be created in ``folder`` (the system's reason), or None if one can: tried, not guessed
+    from permission bits (root, ACLs, read-only file systems, /proc)."""
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".sosmc-probe-"):
+            return None
+    except OSError as exc:
+        return exc.strerror or str(exc)

@@ -7,17 +7,15 @@ import contextlib
 import itertools
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable
 
 from ..._version import __version__
 from ...errors import ConfigError
-from ...io.files import atomic_write_text
+from ...io.files import atomic_write_text, write_problem
 from ...io.montecarlo_figures import write_figures
 from ...io.tables import write_parquet
 from ..extras import require
@@ -47,13 +45,15 @@ def _check_writable(out: Path) -> list[Path]:
                     if not p.exists():
                         p.mkdir()
                         made.append(p)
-            fd, probe = tempfile.mkstemp(prefix=".sosmc-write-test.", dir=folder)
-            os.close(fd)
-            os.unlink(probe)
         except OSError as exc:
             _remove_made(made)
             raise ConfigError(f"--out '{out}' is not writable ({exc.strerror or exc}); choose another --out or "
                               "fix its permissions (nothing was computed)") from None
+        why = write_problem(folder)
+        if why:
+            _remove_made(made)
+            raise ConfigError(f"--out '{out}' is not writable ({why}); choose another --out or fix its "
+                              "permissions (nothing was computed)")
     return made
 
 
