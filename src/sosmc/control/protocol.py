@@ -44,6 +44,8 @@ class Context(NamedTuple):
     t + j h of the controller's ``lookahead``; ``predict(ctrl, x, steps, h, ahead)`` runs the
     loop's own step on the *nominal* model under ``ctrl`` and returns the states at the
     ``steps + 1`` nodes and the reference x_d there (the receding costate's prediction).
+    ``current``: the NED current velocity (3, m/s) when the controller is told it (a scenario's
+    ``[current] known = true``, docs/realism.md), else ``None``.
     """
 
     k: Any
@@ -51,6 +53,7 @@ class Context(NamedTuple):
     rp: RefPoint
     ahead: Callable[[int], RefPoint] | None = None
     predict: Callable | None = None
+    current: Any = None
 
 
 class Controller(Protocol):

@@ -50,7 +50,7 @@ class SMC:
         return ()
 
     def output(self, veh, ctx: Context, x, state) -> Output:
-        p = smc_force(veh, self, x, ctx.rp)
+        p = smc_force(veh, self, x, ctx.rp, ctx.current)
         return Output(p.f, p.f1, p.f2, p.f3, p.sigma, jnp.zeros_like(x))
 
     def rate(self, veh, x, state, x_d):
@@ -105,16 +105,17 @@ def sliding_surface(veh: Vehicle, ctrl: SMC, x, rp: RefPoint):
     return ctrl.S1 @ (x[:n] - rp.nu) + ctrl.S2 @ _position_error(veh, ctrl, x[n:], rp)
 
 
-def smc_force(veh: Vehicle, ctrl: SMC, x, rp: RefPoint) -> SMCParts:
+def smc_force(veh: Vehicle, ctrl: SMC, x, rp: RefPoint, current=None) -> SMCParts:
     """f_SMC = f1 + f2 + f3 imposing sigma' = -F(sigma) on the nominal model (Eq. 16-19).
 
     f1 = A [S1 M^-1 (C nu + D nu + g) + S1 nu_d']   feed-forward       (Eq. 17)
     f2 = A S2 [eta_d' - J(eta) nu]                   stabilising        (Eq. 18)
     f3 = -A F(sigma)                                 switching          (Eq. 19)
-    with A = (S1 M^-1 B)^-1; ``ctrl`` must come from :func:`prepare`.
+    with A = (S1 M^-1 B)^-1; ``ctrl`` must come from :func:`prepare`. ``current``: a known NED current
+    (3, m/s), whose effect on C, D the feed-forward then includes (docs/realism.md).
     """
     n = veh.n_free
-    f1 = matvec(ctrl.K, forces(veh, x)) + matvec(ctrl.A, matvec(ctrl.S1, rp.nu_dot))
+    f1 = matvec(ctrl.K, forces(veh, x, v_c=current)) + matvec(ctrl.A, matvec(ctrl.S1, rp.nu_dot))
     eta_dot = eta_rate(veh, x)
     if ctrl.surface == "ned":
         err, err_dot = x[n:] - rp.eta, eta_dot - rp.eta_dot

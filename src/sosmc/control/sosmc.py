@@ -66,7 +66,7 @@ class SOSMC:
         return jnp.zeros_like(x0) if self.costate == "windowed" else ()
 
     def output(self, veh, ctx: Context, x, state) -> Output:
-        parts = smc_force(veh, self.smc, x, ctx.rp)
+        parts = smc_force(veh, self.smc, x, ctx.rp, ctx.current)
         if self.costate == "windowed":
             P = state
         elif self.costate == "receding":

@@ -10,8 +10,9 @@ import numpy as np
 from .._jax import jnp
 from ..errors import ConfigError
 from ..model.terms import DOF_NAMES, INPUT_NAMES
+from ..model.thrusters import WATER_DENSITY, Thrusters, configuration_matrix, momentum_power_coeff, prepare_thrusters
 from ..model.vehicle import Vehicle, validate_vehicle
-from .toml import Table, check_matrix, check_vector, read_toml
+from .toml import Table, check_matrix, check_number, check_vector, read_toml
 
 def preset_names() -> list[str]:
     """Names of the vehicle presets shipped with the package."""
@@ -21,17 +22,134 @@ def preset_names() -> list[str]:
 
 def load_vehicle(name_or_path: str | Path) -> Vehicle:
     """Load a vehicle preset by name (e.g. ``"auv150"``) or from a TOML file path, validated."""
+    return read_vehicle(name_or_path)[0]
+
+
+def load_thrusters(name_or_path: str | Path) -> Thrusters | None:
+    """The thruster layout and battery of a vehicle preset or file (``None`` if it has no ``[[thrusters]]``)."""
+    return read_vehicle(name_or_path)[1]
+
+
+def read_vehicle(name_or_path: str | Path) -> tuple[Vehicle, Thrusters | None]:
+    """A vehicle preset by name or a vehicle TOML file: the validated Vehicle and its thruster layout (or None)."""
     s = str(name_or_path)
     if s.endswith(".toml") or "/" in s or (s not in preset_names() and Path(s).is_file()):
-        data = read_toml(s, "vehicle")
-        return vehicle_from_dict(data, source=s)
+        return vehicle_and_thrusters(read_toml(s, "vehicle"), source=s)
     if s not in preset_names():
         raise ConfigError(
             f"unknown vehicle '{s}'; use one of {', '.join(preset_names())} or a path to a vehicle .toml file"
         )
     path = resources.files("sosmc") / "presets" / f"{s}.toml"
     with resources.as_file(path) as p:
-        return vehicle_from_dict(read_toml(p, "vehicle"), source=s)
+        return vehicle_and_thrusters(read_toml(p, "vehicle"), source=s)
+
+
+def vehicle_and_thrusters(data: dict, source: str = "vehicle") -> tuple[Vehicle, Thrusters | None]:
+    """Split a parsed vehicle file into the Vehicle and its ``[[thrusters]]`` / ``[power]`` (validated)."""
+    if not isinstance(data, dict):
+        raise ConfigError("a vehicle file must be a TOML document of tables")
+    body = {k: v for k, v in data.items() if k not in ("thrusters", "power")}
+    veh = vehicle_from_dict(body, source=source)
+    if "thrusters" not in data:
+        if "power" in data:
+            raise ConfigError("'power' is given but no '[[thrusters]]'; add the thruster layout or remove 'power'")
+        return veh, None
+    return veh, thrusters_from_list(data["thrusters"], data.get("power", {}), veh)
+
+
+THRUSTER_KEYS = ("name", "position", "direction", "forward", "reverse", "time_constant", "rate_limit", "diameter",
+                 "efficiency", "weight", "power_curve")
+
+
+def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
+    """The ``[[thrusters]]`` array of tables and the ``[power]`` table of a vehicle file (docs/realism.md)."""
+    if not isinstance(items, list) or not items or not all(isinstance(t, dict) for t in items):
+        raise ConfigError("'thrusters' must be an array of tables, one '[[thrusters]]' per thruster")
+    names, r, d, fwd, rev, tau, rate, diam, eff, weight, curves = ([] for _ in range(11))
+    for i, item in enumerate(items):
+        t = Table(item, f"thrusters[{i}]")
+        name = t.string("name", f"T{i + 1}")
+        if name in names:
+            raise ConfigError(f"'thrusters[{i}].name' = {name!r} is used twice; give each thruster its own name")
+        names.append(name)
+        r.append(t.vector("position", 3))
+        dd = t.vector("direction", 3)
+        norm = float(np.linalg.norm(dd))
+        if norm == 0:
+            raise ConfigError(f"'thrusters[{i}].direction' is the zero vector; give the direction the thruster pushes")
+        d.append(dd / norm)
+        fwd.append(t.number("forward", positive=True))
+        rev.append(t.number("reverse", positive=True))
+        tau.append(t.number("time_constant", positive=True))
+        rl = t.raw("rate_limit", None)
+        rate.append(np.inf if rl is None else check_number(rl, f"thrusters[{i}].rate_limit", positive=True))
+        diam.append(t.number("diameter", positive=True))
+        e = t.number("efficiency", positive=True)
+        if e > 1:
+            raise ConfigError(f"'thrusters[{i}].efficiency' = {e:g} must be in (0, 1]: the share of electrical "
+                              "power that becomes ideal (momentum-theory) propulsive power")
+        eff.append(e)
+        weight.append(t.number("weight", 1.0, positive=True))
+        curves.append(_power_curve(t, i, fwd[-1], rev[-1]))
+        t.finish()
+    pw = Table(power, "power")
+    hotel = pw.number("hotel", 0.0, nonnegative=True)
+    capacity = pw.number("battery", positive=True)
+    density = pw.number("water_density", WATER_DENSITY, positive=True)
+    pw.finish()
+
+    T = configuration_matrix(r, d)
+    Tr = T[list(veh.free), :]
+    if np.linalg.matrix_rank(Tr, tol=1e-9) < veh.n_free:
+        missing = _uncovered(Tr, veh)
+        raise ConfigError(f"the thrusters cannot push in every free DOF ({missing} left without authority); "
+                          "add or turn thrusters so that [d; r x d] spans the free DOFs")
+    for i, tc in enumerate(tau):
+        if tc < 1e-3:
+            raise ConfigError(f"'thrusters[{i}].time_constant' = {tc:g} s is below 1 ms; the lag needs dt well "
+                              "below it (use >= 1e-3 s, a few times the run's dt)")
+    K = max(len(c[0]) for c in curves)
+    ct = np.array([np.pad(c[0], (0, K - len(c[0])), mode="edge") for c in curves])
+    cp = np.array([np.pad(c[1], (0, K - len(c[1])), mode="edge") for c in curves])
+    a = lambda v: jnp.asarray(np.asarray(v, dtype=float))  # noqa: E731
+    thr = Thrusters(
+        T=a(T), forward=a(fwd), reverse=a(rev), time_constant=a(tau), rate_limit=a(rate), weight=a(weight),
+        power_coeff=a(momentum_power_coeff(diam, eff, density)), curve_thrust=a(ct), curve_power=a(cp),
+        tabulated=jnp.asarray([c[2] for c in curves]), hotel=a(hotel), capacity=a(capacity), names=tuple(names),
+        free=veh.free,
+    )
+    return prepare_thrusters(thr)
+
+
+def _power_curve(t: Table, i: int, fwd: float, rev: float):
+    """(thrust, power, tabulated) of a thruster's optional ``power_curve`` = [[thrust N, power W], ...]."""
+    raw = t.raw("power_curve", None)
+    if raw is None:
+        return np.array([-rev, fwd]), np.zeros(2), False
+    where = f"thrusters[{i}].power_curve"
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise ConfigError(f"'{where}' must be a list of at least 2 [thrust N, power W] pairs")
+    pts = np.stack([check_vector(p, f"{where}[{j}]", 2) for j, p in enumerate(raw)])
+    if np.any(np.diff(pts[:, 0]) <= 0):
+        raise ConfigError(f"'{where}': the thrusts must increase strictly from one pair to the next")
+    if np.any(pts[:, 1] < 0):
+        raise ConfigError(f"'{where}': a power must be >= 0 W")
+    if pts[0, 0] > -rev or pts[-1, 0] < fwd:
+        raise ConfigError(f"'{where}' must cover the thrust range [-reverse, forward] = [{-rev:g}, {fwd:g}] N "
+                          f"(it covers [{pts[0, 0]:g}, {pts[-1, 0]:g}] N)")
+    return pts[:, 0], pts[:, 1], True
+
+
+def _uncovered(Tr: np.ndarray, veh: Vehicle) -> str:
+    """The free DOFs outside the span of the thrusters' columns (for the error message)."""
+    out = []
+    for k, dof in enumerate(veh.free):
+        e = np.zeros(len(veh.free))
+        e[k] = 1.0
+        sol, *_ = np.linalg.lstsq(Tr, e, rcond=None)
+        if np.linalg.norm(Tr @ sol - e) > 1e-6:
+            out.append(DOF_NAMES[dof])
+    return ", ".join(out) or "a combination of DOFs"
 
 
 def _dof_index(name: str, where: str) -> int:

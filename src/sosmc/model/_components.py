@@ -262,12 +262,29 @@ class Terms(NamedTuple):
 
 
 def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: list, d_quad: list, W,
-                    smooth: bool = False):
+                    smooth: bool = False, nu_c: list | None = None):
     """M_c = M_RB(m, r_G, I_o) + M_A (6x6) and the force terms [C(nu) nu, D(nu) nu, g(eta)] (6-vectors)
-    of Eq. 1 for the given mass properties; the vehicle gives D_L, B_f and r_B."""
-    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(rigid_body_mass(m, r_G, I_o), M_A)]
-    return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth),
-               restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta)]
+    of Eq. 1 for the given mass properties; the vehicle gives D_L, B_f and r_B.
+
+    With a current ``nu_c`` (body frame, 6 components, docs/realism.md) the hydrodynamic terms act on the
+    relative velocity nu_r = nu - nu_c: C_RB(nu) nu + C_A(nu_r) nu_r - M_A nu_c' and D(nu_r) nu_r, where
+    nu_c' = [nu_c1 x omega; 0] is the rate of an NED-fixed current seen from the turning body.
+    """
+    M_RB = rigid_body_mass(m, r_G, I_o)
+    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
+    g = restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta)
+    if nu_c is None:
+        return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth), g]
+    nu_r = vsub(nu, nu_c)
+    nu_c_dot = cross(nu_c[:3], nu[3:]) + [0.0, 0.0, 0.0]
+    coriolis = vsub(vadd(coriolis_force(M_RB, nu), coriolis_force(M_A, nu_r)), matvec(M_A, nu_c_dot))
+    return M, [coriolis, damping_force(entries(veh.D_L), d_quad, nu_r, smooth), g]
+
+
+def body_current(eta: list, v_c) -> list:
+    """nu_c = [R(Theta)' v_c; 0]: an NED current velocity v_c (3) in body axes, as 6 components."""
+    R = rotation(eta)
+    return [dot([R[j][i] for j in range(3)], [v_c[j] for j in range(3)]) for i in range(3)] + [0.0, 0.0, 0.0]
 
 
 def reduced(veh, M: list, n: list) -> Terms:
@@ -276,11 +293,12 @@ def reduced(veh, M: list, n: list) -> Terms:
     return Terms([[M[i][j] for j in fr] for i in fr], [n[i] for i in fr])
 
 
-def nominal_terms(veh, nu: list, eta: list, smooth: bool = False) -> Terms:
-    """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1)."""
+def nominal_terms(veh, nu: list, eta: list, smooth: bool = False, nu_c: list | None = None) -> Terms:
+    """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1); in a current ``nu_c``
+    (body frame) the hydrodynamic terms of :func:`mass_and_forces`."""
     M, forces = mass_and_forces(veh, nu, eta, m=veh.mass, r_G=[veh.r_G[i] for i in range(3)],
                                 I_o=entries(veh.inertia, range(3), range(3)), M_A=entries(veh.M_A),
-                                d_quad=[veh.d_quad[i] for i in range(6)], W=veh.W, smooth=smooth)
+                                d_quad=[veh.d_quad[i] for i in range(6)], W=veh.W, smooth=smooth, nu_c=nu_c)
     return reduced(veh, M, [add(*terms) for terms in zip(*forces)])
 
 
@@ -290,9 +308,11 @@ def input_force(veh, f) -> list:
     return [dot([veh.B[i, j] for j in range(m)], [f[j] for j in range(m)]) for i in veh.free]
 
 
-def derivative(veh, terms: Terms, x, f):
-    """x' = [M^-1 (B f - n); J(eta) nu] on the free DOFs, as an array (2n, ...)."""
+def derivative(veh, terms: Terms, x, f, tau=None):
+    """x' = [M^-1 (B f - n); J(eta) nu] on the free DOFs, as an array (2n, ...); ``tau`` (6, full DOFs), when
+    given, is the generalized force applied instead of B f (the thrusters' delivered force)."""
     nf = veh.n_free
     nu, eta = full(veh, x[:nf]), full(veh, x[nf:])
-    nu_dot = solve_spd(terms.M, [sub(b, n) for b, n in zip(input_force(veh, f), terms.n)])
+    applied = input_force(veh, f) if tau is None else [tau[i] for i in veh.free]
+    nu_dot = solve_spd(terms.M, [sub(b, n) for b, n in zip(applied, terms.n)])
     return stack(nu_dot + free(veh, kinematics(eta, nu)), x[0])

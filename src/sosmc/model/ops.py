@@ -21,10 +21,13 @@ def dot(a, b):
     return C.dot(C.comps(a), C.comps(b))
 
 
-def forces(veh, x, smooth: bool = False):
-    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model on the free DOFs (Eq. 1); ``smooth``: D_mod."""
+def forces(veh, x, smooth: bool = False, v_c=None):
+    """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model on the free DOFs (Eq. 1); ``smooth``: D_mod;
+    ``v_c``: in an NED current (3, m/s), the hydrodynamic terms on the relative velocity (docs/realism.md)."""
     n = veh.n_free
-    return C.stack(C.nominal_terms(veh, C.full(veh, x[:n]), C.full(veh, x[n:]), smooth).n, x[0])
+    nu, eta = C.full(veh, x[:n]), C.full(veh, x[n:])
+    nu_c = None if v_c is None else C.body_current(eta, v_c)
+    return C.stack(C.nominal_terms(veh, nu, eta, smooth, nu_c).n, x[0])
 
 
 def eta_rate(veh, x):

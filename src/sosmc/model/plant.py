@@ -117,12 +117,13 @@ def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
     )
 
 
-def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Terms:
+def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list, nu_c: list | None = None) -> C.Terms:
     """M(t) and n(nu, eta, t) of the true plant (docs/uncertainty.md), in component form (:mod:`sosmc.model._components`).
 
     M_c = M_RB(m + dm e, r_G + dr_G e, I_o + dI e) + M_A + dM_A e; M = M_c + payload e;
     n = C_{M_c}(nu) nu + Delta C(nu) nu + (D_L + diag((d + dd) |nu|)) nu + g(W + dm e g0, r_G + dr_G e)
-    + the extra metacentric moment, with e = e(t).
+    + the extra metacentric moment, with e = e(t). In a current ``nu_c`` (body frame, 6 components) the
+    hydrodynamic terms act on nu - nu_c (:func:`sosmc.model._components.mass_and_forces`).
     """
     e = excitation(unc, t)
     m = veh.mass + unc.d_mass * e
@@ -132,7 +133,7 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Ter
     d_quad = [veh.d_quad[i] + unc.d_quad[i] for i in range(6)]
     W = veh.W + unc.d_mass * e * veh.g0
     M_c, (coriolis, damping, g_eta) = C.mass_and_forces(veh, nu, eta, m=m, r_G=r_G, I_o=I_o, M_A=M_A,
-                                                          d_quad=d_quad, W=W)
+                                                          d_quad=d_quad, W=W, nu_c=nu_c)
     sphi, sth, cth = C.sin(eta[3]), C.sin(eta[4]), C.cos(eta[4])
     extra = [0.0, 0.0, 0.0, C.mul(unc.d_restoring, cth, sphi), C.mul(unc.d_restoring, sth), 0.0]
     n = [C.add(*terms) for terms in zip(coriolis, coriolis_force_deviation(unc, nu), damping, g_eta, extra)]
@@ -140,16 +141,25 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list) -> C.Ter
     return C.reduced(veh, M, n)
 
 
-def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f):
-    """State derivative x' of the true plant (Eq. 1-2 with the deviations of ``unc``), free DOFs only."""
+def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f, *, v_c=None, tau=None):
+    """State derivative x' of the true plant (Eq. 1-2 with the deviations of ``unc``), free DOFs only.
+
+    ``v_c`` (3, m/s): an NED current (docs/realism.md); ``tau`` (6): the generalized force the thrusters
+    deliver, applied instead of B f.
+    """
     nf = veh.n_free
-    return C.derivative(veh, plant_terms(veh, unc, t, C.full(veh, x[:nf]), C.full(veh, x[nf:])), x, f)
+    nu, eta = C.full(veh, x[:nf]), C.full(veh, x[nf:])
+    nu_c = None if v_c is None else C.body_current(eta, v_c)
+    return C.derivative(veh, plant_terms(veh, unc, t, nu, eta, nu_c), x, f, tau)
 
 
-def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False):
-    """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only."""
+def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False, v_c=None):
+    """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only; ``v_c``: in a
+    known NED current."""
     nf = veh.n_free
-    return C.derivative(veh, C.nominal_terms(veh, C.full(veh, x[:nf]), C.full(veh, x[nf:]), smooth), x, f)
+    nu, eta = C.full(veh, x[:nf]), C.full(veh, x[nf:])
+    nu_c = None if v_c is None else C.body_current(eta, v_c)
+    return C.derivative(veh, C.nominal_terms(veh, nu, eta, smooth, nu_c), x, f)
 
 
 

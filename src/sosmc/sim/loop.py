@@ -24,6 +24,9 @@ from ..model.ops import dot, matvec
 from ..model.plant import Uncertainty, nominal_derivative, plant_derivative
 from ..model.reference import Reference, reference_point
 from ..model.vehicle import Vehicle
+from ..model.thrusters import delivered_force, endurance_hours, power, thrust_rate
+from . import conditions as env_
+from .conditions import Conditions
 from .feedforward import NUMERICS, Derivatives, Numerics, derivative_point, store
 from .integrators import ODE5_C, ode5, rk4
 from .metrics import tracking_errors
@@ -44,6 +47,8 @@ class Accumulators(NamedTuple):
     x_sum: jax.Array
     effort_late: jax.Array   # sum f'f h over the samples with t >= effort_cut (the saving after the start-up)
     effort_peak: jax.Array   # the largest single sample f'f h
+    energy: Any = ()         # conditions with thrusters: the thrusters' electrical energy (J)
+    saturated: Any = ()      # conditions with thrusters: the time (s) the demand exceeded the thrust limits
 
 
 class Carry(NamedTuple):
@@ -54,6 +59,7 @@ class Carry(NamedTuple):
     failed: jax.Array
     fail_step: jax.Array
     blocks: Any         # the Derivative blocks' stored samples (feed-forward "derivative"), else ()
+    env: Any = ()       # the conditions' state (sim.conditions.EnvState), else ()
 
 
 class Outcome(NamedTuple):
@@ -133,7 +139,8 @@ def numerics_of(numerics) -> Numerics:
                                    "numerics", "effort_cut"))
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
-                record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0) -> Outcome:
+                record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,
+                conditions: Conditions | None = None) -> Outcome:
     """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
     ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
@@ -144,6 +151,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     With ``record`` the pre-step state, reference, forces, costate and the cumulative effort
     are returned every ``record_every`` steps (plus the final instant); the metrics are always
     accumulated in the loop (``effort_late``: the effort of the samples with t >= ``effort_cut``).
+    ``conditions``: thrusters, current and sensors (:mod:`sosmc.sim.conditions`, docs/realism.md; held
+    control only); ``None`` is the paper's ideal loop, unchanged.
     """
     num = numerics_of(numerics)
     if num.integrator not in ("rk4", "ode5"):
@@ -152,6 +161,9 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         raise ConfigError("a held control (hold = true) runs with rk4 and the exact feed-forward only")
     if not num.hold and control_every != 1:
         raise ConfigError("a controller evaluated at every stage has no control_dt; use control_every = 1")
+    cond = conditions
+    if cond is not None and not num.hold:
+        raise ConfigError("thrusters, a current or sensors run with numerics 'exact' (a held control) only")
     n = veh.n_free
     m = veh.B.shape[1]
     h = dt
@@ -181,15 +193,49 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
         xd_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
 
-    def context(k):
+    def context(k, current=None):
         t = k * h
         if stride and precompute_reference:
             ahead = lambda j: rp_at(k + j * stride)  # noqa: E731
         else:
             ahead = lambda j: reference_point(veh, ref, t + j * look_h)  # noqa: E731
-        return Context(k, t, rp_at(k), ahead, partial(predict, veh))
+        return Context(k, t, rp_at(k), ahead, partial(predict, veh), current)
 
     rhs = lambda tt, y, f: plant_derivative(veh, unc, tt, y, f)  # noqa: E731
+
+    def realistic(carry: Carry, k):
+        """A held control under the conditions (docs/realism.md): the controller sees the measurement, the plant
+        the current and, with thrusters, the force they deliver; RK4 on plant, controller state, thrusts, energy."""
+        x, s, env = carry.x, carry.state, carry.env
+        meas, meas_next = env_.measure(cond, env, x, k)
+        v_c = env_.current_now(cond, env)
+        ctx = context(k, v_c if cond.current is not None and cond.current.known else None)
+        rp, t = ctx.rp, ctx.t
+        if control_every == 1:
+            u = ctrl.output(veh, ctx, meas, s)
+        else:
+            u = jax.lax.cond(k % control_every == 0, lambda: ctrl.output(veh, ctx, meas, s), lambda: carry.u)
+        thr, lagged, sensed = cond.thrusters, cond.lagged, cond.sensors is not None
+        demand, saturated = env_.thrust_demand(veh, thr, u.f, lagged) if thr is not None else ((), ())
+
+        def rates(z, args):
+            (xx, ss, uu, _), (tt, xdd) = z, args
+            tau = delivered_force(thr, uu) if lagged else None
+            return (plant_derivative(veh, unc, tt, xx, u.f, v_c=v_c, tau=tau),
+                    ctrl.rate(veh, meas if sensed else xx, ss, xdd) if has_rate else ss,
+                    thrust_rate(thr, uu, demand) if lagged else (),
+                    jnp.sum(power(thr, uu)) if lagged else ())
+
+        x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else ((), (), ())
+        z0 = (x, s, env.thrust, jnp.asarray(0.0) if lagged else ())
+        x_next, s_next, u_next, energy = rk4(rates, z0, h, tuple(zip((t, t + 0.5 * h, t + h), x_d)))
+        if lagged:
+            u_next = jnp.clip(u_next, -thr.reverse, thr.forward)  # RK4 may overshoot a limit by rounding
+        elif thr is not None:
+            energy = jnp.sum(power(thr, demand)) * h  # the unlimited demand, held over the step
+        env_next = env_.EnvState(meas_next, u_next, env_.next_deviation(cond, env, k, h))
+        side = dict(thrust=env.thrust if lagged else demand, energy=energy, saturated=saturated, v_c=v_c, meas=meas)
+        return rp, u, x_next, s_next, carry.blocks, env_next, side
 
     def held(carry: Carry, k):
         """docs/numerics.md: the control at the start of the step, held over it; RK4 on the plant and controller state."""
@@ -235,7 +281,11 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
 
     def step(carry: Carry, k):
         x, s = carry.x, carry.state
-        rp, u, x_next, s_next, blocks = (held if num.hold else every_stage)(carry, k)
+        if cond is None:
+            rp, u, x_next, s_next, blocks = (held if num.hold else every_stage)(carry, k)
+            env_next, side = (), {}
+        else:
+            rp, u, x_next, s_next, blocks, env_next, side = realistic(carry, k)
         f = u.f
         s_next = ctrl.update(veh, s_next, k + 1, h)
         frozen = k >= n_steps  # the extra steps after the end only record the final instant
@@ -246,16 +296,23 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         x_next = jnp.where(hold, x, x_next)
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), s, s_next)
         blocks = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), carry.blocks, blocks)
+        env_next = jax.tree_util.tree_map(lambda a, b: jnp.where(hold, a, b), carry.env, env_next)
         e_path, e_yaw, e_x = tracking_errors(veh, x, rp)
         a = carry.acc
         live = ((~carry.failed) & (~frozen)).astype(float)
         # a held force counts over its step; logged samples (every stage) count at t = 0, h, ..., N h
         sampled = live if num.hold else ((~carry.failed) & (k <= n_steps)).astype(float)
         ff = dot(f, f) * h
+        if cond is not None and cond.lagged:  # the work of the force the thrusters deliver
+            tau = delivered_force(cond.thrusters, side["thrust"])
+            power_mech = jnp.abs(sum(tau[d] * x[i] for i, d in enumerate(veh.free)))
+        else:
+            power_mech = jnp.abs(dot(f, matvec(veh.B_r.T, x[:n])))
+        metered = cond is not None and cond.thrusters is not None
         acc = Accumulators(
             effort=a.effort + sampled * ff,
             effort_input=a.effort_input + sampled * f * f * h,
-            work=a.work + live * jnp.abs(dot(f, matvec(veh.B_r.T, x[:n]))) * h,
+            work=a.work + live * power_mech * h,
             path_sum=a.path_sum + live * e_path,
             path_max=jnp.maximum(a.path_max, live * e_path),
             yaw_sum=a.yaw_sum + live * e_yaw,
@@ -263,18 +320,27 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
             x_sum=a.x_sum + live * e_x,
             effort_late=a.effort_late + sampled * (k * h >= effort_cut - 1e-9 * h) * ff,
             effort_peak=jnp.maximum(a.effort_peak, sampled * ff),
+            energy=a.energy + live * side["energy"] if metered else (),
+            saturated=a.saturated + live * side["saturated"] * h if metered else (),
         )
-        new = Carry(x_next, s_next, u, acc, failed, jnp.where(newly, k + 1, carry.fail_step), blocks)
+        new = Carry(x_next, s_next, u, acc, failed, jnp.where(newly, k + 1, carry.fail_step), blocks, env_next)
         rec = None
         if record:
             rec = dict(x=x, eta_d=rp.eta, nu_d=rp.nu, f=f, f1=u.f1, f2=u.f2, f3=u.f3, sigma=u.sigma, P=u.P,
                        effort_cum=a.effort)
+            if metered:
+                rec.update(thrust=side["thrust"], power=power(cond.thrusters, side["thrust"]))
+            if cond is not None and cond.current is not None:
+                rec.update(current=side["v_c"])
+            if cond is not None and cond.sensors is not None:
+                rec.update(measured=side["meas"])
         return new, rec
 
     z = jnp.asarray(0.0)
-    acc0 = Accumulators(z, jnp.zeros(m), z, z, z, z, z, z, z, z)
+    metered = cond is not None and cond.thrusters is not None
+    acc0 = Accumulators(z, jnp.zeros(m), z, z, z, z, z, z, z, z, z if metered else (), z if metered else ())
     u0 = Output(jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(n), jnp.zeros(2 * n))
-    carry0 = Carry(x0, state0, u0, acc0, jnp.asarray(False), jnp.asarray(-1), blocks0)
+    carry0 = Carry(x0, state0, u0, acc0, jnp.asarray(False), jnp.asarray(-1), blocks0, env_.initial_state(cond, x0))
     # With records, the loop runs record_every "frozen" steps past the end (state, controller state and
     # metrics held): the first of them records the final instant, so the control law is compiled only once.
     steps = jnp.arange(n_steps + extra)
@@ -310,6 +376,16 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         effort_late=jnp.where(bad, nan, a.effort_late),
         effort_peak=jnp.where(bad, nan, a.effort_peak),
     )
+    if metered:
+        thr = cond.thrusters
+        duration = N * h
+        total = a.energy + thr.hotel * duration  # J
+        metrics.update(
+            thruster_energy_Wh=jnp.where(bad, nan, a.energy / 3600.0),
+            energy_Wh=jnp.where(bad, nan, total / 3600.0),
+            endurance_h=jnp.where(bad, nan, endurance_hours(thr, total / 3600.0, duration)),
+            saturated_share=jnp.where(bad, nan, a.saturated / duration),
+        )
     return Outcome(carry.x, metrics, carry.failed, carry.fail_step, records if record else None)
 
 
