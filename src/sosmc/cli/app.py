@@ -159,15 +159,16 @@ def check_output_folder(path, option: str = "--out") -> None:
 
 
 def metrics_table(title: str, columns: dict[str, dict]) -> Table:
-    from ..sim.metrics import METRICS
+    from ..sim.metrics import ENERGY_METRICS, METRICS
 
     table = Table(title=title)
     table.add_column("metric")
     table.add_column("unit")
     for name in columns:
         table.add_column(name, justify="right")
-    for key, (unit, _) in METRICS.items():
-        table.add_row(key, unit, *(f"{m[key]:.5g}" for m in columns.values()))
+    for key, (unit, _) in {**METRICS, **ENERGY_METRICS}.items():
+        if all(key in m for m in columns.values()):
+            table.add_row(key, unit, *(f"{m[key]:.5g}" for m in columns.values()))
     return table
 
 

@@ -44,8 +44,13 @@ def run(
     numerics: Optional[str] = typer.Option(None, "--numerics", help="exact (RK4, exact feed-forward) | authors "
                                            "(the authors' Simulink numerics: ode5 at 0.1 s unless --dt, Derivative "
                                            "blocks); default: the scenario's, exact"),
+    actuation: Optional[str] = typer.Option(None, "--actuation", help="ideal (B f, the paper's) | thrusters (the "
+                                            "vehicle's [[thrusters]]: allocation, saturation, lag); default: the "
+                                            "scenario's"),
 ) -> None:
-    """Simulate one scenario, print its metrics and optionally write the time series (netCDF)."""
+    """Simulate one scenario, print its metrics and optionally write the time series (netCDF).
+
+    The scenario's [current] and [sensors] tables, if any, apply (docs/realism.md)."""
     from ..io.scenarios import load_scenario
 
     for value, name in ((dt, "--dt"), (t_final, "--t-final")):
@@ -65,7 +70,7 @@ def run(
     elif record_every != 1:
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
-             record=out is not None, record_every=record_every, numerics=numerics)
+             record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation)
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         r = execute(p)
     label = controller.upper() + (f" ({r.costate})" if r.costate else "")

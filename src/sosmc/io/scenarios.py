@@ -24,10 +24,12 @@ from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_refe
 from ..model.vehicle import Vehicle
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import THETA_LIMIT_DEG, check_multiple, check_steps
+from ..model.thrusters import Thrusters
+from .conditions import CurrentSpec, SensorSpec, actuation_of, build_conditions, current_from_table, sensors_from_table
 from .files import atomic_write_text
-from .toml import Table, diagonal_or_matrix, read_toml
+from .toml import SEED_LIMIT, Table, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
 from .uncertainty import named_uncertainty
-from .vehicles import load_vehicle
+from .vehicles import read_vehicle
 
 PAPER_SCENARIOS = ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20")
 
@@ -70,6 +72,10 @@ class Scenario:
     numerics: str = "exact"
     paper: dict = dataclasses.field(default_factory=dict)
     source: str = ""
+    thrusters: Thrusters | None = None   # the vehicle file's layout and battery (docs/realism.md)
+    actuation: str = "ideal"             # ideal (B f, the paper's) | thrusters
+    current: CurrentSpec | None = None   # [current]
+    sensors: SensorSpec | None = None    # [sensors]
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -88,6 +94,11 @@ class Scenario:
             eta = np.array([*self.position0, *np.radians(self.attitude0_deg)])
         nu = np.asarray(self.nu0)
         return jnp.concatenate([veh.reduce(jnp.asarray(nu)), veh.reduce(jnp.asarray(eta))])
+
+    def conditions(self, **options):
+        """The run's :class:`~sosmc.sim.conditions.Conditions` (None: the paper's ideal loop); options as for
+        :func:`sosmc.io.conditions.build_conditions`."""
+        return build_conditions(self, **options)
 
     @property
     def n_steps(self) -> int:
@@ -137,6 +148,8 @@ class Scenario:
             d["control_dt"] = self.control_dt
         if self.numerics != "exact":
             d["numerics"] = self.numerics
+        if self.actuation != "ideal":
+            d["actuation"] = self.actuation
         unc: dict[str, Any] = {"kind": self.uncertainty}
         if self.uncertainty == "random":
             unc["seed"] = self.seed
@@ -157,6 +170,10 @@ class Scenario:
             "costate": g.costate, "window": g.window, "horizon": g.horizon, "prediction_dt": g.prediction_dt,
             "surface": g.surface,
         }
+        if self.current is not None:
+            d["current"] = self.current.to_dict()
+        if self.sensors is not None:
+            d["sensors"] = self.sensors.to_dict()
         if self.paper:
             d["paper"] = dict(self.paper)
         return d
@@ -210,7 +227,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     veh_path = vehicle_spec
     if base is not None and (vehicle_spec.endswith(".toml") or "/" in vehicle_spec):
         veh_path = str((base / vehicle_spec)) if not Path(vehicle_spec).is_absolute() else vehicle_spec
-    vehicle = load_vehicle(veh_path)
+    vehicle, thrusters = read_vehicle(veh_path)
     t_final = top.number("t_final", positive=True)
     dt = top.number("dt", 0.01, positive=True)
     control_dt = top.raw("control_dt", None)
@@ -220,6 +237,11 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     check_multiple(t_final, dt, "t_final")
     check_steps(t_final, dt)
     numerics = top.string("numerics", "exact", choices=tuple(NUMERICS))
+    actuation = actuation_of(top.string("actuation", "ideal"), thrusters, vehicle_spec)
+    current = current_from_table(top.table("current")) if top.has("current") else None
+    sensors = sensors_from_table(top.table("sensors"), vehicle, dt) if top.has("sensors") else None
+    if numerics != "exact" and (actuation != "ideal" or current is not None or sensors is not None):
+        raise ConfigError("thrusters, '[current]' and '[sensors]' need numerics = \"exact\" (a held control)")
 
     ut = top.table("uncertainty")
     unc_kind = ut.string("kind", "reference", choices=UNCERTAINTY_KINDS)
@@ -259,24 +281,12 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
+        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     return scn
 
 
-def check_seed(value, name: str = "seed") -> int:
-    """A seed of the random plant: a whole number 0 <= seed < 2**63 (jax.random.PRNGKey takes an int64)."""
-    if isinstance(value, float) and value.is_integer() and abs(value) < 2.0**53:
-        value = int(value)
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"'{name}' must be a whole number 0 <= seed < 2**63 (got {value!r})")
-    if not 0 <= value < SEED_LIMIT:
-        raise ConfigError(f"'{name}' = {value} is out of range: a seed must be 0 <= seed < 2**63 "
-                          "(= 9223372036854775808, the int64 key of jax.random)")
-    return value
-
-
-SEED_LIMIT = 2**63
 
 
 def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:

@@ -147,3 +147,19 @@ def diagonal_or_matrix(table: Table, key: str, n: int, default: Any = ...) -> np
     if isinstance(value, (list, tuple)) and value and isinstance(value[0], (list, tuple)):
         return check_matrix(value, name, (n, n))
     return np.diag(check_vector(value, name, n))
+
+
+def check_seed(value, name: str = "seed") -> int:
+    """A seed of the random plant: a whole number 0 <= seed < 2**63 (jax.random.PRNGKey takes an int64)."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2.0**53:
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"'{name}' must be a whole number 0 <= seed < 2**63 (got {value!r})")
+    if not 0 <= value < SEED_LIMIT:
+        raise ConfigError(f"'{name}' = {value} is out of range: a seed must be 0 <= seed < 2**63 "
+                          "(= 9223372036854775808, the int64 key of jax.random)")
+    return value
+
+
+
+SEED_LIMIT = 2**63

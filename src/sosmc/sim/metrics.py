@@ -25,6 +25,13 @@ METRICS = {
     "yaw_error_avg_deg": ("deg", "time-average yaw error"),
     "mechanical_work_J": ("J", "mechanical work: integral of |f' B' nu| dt"),
 }
+# with a thruster layout (docs/realism.md): the electrical side, in the loop's metrics only then
+ENERGY_METRICS = {
+    "thruster_energy_Wh": ("Wh", "electrical energy of the thrusters"),
+    "energy_Wh": ("Wh", "electrical energy of the thrusters and the hotel load"),
+    "endurance_h": ("h", "hours the battery lasts at this run's mean electrical power"),
+    "saturated_share": ("1", "share of the time the demanded force exceeded the thrust limits"),
+}
 
 
 def effort_improvement(effort_smc: float, effort_sosmc: float) -> float:
@@ -33,8 +40,8 @@ def effort_improvement(effort_smc: float, effort_sosmc: float) -> float:
 
 
 def scalar_metrics(metrics: dict) -> dict[str, float]:
-    """The scalar metrics of one run as plain floats, in the order of ``METRICS``."""
-    return {k: float(np.asarray(metrics[k])) for k in METRICS}
+    """The scalar metrics of one run as plain floats, in the order of ``METRICS`` (then ``ENERGY_METRICS``)."""
+    return {k: float(np.asarray(metrics[k])) for k in (*METRICS, *ENERGY_METRICS) if k in metrics}
 
 
 def trapezoid_mean(y, t=None) -> float:

@@ -10,6 +10,7 @@ import numpy as np
 
 from .._jax import jax, jnp
 from ..errors import ConfigError, DivergenceError, SosmcError
+from ..io.conditions import actuation_of
 from ..io.scenarios import check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import Outcome, check_multiple, check_steps, closed_loop, divergence_message
@@ -69,7 +70,8 @@ class Plan(NamedTuple):
 
 def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
          seed: int | None = None, dt: float | None = None, t_final: float | None = None,
-         record: bool = True, record_every: int = 1, numerics: str | None = None) -> Plan:
+         record: bool = True, record_every: int = 1, numerics: str | None = None,
+         actuation: str | None = None) -> Plan:
     """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
 
     scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -107,8 +109,13 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
+    if actuation is not None:
+        scn = scn.replace(actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
+    conditions = scn.conditions()
+    if conditions is not None and scn.numerics != "exact":
+        raise ConfigError("thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a held control) only")
     kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record,
-                  numerics=scn.numerics)
+                  numerics=scn.numerics, conditions=conditions)
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
 
 
@@ -216,8 +223,9 @@ def simulate(scenario, controller: str = "sosmc", **options) -> Run:
     """Simulate a scenario (a :class:`~sosmc.io.scenarios.Scenario` or its name/path) with SMC or SOSMC.
 
     Options: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
-    with ``seed``), ``dt`` and ``t_final`` (s), ``record`` (keep the time series, default True)
-    and ``record_every``. Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
+    with ``seed``), ``dt`` and ``t_final`` (s), ``record`` (keep the time series, default True),
+    ``record_every`` and ``actuation`` (ideal|thrusters, default the scenario's; its ``[current]`` and
+    ``[sensors]`` apply too, docs/realism.md). Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
     non-finite or |theta| reaches 89 deg.
     """
     return execute(plan(scenario, controller, **options))

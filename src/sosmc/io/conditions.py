@@ -1,0 +1,136 @@
+"""A scenario's realism tables: ``actuation``, ``[current]`` and ``[sensors]`` (docs/realism.md), validated.
+
+The specs keep the values as a user writes them (degrees, seeds) so a scenario writes back unchanged;
+:meth:`CurrentSpec.build` and :meth:`SensorSpec.build` make the loop's pytrees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .._jax import jax, jnp
+from ..errors import ConfigError
+from ..model.current import Current
+from ..sim.conditions import ACTUATION, Conditions, Sensors
+from ..sim.loop import check_multiple
+from .toml import Table, check_seed
+
+
+@dataclasses.dataclass(frozen=True)
+class CurrentSpec:
+    """``[current]``: constant NED ``velocity`` (m/s) plus Gauss-Markov speed (``speed_sigma`` m/s, ``speed_tau`` s)
+    and direction (``direction_sigma_deg``, ``direction_tau`` s) deviations; ``known``; ``seed``."""
+
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    speed_sigma: float = 0.0
+    speed_tau: float = 300.0
+    direction_sigma_deg: float = 0.0
+    direction_tau: float = 300.0
+    known: bool = False
+    seed: int = 0
+
+    def build(self, seed: int | None = None, key=None) -> Current:
+        """The loop's :class:`~sosmc.model.current.Current` (``key`` or ``PRNGKey(seed)`` for its random walk)."""
+        if key is None:
+            key = jax.random.PRNGKey(self.seed if seed is None else seed)
+        a = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+        return Current(a(self.velocity), a(self.speed_tau), a(self.speed_sigma), a(self.direction_tau),
+                       a(np.radians(self.direction_sigma_deg)), key, self.known)
+
+    def to_dict(self) -> dict:
+        return {"velocity": list(self.velocity), "speed_sigma": self.speed_sigma, "speed_tau": self.speed_tau,
+                "direction_sigma_deg": self.direction_sigma_deg, "direction_tau": self.direction_tau,
+                "known": self.known, "seed": self.seed}
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorSpec:
+    """``[sensors]``: sample period ``dt`` (s) and the noise standard deviations ``velocity_sigma`` (u v w in m/s,
+    p q r in deg/s) and ``pose_sigma`` (x y z in m, phi theta psi in deg); ``seed``."""
+
+    dt: float = 0.1
+    velocity_sigma: tuple[float, ...] = (0.0,) * 6
+    pose_sigma: tuple[float, ...] = (0.0,) * 6
+    seed: int = 0
+
+    def sigma(self, veh) -> np.ndarray:
+        """The standard deviations of the free-DOF state [nu; eta] in SI units (rad, rad/s)."""
+        vel = np.array(self.velocity_sigma, dtype=float)
+        pose = np.array(self.pose_sigma, dtype=float)
+        vel[3:], pose[3:] = np.radians(vel[3:]), np.radians(pose[3:])
+        free = list(veh.free)
+        return np.concatenate([vel[free], pose[free]])
+
+    def build(self, veh, dt: float, seed: int | None = None, key=None) -> Sensors:
+        """The loop's :class:`~sosmc.sim.conditions.Sensors` for a run of step ``dt``."""
+        check_multiple(self.dt, dt, "sensors.dt")
+        if key is None:
+            key = jax.random.PRNGKey(self.seed if seed is None else seed)
+        return Sensors(jnp.asarray(self.sigma(veh)), key, int(round(self.dt / dt)))
+
+    def to_dict(self) -> dict:
+        return {"dt": self.dt, "velocity_sigma": list(self.velocity_sigma), "pose_sigma": list(self.pose_sigma),
+                "seed": self.seed}
+
+
+def current_from_table(t: Table) -> CurrentSpec:
+    w = t._name
+    velocity = tuple(t.vector("velocity", 3, [0.0, 0.0, 0.0]))
+    speed_sigma = t.number("speed_sigma", 0.0, nonnegative=True)
+    speed_tau = t.number("speed_tau", 300.0, positive=True)
+    direction_sigma = t.number("direction_sigma_deg", 0.0, nonnegative=True)
+    direction_tau = t.number("direction_tau", 300.0, positive=True)
+    known = t.raw("known", False)
+    if not isinstance(known, bool):
+        raise ConfigError(f"'{w('known')}' must be true or false (got {known!r})")
+    seed = check_seed(t.raw("seed", 0), w("seed"))
+    t.finish()
+    if max(abs(v) for v in velocity) + 3 * speed_sigma > 5.0:
+        raise ConfigError(f"'{w('velocity')}' = {list(velocity)} m/s with speed_sigma = {speed_sigma:g} m/s reaches "
+                          "beyond 5 m/s (10 knots), more than an AUV of this class can hold against; give the "
+                          "current in m/s")
+    if direction_sigma > 180:
+        raise ConfigError(f"'{w('direction_sigma_deg')}' = {direction_sigma:g} deg must be <= 180 deg")
+    return CurrentSpec(velocity, speed_sigma, speed_tau, direction_sigma, direction_tau, known, seed)
+
+
+def sensors_from_table(t: Table, veh, dt: float) -> SensorSpec:
+    w = t._name
+    sample = t.number("dt", dt, positive=True)
+    check_multiple(sample, dt, w("dt"))
+    vel = tuple(t.vector("velocity_sigma", 6, [0.0] * 6, nonnegative=True))
+    pose = tuple(t.vector("pose_sigma", 6, [0.0] * 6, nonnegative=True))
+    seed = check_seed(t.raw("seed", 0), w("seed"))
+    t.finish()
+    if max(pose[3:]) >= 45:
+        raise ConfigError(f"'{w('pose_sigma')}' = {list(pose)}: an attitude noise of 45 deg or more is not a sensor; "
+                          "give the angles' standard deviations in degrees")
+    return SensorSpec(sample, vel, pose, seed)
+
+
+def actuation_of(value, thrusters, vehicle_spec: str) -> str:
+    if value not in ACTUATION:
+        raise ConfigError(f"'actuation' = {value!r} is unknown; choose one of {', '.join(ACTUATION)}")
+    if value == "thrusters" and thrusters is None:
+        raise ConfigError(f"'actuation' = \"thrusters\" but vehicle '{vehicle_spec}' has no '[[thrusters]]'; add a "
+                          "thruster layout to the vehicle file (see the auv150 preset) or use actuation = \"ideal\"")
+    return value
+
+
+def build_conditions(scn, *, actuation: str | None = None, current: bool = True, sensors: bool = True,
+                     meter: bool = False, current_key=None, sensor_key=None) -> Conditions | None:
+    """The :class:`~sosmc.sim.conditions.Conditions` of a scenario, or ``None`` for the paper's ideal loop.
+
+    ``actuation`` overrides the scenario's; ``current`` / ``sensors`` False leave them out; ``meter``
+    keeps the thruster layout under ideal actuation to count the electrical energy; the keys replace
+    the seeds' (a study's per-run streams).
+    """
+    act = actuation_of(actuation or scn.actuation, scn.thrusters, scn.vehicle_spec)
+    cur = scn.current.build(key=current_key) if current and scn.current is not None else None
+    sen = scn.sensors.build(scn.vehicle, scn.dt, key=sensor_key) if sensors and scn.sensors is not None else None
+    thr = scn.thrusters if (act == "thrusters" or meter or cur is not None or sen is not None) else None
+    if act == "ideal" and cur is None and sen is None and not meter:
+        return None
+    return Conditions(thrusters=thr, current=cur, sensors=sen, actuation=act)
