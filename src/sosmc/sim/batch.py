@@ -3,9 +3,10 @@
 
 The runs may differ in the plant (an :class:`~sosmc.model.plant.Uncertainty` per run), the
 initial state, the gains (``lam``, ``delta``, ``gamma``, ``S1``, ``S2`` and the rest of the
-:class:`~sosmc.control.Controller` arrays) or the reference parameters (lane width,
-spacing, depth, speeds). Each of the four inputs is either shared by every run or carries
-a leading batch axis on every array leaf (name it in ``batched``).
+:class:`~sosmc.control.Controller` arrays), the reference parameters (lane width,
+spacing, depth, speeds) or the realism conditions (``cond``: e.g. one current and sensor-noise
+stream per run, :func:`with_streams`). Each of the five inputs is either shared by every run or
+carries a leading batch axis on every array leaf (name it in ``batched``).
 
 Large batches run in chunks of one fixed size (the last one padded), so a single
 compiled function serves every chunk; the chunk size follows a memory budget. Two
@@ -15,6 +16,7 @@ independent of the run length) and ``"trajectory"`` (every ``record_every``-th s
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, Iterable, NamedTuple, Sequence
 
@@ -27,10 +29,11 @@ from ..control.smc import prepare
 from ..errors import ConfigError
 from ..model.plant import Uncertainty, with_common_pattern
 from ..model.reference import Reference
-from .loop import closed_loop
 from ..model.vehicle import Vehicle
+from .conditions import Conditions
+from .loop import closed_loop
 
-INPUTS = ("unc", "ref", "ctrl", "x0")
+INPUTS = ("unc", "ref", "ctrl", "x0", "cond")
 MODES = ("metrics", "trajectory")
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk
 MAX_CHUNK = 4096
@@ -97,6 +100,21 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
     return jax.vmap(lambda c: prepare(veh, c))(raw)
 
 
+def with_streams(cond: Conditions, keys) -> Conditions:
+    """Batched conditions: ``cond`` with run i's current and sensor noise drawn from ``keys[i]`` (B x 2 raw keys,
+    e.g. ``jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))``); the rest is broadcast."""
+    keys = jnp.asarray(keys)
+    B = keys.shape[0]
+    tile = lambda tree: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), tree)  # noqa: E731
+    out = tile(cond)
+    if cond.current is not None:
+        out = out.replace(current=out.current.replace(key=jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)))
+    if cond.sensors is not None:
+        out = out.replace(sensors=dataclasses.replace(out.sensors,
+                                                      key=jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)))
+    return out
+
+
 def with_reference_params(ref: Reference, params) -> Reference:
     """A batched reference: ``ref`` with per-run ``params`` (B, 3), e.g. lawn-mower [W, S, depth] (docs/scenarios.md)."""
     p = jnp.asarray(params, dtype=float)
@@ -112,10 +130,10 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
     """One jitted ``vmap`` of the closed loop per configuration; JAX caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS)
 
-    def one(veh, unc, ref, ctrl, x0):
+    def one(veh, unc, ref, ctrl, x0, cond):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
-                          numerics=numerics)
+                          numerics=numerics, conditions=cond)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
     return jax.jit(jax.vmap(one, in_axes=(None,) + axes))
@@ -159,11 +177,13 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    batched: Iterable[str] = ("unc",), mode: str = "metrics", record_every: int = 1,
                    control_every: int = 1, chunk_size: int | None = None,
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
-                   on_chunk: Callable[[int, int], None] | None = None, numerics="exact") -> BatchResult:
+                   on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
+                   conditions: Conditions | None = None) -> BatchResult:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
-    ``x0``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`). Runs are
+    ``x0``, ``cond``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`;
+    ``conditions``, see :func:`with_streams`). Runs are
     processed in chunks of ``chunk_size`` (default: as many as fit ``memory_budget`` bytes,
     at most 4096); every chunk has the same shape, so one compilation serves them all.
     ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
@@ -183,7 +203,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     record = mode == "trajectory"
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
-    inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0))
+    inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0), cond=conditions)
     B = batch_size([inputs[k] for k in sorted(batched)])
     if precompute_reference is None:
         precompute_reference = "ref" not in batched  # a shared reference is tabulated once for all runs
@@ -214,12 +234,15 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
 # --------------------------------------------------------------------------- scenario-level helper
 def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None, uncertainties: Uncertainty | None = None,
                    x0=None, gains: dict | None = None, reference_params=None, t_final: float | None = None,
-                   dt: float | None = None, **kwargs) -> BatchResult:
+                   dt: float | None = None, conditions: Conditions | None = None, streams=None,
+                   **kwargs) -> BatchResult:
     """Batch the runs of one :class:`~sosmc.io.scenarios.Scenario`, varying any of plant, x0, gains, reference.
 
     ``uncertainties``: a batched Uncertainty (e.g. ``jax.vmap(draw_random)``); ``x0``: (B, 2n);
     ``gains``: per-run arrays for :func:`with_gains`; ``reference_params``: (B, 3). What is not
-    given is the scenario's own. Other keywords go to :func:`simulate_batch`.
+    given is the scenario's own. ``conditions``: the realism layer shared by the runs, with ``streams``
+    (B x 2 keys) the runs' own current and noise streams (:func:`with_streams`). Other keywords go to
+    :func:`simulate_batch`.
     """
     from .loop import check_multiple
 
@@ -245,17 +268,23 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     else:
         x0 = jnp.asarray(x0, dtype=float)
         batched.append("x0")
+    if streams is not None:
+        if conditions is None:
+            raise ConfigError("'streams' need 'conditions' (a current or sensors) to draw from")
+        conditions = with_streams(conditions, streams)
+        batched.append("cond")
     if not batched:
-        raise ConfigError("nothing varies across the batch: give uncertainties, x0, gains or reference_params")
+        raise ConfigError("nothing varies across the batch: give uncertainties, x0, gains, reference_params or "
+                          "streams")
     control_every = 1
     if scn.control_dt is not None:
         control_every = int(round(scn.control_dt / dt))
     kwargs.setdefault("numerics", scn.numerics)
     return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
-                          control_every=control_every, **kwargs)
+                          control_every=control_every, conditions=conditions, **kwargs)
 
 
 __all__ = [
     "BatchResult", "simulate_batch", "scenario_batch", "stack", "batch_size", "with_gains",
-    "with_reference_params", "run_bytes", "chunk_size_for",
+    "with_reference_params", "with_streams", "run_bytes", "chunk_size_for",
 ]
