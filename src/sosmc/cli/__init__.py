@@ -9,7 +9,7 @@ import sys
 
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
-from . import run, montecarlo, optimal, frontier, tune  # noqa: F401
+from . import run, montecarlo, energy, optimal, frontier, tune  # noqa: F401
 from .app import app, err_console, interrupted
 
 __all__ = ["app", "main"]
