@@ -82,7 +82,7 @@ def energy(
 
         def progress(done, total, label):
             bar.update(task, total=total, completed=done,
-                       description=f"{spec.scenario} {label} (compiling)" if label else spec.scenario)
+                       description=f"{spec.scenario} {label} (compiles, then runs)" if label else spec.scenario)
 
         summary = run_energy(spec, out, figures=not no_figures, progress=progress)
     wall = time.perf_counter() - t0

@@ -302,7 +302,11 @@ def _unseeded(spec) -> dict:
 
 
 def _list(a):
-    return np.asarray(a).tolist()
+    """An array as a JSON list, an infinite limit (none) as null."""
+    a = np.asarray(a)
+    if a.dtype.kind == "f":
+        return [float(v) if np.isfinite(v) else None for v in a.ravel()]
+    return a.tolist()
 
 
 def divergence_line(summary: dict) -> str | None:
