@@ -73,7 +73,7 @@ def test_files_columns_and_metadata(study):
     assert figs == ["energy_bars.png", "thruster_power.png"]
     assert "endurance" in caption(out / "figures" / "energy_bars.png")
     assert "'current'" in caption(out / "figures" / "thruster_power.png")
-    assert "ideal: nothing random, run once (n = 1)" in text and "gain" in text
+    assert "ideal: nothing random, run once (n = 1)" in text and "Δ = SOSMC - SMC" in text
 
 
 @pytest.mark.slow

@@ -1,4 +1,5 @@
-"""``sosmc energy``: SMC and SOSMC under the realism conditions, the electrical energy metered (:mod:`sosmc.studies.energy`)."""
+"""``sosmc energy``: SMC and SOSMC under the realism conditions, their electrical energy metered
+(:mod:`sosmc.studies.energy`)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ def _ci(d: dict, fmt: str = ".4g", sign: bool = False) -> str:
 
 def results_table(summary: dict) -> Table:
     """Per condition: SMC and SOSMC energy, endurance and average path error (mean ± the 95 % CI's half-width), and
-    the paired SOSMC gain (energy saved, endurance added, path error change SOSMC - SMC)."""
+    the paired SOSMC - SMC differences Δ (energy, endurance in minutes, path error)."""
     sc = summary["scenario"]
     table = Table(title=f"{sc['name']}: energy study, {sc['t_final_s']:g} s per run, dt = {sc['dt_s']:g} s "
                         "(mean ± 95 % CI half-width)")
@@ -43,7 +44,9 @@ def results_table(summary: dict) -> Table:
                           _ci(st["endurance_h"]), _ci(st["path_error_avg_mm"]))
         if c in summary["paired"]:
             g = summary["paired"][c]
-            table.add_row("", "", "gain", f"saved {_ci(g['energy_saved_Wh'], '.3g')}",
+            change = {"mean": None if g["energy_saved_Wh"]["mean"] is None else -g["energy_saved_Wh"]["mean"],
+                      "ci95": [None if v is None else -v for v in g["energy_saved_Wh"]["ci95"][::-1]]}
+            table.add_row("", "", "Δ", _ci(change, ".3g", sign=True),
                           f"{_ci(g['endurance_added_min'], '.3g', sign=True)} min",
                           _ci(g["path_error_avg_change_mm"], ".3g", sign=True), end_section=True)
         else:
@@ -69,7 +72,8 @@ def energy(
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
 ) -> None:
     """Energy study: SMC and SOSMC under ideal, thrusters, current, noise and all; Wh, endurance, tracking."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
 
     spec = make_spec(scenario, conditions=conditions, runs=runs, seed=seed, controller=controller, t_final=t_final,
                      dt=dt)
@@ -94,6 +98,6 @@ def energy(
     once = [c for c, d in summary["conditions"].items() if not d["random"]]
     if once:
         console.print(f"{', '.join(once)}: nothing random, run once (n = 1), no confidence interval", highlight=False)
-    console.print(f"gain = SOSMC - SMC on the same draws; {wall:.1f} s", highlight=False)
+    console.print(f"Δ = SOSMC - SMC on the same draws (negative energy: SOSMC saves); {wall:.1f} s", highlight=False)
     console.print(f"wrote {out / 'energy.parquet'}, {out / 'summary.json'}"
                   + ("" if no_figures else f" and {out / 'figures'}/"), highlight=False)

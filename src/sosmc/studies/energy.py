@@ -378,11 +378,12 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     start = time.perf_counter()
     rows, done = [], 0
     jobs = [(c, k) for c in spec.conditions for k in spec.controllers]
-    for j, (c, k) in enumerate(jobs):
-        tell(done, total, f"{c}/{k.upper()}")
+    for c, k in jobs:
+        label = f"{c}/{k.upper()}"
+        tell(done, total, label)
         keys = stream_keys(spec.seed, n_draws[c])
 
-        def chunk(d, _b, base=done, label=f"{c}/{k.upper()}"):
+        def chunk(d, _b, base=done, label=label):
             tell(base + d, total, label)
 
         res = scenario_batch(scn, k, conditions=condition_of(scn, c), streams=keys, t_final=t_final, dt=dt,
