@@ -63,7 +63,8 @@ CONDITIONS = {
 RICHNESS = ("all", "thrusters", "noise", "current", "ideal")
 
 # ASSUMED (the paper has no current): a weak steady tidal current of 0.11 m/s (about 0.2 kn) flowing
-# north-north-east, a typical survey-site value well below the vehicle's 1-2 m/s speed, and horizontal.
+# north-north-east, a typical survey-site value, horizontal; well below the AUV-150's 1-2 m/s cruise but a
+# third of the 0.25-0.5 m/s at which the paper's survey paths are flown.
 DEFAULT_CURRENT = CurrentSpec(
     velocity=(0.10, 0.05, 0.0),
     # ASSUMED: the speed wanders by about a quarter of itself (0.03 m/s) ...
@@ -76,13 +77,16 @@ DEFAULT_CURRENT = CurrentSpec(
     # ASSUMED: the controllers are not told the current (the paper's controllers have no current input)
     known=False,
 )
-# ASSUMED (the paper feeds back the exact state): a navigation solution at 10 Hz (dt = 0.1 s), typical of
-# an AUV's INS output. Velocities: a DVL's 0.01 m/s and a fibre-optic gyro's 0.05 deg/s; pose: a USBL-aided
-# INS's 0.1 m horizontally, a depth sensor's 0.02 m, an AHRS's 0.1 deg in roll and pitch and 0.3 deg in heading.
+# ASSUMED (the paper feeds back the exact state): the controllers read the navigation filter's solution
+# (INS aided by a DVL and a depth sensor) at 10 Hz (dt = 0.1 s), whose sample-to-sample noise is that of a
+# survey-grade fibre-optic INS: velocity 0.003 m/s (a DVL's 0.3 % of the 0.4 m/s survey speed, filtered),
+# rates 0.02 deg/s, position 0.02 m horizontally (the filtered solution is smooth; its slow drift, metres an
+# hour, is not modelled), depth 0.01 m (0.01 % of a 100 m pressure sensor), roll and pitch 0.02 deg, heading
+# 0.05 deg. Raw sensors fed back unfiltered (e.g. a USBL's 0.1 m) cost far more energy: docs/realism.md.
 DEFAULT_SENSORS = SensorSpec(
     dt=0.1,
-    velocity_sigma=(0.01, 0.01, 0.01, 0.05, 0.05, 0.05),
-    pose_sigma=(0.1, 0.1, 0.02, 0.1, 0.1, 0.3),
+    velocity_sigma=(0.003, 0.003, 0.003, 0.02, 0.02, 0.02),
+    pose_sigma=(0.02, 0.02, 0.01, 0.02, 0.02, 0.05),
 )
 
 RUNS_BOUND = 10_000  # per random condition: beyond it the 95 % CI narrows by < 1 % per 200 runs and a
