@@ -1,0 +1,364 @@
+"""The realism layer states its physics (docs/realism.md): allocation, saturation, lag, power, the current
+on the relative velocity, the Gauss-Markov process, reproducibility, and the ideal path left unchanged."""
+
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sosmc
+from sosmc._jax import jnp
+from sosmc.control.protocol import Output
+from sosmc.io.conditions import CurrentSpec, SensorSpec
+from sosmc.io.scenarios import load_scenario
+from sosmc.io.uncertainty import named_uncertainty
+from sosmc.io.vehicles import read_vehicle, vehicle_and_thrusters
+from sosmc.model import _components as C
+from sosmc.model.current import Current, gauss_markov_start, gauss_markov_step
+from sosmc.model.plant import plant_derivative
+from sosmc.model.thrusters import (Thrusters, allocate, configuration_matrix, momentum_power_coeff, power,
+                                   prepare_thrusters, thrust_rate)
+from sosmc.sim.conditions import Conditions
+from sosmc.sim.loop import closed_loop
+from sosmc.studies.run import plan
+
+DATA = Path(__file__).parent / "data"
+PRESET = Path(sosmc.__file__).parent / "presets" / "auv150.toml"
+
+
+@pytest.fixture(scope="module")
+def auv():
+    return read_vehicle("auv150")
+
+
+def _random_layout(rng, p=8):
+    """p thrusters at random positions and directions, all six DOFs free (full rank with probability 1)."""
+    r = rng.uniform(-2.0, 2.0, (p, 3))
+    d = rng.normal(size=(p, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a = lambda v: jnp.asarray(np.asarray(v, dtype=float))  # noqa: E731
+    ones = np.ones(p)
+    thr = Thrusters(T=a(configuration_matrix(r, d)), forward=a(100 * ones), reverse=a(50 * ones),
+                    time_constant=a(0.2 * ones), rate_limit=a(np.inf * ones), weight=a(rng.uniform(0.5, 2.0, p)),
+                    power_coeff=a(ones), curve_thrust=a(np.tile([-50.0, 100.0], (p, 1))),
+                    curve_power=a(np.zeros((p, 2))), tabulated=jnp.zeros(p, bool), hotel=a(0.0), capacity=a(1.0),
+                    names=tuple(f"T{i}" for i in range(p)), free=(0, 1, 2, 3, 4, 5))
+    assert np.linalg.matrix_rank(np.asarray(thr.T)) == 6
+    return prepare_thrusters(thr)
+
+
+def _tr(thr):
+    return np.asarray(thr.T)[list(thr.free), :]
+
+
+def _inside(thr, rng, scale=0.9):
+    """A random tau_r whose least-norm allocation stays inside the limits (scaled to ``scale`` of the nearest)."""
+    tau = rng.normal(size=len(thr.free))
+    u = np.asarray(thr.alloc) @ tau
+    room = np.where(u > 0, np.asarray(thr.forward), np.asarray(thr.reverse)) / np.maximum(np.abs(u), 1e-300)
+    return tau * scale * room.min()
+
+
+# ---------------------------------------------------------------- allocation and saturation
+
+def test_unsaturated_allocation_reproduces_the_commanded_force(auv):
+    rng = np.random.default_rng(1)
+    for thr in (auv[1], _random_layout(rng)):
+        Tr = _tr(thr)
+        W = np.asarray(thr.weight)
+        null = np.linalg.svd(Tr)[2][Tr.shape[0]:]  # a basis of the null space of T_r
+        for _ in range(20):
+            tau = _inside(thr, rng)
+            u, saturated = allocate(thr, jnp.asarray(tau))
+            u = np.asarray(u)
+            assert not bool(saturated)
+            assert np.max(np.abs(Tr @ u - tau)) <= 1e-12 * max(1.0, np.max(np.abs(tau)))
+            # least norm in the weight: no share of u along the null space, in the W inner product
+            if null.size:
+                assert np.max(np.abs(null @ (W * u))) <= 1e-9 * np.max(np.abs(W * u))
+
+
+def test_allocation_never_exceeds_the_limits(auv):
+    rng = np.random.default_rng(2)
+    for thr in (auv[1], _random_layout(rng)):
+        lo, hi = -np.asarray(thr.reverse), np.asarray(thr.forward)
+        for _ in range(20):
+            tau = rng.normal(size=len(thr.free)) * 1e6
+            u, saturated = allocate(thr, jnp.asarray(tau))
+            u = np.asarray(u)
+            assert bool(saturated)
+            assert np.all(u >= lo) and np.all(u <= hi)
+
+
+def test_redistribution_delivers_what_one_saturated_thruster_leaves(auv):
+    """Surge plus yaw: the least-norm split asks main_port beyond 120 N; the others can make up for it."""
+    thr = auv[1]
+    Tr = _tr(thr)
+    tau = np.array([240.0, 0.0, 0.0, 0.0, 60.0])  # X, Y, Z, M, N on the free DOFs (roll locked)
+    plain = np.asarray(thr.alloc) @ tau
+    port = thr.names.index("main_port")
+    over = (plain > np.asarray(thr.forward)) | (plain < -np.asarray(thr.reverse))
+    assert over.tolist() == [i == port for i in range(thr.count)], plain  # exactly one thruster saturates
+    clipped = np.clip(plain, -np.asarray(thr.reverse), np.asarray(thr.forward))
+    u = np.asarray(allocate(thr, jnp.asarray(tau))[0])
+    miss_clip = np.linalg.norm(Tr @ clipped - tau)
+    miss = np.linalg.norm(Tr @ u - tau)
+    assert miss_clip > 1.0
+    assert miss < 1e-9 * np.linalg.norm(tau)  # feasible: the redistribution delivers all of it
+    assert u[port] == pytest.approx(thr.forward[port])
+
+
+@pytest.fixture(scope="module")
+def thruster_run():
+    """Depth under SMC with thrusters, the first 2 s (the start-up saturates)."""
+    return sosmc.simulate("depth", "smc", actuation="thrusters", t_final=2.0)
+
+
+def test_closed_loop_thrusts_stay_within_their_limits(thruster_run):
+    run = thruster_run
+    thr = run.scenario.thrusters
+    u = np.asarray(run.outcome.records["thrust"])
+    fwd, rev = np.asarray(thr.forward), np.asarray(thr.reverse)
+    assert np.all(u <= fwd) and np.all(u >= -rev)
+    assert np.max(u / fwd) > 0.99  # the start-up does drive a thruster to its limit: the bound is tested
+    assert run.metrics["saturated_share"] > 0
+
+
+# ---------------------------------------------------------------- the lag and the rate limit
+
+def _step_response(thr, command, h, n):
+    def rk4(u, _):
+        f = lambda v: thrust_rate(thr, v, command)  # noqa: E731
+        k1 = f(u)
+        k2 = f(u + 0.5 * h * k1)
+        k3 = f(u + 0.5 * h * k2)
+        k4 = f(u + h * k3)
+        nxt = u + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return nxt, nxt
+
+    _, us = jax.lax.scan(rk4, jnp.zeros(thr.count), None, length=n)
+    return np.concatenate([np.zeros((1, thr.count)), np.asarray(us)])
+
+
+def test_a_thruster_reaches_63_percent_at_its_time_constant(auv):
+    thr = auv[1].replace(rate_limit=jnp.full(auv[1].count, jnp.inf))
+    h = 1e-4
+    tc = np.asarray(thr.time_constant)
+    command = jnp.asarray(0.5 * np.asarray(thr.forward))
+    us = _step_response(thr, command, h, int(round(tc.max() / h)))
+    for i in range(thr.count):
+        k = int(round(tc[i] / h))
+        assert abs(k * h - tc[i]) < 1e-12
+        assert us[k, i] / command[i] == pytest.approx(1 - math.exp(-1), abs=1e-9)
+
+
+def test_the_rate_limit_caps_the_slope(auv):
+    thr = auv[1]
+    h = 1e-4
+    rate = np.asarray(thr.rate_limit)
+    command = jnp.asarray(2 * rate * np.asarray(thr.time_constant))  # the lag alone would start at 2 x the limit
+    us = _step_response(thr, command, h, 2000)
+    slope = np.diff(us, axis=0) / h
+    assert np.all(slope <= rate * (1 + 1e-9))
+    assert np.allclose(slope[0], rate, rtol=1e-12)  # at the start the limit, not the lag, sets the slope
+    free = thr.replace(rate_limit=jnp.full(thr.count, jnp.inf))
+    assert np.all(np.diff(_step_response(free, command, h, 1), axis=0)[0] / h > rate)  # the limit does bind
+
+
+# ---------------------------------------------------------------- power and energy
+
+def test_power_is_momentum_theory_at_a_hand_computed_point(auv):
+    thr = auv[1]
+    i = thr.names.index("main_port")  # D = 0.15 m, efficiency 0.45, rho = 1025 kg/m^3
+    # A = pi 0.15^2 / 4 = 0.0176714587 m^2; sqrt(2 rho A) = sqrt(36.2264903) = 6.01884460 kg^(1/2) m^(-1/2);
+    # P(100 N) = 100^1.5 / (0.45 * 6.01884460) = 1000 / 2.70848007 = 369.210766 W
+    u = np.zeros(thr.count)
+    u[i] = 100.0
+    assert float(power(thr, jnp.asarray(u))[i]) == pytest.approx(369.210766, rel=1e-7)
+    u[i] = -100.0  # astern: the same |T|^(3/2) law
+    assert float(power(thr, jnp.asarray(u))[i]) == pytest.approx(369.210766, rel=1e-7)
+    assert float(momentum_power_coeff(0.15, 0.45, 1025.0)) == pytest.approx(369.210766 / 1000, rel=1e-7)
+    assert float(power(thr, jnp.zeros(thr.count))[i]) == 0.0
+
+
+def test_a_tabulated_power_curve_is_interpolated():
+    data = tomllib.loads(PRESET.read_text())
+    data["thrusters"][0]["power_curve"] = [[-60.0, 300.0], [0.0, 10.0], [120.0, 610.0]]
+    _, thr = vehicle_and_thrusters(data)
+    assert bool(thr.tabulated[0]) and not bool(thr.tabulated[1])
+    for t, p in [(60.0, 310.0), (-30.0, 155.0), (0.0, 10.0), (120.0, 610.0), (-60.0, 300.0), (90.0, 460.0)]:
+        u = np.zeros(thr.count)
+        u[0] = t
+        assert float(power(thr, jnp.asarray(u))[0]) == pytest.approx(p, rel=1e-12)
+
+
+def test_the_loop_energy_is_the_integral_of_the_recorded_power(thruster_run):
+    run = thruster_run
+    P = np.asarray(run.outcome.records["power"]).sum(axis=1)  # W, at t = 0, h, ..., N h
+    h = run.dt
+    assert len(P) == run.scenario.n_steps + 1
+    trap = h * (P.sum() - 0.5 * (P[0] + P[-1]))  # J
+    # the trapezoid's error bound (T / 12) h^2 max|P''|, P'' from the samples' second differences
+    bound = run.t_final / 12 * np.max(np.abs(np.diff(P, 2)))
+    loop = run.metrics["thruster_energy_Wh"] * 3600.0
+    assert abs(loop - trap) <= bound
+    assert bound < 0.01 * trap  # the bound is tight enough to tell a wrong energy (a factor, a unit)
+    hotel = float(run.scenario.thrusters.hotel)
+    assert run.metrics["energy_Wh"] == pytest.approx(run.metrics["thruster_energy_Wh"] + hotel * 2.0 / 3600,
+                                                     rel=1e-12)
+
+
+# ---------------------------------------------------------------- the current
+
+@jax.tree_util.register_static
+class Zero:
+    """A controller that asks nothing (f = 0): the protocol's five members (sosmc.control.protocol)."""
+
+    lookahead = None
+
+    def init(self, veh, x0):
+        return ()
+
+    def output(self, veh, ctx, x, state):
+        m, n = veh.B.shape[1], veh.n_free
+        z = jnp.zeros(m)
+        return Output(z, z, z, z, jnp.zeros(n), jnp.zeros(2 * n))
+
+    def rate(self, veh, x, state, x_d):
+        return None
+
+    def update(self, veh, state, k, dt):
+        return state
+
+
+def test_a_neutral_vehicle_without_input_drifts_with_the_water(auv):
+    veh = auv[0]
+    assert float(veh.W) == float(veh.B_f) and float(veh.r_G[2]) > float(veh.r_B[2])  # neutral, G below B
+    v_c = np.array([0.3, -0.2, 0.05])  # NED, m/s
+    scn = load_scenario("depth")
+    n = veh.n_free
+    x0 = jnp.concatenate([veh.reduce(jnp.asarray([*v_c, 0, 0, 0])), jnp.zeros(n)])  # nu = nu_c at eta = 0
+    h, steps = 0.01, 2000
+    out = closed_loop(veh, named_uncertainty("none"), scn.reference, Zero(), x0, dt=h, n_steps=steps,
+                      conditions=Conditions(current=Current.constant(v_c)))
+    xs = np.asarray(out.records["x"])
+    nu, eta = xs[:, :n], xs[:, n:]
+    assert np.max(np.abs(nu - np.asarray(veh.reduce(jnp.asarray([*v_c, 0, 0, 0]))))) < 1e-12  # nu_r stays 0
+    t = np.arange(len(xs)) * h
+    pos = eta[:, :3]  # x, y, z are free
+    assert np.max(np.abs(pos - np.outer(t, v_c))) < 1e-9
+    assert t[-1] == pytest.approx(20.0)
+    assert np.max(np.abs(eta[:, 3:])) < 1e-12  # no pitch or yaw
+
+
+@pytest.mark.parametrize("u_c", [0.5, -0.4])
+def test_damping_acts_on_the_relative_velocity(auv, u_c):
+    """At rest in a surge current u_c the water drags the vehicle along: force d_u |u_c| u_c on it."""
+    veh = auv[0]
+    d_u = float(veh.d_quad[0])
+    zero = [jnp.asarray(0.0)] * 6
+    nu_c = [jnp.asarray(u_c)] + zero[1:]
+    terms = C.nominal_terms(veh, zero, zero, nu_c=nu_c)  # n = C nu + D nu + g, subtracted from B f
+    assert float(terms.n[0]) == pytest.approx(-d_u * abs(u_c) * u_c, rel=1e-12)
+    assert all(abs(float(v)) < 1e-12 for v in terms.n[1:])
+    # through the plant: M nu' = d_u |u_c| u_c in surge at nu = 0, eta = 0
+    x = jnp.zeros(2 * veh.n_free)
+    acc = np.asarray(plant_derivative(veh, named_uncertainty("none"), 0.0, x, jnp.zeros(veh.B.shape[1]),
+                                      v_c=jnp.asarray([u_c, 0.0, 0.0])))[:veh.n_free]
+    M = np.asarray(veh.reduce_matrix(veh.M))
+    expect = np.zeros(veh.n_free)
+    expect[0] = d_u * abs(u_c) * u_c
+    assert np.allclose(M @ acc, expect, rtol=0, atol=1e-12 * d_u)
+    assert np.sign(acc[0]) == np.sign(u_c)
+
+
+def test_gauss_markov_stationary_mean_variance_and_correlation():
+    h, N = 1.0, 200_000
+    tau = np.array([50.0, 20.0])
+    sigma = np.array([0.1, 0.2])
+    cur = Current(jnp.asarray([0.5, 0.0, 0.0]), jnp.asarray(tau[0]), jnp.asarray(sigma[0]), jnp.asarray(tau[1]),
+                  jnp.asarray(sigma[1]), jax.random.PRNGKey(7))
+
+    def step(dev, k):
+        nxt = gauss_markov_step(cur, dev, h, k)
+        return nxt, nxt
+
+    _, devs = jax.lax.scan(step, gauss_markov_start(cur), jnp.arange(N))
+    devs = np.asarray(devs)
+    a = np.exp(-h / tau)
+    for j in range(2):
+        x = devs[:, j]
+        # AR(1): var(mean) = sigma^2 (1 + a) / ((1 - a) N); var(s^2) = 2 sigma^4 (1 + a^2) / ((1 - a^2) N)
+        se_mean = sigma[j] * np.sqrt((1 + a[j]) / ((1 - a[j]) * N))
+        se_var = sigma[j] ** 2 * np.sqrt(2 * (1 + a[j] ** 2) / ((1 - a[j] ** 2) * N))
+        assert abs(x.mean()) < 4 * se_mean
+        assert abs(x.var() - sigma[j] ** 2) < 4 * se_var
+        xc = x - x.mean()
+        r1 = np.dot(xc[1:], xc[:-1]) / np.dot(xc, xc)
+        assert abs(r1 - a[j]) < 4 * np.sqrt((1 - a[j] ** 2) / N)
+
+
+# ---------------------------------------------------------------- reproducibility, the ideal path, known current
+
+def _noisy(seed_current, seed_sensors):
+    scn = load_scenario("depth")
+    return scn.replace(current=CurrentSpec(velocity=(0.2, 0.1, 0.0), speed_sigma=0.05, speed_tau=10.0,
+                                           direction_sigma_deg=10.0, direction_tau=10.0, seed=seed_current),
+                       sensors=SensorSpec(dt=0.05, velocity_sigma=(0.01,) * 6, pose_sigma=(0.05,) * 6,
+                                          seed=seed_sensors))
+
+
+def test_the_same_seed_gives_the_same_run_and_another_seed_another():
+    runs = {s: sosmc.simulate(_noisy(*s), "smc", t_final=2.0) for s in [(1, 2), (1, 2), (3, 2), (1, 4)]}
+    base = sosmc.simulate(_noisy(1, 2), "smc", t_final=2.0).outcome.records
+    same = runs[(1, 2)].outcome.records
+    for k in ("x", "f", "current", "measured"):
+        assert np.array_equal(np.asarray(base[k]), np.asarray(same[k])), k
+    cur_other = runs[(3, 2)].outcome.records
+    assert not np.array_equal(np.asarray(cur_other["current"]), np.asarray(base["current"]))
+    assert np.array_equal(np.asarray(cur_other["measured"])[0] - np.asarray(cur_other["x"])[0],
+                          np.asarray(base["measured"])[0] - np.asarray(base["x"])[0])  # sensor stream unchanged
+    sen_other = runs[(1, 4)].outcome.records
+    assert np.array_equal(np.asarray(sen_other["current"]), np.asarray(base["current"]))
+    assert not np.array_equal(np.asarray(sen_other["measured"]), np.asarray(base["measured"]))
+
+
+PAPER = ("effort", "effort_input", "mechanical_work_J", "path_error_max_mm", "path_error_avg_mm",
+         "yaw_error_max_deg", "yaw_error_avg_deg", "x_error_avg_mm", "effort_late", "effort_peak")
+
+
+@pytest.mark.parametrize("controller", ["smc", pytest.param("sosmc", marks=pytest.mark.slow)])
+def test_ideal_thrusters_only_meter_and_change_no_number(controller):
+    p = plan("heading", controller, t_final=3.0)
+    thr = p.scenario.thrusters
+    ideal = closed_loop(*p.args, **{**p.kwargs, "conditions": None})
+    metered = closed_loop(*p.args, **{**p.kwargs, "conditions": Conditions(thrusters=thr, actuation="ideal")})
+    for k in PAPER:
+        assert np.array_equal(np.asarray(ideal.metrics[k]), np.asarray(metered.metrics[k])), k
+    for k in ("x", "f"):
+        assert np.array_equal(np.asarray(ideal.records[k]), np.asarray(metered.records[k])), k
+    assert float(metered.metrics["thruster_energy_Wh"]) > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", ["depth/smc", "depth/sosmc", "heading/smc", "heading/sosmc"])
+def test_the_paper_runs_equal_those_before_the_realism_layer(key):
+    stored = json.loads((DATA / "pre_realism_metrics.json").read_text())["metrics"][key]
+    scenario, controller = key.split("/")
+    run = sosmc.simulate(scenario, controller, record=False)
+    for name, value in stored.items():
+        assert run.metrics[name] == pytest.approx(value, rel=1e-12, abs=0), name
+
+
+def test_a_known_current_lowers_the_smc_path_error():
+    scn = load_scenario("heading")
+    errors = {}
+    for known in (False, True):
+        cur = CurrentSpec(velocity=(0.0, 0.3, 0.0), known=known)
+        errors[known] = sosmc.simulate(scn.replace(current=cur), "smc", t_final=20.0,
+                                       record=False).metrics["path_error_avg_mm"]
+    assert errors[True] < errors[False]
