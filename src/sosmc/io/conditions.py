@@ -75,6 +75,11 @@ class SensorSpec:
                 "seed": self.seed}
 
 
+def _list(values) -> str:
+    """A vector as a user writes it in TOML: [10, 0, 0.5]."""
+    return "[" + ", ".join(f"{float(v):g}" for v in values) + "]"
+
+
 def current_from_table(t: Table) -> CurrentSpec:
     w = t._name
     velocity = tuple(t.vector("velocity", 3, [0.0, 0.0, 0.0]))
@@ -88,7 +93,7 @@ def current_from_table(t: Table) -> CurrentSpec:
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
     if max(abs(v) for v in velocity) + 3 * speed_sigma > 5.0:
-        raise ConfigError(f"'{w('velocity')}' = {list(velocity)} m/s with speed_sigma = {speed_sigma:g} m/s reaches "
+        raise ConfigError(f"'{w('velocity')}' = {_list(velocity)} m/s with speed_sigma = {speed_sigma:g} m/s reaches "
                           "beyond 5 m/s (10 knots), more than an AUV of this class can hold against; give the "
                           "current in m/s")
     if direction_sigma > 180:
@@ -105,7 +110,7 @@ def sensors_from_table(t: Table, veh, dt: float) -> SensorSpec:
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
     if max(pose[3:]) >= 45:
-        raise ConfigError(f"'{w('pose_sigma')}' = {list(pose)}: an attitude noise of 45 deg or more is not a sensor; "
+        raise ConfigError(f"'{w('pose_sigma')}' = {_list(pose)}: an attitude noise of 45 deg or more is not a sensor; "
                           "give the angles' standard deviations in degrees")
     return SensorSpec(sample, vel, pose, seed)
 
@@ -119,6 +124,19 @@ def actuation_of(value, thrusters, vehicle_spec: str) -> str:
     return value
 
 
+LAG_STEPS = 2.0  # RK4 resolves a first-order lag of time constant tau for dt <= tau / 2 (stable to 2.78)
+
+
+def check_lag_step(thrusters, dt: float) -> None:
+    """Refuse a step too long for the thrusters' lag: dt <= time_constant / LAG_STEPS for every thruster."""
+    tc = np.asarray(thrusters.time_constant, dtype=float)
+    i = int(np.argmin(tc))
+    if dt > tc[i] / LAG_STEPS * (1 + 1e-9):
+        raise ConfigError(f"dt = {dt:g} s is too long for the thruster lag: '{thrusters.names[i]}' has time_constant "
+                          f"= {tc[i]:g} s and RK4 needs dt <= time_constant / {LAG_STEPS:g}; use dt <= "
+                          f"{tc[i] / LAG_STEPS:g} s or a larger time_constant")
+
+
 def build_conditions(scn, *, actuation: str | None = None, current: bool = True, sensors: bool = True,
                      meter: bool = False, current_key=None, sensor_key=None) -> Conditions | None:
     """The :class:`~sosmc.sim.conditions.Conditions` of a scenario, or ``None`` for the paper's ideal loop.
@@ -128,6 +146,8 @@ def build_conditions(scn, *, actuation: str | None = None, current: bool = True,
     the seeds' (a study's per-run streams).
     """
     act = actuation_of(actuation or scn.actuation, scn.thrusters, scn.vehicle_spec)
+    if act == "thrusters" and scn.numerics == "exact":  # other numerics are refused by the caller, with their fix
+        check_lag_step(scn.thrusters, scn.dt)
     cur = scn.current.build(key=current_key) if current and scn.current is not None else None
     sen = scn.sensors.build(scn.vehicle, scn.dt, key=sensor_key) if sensors and scn.sensors is not None else None
     thr = scn.thrusters if (act == "thrusters" or meter or cur is not None or sen is not None) else None

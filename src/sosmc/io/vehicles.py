@@ -131,9 +131,12 @@ def _power_curve(t: Table, i: int, fwd: float, rev: float):
         raise ConfigError(f"'{where}' must be a list of at least 2 [thrust N, power W] pairs")
     pts = np.stack([check_vector(p, f"{where}[{j}]", 2) for j, p in enumerate(raw)])
     if np.any(np.diff(pts[:, 0]) <= 0):
-        raise ConfigError(f"'{where}': the thrusts must increase strictly from one pair to the next")
+        j = int(np.argmax(np.diff(pts[:, 0]) <= 0)) + 1
+        raise ConfigError(f"'{where}': the thrusts must increase strictly from one pair to the next (pair {j} has "
+                          f"{pts[j, 0]:g} N after {pts[j - 1, 0]:g} N); list the pairs from -reverse to forward")
     if np.any(pts[:, 1] < 0):
-        raise ConfigError(f"'{where}': a power must be >= 0 W")
+        j = int(np.argmax(pts[:, 1] < 0))
+        raise ConfigError(f"'{where}': a power must be >= 0 W (pair {j} has {pts[j, 1]:g} W at {pts[j, 0]:g} N)")
     if pts[0, 0] > -rev or pts[-1, 0] < fwd:
         raise ConfigError(f"'{where}' must cover the thrust range [-reverse, forward] = [{-rev:g}, {fwd:g}] N "
                           f"(it covers [{pts[0, 0]:g}, {pts[-1, 0]:g}] N)")
