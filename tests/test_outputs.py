@@ -85,6 +85,9 @@ def test_every_variable_has_udunits_units_and_a_long_name(runs, ctrl):
             assert cf_units.Unit(ds.costate_x.units).is_convertible("kg2 m s-3")
         else:
             assert not any(k.startswith("costate") for k in ds.data_vars)
+        # the paper's ideal run has no realism records, only its actuation setting
+        assert not any(k.startswith(("thrust_", "power_", "current_", "measured_")) for k in ds.data_vars)
+        assert ds.attrs["actuation"] == "ideal" and "current_velocity" not in ds.attrs
 
 
 @pytest.mark.parametrize("ctrl", list(CASES))
@@ -113,6 +116,58 @@ def test_every_variable_is_compressed(runs, ctrl):
     with xr.open_dataset(runs[ctrl][1], decode_times=False) as ds:
         for name, v in ds.variables.items():
             assert v.encoding.get("zlib") and v.encoding.get("complevel") == 4, name
+
+
+REALISM = """
+[current]
+velocity = [0.2, 0.1, 0.0]
+speed_sigma = 0.05
+direction_sigma_deg = 5.0
+seed = 3
+
+[sensors]
+dt = 0.05
+velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
+pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
+seed = 4
+"""
+
+
+def test_realism_records_are_written_cf_compliant(tmp_path):
+    """Thrusters, a current and sensors (docs/realism.md): their records and settings in a CF-1.10 file."""
+    scn_path = tmp_path / "noisy.toml"
+    scn_path.write_text(load_scenario("depth").to_toml() + REALISM)
+    path = tmp_path / "noisy.nc"
+    r = CliRunner().invoke(app, ["run", str(scn_path), "-c", "smc", "--actuation", "thrusters", "--t-final",
+                                 str(T_FINAL), "--out", str(path)])
+    assert r.exit_code == 0, r.output
+    rep = cf_check(path, tmp_path)
+    assert rep["high_count"] == 0 and rep["medium_count"] == 0, messages(rep, "high") + messages(rep, "medium")
+    run = sosmc.simulate(load_scenario(str(scn_path)), "smc", actuation="thrusters", t_final=T_FINAL)
+    rec = run.outcome.records
+    thr = run.scenario.thrusters
+    with xr.open_dataset(path, decode_times=False) as ds:
+        for j, name in enumerate(thr.names):
+            assert ds[f"thrust_{name}"].units == "N" and ds[f"power_{name}"].units == "W"
+            np.testing.assert_array_equal(ds[f"thrust_{name}"].values, np.asarray(rec["thrust"])[:, j])
+            np.testing.assert_array_equal(ds[f"power_{name}"].values, np.asarray(rec["power"])[:, j])
+        for k, axis in enumerate(("north", "east", "down")):
+            assert ds[f"current_{axis}"].units == "m s-1"
+            np.testing.assert_array_equal(ds[f"current_{axis}"].values, np.asarray(rec["current"])[:, k])
+        assert ds.current_north.standard_name == "northward_sea_water_velocity"
+        n = run.scenario.vehicle.n_free
+        meas = np.asarray(rec["measured"])
+        np.testing.assert_array_equal(ds.measured_u.values, meas[:, 0])
+        np.testing.assert_array_equal(ds.measured_psi.values, meas[:, n + run.scenario.vehicle.free.index(5)])
+        assert np.all(ds.measured_phi.values == 0)  # roll is locked
+        assert ds.measured_theta.units == ds.theta.units and ds.measured_w.units == ds.w.units
+        # the sensors sample every 5 steps and hold: 5 equal measurements, then a new one
+        assert np.all(np.diff(ds.measured_x.values[:5]) == 0) and ds.measured_x.values[5] != ds.measured_x.values[4]
+        assert ds.attrs["actuation"] == "thrusters" and ds.attrs["thrusters"].split() == list(thr.names)
+        assert list(ds.attrs["current_velocity"]) == [0.2, 0.1, 0.0] and ds.attrs["current_seed"] == 3
+        assert ds.attrs["sensors_dt"] == 0.05 and ds.attrs["sensors_seed"] == 4
+        assert ds.attrs["metric_thruster_energy_Wh"] == run.metrics["thruster_energy_Wh"]
+        assert ds.attrs["metric_thruster_energy_Wh_units"] == "Wh"
 
 
 def test_optimum_file_passes_the_cf_checker(tmp_path):

@@ -11,6 +11,9 @@ and ``comment`` beside the run's settings. Variables (a run; ``<i>`` is an input
 - ``f_<i>``, ``f1_<i>``, ``f2_<i>``, ``f3_<i>``: applied input and the three SMC parts (N for an input
   acting on a translational DOF, else N m); ``sigma_<dof>`` sliding variable; ``costate_<state>``
   (SOSMC); ``payload`` (kg).
+- With thrusters, a current or sensors (docs/realism.md), when the run has them: ``thrust_<t>`` (N) and
+  ``power_<t>`` (W, electrical) of each thruster ``<t>``; ``current_north current_east current_down``
+  (m s-1, the NED water velocity); ``measured_u`` ... ``measured_psi``: the state the controller saw.
 
 ``time`` is the simulated time in seconds from the start of the run. CF requires a time coordinate's
 units to name a reference date ("seconds since ..."); a simulation has none, so the placeholder
@@ -32,7 +35,7 @@ import xarray as xr
 from .._jax import jnp
 from .._version import __version__
 from ..model.plant import excitation
-from ..sim.metrics import METRICS, error_series
+from ..sim.metrics import ENERGY_METRICS, METRICS, error_series
 from .files import atomic_write
 from .tables import udunits
 
@@ -190,6 +193,7 @@ def run_dataset(run) -> xr.Dataset:
                     T, P[:, block + k], f"{per_s} {'m-1' if i < 3 else 'rad-1'}",
                     f"costate {part} of {long_name.split(' (')[0]} (SOSMC)", comment=COSTATE_COMMENT)
     data_vars["payload"] = _var(T, payload, "kg", "increase of the plant's mass over the nominal vehicle's")
+    data_vars.update(_realism_vars(run, rec))
 
     g = scn.gains
     attrs = _cf_attrs(
@@ -218,10 +222,83 @@ def run_dataset(run) -> xr.Dataset:
         "window": g.window, "horizon": g.horizon, "prediction_dt": g.prediction_dt, "surface": g.surface,
         "scenario_toml": scn.to_toml(),
     })
-    for k, (unit, _) in METRICS.items():
-        attrs[f"metric_{k}"] = run.metrics[k]
-        attrs[f"metric_{k}_units"] = udunits(unit)
+    attrs.update(_realism_attrs(scn, rec))
+    for k, (unit, _) in {**METRICS, **ENERGY_METRICS}.items():
+        if k in run.metrics:
+            attrs[f"metric_{k}"] = run.metrics[k]
+            attrs[f"metric_{k}_units"] = udunits(unit)
     return xr.Dataset(data_vars, coords={"time": _time(t)}, attrs=attrs)
+
+
+THRUST_COMMENT = {
+    "thrusters": "the thruster's state at the start of each step: it follows the allocated command through its "
+                 "first-order lag and rate limit, within its limits (docs/realism.md)",
+    "ideal": "actuation is ideal (B f): the least-norm allocation of f without limits, only metered for its "
+             "electrical power (docs/realism.md)",
+}
+_CURRENT = (("north", "northward_sea_water_velocity"), ("east", "eastward_sea_water_velocity"), ("down", None))
+
+
+def thruster_keys(names) -> list[str]:
+    """The variable suffix of each thruster (its name with characters other than letters, digits and _ as _)."""
+    keys = [_safe(n) for n in names]
+    if len(set(keys)) != len(keys):
+        keys = [f"{k}_{j}" for j, k in enumerate(keys)]
+    return keys
+
+
+def _realism_vars(run, rec) -> dict:
+    """The records of thrusters, current and sensors (docs/realism.md), where the run has them."""
+    scn = run.scenario
+    veh = scn.vehicle
+    T = ("time",)
+    out = {}
+    if "thrust" in rec and scn.thrusters is not None:
+        thrust, pw = np.asarray(rec["thrust"]), np.asarray(rec["power"])
+        comment = THRUST_COMMENT[scn.actuation]
+        for j, (key, name) in enumerate(zip(thruster_keys(scn.thrusters.names), scn.thrusters.names)):
+            out[f"thrust_{key}"] = _var(T, thrust[:, j], "N", f"thrust of thruster {name} (along its direction)",
+                                        thruster=name, comment=comment)
+            out[f"power_{key}"] = _var(T, pw[:, j], "W", f"electrical power of thruster {name}", thruster=name,
+                                       comment="momentum theory |T|^(3/2) / (efficiency sqrt(2 rho A)) or the "
+                                               "thruster's tabulated power curve, at the recorded thrust")
+    if "current" in rec:
+        v = np.asarray(rec["current"])
+        for k, (axis, std) in enumerate(_CURRENT):
+            out[f"current_{axis}"] = _var(T, v[:, k], "m s-1", f"ocean current velocity, {axis} component (NED: the "
+                                          "water's velocity over ground, held over each step)", std)
+    if "measured" in rec:
+        m = np.asarray(rec["measured"])
+        n = veh.n_free
+        full = lambda a: np.asarray(veh.expand(jnp.asarray(a)))  # noqa: E731
+        nu, eta = full(m[:, :n]), full(m[:, n:])
+        for k, (name, long_name, units, _) in enumerate(VELOCITY):
+            out[f"measured_{name}"] = _var(T, nu[:, k], units, f"measured {long_name}, as the controller saw it")
+        for k, (name, long_name, units, _) in enumerate(POSE):
+            out[f"measured_{name}"] = _var(T, eta[:, k], units, f"measured {long_name}, as the controller saw it")
+    return out
+
+
+def _realism_attrs(scn, rec) -> dict:
+    """The realism settings as global attributes: actuation always, the thrusters, current and sensors when used."""
+    attrs = {"actuation": scn.actuation}
+    if "thrust" in rec and scn.thrusters is not None:
+        thr = scn.thrusters
+        attrs.update({"thrusters": " ".join(thr.names), "thruster_forward_N": np.asarray(thr.forward),
+                      "thruster_reverse_N": np.asarray(thr.reverse),
+                      "thruster_time_constant_s": np.asarray(thr.time_constant),
+                      "hotel_power_W": float(thr.hotel), "battery_Wh": float(thr.capacity)})
+    if "current" in rec and scn.current is not None:
+        c = scn.current
+        attrs.update({"current_velocity": np.asarray(c.velocity, dtype=float), "current_speed_sigma": c.speed_sigma,
+                      "current_speed_tau": c.speed_tau, "current_direction_sigma_deg": c.direction_sigma_deg,
+                      "current_direction_tau": c.direction_tau, "current_known": "true" if c.known else "false",
+                      "current_seed": c.seed})
+    if "measured" in rec and scn.sensors is not None:
+        sn = scn.sensors
+        attrs.update({"sensors_dt": sn.dt, "sensors_velocity_sigma": np.asarray(sn.velocity_sigma, dtype=float),
+                      "sensors_pose_sigma": np.asarray(sn.pose_sigma, dtype=float), "sensors_seed": sn.seed})
+    return attrs
 
 
 def pose(ds: xr.Dataset, desired: bool = False) -> np.ndarray:
