@@ -11,6 +11,7 @@ nav:
   - The vehicle model: model.md
   - Controllers: control.md
   - Plant uncertainty: uncertainty.md
+  - Thrusters, current and sensors: realism.md
   - Scenarios and files: scenarios.md
   - Numerics: numerics.md
   - Metrics: metrics.md
