@@ -255,6 +255,52 @@ def test_a_neutral_vehicle_without_input_drifts_with_the_water(auv):
     assert np.max(np.abs(eta[:, 3:])) < 1e-12  # no pitch or yaw
 
 
+def _rotation(phi, theta, psi):
+    """R(Theta), body to NED (zyx Euler angles)."""
+    cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
+    return np.array([[cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st],
+                     [sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf],
+                     [-st, ct * sf, ct * cf]])
+
+
+def test_a_turning_vehicle_moves_through_a_uniform_current_as_through_still_water():
+    """Galilean invariance: in a constant uniform current the motion relative to the water is the still-water
+    motion, nu(t) = nu_still(t) + R(Theta(t))' v_c and eta(t) = eta_still(t) + [v_c t; 0], also while the
+    vehicle turns and pitches (where the term -M_A nu_c' = -M_A [nu_c1 x omega; 0] matters).
+
+    On the AUV-150 with all six DOFs free: its locked roll holds phi = 0 although phi' = tan(theta) r when it
+    pitches and turns, so its frame does not turn with omega and the invariance holds only approximately."""
+    data = tomllib.loads(PRESET.read_text())
+    data["actuation"] = {"inputs": ["X", "Y", "Z", "K", "M", "N"], "locked": []}
+    veh, _ = vehicle_and_thrusters({k: v for k, v in data.items() if k not in ("thrusters", "power")})
+    v_c = np.array([0.4, -0.3, 0.1])
+    n = veh.n_free
+    nu0 = np.array([0.6, 0.1, -0.05, 0.05, 0.08, 0.25])  # surging, rolling, pitching up and turning
+    eta0 = np.array([0.0, 0.0, 5.0, 0.0, 0.1, 0.3])
+    scn = load_scenario("depth")
+    h, steps = 0.01, 1500
+
+    def run(nu_start, cond):
+        x0 = jnp.concatenate([veh.reduce(jnp.asarray(nu_start)), veh.reduce(jnp.asarray(eta0))])
+        out = closed_loop(veh, named_uncertainty("none"), scn.reference, Zero(), x0, dt=h, n_steps=steps,
+                          conditions=cond)
+        xs = np.asarray(out.records["x"])
+        nu, eta = np.zeros((len(xs), 6)), np.zeros((len(xs), 6))
+        nu[:, list(veh.free)], eta[:, list(veh.free)] = xs[:, :n], xs[:, n:]
+        return nu, eta
+
+    nu_s, eta_s = run(nu0, None)
+    nu_c0 = _rotation(*eta0[3:]).T @ v_c
+    nu_w, eta_w = run(nu0 + np.r_[nu_c0, 0, 0, 0], Conditions(current=Current.constant(v_c)))
+    t = np.arange(steps + 1) * h
+    assert np.ptp(eta_s[:, 5]) > 1.0 and np.ptp(eta_s[:, 4]) > 0.02 and np.ptp(eta_s[:, 3]) > 0.01  # it turns
+    assert np.max(np.abs(eta_w[:, 3:] - eta_s[:, 3:])) < 1e-9
+    assert np.max(np.abs(eta_w[:, :3] - np.outer(t, v_c) - eta_s[:, :3])) < 1e-8
+    rel = np.array([nu_w[k, :3] - _rotation(*eta_w[k, 3:]).T @ v_c for k in range(len(t))])
+    assert np.max(np.abs(rel - nu_s[:, :3])) < 1e-9
+    assert np.max(np.abs(nu_w[:, 3:] - nu_s[:, 3:])) < 1e-9
+
+
 @pytest.mark.parametrize("u_c", [0.5, -0.4])
 def test_damping_acts_on_the_relative_velocity(auv, u_c):
     """At rest in a surge current u_c the water drags the vehicle along: force d_u |u_c| u_c on it."""
