@@ -359,7 +359,7 @@ def _noisy(seed_current, seed_sensors):
 
 
 def test_the_same_seed_gives_the_same_run_and_another_seed_another():
-    runs = {s: sosmc.simulate(_noisy(*s), "smc", t_final=2.0) for s in [(1, 2), (1, 2), (3, 2), (1, 4)]}
+    runs = {s: sosmc.simulate(_noisy(*s), "smc", t_final=2.0) for s in [(1, 2), (3, 2), (1, 4)]}
     base = sosmc.simulate(_noisy(1, 2), "smc", t_final=2.0).outcome.records
     same = runs[(1, 2)].outcome.records
     for k in ("x", "f", "current", "measured"):
