@@ -408,3 +408,27 @@ def test_a_known_current_lowers_the_smc_path_error():
         errors[known] = sosmc.simulate(scn.replace(current=cur), "smc", t_final=20.0,
                                        record=False).metrics["path_error_avg_mm"]
     assert errors[True] < errors[False]
+
+
+def test_current_rate_follows_the_frame_of_a_locked_roll_vehicle():
+    """nu_c' in the plant is the time derivative of R(Theta)' v_c along the model's own kinematics, also when
+    the locked roll keeps phi = 0 (the frame then turns at T^-1 Theta', not at [0, q, r])."""
+    veh = load_scenario("depth").vehicle  # the AUV-150, roll locked
+    assert 3 not in veh.free
+    rng = np.random.default_rng(3)
+    v_c = jnp.asarray([0.4, -0.3, 0.1])
+    for _ in range(5):
+        nu = C.full(veh, jnp.asarray(rng.normal(size=veh.n_free) * 0.3))
+        eta = C.full(veh, jnp.asarray(np.r_[rng.normal(size=3), rng.normal(size=2) * 0.4]))
+        eta_dot = C.full(veh, jnp.stack(C.free(veh, C.kinematics(eta, nu))))
+
+        def along(e):
+            return jnp.stack(C.body_current(C.full(veh, e), v_c)[:3])
+
+        free_eta = jnp.stack(C.free(veh, eta))
+        _, exact = jax.jvp(along, (free_eta,), (jnp.stack(C.free(veh, eta_dot)),))
+        nu_c = C.body_current(eta, v_c)
+        model = jnp.stack(C.cross(nu_c[:3], C.frame_rate(veh, eta, nu)))
+        np.testing.assert_allclose(np.asarray(model), np.asarray(exact), rtol=1e-12, atol=1e-14)
+        naive = jnp.stack(C.cross(nu_c[:3], nu[3:]))
+        assert np.max(np.abs(np.asarray(naive - exact))) > 1e-4  # [0, q, r] would be wrong here

@@ -268,7 +268,8 @@ def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: l
 
     With a current ``nu_c`` (body frame, 6 components, docs/realism.md) the hydrodynamic terms act on the
     relative velocity nu_r = nu - nu_c: C_RB(nu) nu + C_A(nu_r) nu_r - M_A nu_c' and D(nu_r) nu_r, where
-    nu_c' = [nu_c1 x omega; 0] is the rate of an NED-fixed current seen from the turning body.
+    nu_c' = [nu_c1 x omega_f; 0] is the rate of an NED-fixed current seen from the turning body, omega_f =
+    T(Theta)^-1 Theta' the rate at which the model's frame turns (:func:`frame_rate`).
     """
     M_RB = rigid_body_mass(m, r_G, I_o)
     M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
@@ -276,9 +277,22 @@ def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: l
     if nu_c is None:
         return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth), g]
     nu_r = vsub(nu, nu_c)
-    nu_c_dot = cross(nu_c[:3], nu[3:]) + [0.0, 0.0, 0.0]
+    nu_c_dot = cross(nu_c[:3], frame_rate(veh, eta, nu)) + [0.0, 0.0, 0.0]
     coriolis = vsub(vadd(coriolis_force(M_RB, nu), coriolis_force(M_A, nu_r)), matvec(M_A, nu_c_dot))
     return M, [coriolis, damping_force(entries(veh.D_L), d_quad, nu_r, smooth), g]
+
+
+def frame_rate(veh, eta: list, nu: list) -> list:
+    """omega_f = T(Theta)^-1 Theta': the angular velocity of the body frame as the model's attitude moves.
+
+    It is [p, q, r] when every angle is free. A locked angle stays 0 although T(Theta) [p, q, r] would turn
+    it (a locked roll holds phi = 0 while phi' = tan(theta) r), so the frame then turns at omega_f, not omega.
+    """
+    rates = kinematics(eta, nu)[3:]
+    rates = [rates[i] if i + 3 in veh.free else 0.0 for i in range(3)]
+    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
+    return [sub(rates[0], mul(sth, rates[2])), add(mul(cphi, rates[1]), mul(cth, sphi, rates[2])),
+            sub(mul(cth, cphi, rates[2]), mul(sphi, rates[1]))]
 
 
 def body_current(eta: list, v_c) -> list:
