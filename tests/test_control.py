@@ -152,3 +152,39 @@ def test_receding_costate_over_several_prediction_steps_matches_a_plain_loop():
         P = P + h / 2 * (g1 + g(k, P + h * g1))
     np.testing.assert_allclose(np.asarray(sosmc.receding_costate(veh, ctrl, x0, context_at(veh, scn.reference, ctrl, t))), P,
                                rtol=1e-8, atol=1e-12)
+
+
+def test_plan_runs_at_each_control_instant_before_output():
+    """A controller's optional plan() updates its state at every control instant (k % control_every == 0),
+    before output() reads it; between instants the state and the output are held."""
+    import dataclasses
+
+    from sosmc.control.protocol import Output
+
+    @dataclasses.dataclass(frozen=True)
+    class Counter:
+        lookahead = None
+
+        def init(self, veh, x0):
+            return jnp.asarray(0.0)
+
+        def plan(self, veh, ctx, x, state):
+            return state + 1.0
+
+        def output(self, veh, ctx, x, state):
+            m, n = veh.B.shape[1], veh.n_free
+            return Output(jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.zeros(m), jnp.full(n, state),
+                          jnp.zeros(2 * n))
+
+        def rate(self, veh, x, state, x_d):
+            return None
+
+        def update(self, veh, state, k, dt):
+            return state
+
+    jax.tree_util.register_dataclass(Counter, data_fields=[], meta_fields=[])
+    scn = sosmc.load_scenario("depth")
+    out = closed_loop(scn.vehicle, scn.plant_uncertainty("none"), scn.reference, Counter(), scn.initial_state(),
+                      dt=0.01, n_steps=20, control_every=5)
+    seen = np.asarray(out.records["sigma"])[:20, 0]  # the state output() saw at each step
+    np.testing.assert_array_equal(seen, np.repeat([1.0, 2.0, 3.0, 4.0], 5))

@@ -10,10 +10,12 @@ A controller is an immutable pytree (its gains can be batched with ``vmap``) wit
   controller has no continuous state);
 - ``update(veh, state, k, dt) -> state``: a discrete update after step k (e.g. a reset);
 - ``lookahead``: ``(K, h)`` if ``output`` reads the reference at t + j h, j = 0..K
-  (``ctx.ahead(j)``), else ``None``.
+  (``ctx.ahead(j)``), else ``None``;
+- optionally ``plan(veh, ctx, x, state) -> state``: called at each control instant before
+  ``output`` (e.g. a receding-horizon solve storing its solution, warm start of the next).
 
 The loop knows no controller by name: SMC, SOSMC with each costate mode and the optimum
-tracker all go through these five members.
+tracker all go through these five members (none of them plans).
 """
 
 from __future__ import annotations

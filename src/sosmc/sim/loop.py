@@ -117,6 +117,21 @@ def predict(veh: Vehicle, ctrl: Controller, x, steps: int, h: float, ahead):
     return jnp.concatenate([ys, y_end[None]], axis=0), jnp.concatenate([xds, ahead(steps).x[None]], axis=0)
 
 
+def control_instant(veh: Vehicle, ctrl: Controller, ctx: Context, x, state, held: Output, k, control_every: int):
+    """The output at step k and the controller's state: at a control instant (every ``control_every`` steps)
+    its optional ``plan`` (e.g. a receding-horizon solve) updates the state, then ``output`` gives the force;
+    between instants the last output is held and the state kept."""
+    planner = getattr(ctrl, "plan", None)
+
+    def fresh():
+        s = planner(veh, ctx, x, state) if planner is not None else state
+        return ctrl.output(veh, ctx, x, s), s
+
+    if control_every == 1:
+        return fresh()
+    return jax.lax.cond(k % control_every == 0, fresh, lambda: (held, state))
+
+
 def context_at(veh: Vehicle, ref: Reference, ctrl: Controller, t, k=0) -> Context:
     """The loop's :class:`~sosmc.control.protocol.Context` at time t with the exact reference (to call a controller
     outside the loop, e.g. ``ctrl.output(veh, context_at(veh, ref, ctrl, t), x, state)``)."""
@@ -161,6 +176,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         raise ConfigError("a held control (hold = true) runs with rk4 and the exact feed-forward only")
     if not num.hold and control_every != 1:
         raise ConfigError("a controller evaluated at every stage has no control_dt; use control_every = 1")
+    if not num.hold and getattr(ctrl, "plan", None) is not None:
+        raise ConfigError("a controller that plans (e.g. NMPC) runs with a held control: numerics 'exact'")
     cond = conditions
     if cond is not None and not num.hold:
         raise ConfigError("thrusters, a current or sensors run with numerics 'exact' (a held control) only")
@@ -211,10 +228,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         v_c = env_.current_now(cond, env)
         ctx = context(k, v_c if cond.current is not None and cond.current.known else None)
         rp, t = ctx.rp, ctx.t
-        if control_every == 1:
-            u = ctrl.output(veh, ctx, meas, s)
-        else:
-            u = jax.lax.cond(k % control_every == 0, lambda: ctrl.output(veh, ctx, meas, s), lambda: carry.u)
+        u, s = control_instant(veh, ctrl, ctx, meas, s, carry.u, k, control_every)
         thr, lagged, sensed = cond.thrusters, cond.lagged, cond.sensors is not None
         demand, saturated = env_.thrust_demand(veh, thr, u.f, lagged) if thr is not None else ((), ())
 
@@ -242,10 +256,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         x, s = carry.x, carry.state
         ctx = context(k)
         rp, t = ctx.rp, ctx.t
-        if control_every == 1:
-            u = ctrl.output(veh, ctx, x, s)
-        else:
-            u = jax.lax.cond(k % control_every == 0, lambda: ctrl.output(veh, ctx, x, s), lambda: carry.u)
+        u, s = control_instant(veh, ctrl, ctx, x, s, carry.u, k, control_every)
         x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else None
         x_next, s_next = zoh_step(rhs, ctrl, veh, x, s, u.f, t, h, x_d)
         return rp, u, x_next, s_next, carry.blocks
