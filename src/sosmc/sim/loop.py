@@ -181,6 +181,10 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     cond = conditions
     if cond is not None and not num.hold:
         raise ConfigError("thrusters, a current or sensors run with numerics 'exact' (a held control) only")
+    if cond is not None and (cond.actuation not in env_.ACTUATION or (cond.actuation == "thrusters"
+                                                                       and cond.thrusters is None)):
+        raise ConfigError(f"conditions: actuation '{cond.actuation}' needs one of {', '.join(env_.ACTUATION)}, "
+                          "and 'thrusters' a thruster layout (Conditions(thrusters=...))")
     n = veh.n_free
     m = veh.B.shape[1]
     h = dt
