@@ -14,13 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from .._jax import jnp
+from .._jax import jax, jnp
 from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SMC, SURFACES, prepare
+from ..control.pid import PID, linear_model, pole_placement, prepare_pid
 from ..control.sosmc import SOSMC
 from ..errors import ConfigError
 from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
 from ..model.reference import (REFERENCE_KINDS, YAW_MODES, Reference, depth_reference, eta_d, heading_reference,
-                               lawnmower_reference)
+                               lawnmower_reference, reference_point)
+from ..model.terms import DOF_NAMES
 from ..model.vehicle import Vehicle
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import THETA_LIMIT_DEG, check_multiple, check_steps
@@ -53,6 +55,31 @@ class Gains:
 
 
 @dataclasses.dataclass(frozen=True)
+class PIDSettings:
+    """The optional [pid] table (docs/scenarios.md); ``None`` entries take the default rule (docs/control.md).
+
+    Per-DOF values are 6-vectors (X, Y, Z, K, M, N); ``bandwidth`` in rad/s, ``speed`` (m/s) the surge speed
+    of the linearisation, ``integral_limit`` in N or N m (``inf``: no clamp).
+    """
+
+    bandwidth: tuple[float, ...] | None = None
+    kp: tuple[float, ...] | None = None
+    ki: tuple[float, ...] | None = None
+    kd: tuple[float, ...] | None = None
+    integral_limit: tuple[float, ...] | None = None
+    feedforward: bool = False
+    speed: float | None = None
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {k: list(v) if isinstance(v, tuple) else v
+                             for k, v in dataclasses.asdict(self).items() if v is not None}
+        return d
+
+
+PID_FORCE_SHARE = 0.25  # default integral_limit of the forces: this share of the weight W
+
+
+@dataclasses.dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -76,6 +103,7 @@ class Scenario:
     actuation: str = "ideal"             # ideal (B f, the paper's) | thrusters
     current: CurrentSpec | None = None   # [current]
     sensors: SensorSpec | None = None    # [sensors]
+    pid: PIDSettings | None = None       # [pid] (None: the default rule)
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -104,10 +132,12 @@ class Scenario:
     def n_steps(self) -> int:
         return int(round(self.t_final / self.dt))
 
-    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC:
-        """The prepared controller on the free DOFs (gains of this scenario): ``smc`` or ``sosmc``."""
+    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC | PID:
+        """The prepared controller on the free DOFs (gains of this scenario): ``smc``, ``sosmc`` or ``pid``."""
         if kind not in CONTROLLER_KINDS:
             raise ConfigError(f"unknown controller '{kind}'; choose one of {', '.join(CONTROLLER_KINDS)}")
+        if kind == "pid":
+            return self.pid_controller()
         costate = costate or self.gains.costate
         if costate not in COSTATE_MODES:
             raise ConfigError(f"unknown costate mode '{costate}'; choose one of {', '.join(COSTATE_MODES)}")
@@ -126,6 +156,67 @@ class Scenario:
         Q, U = self.cost_weights()
         return SOSMC(smc=smc, delta=jnp.asarray(delta), Q=Q, U=U, costate=costate, window=g.window,
                      horizon=g.horizon, prediction_dt=g.prediction_dt)
+
+    def pid_controller(self, bandwidth_scale: float = 1.0) -> PID:
+        """The prepared PID of the [pid] table, its defaults by the rule of docs/control.md ("PID").
+
+        ``bandwidth_scale`` multiplies the bandwidth omega (the frontier's PID family): the rule's gains are
+        recomputed at the scaled omega; gains given in [pid] scale as the pure-inertia placement does
+        (K_p s^2, K_i s^3, K_d s).
+        """
+        veh = self.vehicle
+        free = list(veh.free)
+        st = self.pid or PIDSettings()
+        s = float(bandwidth_scale)
+        scaled = "" if s == 1.0 else f" (x the bandwidth scale {s:g})"
+        omega = (np.asarray(st.bandwidth)[free] if st.bandwidth is not None else self.default_bandwidth()) * s
+        speed = self.default_pid_speed() if st.speed is None else st.speed
+        m, d, k = linear_model(veh, speed)
+        kp, ki, kd = pole_placement(m, d, k, omega)
+        names = [f"{DOF_NAMES[i]} ({'XYZKMN'[i]})" for i in free]
+        for gain, key, over, formula, bound in (
+                (kd, "kd", st.kd, "3 omega m - d", d / (3 * m)), (kp, "kp", st.kp, "3 omega^2 m - k",
+                                                                  np.sqrt(np.maximum(k, 0) / (3 * m)))):
+            if over is None and np.any(gain <= 0):
+                i = int(np.argmin(gain))
+                raise ConfigError(
+                    f"'pid.bandwidth' = {omega[i]:g} rad/s{scaled} gives K_{key[1]} = {formula} = {gain[i]:.4g} <= 0 "
+                    f"in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}); use a bandwidth > "
+                    f"{bound[i]:.4g} rad/s or give 'pid.{key}'")
+        if st.kp is not None:
+            kp = np.asarray(st.kp)[free] * s**2
+        if st.ki is not None:
+            ki = np.asarray(st.ki)[free] * s**3
+        if st.kd is not None:
+            kd = np.asarray(st.kd)[free] * s
+        limit = np.asarray(st.integral_limit)[free] if st.integral_limit is not None else self.default_integral_limit()
+        return prepare_pid(veh, PID(Kp=jnp.asarray(kp), Ki=jnp.asarray(ki), Kd=jnp.asarray(kd),
+                                    limit=jnp.asarray(limit, dtype=float), feedforward=st.feedforward))
+
+    def default_bandwidth(self) -> np.ndarray:
+        """The PID's default omega per free DOF: the SMC sliding surface's pole, the eigenvalues of S1^-1 S2
+        (its diagonal when S1^-1 S2 is diagonal, else its slowest eigenvalue for every DOF)."""
+        free = list(self.vehicle.free)
+        A = np.linalg.solve(self.gains.S1[np.ix_(free, free)], self.gains.S2[np.ix_(free, free)])
+        if np.allclose(A, np.diag(np.diag(A))):
+            return np.diag(A).copy()
+        return np.full(len(free), float(np.linalg.eigvals(A).real.min()))
+
+    def default_pid_speed(self) -> float:
+        """The PID's default linearisation speed: the reference's mean |u_d| over [0, t_final] (1001 samples)."""
+        ts = jnp.linspace(0.0, self.t_final, 1001)
+        nu = jax.vmap(lambda t: reference_point(self.vehicle, self.reference, t).nu)(ts)
+        return float(np.mean(np.abs(np.asarray(nu[:, 0])))) if 0 in self.vehicle.free else 0.0
+
+    def default_integral_limit(self) -> np.ndarray:
+        """The PID's default integral bound per free DOF: 0.25 W for the forces and W |r_G - r_B|, the largest
+        restoring moment (so the integral alone can hold any attitude), for the moments (inf, no clamp, where
+        r_G = r_B)."""
+        veh = self.vehicle
+        W = float(veh.W)
+        bg = float(np.linalg.norm(np.asarray(veh.r_G) - np.asarray(veh.r_B)))
+        moment = W * bg if bg > 0 else np.inf
+        return np.array([PID_FORCE_SHARE * W if i < 3 else moment for i in veh.free])
 
     def cost_weights(self):
         """(Q, U) of Eq. 20 on the free DOFs: Q (2n x 2n) on x = [nu; eta], U (m x m)."""
@@ -174,6 +265,8 @@ class Scenario:
             d["current"] = self.current.to_dict()
         if self.sensors is not None:
             d["sensors"] = self.sensors.to_dict()
+        if self.pid is not None:
+            d["pid"] = self.pid.to_dict()
         if self.paper:
             d["paper"] = dict(self.paper)
         return d
@@ -272,6 +365,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         raise ConfigError("'initial.attitude_deg' must be 0 on the vehicle's locked angles (roll for the AUV-150)")
 
     gains = gains_from_table(top.table("controller", required=True), vehicle)
+    pid = pid_from_table(top.table("pid")) if top.has("pid") else None
 
     pt = top.raw("paper", {})
     if not isinstance(pt, dict):
@@ -281,9 +375,11 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
-        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors,
+        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, pid=pid,
     )
     scn.controller("sosmc")  # fails early on a singular surface
+    if pid is not None:
+        scn.controller("pid")  # and on a bandwidth whose pole placement gives a gain <= 0
     return scn
 
 
@@ -343,6 +439,36 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
         raise ConfigError(f"'{w('horizon')}' / '{w('prediction_dt')}' = {horizon / prediction_dt:.3g} "
                           "prediction steps per control step; use at most 10000 (a larger prediction_dt)")
     return Gains(tuple(lam), tuple(delta), S1, S2, gamma, Q, U, costate, window, horizon, prediction_dt, surface)
+
+
+def pid_from_table(t: Table) -> PIDSettings:
+    """The [pid] table (docs/scenarios.md), each value checked (the error names the key and its bound)."""
+    w = t._name
+    bandwidth = kp = ki = kd = limit = None
+    if t.has("bandwidth"):
+        bandwidth = tuple(t.vector("bandwidth", 6, positive=True))
+    if t.has("kp"):
+        kp = tuple(t.vector("kp", 6, nonnegative=True))
+    if t.has("ki"):
+        ki = tuple(t.vector("ki", 6, nonnegative=True))
+    if t.has("kd"):
+        kd = tuple(t.vector("kd", 6, nonnegative=True))
+    if t.has("integral_limit"):
+        value = t.raw("integral_limit")
+        items = [value] * 6 if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+        if not isinstance(items, list) or len(items) != 6:
+            raise ConfigError(f"'{w('integral_limit')}' must be a number or 6 numbers, one per DOF (got {value!r})")
+        for v in items:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v) > 0:
+                raise ConfigError(f"'{w('integral_limit')}' entries must be > 0 (N or N m; inf: no clamp) "
+                                  f"(got {value!r})")
+        limit = tuple(float(v) for v in items)
+    feedforward = t.raw("feedforward", False)
+    if not isinstance(feedforward, bool):
+        raise ConfigError(f"'{w('feedforward')}' must be true or false (got {feedforward!r})")
+    speed = t.number("speed", nonnegative=True) if t.has("speed") else None
+    t.finish()
+    return PIDSettings(bandwidth, kp, ki, kd, limit, feedforward, speed)
 
 
 # --------------------------------------------------------------------------- writing
