@@ -31,7 +31,7 @@ def scenarios() -> None:
 @user_errors
 def run(
     scenario: str = typer.Argument(..., help="a built-in scenario name (see 'sosmc scenarios') or a scenario .toml file"),
-    controller: str = typer.Option(defaults(simulate)["controller"], "--controller", "-c", help="smc | sosmc"),
+    controller: str = typer.Option(defaults(simulate)["controller"], "--controller", "-c", help="smc | sosmc | pid"),
     costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none (default: the scenario's)"),
     uncertainty: Optional[str] = typer.Option(None, help="plant uncertainty: none | reference | table2 | random"),
     seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),

@@ -220,7 +220,7 @@ def execute(p: Plan) -> Run:
 
 
 def simulate(scenario, controller: str = "sosmc", **options) -> Run:
-    """Simulate a scenario (a :class:`~sosmc.io.scenarios.Scenario` or its name/path) with SMC or SOSMC.
+    """Simulate a scenario (a :class:`~sosmc.io.scenarios.Scenario` or its name/path) with SMC, SOSMC or PID.
 
     Options: ``costate`` (windowed|receding|none), ``uncertainty`` (none|reference|table2|random,
     with ``seed``), ``dt`` and ``t_final`` (s), ``record`` (keep the time series, default True),
