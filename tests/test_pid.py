@@ -199,3 +199,58 @@ def test_pid_table_round_trips_and_is_used(tmp_path):
     back = load_scenario(str(tmp_path / "out.toml"))
     assert back.pid == scn.pid == again.pid
     np.testing.assert_allclose(np.asarray(back.controller("pid").Kp), np.asarray(ctrl.Kp))
+
+
+# --------------------------------------------------------------------------- the frontier's PID family
+def test_pid_sweep_is_one_vmap_equal_to_single_runs_and_scale_1_is_the_default():
+    from sosmc.studies.frontier import pid_sweep
+
+    scn = load_scenario("heading").replace(t_final=5.0)
+    rows = pid_sweep(scn, (1.0, 4.0), dt=0.05)
+    one = sosmc.simulate(scn, "pid", dt=0.05, record=False)
+    assert np.isclose(rows[0]["effort"], one.metrics["effort"], rtol=1e-10)
+    assert np.isclose(rows[0]["path_error_avg_mm"], one.metrics["path_error_avg_mm"], rtol=1e-9)
+    # four times the bandwidth: the rule's gains at 4 omega, a stiffer loop that tracks closer with more effort
+    fast = scn.pid_controller(bandwidth_scale=4.0)
+    m, d, k = sosmc.control.linear_model(scn.vehicle, scn.default_pid_speed())
+    np.testing.assert_allclose(np.asarray(fast.Ki), 64.0 * m, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(fast.Kd), 12.0 * m - d, rtol=1e-12)
+    assert rows[1]["path_error_rms_mm"] < rows[0]["path_error_rms_mm"]
+    assert rows[1]["effort"] > rows[0]["effort"]
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (("--controllers", "smc,nmpc"), "nmpc is not available yet"),
+        (("--controllers", "smc,lqr"), "unknown controller 'lqr' in --controllers"),
+        (("--controllers", "pid", "--bandwidth-scales", "0,1"), "--bandwidth-scales must be > 0"),
+        (("--controllers", "pid", "--bandwidth-scales", "0.001"), "--bandwidth-scales: 'pid.bandwidth' = 0.001"),
+    ],
+)
+def test_frontier_controllers_errors(tmp_path, args, needle):
+    res = invoke("frontier", "heading", "--out", tmp_path / "f", "--q-scales", "1", "--no-tune", *args)
+    assert_clean_error(res, needle)
+
+
+@pytest.mark.slow
+def test_pid_frontier_with_its_gap(tmp_path):
+    from sosmc.studies.frontier import frontier
+    from sosmc.io.frontier import figure
+
+    scn = load_scenario("heading").replace(t_final=6.0)
+    res = frontier(scn, dt=0.05, controllers=("smc", "pid"), lambda_scales=(1.0,), bandwidth_scales=(0.5, 1.0, 2.0),
+                   q_scales=(1.0, 1e4), opt_maxiter=40)
+    fams = set(res.table.family)
+    assert {"smc", "pid", "pid_nominal", "optimal"} <= fams and not any(f.startswith("sosmc") for f in fams)
+    assert "pid" in res.gaps and "pid_nominal" in res.gaps
+    from sosmc.studies.frontier import efficiency_gap
+
+    pid, opt = res.table[res.table.family == "pid"], res.table[res.table.family == "optimal"]
+    one = pid[np.isclose(pid.scale, 1.0)].iloc[0]
+    want = efficiency_gap(one.effort, one.path_error_rms_mm, opt.path_error_rms_mm, opt.effort)
+    assert np.isclose(res.gaps["pid"], want, equal_nan=True)
+    print("PID frontier:", pid[["scale", "effort", "path_error_rms_mm", "efficiency_gap"]].to_string(),
+          "gaps:", res.gaps)
+    figure(res, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 1000

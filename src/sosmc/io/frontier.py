@@ -14,7 +14,13 @@ from .tables import TEXT, write_parquet
 
 STYLE = {"smc": ("tab:red", "o"), "sosmc_windowed": ("tab:blue", "s"), "sosmc_receding": ("tab:cyan", "^"),
          "sosmc_none": ("tab:purple", "v"), "optimal": ("black", "D"), "optimal_nominal": ("gray", "x"),
-         "smc_nominal": ("salmon", "."), "sosmc_windowed_nominal": ("lightblue", ".")}
+         "smc_nominal": ("salmon", "."), "sosmc_windowed_nominal": ("lightblue", "."), "pid": ("tab:green", "P"),
+         "pid_nominal": ("lightgreen", "."), "nmpc": ("tab:orange", "h"), "nmpc_nominal": ("navajowhite", ".")}
+NAMES = {"smc": "SMC (λ scale)", "optimal": "optimum on plant (Q/U)", "optimal_nominal": "optimum, nominal open loop",
+         "smc_nominal": "SMC, nominal plant", "sosmc_windowed_nominal": "SOSMC windowed, nominal plant",
+         "pid": "PID (bandwidth scale)", "pid_nominal": "PID, nominal plant", "nmpc": "NMPC (Q/U scale)",
+         "nmpc_nominal": "NMPC, nominal plant"}
+STARRED = ("smc", "sosmc_windowed", "pid", "nmpc")  # the operating point (scale 1) marked on the figure
 
 
 def figure(res, path) -> None:
@@ -34,13 +40,10 @@ def figure(res, path) -> None:
             sub = tab[tab.family == fam].sort_values("scale")
             if not len(sub):
                 continue
-            name = {"smc": "SMC (λ scale)", "optimal": "optimum on plant (Q/U)",
-                    "optimal_nominal": "optimum, nominal open loop", "smc_nominal": "SMC, nominal plant",
-                    "sosmc_windowed_nominal": "SOSMC windowed, nominal plant"}.get(
-                fam, f"SOSMC {fam[6:]} (δ scale)")
+            name = NAMES.get(fam, f"SOSMC {fam[6:]} (δ scale)")
             ax.plot(sub[col], sub.effort, marker=marker, color=colour, label=name, lw=1.2, ms=5)
             one = sub[np.isclose(sub.scale, 1.0)]
-            if len(one) and fam in ("smc", "sosmc_windowed"):
+            if len(one) and fam in STARRED:
                 ax.plot(one[col], one.effort, marker="*", color=colour, ms=15, ls="none")
         ax.set_xlabel(label)
         ax.set_ylabel("effort (N² s)")
@@ -49,7 +52,7 @@ def figure(res, path) -> None:
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(f"{res.scenario}: energy-accuracy frontier (stars: the paper's gains)")
+    fig.suptitle(f"{res.scenario}: energy-accuracy frontier (stars: the paper's gains, PID's default bandwidth)")
     handles, labels = axes[0].get_legend_handles_labels()  # the same families on every panel: one key for all
     fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), fontsize=8, frameon=False)
     atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
@@ -59,10 +62,12 @@ def figure(res, path) -> None:
 _OPT = " (optimal rows; NaN elsewhere)"
 FIELDS = {
     "scenario": (TEXT, "scenario name"),
-    "family": (TEXT, "point family: smc (SMC, lambda scaled), sosmc_<costate> (SOSMC, delta scaled), optimal (the "
+    "family": (TEXT, "point family: smc (SMC, lambda scaled), sosmc_<costate> (SOSMC, delta scaled), pid (PID, "
+                     "bandwidth scaled), nmpc (NMPC, Q against U), optimal (the "
                      "open-loop optimum tracked on the plant with SMC feedback), optimal_nominal (the optimum's own "
                      "trajectory on the nominal vehicle); *_nominal: on the nominal plant"),
-    "scale": ("1", "factor on the family's gain: lambda (smc*), delta (sosmc*), Q against U (optimal*)"),
+    "scale": ("1", "factor on the family's gain: lambda (smc*), delta (sosmc*), bandwidth (pid*), Q against U "
+                   "(nmpc*, optimal*)"),
     "plant": (TEXT, "plant the point ran on: scenario (the scenario's uncertainty) or none (the nominal vehicle)"),
     "effort": ("N2 s", "control effort: integral of f'f dt (each input in its SI number, N or N m)"),
     "path_error_rms_mm": ("mm", "RMS path error |p - p_d|"),
@@ -84,7 +89,7 @@ FIELDS = {
     "converged": ("1", "true if the optimiser met its tolerance" + _OPT),
     "solver_wall_s": ("s", "optimiser wall time" + _OPT),
     "efficiency_gap": ("1", "effort over the optimal effort at the same RMS path error, interpolated log-log on the "
-                            "optimum-on-plant frontier (smc/sosmc rows; NaN outside its range)"),
+                            "optimum-on-plant frontier (controller rows; NaN outside its range)"),
 }
 
 
@@ -105,7 +110,7 @@ def report_markdown(results, tunes: dict) -> str:
              "Effort is ∫ f'f dt (N² s, Eq. 27's integrand); all SMC/SOSMC/optimum-on-plant points run on the "
              "scenario's uncertain plant. SMC/SOSMC sweeps at the step given in the table (`dt`), the optimum at "
              "its own `dt` (RK4 step = force grid). RMS path error is computed from the recorded states.", "",
-             "The *efficiency gap* is SOSMC's effort divided by the optimal effort at the same RMS path error, "
+             "The *efficiency gap* is a controller's effort divided by the optimal effort at the same RMS path error, "
              "interpolated log-log on the optimum-on-plant frontier (n/a outside its range). Each optimum is solved "
              "by DDP (unless stated) and its convergence is listed below (|dJ/df| by the exact discrete adjoint, "
              "Newton decrement); an optimum with `converged: False` over-estimates the least effort, and a gap "
@@ -113,7 +118,8 @@ def report_markdown(results, tunes: dict) -> str:
     for res in results:
         tab = res.table
         lines += [f"## {res.scenario}", "", f"![frontier](frontier_{res.scenario}.png)", "",
-                  "| family | efficiency gap at the paper's δ |", "|---|---|"]
+                  "| family | efficiency gap at the operating point (scale 1: the paper's δ, λ; PID's default "
+                  "bandwidth) |", "|---|---|"]
         for fam, g in res.gaps.items():
             lines.append(f"| {fam} | {g:.3f} |" if np.isfinite(g) else f"| {fam} | n/a (outside frontier) |")
         lines += ["", "| family | scale | effort (N² s) | RMS path (mm) | avg path (mm) | max path (mm) | "

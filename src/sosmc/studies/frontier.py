@@ -5,15 +5,20 @@ Families, all evaluated on the scenario's (uncertain) plant:
 - ``smc``: the SMC of Eq. 16-19 with its switching gains lambda scaled (scale 1 = the paper's point);
 - ``sosmc_<costate>``: the SOSMC of Eq. 26 with the paper's delta scaled, for each costate mode
   (docs/control.md; scale 0 is SMC exactly);
-- ``smc_nominal``, ``sosmc_windowed_nominal``: the same two sweeps on the nominal plant;
+- ``pid`` (with ``controllers`` naming it): the PID of docs/control.md with its bandwidth omega scaled
+  (scale 1 = the default rule's operating point), the pole-placement gains recomputed at each omega;
+- ``nmpc`` (a hook, :func:`nmpc_sweep`): an NMPC with its state weight Q scaled against U, once
+  ``Scenario.controller("nmpc")`` exists; until then ``controllers`` naming it is refused in one line;
+- ``smc_nominal``, ``sosmc_windowed_nominal`` (``pid_nominal``, ``nmpc_nominal``): the same sweeps on the
+  nominal plant;
 - ``optimal``: the optimum (docs/studies.md) for Q scaled against U (:mod:`sosmc.studies.optimal`), tracked on the
   plant by SMC on the residual; ``optimal_nominal`` is the same history on the nominal model
   (open loop, the model it was optimised on).
 
-The SMC and SOSMC sweeps are one ``vmap`` over the Controller pytree each. RMS path error is
+The SMC, SOSMC and PID sweeps are one ``vmap`` over the Controller pytree each. RMS path error is
 computed here from the recorded states (trapezoidal rule), not in the simulation loop.
 
-The *efficiency gap* of a SOSMC point is its effort divided by the optimal effort at the same RMS
+The *efficiency gap* of a controller's point (SMC, SOSMC, PID) is its effort divided by the optimal effort at the same RMS
 path error, interpolated (log-log) along the ``optimal`` frontier (on the scenario's plant; for the
 ``*_nominal`` families along ``optimal_nominal``, the like-for-like comparison on the model the optimum
 knows); outside the frontier's range of errors it is not extrapolated (NaN). The optima are solved by
@@ -53,6 +58,10 @@ DEFAULT_DELTA_SCALES = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0)
 DEFAULT_LAMBDA_SCALES = (0.5, 1, 2, 4)
 DEFAULT_Q_SCALES = (1, 100, 1_000, 10_000, 100_000, 1_000_000)
 DEFAULT_COSTATES = ("windowed", "receding", "none")
+DEFAULT_BANDWIDTH_SCALES = (0.5, 1, 2, 4)
+DEFAULT_NMPC_SCALES = (0.1, 1, 10, 100)
+DEFAULT_CONTROLLERS = ("smc", "sosmc")
+FRONTIER_CONTROLLERS = ("smc", "sosmc", "pid", "nmpc")
 COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
            "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
 
@@ -95,12 +104,55 @@ def lambda_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
     return sweep(scn, [base.replace(lam=base.lam * float(s)) for s in scales], dt=dt, unc=unc)
 
 
+def pid_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
+    """PID with its bandwidth scaled (:meth:`Scenario.pid_controller`), one vmap over the PID pytree."""
+    try:
+        ctrls = [scn.pid_controller(bandwidth_scale=float(s)) for s in scales]
+    except ConfigError as exc:
+        raise ConfigError(f"--bandwidth-scales: {exc}") from None
+    return sweep(scn, ctrls, dt=dt, unc=unc)
+
+
+def nmpc_controller(scn: Scenario):
+    """The scenario's NMPC, or a one-line error while the package has none (``controllers`` with nmpc)."""
+    try:
+        return scn.controller("nmpc")
+    except ConfigError as exc:
+        if "unknown controller" in str(exc):
+            raise ConfigError("nmpc is not available yet; choose --controllers from smc, sosmc, pid") from None
+        raise
+
+
+def nmpc_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
+    """The NMPC hook: its state weight Q scaled against U (scale 1 = the scenario's), one vmap."""
+    base = nmpc_controller(scn)
+    return sweep(scn, [base.replace(Q=base.Q * float(s)) for s in scales], dt=dt, unc=unc)
+
+
+def check_controllers(scn: Scenario, controllers) -> tuple[str, ...]:
+    """The frontier's controller families, validated (unknown names; nmpc only once it exists)."""
+    cs = tuple(controllers)
+    if not cs:
+        raise ConfigError(f"--controllers is empty; choose from {', '.join(FRONTIER_CONTROLLERS)}")
+    for c in cs:
+        if c not in FRONTIER_CONTROLLERS:
+            raise ConfigError(f"unknown controller '{c}' in --controllers; choose from {', '.join(FRONTIER_CONTROLLERS)}")
+    if "nmpc" in cs:
+        nmpc_controller(scn)
+    return cs
+
+
+# family -> (its sweep, whose scales), for the families traced by one gain scale
+SCALED_FAMILIES = {"pid": (pid_sweep, "bandwidth_scales"), "nmpc": (nmpc_sweep, "nmpc_scales")}
+
+
 @dataclasses.dataclass
 class FrontierResult:
     scenario: str
     table: "object"             # pandas DataFrame, columns COLUMNS (+ optimiser columns)
     optima: list                # OptimalResult per Q scale
-    gaps: dict                  # family -> efficiency gap at the paper's delta (scale 1)
+    gaps: dict                  # family -> efficiency gap at its operating point (scale 1: paper's delta, lambda;
+                                # the PID's default bandwidth)
     wall_s: float
 
 
@@ -120,8 +172,11 @@ def efficiency_gap(effort: float, rms_mm: float, frontier_rms, frontier_effort) 
 def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELTA_SCALES,
              lambda_scales=DEFAULT_LAMBDA_SCALES, costates=DEFAULT_COSTATES, q_scales=DEFAULT_Q_SCALES,
              opt_dt: float = DEFAULT_OPT_DT, opt_method: str = "ddp", opt_maxiter: int | None = None,
-             opt_polish: int | None = None, progress: Callable[[str], None] | None = None) -> FrontierResult:
-    """All frontier families of one scenario (see the module docstring); ``dt`` for SMC/SOSMC, ``opt_dt``
+             opt_polish: int | None = None, controllers=DEFAULT_CONTROLLERS,
+             bandwidth_scales=DEFAULT_BANDWIDTH_SCALES, nmpc_scales=DEFAULT_NMPC_SCALES,
+             progress: Callable[[str], None] | None = None) -> FrontierResult:
+    """All frontier families of one scenario (see the module docstring); ``controllers`` the controller families
+    (smc, sosmc, pid, nmpc); ``dt`` for the controllers' sweeps, ``opt_dt``
     for the optimum (RK4 step and control grid), solved by ``opt_method`` (:func:`sosmc.studies.optimal.optimal`) with at
     most ``opt_maxiter`` iterations per Q scale (``opt_polish``: L-BFGS only); None: the solver's defaults
     (:data:`sosmc.studies.optimal.SOLVER_DEFAULTS`)."""
@@ -134,6 +189,8 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     if opt_method not in METHODS:
         raise ConfigError(f"unknown optimum method '{opt_method}'; choose from {', '.join(METHODS)}")
     say = progress or (lambda msg: None)
+    controllers = check_controllers(scn, controllers)
+    scales_of = dict(bandwidth_scales=bandwidth_scales, nmpc_scales=nmpc_scales)
     t0 = time.perf_counter()
     rows = []
 
@@ -142,17 +199,30 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
             rows.append(dict(scenario=scn.name, family=family, scale=float(s), plant=plant, dt=dt, **r,
                              **(extra or {})))
 
-    say(f"{scn.name}: SMC over lambda scale")
-    add("smc", lambda_scales, lambda_sweep(scn, lambda_scales, dt))
-    for c in costates:
-        say(f"{scn.name}: SOSMC ({c}) over delta scale")
-        add(f"sosmc_{c}", delta_scales, delta_sweep(scn, delta_scales, c, dt))
-    # the same on the nominal plant, the model the optimum is optimised on (the like-for-like gap)
     nominal = scn.plant_uncertainty("none")
-    say(f"{scn.name}: SMC and SOSMC (windowed) on the nominal plant")
-    add("smc_nominal", lambda_scales, lambda_sweep(scn, lambda_scales, dt, nominal), plant="none")
-    add("sosmc_windowed_nominal", delta_scales, delta_sweep(scn, delta_scales, "windowed", dt, nominal),
-        plant="none")
+    if "smc" in controllers:
+        say(f"{scn.name}: SMC over lambda scale")
+        add("smc", lambda_scales, lambda_sweep(scn, lambda_scales, dt))
+    if "sosmc" in controllers:
+        for c in costates:
+            say(f"{scn.name}: SOSMC ({c}) over delta scale")
+            add(f"sosmc_{c}", delta_scales, delta_sweep(scn, delta_scales, c, dt))
+    for fam, (run, key) in SCALED_FAMILIES.items():
+        if fam in controllers:
+            say(f"{scn.name}: {fam.upper()} over {key[:-7].replace('_', ' ')} scale")
+            add(fam, scales_of[key], run(scn, scales_of[key], dt))
+    # the same on the nominal plant, the model the optimum is optimised on (the like-for-like gap)
+    if "smc" in controllers:
+        say(f"{scn.name}: SMC on the nominal plant")
+        add("smc_nominal", lambda_scales, lambda_sweep(scn, lambda_scales, dt, nominal), plant="none")
+    if "sosmc" in controllers:
+        say(f"{scn.name}: SOSMC (windowed) on the nominal plant")
+        add("sosmc_windowed_nominal", delta_scales, delta_sweep(scn, delta_scales, "windowed", dt, nominal),
+            plant="none")
+    for fam, (run, key) in SCALED_FAMILIES.items():
+        if fam in controllers:
+            say(f"{scn.name}: {fam.upper()} on the nominal plant")
+            add(f"{fam}_nominal", scales_of[key], run(scn, scales_of[key], dt, nominal), plant="none")
     optima = []
     F = None
     solver = ddp_solver(scn, opt_dt, opt_dt) if opt_method == "ddp" else None  # compiled once for all Q
@@ -180,7 +250,7 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     opt_nom = table[table.family == "optimal_nominal"]
 
     def gap_of(r):
-        if not (r.family.startswith("sosmc") or r.family.startswith("smc")):
+        if r.family.startswith("optimal"):
             return np.nan
         o = opt_nom if r.plant == "none" else opt  # compare on the same plant
         return efficiency_gap(r.effort, r.path_error_rms_mm, o.path_error_rms_mm, o.effort)
@@ -188,7 +258,7 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     table["efficiency_gap"] = [gap_of(r) for r in table.itertuples()]
     gaps = {}
     for r in table.itertuples():
-        if np.isclose(r.scale, 1.0) and (r.family.startswith("sosmc") or r.family.startswith("smc")):
+        if np.isclose(r.scale, 1.0) and not r.family.startswith("optimal"):
             gaps[r.family] = float(r.efficiency_gap)
     return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
 
@@ -232,6 +302,8 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out '{out}' exists and is not a folder")
     scns = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    for scn in scns:  # refuse an unknown or unavailable controller before any sweep runs
+        check_controllers(scn, options.get("controllers", DEFAULT_CONTROLLERS))
     say = progress or (lambda msg: None)
     results, tunes, files = [], {}, []
     for scn in scns:
@@ -239,7 +311,7 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
         results.append(res)
         figure(res, out / f"frontier_{scn.name}.png")
         files.append(out / f"frontier_{scn.name}.png")
-        if tune_delta:
+        if tune_delta and "sosmc" in options.get("controllers", DEFAULT_CONTROLLERS):
             say(f"{scn.name}: tuning delta")
             target = simulate(scn, "sosmc", record=False).metrics["path_error_avg_mm"]
             try:
