@@ -31,7 +31,7 @@ def scenarios() -> None:
 @user_errors
 def run(
     scenario: str = typer.Argument(..., help="a built-in scenario name (see 'sosmc scenarios') or a scenario .toml file"),
-    controller: str = typer.Option(defaults(simulate)["controller"], "--controller", "-c", help="smc | sosmc"),
+    controller: str = typer.Option(defaults(simulate)["controller"], "--controller", "-c", help="smc | sosmc | nmpc"),
     costate: Optional[str] = typer.Option(None, help="SOSMC costate: windowed | receding | none (default: the scenario's)"),
     uncertainty: Optional[str] = typer.Option(None, help="plant uncertainty: none | reference | table2 | random"),
     seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),
@@ -71,8 +71,14 @@ def run(
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
              record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation)
+    timing = None
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
-        r = execute(p)
+        if controller == "nmpc":  # the per-solve time, the run timed apart from its compilation
+            from ..studies.nmpc import timed_execute
+
+            r, timing = timed_execute(p)
+        else:
+            r = execute(p)
     label = controller.upper() + (f" ({r.costate})" if r.costate else "")
     console.print(metrics_table(f"{scn.name}: {label}, uncertainty '{r.uncertainty}', {r.scenario.numerics} "
                                 f"numerics, dt = {r.dt:g} s, "
@@ -81,6 +87,8 @@ def run(
     console.print(f"final pose: x = {eta[0]:.3f} m, y = {eta[1]:.3f} m, z = {eta[2]:.3f} m, "
                   f"theta = {float(eta[4]) * 57.29577951308232:.2f} deg, psi = {float(eta[5]) * 57.29577951308232:.2f} deg",
                   highlight=False)
+    if timing is not None:
+        console.print(timing.line(), highlight=False)
     if out is not None:
         r.to_netcdf(out)
         console.print(f"wrote {out}")

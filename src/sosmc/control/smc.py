@@ -14,7 +14,7 @@ from ..model.terms import jacobian
 from ..model.vehicle import Vehicle
 from .protocol import Context, Output
 
-CONTROLLER_KINDS = ("smc", "sosmc")
+CONTROLLER_KINDS = ("smc", "sosmc", "nmpc")
 COSTATE_MODES = ("windowed", "receding", "none")
 SURFACES = ("ned", "body")
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from .._jax import jnp
 from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SMC, SURFACES, prepare
+from ..control.nmpc import NMPC, NMPCSettings
 from ..control.sosmc import SOSMC
 from ..errors import ConfigError
 from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
@@ -27,6 +28,7 @@ from ..sim.loop import THETA_LIMIT_DEG, check_multiple, check_steps
 from ..model.thrusters import Thrusters
 from .conditions import CurrentSpec, SensorSpec, actuation_of, build_conditions, current_from_table, sensors_from_table
 from .files import atomic_write_text
+from .nmpc import nmpc_controller, nmpc_from_table
 from .toml import SEED_LIMIT, Table, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
 from .uncertainty import named_uncertainty
 from .vehicles import read_vehicle
@@ -76,6 +78,7 @@ class Scenario:
     actuation: str = "ideal"             # ideal (B f, the paper's) | thrusters
     current: CurrentSpec | None = None   # [current]
     sensors: SensorSpec | None = None    # [sensors]
+    nmpc: NMPCSettings | None = None     # [nmpc] (docs/scenarios.md)
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -104,10 +107,12 @@ class Scenario:
     def n_steps(self) -> int:
         return int(round(self.t_final / self.dt))
 
-    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC:
-        """The prepared controller on the free DOFs (gains of this scenario): ``smc`` or ``sosmc``."""
+    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC | NMPC:
+        """The prepared controller on the free DOFs (gains of this scenario): ``smc``, ``sosmc`` or ``nmpc``."""
         if kind not in CONTROLLER_KINDS:
             raise ConfigError(f"unknown controller '{kind}'; choose one of {', '.join(CONTROLLER_KINDS)}")
+        if kind == "nmpc":
+            return nmpc_controller(self)
         costate = costate or self.gains.costate
         if costate not in COSTATE_MODES:
             raise ConfigError(f"unknown costate mode '{costate}'; choose one of {', '.join(COSTATE_MODES)}")
@@ -174,6 +179,8 @@ class Scenario:
             d["current"] = self.current.to_dict()
         if self.sensors is not None:
             d["sensors"] = self.sensors.to_dict()
+        if self.nmpc is not None:
+            d["nmpc"] = self.nmpc.to_dict()
         if self.paper:
             d["paper"] = dict(self.paper)
         return d
@@ -272,6 +279,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         raise ConfigError("'initial.attitude_deg' must be 0 on the vehicle's locked angles (roll for the AUV-150)")
 
     gains = gains_from_table(top.table("controller", required=True), vehicle)
+    nmpc = nmpc_from_table(top.table("nmpc"), vehicle) if top.has("nmpc") else None
 
     pt = top.raw("paper", {})
     if not isinstance(pt, dict):
@@ -281,7 +289,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
-        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors,
+        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, nmpc=nmpc,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     return scn

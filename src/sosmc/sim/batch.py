@@ -277,8 +277,9 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
         raise ConfigError("nothing varies across the batch: give uncertainties, x0, gains, reference_params or "
                           "streams")
     control_every = 1
-    if scn.control_dt is not None:
-        control_every = int(round(scn.control_dt / dt))
+    control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
+    if control_dt is not None:  # the scenario's, else the controller's own (NMPC: its step)
+        control_every = int(round(control_dt / dt))
     kwargs.setdefault("numerics", scn.numerics)
     return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
                           control_every=control_every, conditions=conditions, **kwargs)

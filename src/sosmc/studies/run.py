@@ -100,9 +100,10 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else seed)
     ctrl = scn.controller(controller, costate)
     control_every = 1
-    if scn.control_dt is not None:
-        check_multiple(scn.control_dt, scn.dt, "control_dt")
-        control_every = int(round(scn.control_dt / scn.dt))
+    control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
+    if control_dt is not None:  # the scenario's, else the controller's own (NMPC: its step)
+        check_multiple(control_dt, scn.dt, "control_dt")
+        control_every = int(round(control_dt / scn.dt))
     n_steps = scn.n_steps
     if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
         raise ConfigError(f"record_every must be a whole number >= 1 (got {record_every!r})")

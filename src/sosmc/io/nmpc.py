@@ -1,0 +1,55 @@
+"""A scenario's optional ``[nmpc]`` table (docs/scenarios.md) and the NMPC it builds (:mod:`sosmc.control.nmpc`)."""
+
+from __future__ import annotations
+
+from ..control.nmpc import DEFAULTS, MAX_ITERATIONS, NMPC, NMPCSettings, make_nmpc
+from ..errors import ConfigError
+from ..model.vehicle import Vehicle
+from .toml import Table
+
+MAX_HORIZON_STEPS = 2000  # horizon / dt: the horizon's nodes are held in the controller's state
+
+
+def _multiple(value: float, step: float, name: str, step_name: str) -> None:
+    k = value / step
+    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+        raise ConfigError(f"'{name}' = {value:g} s must be a whole multiple of {step_name} = {step:g} s")
+
+
+def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
+    """Validate the ``[nmpc]`` table: each error names its key and the bound."""
+    w = t._name
+    m = vehicle.B.shape[1]
+    horizon = t.number("horizon", DEFAULTS["horizon"], positive=True)
+    dt = t.number("dt", DEFAULTS["dt"], positive=True)
+    iterations = t.number("iterations", DEFAULTS["iterations"], positive=True, integer=True)
+    first = t.number("first_iterations", DEFAULTS["first_iterations"], positive=True, integer=True)
+    q_scale = t.number("q_scale", DEFAULTS["q_scale"], positive=True)
+    limit = t.raw("force_limit", None)
+    if limit is not None:
+        limit = tuple(float(v) for v in t.vector("force_limit", m, positive=True))
+    t.finish()
+    for value, key in ((iterations, "iterations"), (first, "first_iterations")):
+        if value > MAX_ITERATIONS:
+            raise ConfigError(f"'{w(key)}' = {value:g} must be <= {MAX_ITERATIONS} (DDP iterations per control "
+                              "instant; a warm-started solve needs a few)")
+    if dt > horizon:
+        raise ConfigError(f"'{w('dt')}' = {dt:g} s must be <= '{w('horizon')}' = {horizon:g} s")
+    _multiple(horizon, dt, w("horizon"), f"'{w('dt')}'")
+    if horizon / dt > MAX_HORIZON_STEPS:
+        raise ConfigError(f"'{w('horizon')}' / '{w('dt')}' = {horizon / dt:.3g} steps; use at most "
+                          f"{MAX_HORIZON_STEPS} (a larger dt or a shorter horizon)")
+    return NMPCSettings(horizon, dt, int(iterations), int(first), q_scale, limit)
+
+
+def nmpc_controller(scn) -> NMPC:
+    """The scenario's NMPC: its ``[nmpc]`` settings (defaults if none), Q and U of Eq. 20, on the nominal model;
+    the control interval is the scenario's ``control_dt``, else the MPC step."""
+    s = scn.nmpc or NMPCSettings()
+    _multiple(s.dt, scn.dt, "nmpc.dt", "the scenario's 'dt'")
+    if scn.control_dt is not None:
+        _multiple(scn.control_dt, s.dt, "control_dt", "'nmpc.dt'")
+    if scn.t_final < s.dt:
+        raise ConfigError(f"'nmpc.dt' = {s.dt:g} s must be <= 't_final' = {scn.t_final:g} s")
+    Q, U = scn.cost_weights()
+    return make_nmpc(Q, U, s, scn.control_dt)
