@@ -1,0 +1,236 @@
+"""Nonlinear MPC (docs/control.md, "Nonlinear MPC"): Riccati on LQ, the open-loop optimum with a whole-run horizon,
+the warm start, tracking on the uncertain plant, the force box, batched runs, and the [nmpc] table's errors."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import sosmc  # noqa: F401  (float64)
+from sosmc._jax import jnp
+from sosmc.control.nmpc import NMPC, NMPCSettings, horizon_cost, make_nmpc, solve, warm_start
+from sosmc.control.protocol import Context
+from sosmc.io.scenarios import builtin_path, load_scenario
+from sosmc.model.plant import nominal_derivative
+from sosmc.model.reference import RefPoint
+from sosmc.sim.loop import context_at
+from sosmc.studies.nmpc import timed_run
+from sosmc.studies.optimal import discrete_cost, optimal
+from sosmc.studies.run import simulate
+
+from clihelp import assert_clean_error, invoke
+
+# --------------------------------------------------------------------------- LQ: one iteration is Riccati
+A_LQ = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [-2.0, 1.0, -0.3, 0.0], [1.0, -1.0, 0.0, -0.2]])
+B_LQ = np.array([[0, 0], [0, 0], [1.0, 0.0], [0.0, 0.5]])
+Q_LQ = np.diag([4.0, 2.0, 0.5, 0.5])
+U_LQ = np.diag([1.0, 2.0])
+
+
+def _linear(veh, x, f):
+    return jnp.asarray(A_LQ) @ x + jnp.asarray(B_LQ) @ f
+
+
+def _rk4_discrete(A, B, h):
+    """x_{k+1} = Phi x_k + Gamma u_k: RK4 with u held on x' = Ax + Bu (exact for this scheme)."""
+    I = np.eye(A.shape[0])
+    Ah = A * h
+    Phi = I + Ah + Ah @ Ah / 2 + Ah @ Ah @ Ah / 6 + Ah @ Ah @ Ah @ Ah / 24
+    Gam = h * (I + Ah / 2 + Ah @ Ah / 6 + Ah @ Ah @ Ah / 24) @ B
+    return Phi, Gam
+
+
+def _riccati_first(Phi, Gam, Q, U, h, r, x0):
+    """The first control of the finite-horizon discrete LQ tracking problem (trapezoidal state weights):
+    u_0 = -K_0 x_0 + k_0 by the backward Riccati recursion."""
+    N = r.shape[0] - 1
+    w = np.full(N + 1, h)
+    w[0] = w[-1] = h / 2
+    R = h * U
+    P, p = w[N] * Q, w[N] * Q @ r[N]
+    for k in range(N - 1, -1, -1):
+        S = R + Gam.T @ P @ Gam
+        K = np.linalg.solve(S, Gam.T @ P @ Phi)
+        kff = np.linalg.solve(S, Gam.T @ p)
+        p = w[k] * Q @ r[k] + (Phi - Gam @ K).T @ p
+        P = w[k] * Q + Phi.T @ P @ Phi - Phi.T @ P @ Gam @ K
+    return -K @ x0 + kff, K
+
+
+def _lq_context(r, k=7):
+    """A Context whose ahead(j) is the reference r_j (RefPoint.x = [nu; eta] = r_j, whatever the model's state)."""
+    r = jnp.asarray(r)
+    z = jnp.zeros(2)
+    return Context(k, None, None, lambda j: RefPoint(eta=r[j, 2:], eta_dot=z, nu=r[j, :2], nu_dot=z))
+
+
+@pytest.mark.parametrize("tracking", [False, True])
+def test_nmpc_on_lq_is_the_riccati_feedback(tracking):
+    """Linear model, quadratic cost: one DDP iteration from any warm start gives the Riccati solution, so the
+    first control is -K_0 x (+ k_0 with a reference) of the finite-horizon problem."""
+    h, N = 0.05, 60
+    ctrl = NMPC(Q=jnp.asarray(Q_LQ), U=jnp.asarray(U_LQ), lo=-jnp.full(2, jnp.inf), hi=jnp.full(2, jnp.inf),
+                steps=N, dt=h, iterations=1, first_iterations=1, shift=1, model=_linear)
+    t = np.arange(N + 1) * h
+    r = (np.stack([np.sin(0.5 * t), 0.5 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t), -0.15 * np.sin(0.3 * t)], 1)
+         if tracking else np.zeros((N + 1, 4)))
+    Phi, Gam = _rk4_discrete(A_LQ, B_LQ, h)
+    rng = np.random.default_rng(3)
+    plan = jax.jit(lambda x, F: ctrl.plan(None, _lq_context(r), x, F))
+    for _ in range(3):
+        x0 = rng.standard_normal(4)
+        F_prev = 5.0 * rng.standard_normal((N, 2))  # any warm start
+        u_ric, K0 = _riccati_first(Phi, Gam, Q_LQ, U_LQ, h, r, x0)
+        F = np.asarray(plan(jnp.asarray(x0), jnp.asarray(F_prev)))
+        assert np.max(np.abs(F[0] - u_ric)) < 1e-9 * max(1.0, np.max(np.abs(u_ric)))
+        if not tracking:
+            assert np.allclose(u_ric, -K0 @ x0, rtol=0, atol=1e-14)
+        out = ctrl.output(None, _lq_context(r), jnp.asarray(x0), jnp.asarray(F))
+        assert np.array_equal(np.asarray(out.f), F[0])  # output applies the first force of the stored plan
+
+
+# --------------------------------------------------------------------------- the warm start
+def test_warm_start_shifts_the_previous_plan():
+    F = jnp.arange(12.0).reshape(6, 2)
+    assert np.array_equal(np.asarray(warm_start(F, 1)), np.asarray(jnp.concatenate([F[1:], F[-1:]])))
+    assert np.array_equal(np.asarray(warm_start(F, 2)), np.asarray(jnp.concatenate([F[2:], F[-1:], F[-1:]])))
+    lim = jnp.array([3.0, 100.0])
+    assert np.array_equal(np.asarray(warm_start(F, 1, -lim, lim))[:, 0], np.minimum(np.asarray(F[1:, 0].tolist()
+                                                                                                + [10.0]), 3.0))
+
+
+def test_plan_iterates_from_the_shifted_plan():
+    """On the AUV-150 (a nonlinear model), one DDP iteration from the plan stored at the previous instant: the
+    result is the iteration from that plan shifted by one control interval, not from the plan unshifted."""
+    scn = load_scenario("depth")
+    veh, ref = scn.vehicle, scn.reference
+    Q, U = scn.cost_weights()
+    ctrl = make_nmpc(Q, U, NMPCSettings(horizon=1.0, dt=0.1, iterations=1, q_scale=1e3), control_dt=0.2)
+    assert ctrl.shift == 2 and ctrl.lookahead == (10, 0.1)
+    ctx = context_at(veh, ref, ctrl, 3.0, k=30)
+    x = scn.initial_state() + 0.05
+    F_prev = 40.0 * jax.random.normal(jax.random.PRNGKey(0), (10, 5))
+    fun = lambda y, f: nominal_derivative(veh, y, f)  # noqa: E731
+
+    @jax.jit
+    def pieces(x, F_prev):
+        xd = jax.vmap(lambda j: ctx.ahead(j).x)(jnp.arange(11))
+        it = lambda F0: solve(fun, x, F0, xd, ctrl.Q, U, ctrl.lo, ctrl.hi, 0.1, 1)[0]  # noqa: E731
+        J = lambda F: horizon_cost(fun, x, F, xd, ctrl.Q, U, 0.1)  # noqa: E731
+        F_new = ctrl.plan(veh, ctx, x, F_prev)
+        return F_new, it(warm_start(F_prev, 2)), it(F_prev), J(F_new), J(warm_start(F_prev, 2))
+
+    F_new, shifted, unshifted, J_new, J_start = (np.asarray(a) for a in pieces(x, F_prev))
+    assert np.max(np.abs(F_new - shifted)) < 1e-9 * np.max(np.abs(shifted))
+    assert np.max(np.abs(F_new - unshifted)) > 1e-3 * np.max(np.abs(unshifted))
+    assert J_new < J_start  # the iteration lowered the horizon cost from its start
+
+
+# --------------------------------------------------------------------------- the open-loop optimum
+@pytest.mark.slow
+def test_whole_run_horizon_recovers_the_open_loop_optimum():
+    """Nominal plant on the MPC's own grid (dt = 0.1 s), horizon = the run: the closed loop's discrete J is within
+    1 % of the open-loop optimum's J* (and, being a feasible history of the same problem, not below it)."""
+    q = 1e3
+    scn = load_scenario("depth").replace(t_final=5.0, dt=0.1, uncertainty="none",
+                                         nmpc=NMPCSettings(horizon=5.0, dt=0.1, iterations=10, first_iterations=40,
+                                                           q_scale=q))
+    opt = optimal(scn, q_scale=q, dt=0.1, closed_loop_check=False)
+    r = simulate(scn, "nmpc")
+    F = jnp.asarray(np.asarray(r.outcome.records["f"])[:50])
+    Q, U = scn.cost_weights()
+    J = float(discrete_cost(lambda x, f: nominal_derivative(scn.vehicle, x, f), scn.initial_state(), F,
+                            jnp.asarray(opt.xd), q * Q, U, 0.1, 1))
+    assert opt.report.converged
+    assert opt.J * (1 - 1e-9) <= J <= 1.01 * opt.J, (J, opt.J)
+
+
+# --------------------------------------------------------------------------- tracking the uncertain plant
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["depth", "lawnmower_25x15"])
+def test_tracks_the_uncertain_plant_and_trades_error_for_effort(name):
+    """On the scenario's uncertain plant the NMPC does not diverge; a larger Q scale tracks closer at more effort
+    (the trade Eq. 20 weighs), and at Q x 1e4 it holds the path within 0.5 m."""
+    scn = load_scenario(name).replace(t_final=40.0)
+    runs = {q: simulate(scn.replace(nmpc=NMPCSettings(q_scale=q)), "nmpc", record=False).metrics for q in (1e2, 1e4)}
+    for m in runs.values():
+        assert all(math.isfinite(v) for v in (m["effort"], m["path_error_avg_mm"], m["path_error_max_mm"]))
+    assert runs[1e4]["path_error_avg_mm"] < runs[1e2]["path_error_avg_mm"]
+    assert runs[1e4]["effort"] > runs[1e2]["effort"]
+    assert runs[1e4]["path_error_max_mm"] < 500.0
+
+
+def test_force_box_and_timing():
+    """With a force_limit every applied force stays in the box; the timed run counts one solve per control
+    instant (control interval = the MPC step 0.1 s by default, 0.01 s scenario steps)."""
+    scn = load_scenario("depth").replace(t_final=2.0)
+    lim = (8.0, 20.0, 2.0, 1.0, 20.0)  # unbounded, the dive's start asks up to ~15, 4 and 1.7 of inputs 0, 2, 3
+    r, timing = timed_run(scn.replace(nmpc=NMPCSettings(horizon=1.0, q_scale=1e4, force_limit=lim)))
+    f = np.asarray(r.outcome.records["f"])
+    assert np.all(np.abs(f) <= np.asarray(lim) + 1e-12)
+    for i in (0, 2, 3):  # the limits bind
+        assert np.any(np.isclose(np.abs(f[:, i]), lim[i], rtol=1e-12)), i
+    assert timing.solves == 20 and timing.per_solve_s > 0
+    changed = np.any(f[1:] != f[:-1], axis=1)  # held between instants: a new force only every 10 steps
+    assert not np.any(changed[np.arange(1, len(f)) % 10 != 0])
+
+
+@pytest.mark.slow
+def test_batched_runs():
+    """vmap: two initial states in one batch, each equal to its own single run."""
+    from sosmc.sim.batch import scenario_batch
+
+    scn = load_scenario("depth").replace(t_final=1.0, nmpc=NMPCSettings(horizon=1.0, q_scale=1e3))
+    x0 = jnp.stack([scn.initial_state(), scn.initial_state() + 0.02])
+    res = scenario_batch(scn, "nmpc", x0=x0)
+    from sosmc.sim.loop import closed_loop
+
+    p_ctrl = scn.controller("nmpc")
+    single = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, p_ctrl, x0[1], dt=scn.dt,
+                         n_steps=scn.n_steps, control_every=10, record=False)
+    assert not res.failed.any()
+    assert np.allclose(res.x_final[1], np.asarray(single.x_final), rtol=1e-9, atol=1e-12)
+    assert not np.allclose(res.x_final[0], res.x_final[1])
+
+
+# --------------------------------------------------------------------------- the [nmpc] table's errors
+BAD = [
+    ("horizon = -1.0", "'nmpc.horizon' must be > 0"),
+    ("dt = 0.0", "'nmpc.dt' must be > 0"),
+    ("horizon = 5.0\ndt = 0.15", "'nmpc.horizon' = 5 s must be a whole multiple of 'nmpc.dt' = 0.15 s"),
+    ("horizon = 0.1\ndt = 0.2", "'nmpc.dt' = 0.2 s must be <= 'nmpc.horizon' = 0.1 s"),
+    ("horizon = 300.0\ndt = 0.1", "at most 2000"),
+    ("iterations = 0", "'nmpc.iterations' must be > 0"),
+    ("iterations = 2.5", "'nmpc.iterations' must be a whole number"),
+    ("iterations = 1000", "'nmpc.iterations' = 1000 must be <= 50"),
+    ("first_iterations = 51", "'nmpc.first_iterations' = 51 must be <= 50"),
+    ("q_scale = 0.0", "'nmpc.q_scale' must be > 0"),
+    ("q_scale = \"big\"", "'nmpc.q_scale' must be a number"),
+    ("force_limit = [1.0, 2.0]", "'nmpc.force_limit' must have 5 entries"),
+    ("force_limit = [1.0, 2.0, -3.0, 1.0, 1.0]", "'nmpc.force_limit' entries must be > 0"),
+    ("horizon_s = 5.0", "unknown key 'nmpc.horizon_s'"),
+    ("dt = 0.015\nhorizon = 0.3", "'nmpc.dt' = 0.015 s must be a whole multiple of the scenario's 'dt' = 0.01 s"),
+]
+
+
+@pytest.mark.parametrize("table,needle", BAD)
+def test_bad_nmpc_values_give_one_line_errors(tmp_path, table, needle):
+    text = builtin_path("depth").read_text()
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace("[paper]", f"[nmpc]\n{table}\n\n[paper]"))
+    assert_clean_error(invoke("run", path, "--controller", "nmpc", "--t-final", "1"), needle)
+
+
+def test_control_dt_must_be_a_multiple_of_the_mpc_step(tmp_path):
+    text = builtin_path("depth").read_text().replace("dt = 0.01 ", "dt = 0.01\ncontrol_dt = 0.05 ")
+    path = tmp_path / "cdt.toml"
+    path.write_text(text)
+    assert_clean_error(invoke("run", path, "--controller", "nmpc", "--t-final", "1"),
+                       "'control_dt' = 0.05 s must be a whole multiple of 'nmpc.dt' = 0.1 s")
+
+
+def test_sosmc_run_prints_the_solve_time():
+    res = invoke("run", "depth", "--controller", "nmpc", "--t-final", "1")
+    assert res.exit_code == 0, res.output
+    assert "NMPC: 10 solves" in res.output and "ms per solve" in res.output
