@@ -1,6 +1,7 @@
 """Nonlinear MPC (docs/control.md, "Nonlinear MPC"): Riccati on LQ, the open-loop optimum with a whole-run horizon,
 the warm start, tracking on the uncertain plant, the force box, batched runs, and the [nmpc] table's errors."""
 
+import dataclasses
 import math
 
 import jax
@@ -130,20 +131,34 @@ def test_plan_iterates_from_the_shifted_plan():
 # --------------------------------------------------------------------------- the open-loop optimum
 @pytest.mark.slow
 def test_whole_run_horizon_recovers_the_open_loop_optimum():
-    """Nominal plant on the MPC's own grid (dt = 0.1 s), horizon = the run: the closed loop's discrete J is within
-    1 % of the open-loop optimum's J* (and, being a feasible history of the same problem, not below it)."""
+    """Nominal plant on the MPC's own grid (dt = 0.1 s), horizon = the run (depth, 5 s, Q x 1e3):
+
+    - the first solve (t = 0, 10 iterations from zero forces) is the open-loop optimum: its J equals J*;
+    - with the horizon shrinking to the run's end, the closed loop's J is within 1 % of J* (the principle of
+      optimality: each solve's optimum is the tail of the previous one);
+    - a receding horizon of the same length looks past the end, so its closed loop, a feasible history of the
+      same problem, costs more than J* (measured: about 30 % more).
+    """
     q = 1e3
-    scn = load_scenario("depth").replace(t_final=5.0, dt=0.1, uncertainty="none",
-                                         nmpc=NMPCSettings(horizon=5.0, dt=0.1, iterations=10, first_iterations=40,
-                                                           q_scale=q))
+    scn = load_scenario("depth").replace(t_final=5.0, dt=0.1, uncertainty="none")
     opt = optimal(scn, q_scale=q, dt=0.1, closed_loop_check=False)
-    r = simulate(scn, "nmpc")
-    F = jnp.asarray(np.asarray(r.outcome.records["f"])[:50])
-    Q, U = scn.cost_weights()
-    J = float(discrete_cost(lambda x, f: nominal_derivative(scn.vehicle, x, f), scn.initial_state(), F,
-                            jnp.asarray(opt.xd), q * Q, U, 0.1, 1))
     assert opt.report.converged
-    assert opt.J * (1 - 1e-9) <= J <= 1.01 * opt.J, (J, opt.J)
+    veh = scn.vehicle
+    fun = lambda y, f: nominal_derivative(veh, y, f)  # noqa: E731
+    Q, U = scn.cost_weights()
+    x0 = scn.initial_state()
+    J_of = lambda F: float(discrete_cost(fun, x0, jnp.asarray(F), jnp.asarray(opt.xd), q * Q, U, 0.1, 1))  # noqa: E731
+    settings = NMPCSettings(horizon=5.0, dt=0.1, iterations=3, first_iterations=10, q_scale=q)
+    ctrl = scn.replace(nmpc=settings).controller("nmpc")
+    ctx = context_at(veh, scn.reference, ctrl, 0.0, k=0)
+    F0 = jax.jit(lambda x: ctrl.plan(veh, ctx, x, ctrl.init(veh, x)))(x0)
+    assert abs(J_of(F0) - opt.J) < 1e-8 * opt.J
+    J = {}
+    for shrinking in (True, False):
+        r = simulate(scn.replace(nmpc=dataclasses.replace(settings, shrinking=shrinking)), "nmpc")
+        J[shrinking] = J_of(np.asarray(r.outcome.records["f"])[:50])
+    assert opt.J * (1 - 1e-9) <= J[True] <= 1.01 * opt.J, (J, opt.J)
+    assert J[False] > 1.01 * opt.J, (J, opt.J)
 
 
 # --------------------------------------------------------------------------- tracking the uncertain plant
@@ -210,6 +225,7 @@ BAD = [
     ("force_limit = [1.0, 2.0]", "'nmpc.force_limit' must have 5 entries"),
     ("force_limit = [1.0, 2.0, -3.0, 1.0, 1.0]", "'nmpc.force_limit' entries must be > 0"),
     ("horizon_s = 5.0", "unknown key 'nmpc.horizon_s'"),
+    ("shrinking = 1", "'nmpc.shrinking' must be true or false"),
     ("dt = 0.015\nhorizon = 0.3", "'nmpc.dt' = 0.015 s must be a whole multiple of the scenario's 'dt' = 0.01 s"),
 ]
 

@@ -49,12 +49,16 @@ class NMPCSettings:
     first_iterations: int = DEFAULTS["first_iterations"]
     q_scale: float = DEFAULTS["q_scale"]
     force_limit: tuple[float, ...] | None = None
+    shrinking: bool = False
+
 
     def to_dict(self) -> dict:
         d = dict(horizon=self.horizon, dt=self.dt, iterations=self.iterations,
                  first_iterations=self.first_iterations, q_scale=self.q_scale)
         if self.force_limit is not None:
             d["force_limit"] = list(self.force_limit)
+        if self.shrinking:
+            d["shrinking"] = True
         return d
 
 
@@ -65,7 +69,8 @@ class NMPC:
     Static: ``steps`` K and ``dt`` h of the horizon, ``iterations`` per instant (``first_iterations``
     at k = 0), ``shift`` the control interval in MPC steps (the warm start's shift; the loop's
     ``control_every`` must be ``shift * dt / scenario dt``), ``model(veh, x, f)`` the prediction model
-    (None: :func:`~sosmc.model.plant.nominal_derivative`).
+    (None: :func:`~sosmc.model.plant.nominal_derivative`), ``t_end`` (s, None: a receding horizon) the end of
+    a shrinking horizon: the state cost stops at t_end (its node weighted h/2), the open-loop problem's end.
     """
 
     Q: jax.Array
@@ -78,6 +83,7 @@ class NMPC:
     first_iterations: int = dataclasses.field(default=10, metadata=dict(static=True))
     shift: int = dataclasses.field(default=1, metadata=dict(static=True))
     model: Callable | None = dataclasses.field(default=None, metadata=dict(static=True))
+    t_end: float | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     kind = "nmpc"
     GAINS = ("Q", "U")
@@ -102,7 +108,8 @@ class NMPC:
         F = warm_start(state, self.shift, self.lo, self.hi)
         xd = jax.vmap(lambda j: ctx.ahead(j).x)(jnp.arange(self.steps + 1))
         n_iter = jnp.where(jnp.asarray(ctx.k) == 0, self.first_iterations, self.iterations)
-        F, _ = solve(self._fun(veh), x, F, xd, self.Q, self.U, self.lo, self.hi, self.dt, n_iter)
+        w = None if self.t_end is None else node_weights(self.steps, self.dt, ctx.t, self.t_end)
+        F, _ = solve(self._fun(veh), x, F, xd, self.Q, self.U, self.lo, self.hi, self.dt, n_iter, w=w)
         return F
 
     def output(self, veh, ctx: Context, x, state) -> Output:
@@ -122,12 +129,15 @@ class NMPC:
 
 
 jax.tree_util.register_dataclass(NMPC, data_fields=["Q", "U", "lo", "hi"],
-                                 meta_fields=["steps", "dt", "iterations", "first_iterations", "shift", "model"])
+                                 meta_fields=["steps", "dt", "iterations", "first_iterations", "shift", "model",
+                                              "t_end"])
 
 
-def make_nmpc(Q, U, settings: NMPCSettings, control_dt: float | None = None, model=None) -> NMPC:
+def make_nmpc(Q, U, settings: NMPCSettings, control_dt: float | None = None, model=None,
+              t_final: float | None = None) -> NMPC:
     """An :class:`NMPC` from the scenario's Q (scaled by ``q_scale``), U and its ``[nmpc]`` settings;
-    ``control_dt`` the loop's control interval (None: the MPC step), a whole multiple of ``settings.dt``."""
+    ``control_dt`` the loop's control interval (None: the MPC step), a whole multiple of ``settings.dt``;
+    ``t_final`` the run's end, where a ``shrinking`` horizon ends."""
     s = settings
     steps = int(round(s.horizon / s.dt))
     control_dt = s.dt if control_dt is None else control_dt
@@ -144,7 +154,8 @@ def make_nmpc(Q, U, settings: NMPCSettings, control_dt: float | None = None, mod
     else:
         lim = jnp.asarray(s.force_limit, dtype=float)
     return NMPC(Q=s.q_scale * jnp.asarray(Q, dtype=float), U=U, lo=-lim, hi=lim, steps=steps, dt=float(s.dt),
-                iterations=int(s.iterations), first_iterations=int(s.first_iterations), shift=shift, model=model)
+                iterations=int(s.iterations), first_iterations=int(s.first_iterations), shift=shift, model=model,
+                t_end=float(t_final) if s.shrinking and t_final is not None else None)
 
 
 def warm_start(F, shift: int, lo=None, hi=None):
@@ -169,10 +180,19 @@ def _weights(K: int, h: float):
     return w.at[0].set(0.5 * h).at[-1].set(0.5 * h)
 
 
-def horizon_cost(fun, x0, F, xd, Q, U, h):
-    """The discrete Eq. 20 over the horizon (:func:`sosmc.studies.optimal.discrete_cost` with control_every 1)."""
+def node_weights(K: int, h: float, t, t_end: float):
+    """Trapezoidal weights of the nodes t + k h, k = 0..K, of a horizon cut at t_end (h/2 there, 0 beyond)."""
+    s = jnp.asarray(t) + jnp.arange(K + 1) * h
+    eps = 1e-6 * h
+    w = jnp.where(s < t_end - eps, h, jnp.where(s < t_end + eps, 0.5 * h, 0.0))
+    return w.at[0].set(jnp.minimum(w[0], 0.5 * h)).at[-1].set(jnp.minimum(w[-1], 0.5 * h))
+
+
+def horizon_cost(fun, x0, F, xd, Q, U, h, w=None):
+    """The discrete Eq. 20 over the horizon (:func:`sosmc.studies.optimal.discrete_cost` with control_every 1);
+    ``w`` the nodes' weights (None: trapezoidal, h/2 at both ends)."""
     xs = _rollout(fun, x0, F, h)
-    return _cost(xs, F, xd, Q, U, h)
+    return _cost(xs, F, xd, Q, U, h, w)
 
 
 def _rollout(fun, x0, F, h):
@@ -184,17 +204,17 @@ def _rollout(fun, x0, F, h):
     return jnp.concatenate([x0[None], xs], 0)
 
 
-def _cost(xs, F, xd, Q, U, h):
+def _cost(xs, F, xd, Q, U, h, w=None):
     e = xs - xd
-    w = _weights(F.shape[0], h)
+    w = _weights(F.shape[0], h) if w is None else w
     return 0.5 * (jnp.sum(w * jnp.einsum("ti,ij,tj->t", e, Q, e)) + h * jnp.einsum("ki,ij,kj->", F, U, F))
 
 
-def _backward(fun, xs, F, xd, Q, U, h):
+def _backward(fun, xs, F, xd, Q, U, h, w=None):
     """The Gauss-Newton DDP backward pass (the Riccati recursion of the linearised problem)."""
     Qs = 0.5 * (Q + Q.T)
     Us = 0.5 * (U + U.T)
-    w = _weights(F.shape[0], h)
+    w = _weights(F.shape[0], h) if w is None else w
     A, B = jax.vmap(jax.jacfwd(lambda x, f: _rk4(fun, x, f, h), argnums=(0, 1)))(xs[:-1], F)
     e = xs - xd
     Vx, Vxx = w[-1] * (Qs @ e[-1]), w[-1] * Qs
@@ -231,26 +251,26 @@ def _forward(fun, x0, xs, F, kk, KK, alpha, lo, hi, h):
     return jnp.concatenate([x0[None], ys], 0), Fn
 
 
-def solve(fun, x0, F, xd, Q, U, lo, hi, h, iterations, tol: float = 1e-12):
+def solve(fun, x0, F, xd, Q, U, lo, hi, h, iterations, tol: float = 1e-12, w=None):
     """Up to ``iterations`` (traced) Gauss-Newton DDP iterations of the horizon problem from F (K, m).
 
     Stops early when the predicted decrease is <= ``tol`` |J| or no step of the line search lowers J.
-    Returns (F, J). Jit-, vmap- and scan-safe (``lax.while_loop``)."""
+    ``w``: the nodes' weights (None: trapezoidal). Returns (F, J). Jit-, vmap- and scan-safe (``lax.while_loop``)."""
     F = jnp.clip(F, lo, hi)
     xs = _rollout(fun, x0, F, h)
-    J = _cost(xs, F, xd, Q, U, h)
+    J = _cost(xs, F, xd, Q, U, h, w)
     alphas = jnp.asarray(ALPHAS)
 
     def iteration(carry):
         it, F, xs, J, _ = carry
-        kk, KK, d1, d2 = _backward(fun, xs, F, xd, Q, U, h)
+        kk, KK, d1, d2 = _backward(fun, xs, F, xd, Q, U, h, w)
         small = -d1 <= tol * jnp.maximum(1.0, jnp.abs(J))
 
         def try_alpha(c):
             i, _, _, _, _ = c
             a = alphas[i]
             xn, Fn = _forward(fun, x0, xs, F, kk, KK, a, lo, hi, h)
-            Jn = _cost(xn, Fn, xd, Q, U, h)
+            Jn = _cost(xn, Fn, xd, Q, U, h, w)
             expected = -(a * d1 + a * a * d2)
             ok = jnp.isfinite(Jn) & (Jn < J) & (J - Jn > 1e-4 * jnp.maximum(expected, 0.0))
             return i + 1, xn, Fn, Jn, ok

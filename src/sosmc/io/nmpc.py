@@ -25,6 +25,9 @@ def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
     iterations = t.number("iterations", DEFAULTS["iterations"], positive=True, integer=True)
     first = t.number("first_iterations", DEFAULTS["first_iterations"], positive=True, integer=True)
     q_scale = t.number("q_scale", DEFAULTS["q_scale"], positive=True)
+    shrinking = t.raw("shrinking", False)
+    if not isinstance(shrinking, bool):
+        raise ConfigError(f"'{w('shrinking')}' must be true or false (got {shrinking!r})")
     limit = t.raw("force_limit", None)
     if limit is not None:
         limit = tuple(float(v) for v in t.vector("force_limit", m, positive=True))
@@ -39,7 +42,7 @@ def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
     if horizon / dt > MAX_HORIZON_STEPS:
         raise ConfigError(f"'{w('horizon')}' / '{w('dt')}' = {horizon / dt:.3g} steps; use at most "
                           f"{MAX_HORIZON_STEPS} (a larger dt or a shorter horizon)")
-    return NMPCSettings(horizon, dt, int(iterations), int(first), q_scale, limit)
+    return NMPCSettings(horizon, dt, int(iterations), int(first), q_scale, limit, shrinking)
 
 
 def nmpc_controller(scn) -> NMPC:
@@ -52,4 +55,4 @@ def nmpc_controller(scn) -> NMPC:
     if scn.t_final < s.dt:
         raise ConfigError(f"'nmpc.dt' = {s.dt:g} s must be <= 't_final' = {scn.t_final:g} s")
     Q, U = scn.cost_weights()
-    return make_nmpc(Q, U, s, scn.control_dt)
+    return make_nmpc(Q, U, s, scn.control_dt, t_final=scn.t_final)
