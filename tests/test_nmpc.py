@@ -162,7 +162,6 @@ def test_whole_run_horizon_recovers_the_open_loop_optimum():
 
 
 # --------------------------------------------------------------------------- tracking the uncertain plant
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["depth", "lawnmower_25x15"])
 def test_tracks_the_uncertain_plant_and_trades_error_for_effort(name):
     """On the scenario's uncertain plant the NMPC does not diverge; a larger Q scale tracks closer at more effort
@@ -191,22 +190,23 @@ def test_force_box_and_timing():
     assert not np.any(changed[np.arange(1, len(f)) % 10 != 0])
 
 
-@pytest.mark.slow
 def test_batched_runs():
-    """vmap: two initial states in one batch, each equal to its own single run."""
+    """vmap: two Q scales in one batch (sim.batch.with_gains), each equal to its own single run."""
     from sosmc.sim.batch import scenario_batch
-
-    scn = load_scenario("depth").replace(t_final=1.0, nmpc=NMPCSettings(horizon=1.0, q_scale=1e3))
-    x0 = jnp.stack([scn.initial_state(), scn.initial_state() + 0.02])
-    res = scenario_batch(scn, "nmpc", x0=x0)
     from sosmc.sim.loop import closed_loop
 
-    p_ctrl = scn.controller("nmpc")
-    single = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, p_ctrl, x0[1], dt=scn.dt,
-                         n_steps=scn.n_steps, control_every=10, record=False)
+    scn = load_scenario("depth").replace(t_final=1.0, nmpc=NMPCSettings(horizon=1.0))
+    Q, _ = scn.cost_weights()
+    Qs = jnp.stack([1e3 * Q, 1e4 * Q])
+    res = scenario_batch(scn, "nmpc", gains=dict(Q=Qs))
     assert not res.failed.any()
-    assert np.allclose(res.x_final[1], np.asarray(single.x_final), rtol=1e-9, atol=1e-12)
-    assert not np.allclose(res.x_final[0], res.x_final[1])
+    ctrl = scn.controller("nmpc")
+    for i in range(2):
+        single = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl.replace(Q=Qs[i]),
+                             scn.initial_state(), dt=scn.dt, n_steps=scn.n_steps, control_every=10, record=False)
+        assert np.allclose(res.x_final[i], np.asarray(single.x_final), rtol=1e-9, atol=1e-12)
+        assert np.isclose(res.metrics["effort"][i], float(single.metrics["effort"]), rtol=1e-9)
+    assert res.metrics["effort"][1] > res.metrics["effort"][0]
 
 
 # --------------------------------------------------------------------------- the [nmpc] table's errors
@@ -236,6 +236,25 @@ def test_bad_nmpc_values_give_one_line_errors(tmp_path, table, needle):
     path = tmp_path / "bad.toml"
     path.write_text(text.replace("[paper]", f"[nmpc]\n{table}\n\n[paper]"))
     assert_clean_error(invoke("run", path, "--controller", "nmpc", "--t-final", "1"), needle)
+
+
+def test_the_loop_refuses_a_control_interval_the_plan_does_not_assume():
+    from sosmc.errors import ConfigError
+    from sosmc.sim.loop import closed_loop
+
+    scn = load_scenario("depth").replace(t_final=1.0)
+    with pytest.raises(ConfigError, match="control interval of 0.1 s"):
+        closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.controller("nmpc"), scn.initial_state(),
+                    dt=scn.dt, n_steps=scn.n_steps, control_every=1, record=False)
+
+
+def test_nmpc_table_round_trips(tmp_path):
+    scn = load_scenario("depth").replace(nmpc=NMPCSettings(horizon=2.0, dt=0.2, iterations=4, first_iterations=7,
+                                                           q_scale=30.0, force_limit=(1.0, 2.0, 3.0, 4.0, 5.0),
+                                                           shrinking=True))
+    scn.write(tmp_path / "s.toml")
+    assert load_scenario(str(tmp_path / "s.toml")).nmpc == scn.nmpc
+    assert load_scenario("depth").nmpc is None
 
 
 def test_control_dt_must_be_a_multiple_of_the_mpc_step(tmp_path):

@@ -86,7 +86,7 @@ class NMPC:
     t_end: float | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     kind = "nmpc"
-    GAINS = ("Q", "U")
+    GAINS = ("Q", "U", "lo", "hi")
 
     def replace(self, **changes) -> "NMPC":
         return dataclasses.replace(self, **changes)

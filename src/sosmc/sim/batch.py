@@ -96,6 +96,8 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
             raise ConfigError(f"gain '{name}' must have shape (runs, {', '.join(map(str, base.shape))}) "
                               f"(got {tuple(v.shape)})")
         fields[name] = v
+    if not (hasattr(ctrl, "A") or hasattr(ctrl, "smc")):  # no sliding-mode matrices to factor (e.g. NMPC's Q, U)
+        return ctrl.replace(**fields)
     raw = ctrl.replace(A=None, K=None, Minv=None, **fields)
     return jax.vmap(lambda c: prepare(veh, c))(raw)
 
