@@ -17,6 +17,7 @@ import numpy as np
 from .._jax import jax, jnp
 from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SMC, SURFACES, prepare
 from ..control.pid import PID, linear_model, pole_placement, prepare_pid
+from ..control.nmpc import NMPC, NMPCSettings
 from ..control.sosmc import SOSMC
 from ..errors import ConfigError
 from ..model.plant import UNCERTAINTY_KINDS, Uncertainty
@@ -29,6 +30,7 @@ from ..sim.loop import THETA_LIMIT_DEG, check_multiple, check_steps
 from ..model.thrusters import Thrusters
 from .conditions import CurrentSpec, SensorSpec, actuation_of, build_conditions, current_from_table, sensors_from_table
 from .files import atomic_write_text
+from .nmpc import nmpc_controller, nmpc_from_table
 from .toml import SEED_LIMIT, Table, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
 from .uncertainty import named_uncertainty
 from .vehicles import read_vehicle
@@ -104,6 +106,7 @@ class Scenario:
     current: CurrentSpec | None = None   # [current]
     sensors: SensorSpec | None = None    # [sensors]
     pid: PIDSettings | None = None       # [pid] (None: the default rule)
+    nmpc: NMPCSettings | None = None     # [nmpc] (docs/scenarios.md)
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -132,12 +135,15 @@ class Scenario:
     def n_steps(self) -> int:
         return int(round(self.t_final / self.dt))
 
-    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC | PID:
-        """The prepared controller on the free DOFs (gains of this scenario): ``smc``, ``sosmc`` or ``pid``."""
+    def controller(self, kind: str = "sosmc", costate: str | None = None) -> SMC | SOSMC | PID | NMPC:
+        """The prepared controller on the free DOFs (gains of this scenario): ``smc``, ``sosmc``, ``pid`` or
+        ``nmpc``."""
         if kind not in CONTROLLER_KINDS:
             raise ConfigError(f"unknown controller '{kind}'; choose one of {', '.join(CONTROLLER_KINDS)}")
         if kind == "pid":
             return self.pid_controller()
+        if kind == "nmpc":
+            return nmpc_controller(self)
         costate = costate or self.gains.costate
         if costate not in COSTATE_MODES:
             raise ConfigError(f"unknown costate mode '{costate}'; choose one of {', '.join(COSTATE_MODES)}")
@@ -267,6 +273,8 @@ class Scenario:
             d["sensors"] = self.sensors.to_dict()
         if self.pid is not None:
             d["pid"] = self.pid.to_dict()
+        if self.nmpc is not None:
+            d["nmpc"] = self.nmpc.to_dict()
         if self.paper:
             d["paper"] = dict(self.paper)
         return d
@@ -366,6 +374,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
 
     gains = gains_from_table(top.table("controller", required=True), vehicle)
     pid = pid_from_table(top.table("pid")) if top.has("pid") else None
+    nmpc = nmpc_from_table(top.table("nmpc"), vehicle) if top.has("nmpc") else None
 
     pt = top.raw("paper", {})
     if not isinstance(pt, dict):
@@ -375,7 +384,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
-        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, pid=pid,
+        thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, pid=pid, nmpc=nmpc,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     if pid is not None:
