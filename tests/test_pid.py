@@ -222,7 +222,7 @@ def test_pid_sweep_is_one_vmap_equal_to_single_runs_and_scale_1_is_the_default()
 @pytest.mark.parametrize(
     "args,needle",
     [
-        (("--controllers", "smc,nmpc"), "nmpc is not available yet"),
+        (("--controllers", "nmpc", "--nmpc-scales", "0,1"), "--nmpc-scales must be > 0"),
         (("--controllers", "smc,lqr"), "unknown controller 'lqr' in --controllers"),
         (("--controllers", "pid", "--bandwidth-scales", "0,1"), "--bandwidth-scales must be > 0"),
         (("--controllers", "pid", "--bandwidth-scales", "0.001"), "--bandwidth-scales: 'pid.bandwidth' = 0.001"),

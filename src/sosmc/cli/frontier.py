@@ -33,9 +33,11 @@ def frontier_command(
     costates: str = typer.Option(csv(_F["costates"]), "--costates",
                                  help="costate modes swept for SOSMC: windowed, receding, none"),
     controllers: str = typer.Option(csv(_F["controllers"]), "--controllers",
-                                    help="controller families: smc, sosmc, pid (nmpc once available)"),
+                                    help="controller families: smc, sosmc, pid, nmpc"),
     bandwidth_scales: str = typer.Option(csv(_F["bandwidth_scales"]), "--bandwidth-scales",
                                          help="scales (> 0) on the PID's default bandwidth for the PID sweep"),
+    nmpc_scales: str = typer.Option(csv(_F["nmpc_scales"]), "--nmpc-scales",
+                                    help="Q/U ratios (scale on the scenario's Q) of the NMPC sweep"),
     opt_dt: float = typer.Option(_F["opt_dt"], "--opt-dt", help="RK4 step and force grid of the optimum (s)"),
     opt_method: str = typer.Option(_F["opt_method"], "--opt-method", help="solver of the optimum: ddp | lbfgs"),
     opt_maxiter: Optional[int] = typer.Option(
@@ -45,7 +47,7 @@ def frontier_command(
                                     help="also tune delta for the paper-delta SOSMC's average path error"),
     report: bool = typer.Option(_S["report"], "--report/--no-report", help="write DIR/report.md"),
 ) -> None:
-    """Effort-accuracy frontiers (SMC, SOSMC per costate mode, PID, optimum) with the efficiency gap; Parquet + PNG."""
+    """Effort-accuracy frontiers (SMC, SOSMC per costate mode, PID, NMPC, optimum) with the efficiency gap; Parquet + PNG."""
     from ..io.scenarios import load_scenario
     from ..studies.extras import require
 
@@ -60,6 +62,9 @@ def frontier_command(
     ls = parse_floats(lambda_scales, "--lambda-scales")
     qs = parse_floats(q_scales, "--q-scales")
     bs = parse_floats(bandwidth_scales, "--bandwidth-scales")
+    ns = parse_floats(nmpc_scales, "--nmpc-scales")
+    if any(v <= 0 for v in ns):
+        raise SosmcError("--nmpc-scales must be > 0 (a scale on the NMPC's state weight Q)")
     if any(v <= 0 for v in ls + qs):
         raise SosmcError("--lambda-scales and --q-scales must be > 0")
     if any(v <= 0 for v in bs):
@@ -75,10 +80,11 @@ def frontier_command(
         study = frontier_study(scns, out, dt=dt, tune_delta=tune_delta, report=report,
                                progress=lambda msg: bar.update(task, description=msg), delta_scales=ds,
                                lambda_scales=ls, costates=cs, q_scales=qs, opt_dt=opt_dt, opt_method=opt_method,
-                               opt_maxiter=opt_maxiter, controllers=ctl, bandwidth_scales=bs)
+                               opt_maxiter=opt_maxiter, controllers=ctl, bandwidth_scales=bs, nmpc_scales=ns)
     for res in study.results:
         console.print(f"[bold]{res.scenario}[/bold]: efficiency gap (effort / optimal effort at equal "
-                      "RMS path error, at scale 1: paper's delta and lambda, PID's default bandwidth):", highlight=False)
+                      "RMS path error, at scale 1: paper's delta and lambda, PID's default bandwidth; NMPC at "
+                      "the Q/U scale nearest the paper's SOSMC in RMS path error):", highlight=False)
         for fam, g in res.gaps.items():
             console.print(f"  {fam:<16} {g:.3f}" if np.isfinite(g) else
                           f"  {fam:<16} n/a (RMS error outside the computed optimal frontier)", highlight=False)

@@ -15,7 +15,7 @@ A controller is an immutable pytree (its gains can be batched with ``vmap``) wit
   ``output`` (e.g. a receding-horizon solve storing its solution, warm start of the next).
 
 The loop knows no controller by name: SMC, SOSMC with each costate mode and the optimum
-tracker all go through these five members (none of them plans).
+tracker all go through these five members; the PID too, and the NMPC adds ``plan``.
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ Families, all evaluated on the scenario's (uncertain) plant:
   (docs/control.md; scale 0 is SMC exactly);
 - ``pid`` (with ``controllers`` naming it): the PID of docs/control.md with its bandwidth omega scaled
   (scale 1 = the default rule's operating point), the pole-placement gains recomputed at each omega;
-- ``nmpc`` (a hook, :func:`nmpc_sweep`): an NMPC with its state weight Q scaled against U, once
-  ``Scenario.controller("nmpc")`` exists; until then ``controllers`` naming it is refused in one line;
+- ``nmpc`` (:func:`nmpc_sweep`): the NMPC with its state weight Q scaled against U (its point for the gap:
+  the scale whose RMS path error is nearest the paper's SOSMC);
 - ``smc_nominal``, ``sosmc_windowed_nominal`` (``pid_nominal``, ``nmpc_nominal``): the same sweeps on the
   nominal plant;
 - ``optimal``: the optimum (docs/studies.md) for Q scaled against U (:mod:`sosmc.studies.optimal`), tracked on the
@@ -59,7 +59,7 @@ DEFAULT_LAMBDA_SCALES = (0.5, 1, 2, 4)
 DEFAULT_Q_SCALES = (1, 100, 1_000, 10_000, 100_000, 1_000_000)
 DEFAULT_COSTATES = ("windowed", "receding", "none")
 DEFAULT_BANDWIDTH_SCALES = (0.5, 1, 2, 4)
-DEFAULT_NMPC_SCALES = (0.1, 1, 10, 100)
+DEFAULT_NMPC_SCALES = (1_000, 10_000, 100_000, 1_000_000)  # on the scenario's Q: at Q x 1 the NMPC barely tracks
 DEFAULT_CONTROLLERS = ("smc", "sosmc")
 FRONTIER_CONTROLLERS = ("smc", "sosmc", "pid", "nmpc")
 COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
@@ -73,13 +73,14 @@ def errors_from_records(veh, x, eta_d, dt: float) -> dict:
                                   "yaw_error_avg_deg", "yaw_error_max_deg")}
 
 
-def sweep(scn: Scenario, controllers, *, dt: float, unc=None) -> list[dict]:
+def sweep(scn: Scenario, controllers, *, dt: float, unc=None, control_every: int = 1) -> list[dict]:
     """Run a list of prepared Controllers (same kind and costate) as one vmapped closed loop; metrics per run."""
     check_multiple(scn.t_final, dt, "t_final")
     veh = scn.vehicle
     unc = scn.plant_uncertainty() if unc is None else unc
     out = simulate_batch(veh, unc, scn.reference, stack(controllers), scn.initial_state(), dt=dt,
-                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl",), mode="trajectory")
+                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl",), mode="trajectory",
+                         control_every=control_every)
     rows = []
     for i in range(len(controllers)):
         failed = bool(out.failed[i])
@@ -113,32 +114,23 @@ def pid_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
     return sweep(scn, ctrls, dt=dt, unc=unc)
 
 
-def nmpc_controller(scn: Scenario):
-    """The scenario's NMPC, or a one-line error while the package has none (``controllers`` with nmpc)."""
-    try:
-        return scn.controller("nmpc")
-    except ConfigError as exc:
-        if "unknown controller" in str(exc):
-            raise ConfigError("nmpc is not available yet; choose --controllers from smc, sosmc, pid") from None
-        raise
-
-
 def nmpc_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
     """The NMPC hook: its state weight Q scaled against U (scale 1 = the scenario's), one vmap."""
-    base = nmpc_controller(scn)
-    return sweep(scn, [base.replace(Q=base.Q * float(s)) for s in scales], dt=dt, unc=unc)
+    base = scn.controller("nmpc")
+    interval = base.shift * base.dt  # the NMPC's control interval: the loop holds its force over it
+    check_multiple(interval, dt, "the NMPC's control interval", step_name="--dt")
+    return sweep(scn, [base.replace(Q=base.Q * float(s)) for s in scales], dt=dt, unc=unc,
+                 control_every=int(round(interval / dt)))
 
 
 def check_controllers(scn: Scenario, controllers) -> tuple[str, ...]:
-    """The frontier's controller families, validated (unknown names; nmpc only once it exists)."""
+    """The frontier's controller families, validated (an unknown name is a one-line error)."""
     cs = tuple(controllers)
     if not cs:
         raise ConfigError(f"--controllers is empty; choose from {', '.join(FRONTIER_CONTROLLERS)}")
     for c in cs:
         if c not in FRONTIER_CONTROLLERS:
             raise ConfigError(f"unknown controller '{c}' in --controllers; choose from {', '.join(FRONTIER_CONTROLLERS)}")
-    if "nmpc" in cs:
-        nmpc_controller(scn)
     return cs
 
 
@@ -258,8 +250,18 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     table["efficiency_gap"] = [gap_of(r) for r in table.itertuples()]
     gaps = {}
     for r in table.itertuples():
-        if np.isclose(r.scale, 1.0) and not r.family.startswith("optimal"):
+        if np.isclose(r.scale, 1.0) and not r.family.startswith("optimal") and not r.family.startswith("nmpc"):
             gaps[r.family] = float(r.efficiency_gap)
+    # the NMPC has no paper operating point: its point is the Q/U scale whose RMS path error is nearest that of
+    # the paper's SOSMC (else SMC) on the same plant, the like-for-like comparison
+    for fam, anchor in (("nmpc", ("sosmc_windowed", "smc")), ("nmpc_nominal", ("sosmc_windowed_nominal",
+                                                                                 "smc_nominal"))):
+        rows = table[(table.family == fam) & np.isfinite(table.path_error_rms_mm)]
+        ref = [a for a in anchor if a in gaps]
+        if len(rows) and ref:
+            at = table[(table.family == ref[0]) & np.isclose(table.scale, 1.0)].path_error_rms_mm.iloc[0]
+            near = rows.iloc[int(np.argmin(np.abs(np.log(rows.path_error_rms_mm / at))))]
+            gaps[fam] = float(near.efficiency_gap)
     return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
 
 
