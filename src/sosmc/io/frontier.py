@@ -70,6 +70,7 @@ FIELDS = {
                    "(nmpc*, optimal*)"),
     "plant": (TEXT, "plant the point ran on: scenario (the scenario's uncertainty) or none (the nominal vehicle)"),
     "effort": ("N2 s", "control effort: integral of f'f dt (each input in its SI number, N or N m)"),
+    "mechanical_work_J": ("J", "mechanical work: integral of |f' B' nu| dt"),
     "path_error_rms_mm": ("mm", "RMS path error |p - p_d|"),
     "path_error_avg_mm": ("mm", "time-average path error"),
     "path_error_max_mm": ("mm", "maximum path error"),

@@ -63,7 +63,7 @@ DEFAULT_NMPC_SCALES = (1_000, 10_000, 100_000, 1_000_000)  # on the scenario's Q
 DEFAULT_CONTROLLERS = ("smc", "sosmc")
 FRONTIER_CONTROLLERS = ("smc", "sosmc", "pid", "nmpc")
 COLUMNS = ("scenario", "family", "scale", "plant", "effort", "path_error_rms_mm", "path_error_avg_mm",
-           "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "failed", "dt")
+           "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg", "mechanical_work_J", "failed", "dt")
 
 
 def errors_from_records(veh, x, eta_d, dt: float) -> dict:
@@ -85,10 +85,11 @@ def sweep(scn: Scenario, controllers, *, dt: float, unc=None, control_every: int
     for i in range(len(controllers)):
         failed = bool(out.failed[i])
         if failed:
-            row = {k: float("nan") for k in COLUMNS[4:10]}
+            row = {k: float("nan") for k in COLUMNS[4:11]}
         else:
             row = errors_from_records(veh, out.records["x"][i], out.records["eta_d"][i], dt)
             row["effort"] = float(out.metrics["effort"][i])
+            row["mechanical_work_J"] = float(out.metrics["mechanical_work_J"][i])
         row["failed"] = failed
         rows.append(row)
     return rows
@@ -231,8 +232,8 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
         info = dict(J=rep.J, J_smc=rep.J0, grad_norm=rep.grad_norm, grad_norm0=rep.grad_norm0,
                     grad_norm_v=rep.grad_norm_v, grad_norm_v0=rep.grad_norm_v0, decrement=rep.decrement,
                     method=rep.method, iterations=rep.iterations, converged=rep.converged, solver_wall_s=rep.wall_s)
-        cl = {k: res.closed_loop_metrics[k] for k in COLUMNS[4:10] if k in res.closed_loop_metrics}
-        nm = {k: res.nominal_metrics[k] for k in COLUMNS[4:10] if k in res.nominal_metrics}
+        cl = {k: res.closed_loop_metrics[k] for k in COLUMNS[4:11] if k in res.closed_loop_metrics}
+        nm = {k: res.nominal_metrics[k] for k in COLUMNS[4:11] if k in res.nominal_metrics}
         rows.append(dict(scenario=scn.name, family="optimal", scale=float(q), plant="scenario", dt=opt_dt,
                          failed=False, **cl, **info))
         rows.append(dict(scenario=scn.name, family="optimal_nominal", scale=float(q), plant="none", dt=opt_dt,

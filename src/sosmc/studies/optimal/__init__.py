@@ -163,6 +163,9 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     n = veh.n_free
     nom = path_metrics(veh, xs, xd[:, n:], t)
     nom["effort"] = float(dt * every * np.sum(F**2))
+    held = np.repeat(F, every, axis=0)  # the force over each RK4 step; its power at the step's start, as the loop
+    nom["mechanical_work_J"] = float(dt * np.sum(np.abs(np.einsum("km,nm,kn->k", held, np.asarray(veh.B_r),
+                                                                    xs[:-1, :n]))))
     nom["J"] = rep.J
     res = OptimalResult(scn.name, q_scale, u_scale, dt, control_dt, t, xs, np.asarray(xd), F, F_smc, rep, J_cl, nom)
     if closed_loop_check:

@@ -63,4 +63,5 @@ def closed_loop_tracking(scn, res: OptimalResult, uncertainty: str | None = None
         raise DivergenceError(f"the optimum tracked by SMC diverged on the '{scn.uncertainty}' plant")
     metrics = path_statistics(veh, np.asarray(out.records["x"]), res.xd[:, n:], res.t)
     metrics["effort"] = float(out.metrics["effort"])
+    metrics["mechanical_work_J"] = float(out.metrics["mechanical_work_J"])
     return metrics
