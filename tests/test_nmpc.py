@@ -269,3 +269,15 @@ def test_sosmc_run_prints_the_solve_time():
     res = invoke("run", "depth", "--controller", "nmpc", "--t-final", "1")
     assert res.exit_code == 0, res.output
     assert "NMPC: 10 solves" in res.output and "ms per solve" in res.output
+
+
+def test_thruster_box_bounds_the_nmpc_under_thrusters():
+    """With actuation = thrusters and no force_limit the NMPC's box is what the thrusters reach per input:
+    for the AUV-150, X from 2 x 60 N astern to 2 x 120 N ahead, M from the vertical pair at 1.6 m."""
+    scn = load_scenario("depth")
+    ideal = scn.controller("nmpc")
+    assert np.all(np.isinf(np.asarray(ideal.hi)))
+    c = scn.replace(actuation="thrusters").controller("nmpc")
+    X, M = scn.vehicle.inputs.index("X"), scn.vehicle.inputs.index("M")
+    np.testing.assert_allclose([float(c.lo[X]), float(c.hi[X])], [-120.0, 240.0])
+    np.testing.assert_allclose([float(c.lo[M]), float(c.hi[M])], [-2 * 1.6 * 90.0, 2 * 1.6 * 90.0])

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from .._jax import jnp
 from ..control.nmpc import DEFAULTS, MAX_ITERATIONS, NMPC, NMPCSettings, make_nmpc
 from ..errors import ConfigError
 from ..model.vehicle import Vehicle
@@ -55,4 +58,22 @@ def nmpc_controller(scn) -> NMPC:
     if scn.t_final < s.dt:
         raise ConfigError(f"'nmpc.dt' = {s.dt:g} s must be <= 't_final' = {scn.t_final:g} s")
     Q, U = scn.cost_weights()
-    return make_nmpc(Q, U, s, scn.control_dt, t_final=scn.t_final)
+    nmpc = make_nmpc(Q, U, s, scn.control_dt, t_final=scn.t_final)
+    if s.force_limit is None and scn.actuation == "thrusters" and scn.thrusters is not None:
+        lo, hi = thruster_box(scn.vehicle, scn.thrusters)
+        nmpc = nmpc.replace(lo=jnp.asarray(lo), hi=jnp.asarray(hi))
+    return nmpc
+
+
+def thruster_box(veh, thr) -> tuple[np.ndarray, np.ndarray]:
+    """The NMPC's force box under ``actuation = "thrusters"`` (no ``force_limit``): per input j, the range of
+    f_j that the thrusters reach when they serve that input alone, f = B_r^-1 T_r u with u within its limits.
+
+    An outer bound: a demand on several inputs at once saturates the allocation earlier (the plant still
+    gets only what the thrusters deliver, :mod:`sosmc.model.thrusters`).
+    """
+    A = np.linalg.solve(np.asarray(veh.B_r), np.asarray(thr.T)[list(veh.free), :])  # f per unit thrust (m x p)
+    fwd, rev = np.asarray(thr.forward), np.asarray(thr.reverse)
+    hi = np.sum(np.maximum(A * fwd, -A * rev), axis=1)
+    lo = np.sum(np.minimum(A * fwd, -A * rev), axis=1)
+    return lo, hi
