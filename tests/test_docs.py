@@ -122,3 +122,12 @@ def test_mkdocs_build_strict(tmp_path):
     assert "WARNING" not in res.stderr, res.stderr
     html = (tmp_path / "site" / "cli" / "index.html").read_text()
     assert "--numerics" in html and "sosmc-cli-reference" not in html  # the hook filled the reference in
+
+
+def test_docs_hold_no_control_characters():
+    """A LaTeX backslash written in a non-raw string (\\beta, \\theta, \\rho) turns into a control
+    character that breaks the page: no docs page may hold one."""
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        text = page.read_bytes()
+        bad = sorted({c for c in text if c < 32 and c != 10})
+        assert not bad, f"{page.name} holds control characters {bad}"

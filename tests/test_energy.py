@@ -160,7 +160,7 @@ def _no_thruster_vehicle(tmp_path) -> Path:
     (("--controller", "pid"), ("unknown --controller 'pid'",)),
     (("--t-final", -1), ("--t-final must be a finite number > 0",)),
     (("--t-final", 2.005), ("whole multiple",)),
-    (("--dt", 0.03, "--t-final", 3, "--conditions", "noise"), ("sensors' sample period 0.1 s",)),
+    (("--dt", 0.03, "--t-final", 3, "--conditions", "noise"), ("sensors' sample period' = 0.1 must be a whole multiple of --dt = 0.03",)),
 ])
 def test_bad_inputs_are_one_line_errors(tmp_path, args, needles):
     res = invoke("energy", SCN, "--out", tmp_path / "o", *args)

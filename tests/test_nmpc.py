@@ -213,7 +213,7 @@ def test_batched_runs():
 BAD = [
     ("horizon = -1.0", "'nmpc.horizon' must be > 0"),
     ("dt = 0.0", "'nmpc.dt' must be > 0"),
-    ("horizon = 5.0\ndt = 0.15", "'nmpc.horizon' = 5 s must be a whole multiple of 'nmpc.dt' = 0.15 s"),
+    ("horizon = 5.0\ndt = 0.15", "'nmpc.horizon' = 5 must be a whole multiple of 'nmpc.dt' = 0.15"),
     ("horizon = 0.1\ndt = 0.2", "'nmpc.dt' = 0.2 s must be <= 'nmpc.horizon' = 0.1 s"),
     ("horizon = 300.0\ndt = 0.1", "at most 2000"),
     ("iterations = 0", "'nmpc.iterations' must be > 0"),
@@ -226,7 +226,7 @@ BAD = [
     ("force_limit = [1.0, 2.0, -3.0, 1.0, 1.0]", "'nmpc.force_limit' entries must be > 0"),
     ("horizon_s = 5.0", "unknown key 'nmpc.horizon_s'"),
     ("shrinking = 1", "'nmpc.shrinking' must be true or false"),
-    ("dt = 0.015\nhorizon = 0.3", "'nmpc.dt' = 0.015 s must be a whole multiple of the scenario's 'dt' = 0.01 s"),
+    ("dt = 0.015\nhorizon = 0.3", "'nmpc.dt' = 0.015 must be a whole multiple of the scenario's 'dt' = 0.01"),
 ]
 
 
@@ -262,7 +262,7 @@ def test_control_dt_must_be_a_multiple_of_the_mpc_step(tmp_path):
     path = tmp_path / "cdt.toml"
     path.write_text(text)
     assert_clean_error(invoke("run", path, "--controller", "nmpc", "--t-final", "1"),
-                       "'control_dt' = 0.05 s must be a whole multiple of 'nmpc.dt' = 0.1 s")
+                       "'control_dt' = 0.05 must be a whole multiple of 'nmpc.dt' = 0.1")
 
 
 def test_sosmc_run_prints_the_solve_time():

@@ -82,16 +82,30 @@ def test_unsaturated_allocation_reproduces_the_commanded_force(auv):
                 assert np.max(np.abs(null @ (W * u))) <= 1e-9 * np.max(np.abs(W * u))
 
 
-def test_allocation_never_exceeds_the_limits(auv):
+def test_an_unreachable_demand_is_flagged_and_the_commands_stay_within_the_limits(auv):
+    """Whether a demand is reachable at all is decided independently (a linear program: some u within the
+    limits with T_r u = tau); every unreachable demand must be flagged as saturated, and the commands stay
+    within the limits. (Reachable demands the redistribution heuristic misses may be flagged too.)"""
+    from scipy.optimize import linprog
+
     rng = np.random.default_rng(2)
+    flagged = 0
     for thr in (auv[1], _random_layout(rng)):
+        Tr = _tr(thr)
         lo, hi = -np.asarray(thr.reverse), np.asarray(thr.forward)
-        for _ in range(20):
-            tau = rng.normal(size=len(thr.free)) * 1e6
-            u, saturated = allocate(thr, jnp.asarray(tau))
-            u = np.asarray(u)
-            assert bool(saturated)
-            assert np.all(u >= lo) and np.all(u <= hi)
+        for scale in (0.5, 1.0, 2.0, 1e6):
+            for _ in range(10):
+                tau = rng.normal(size=len(thr.free)) * scale * np.max(hi)
+                u, saturated = allocate(thr, jnp.asarray(tau))
+                u = np.asarray(u)
+                assert np.all(u >= lo) and np.all(u <= hi)
+                reachable = linprog(np.zeros(thr.count), A_eq=Tr, b_eq=tau, bounds=list(zip(lo, hi))).status == 0
+                if not reachable:
+                    assert bool(saturated), tau
+                    flagged += 1
+                elif not bool(saturated):
+                    assert np.linalg.norm(Tr @ u - tau) <= 1e-9 * np.linalg.norm(tau)
+    assert flagged > 10  # the unreachable case is exercised
 
 
 def test_redistribution_delivers_what_one_saturated_thruster_leaves(auv):
@@ -110,6 +124,7 @@ def test_redistribution_delivers_what_one_saturated_thruster_leaves(auv):
     assert miss_clip > 1.0
     assert miss < 1e-9 * np.linalg.norm(tau)  # feasible: the redistribution delivers all of it
     assert u[port] == pytest.approx(thr.forward[port])
+    assert not bool(allocate(thr, jnp.asarray(tau))[1])  # delivered: not counted as saturated
 
 
 @pytest.fixture(scope="module")
@@ -383,10 +398,14 @@ def test_ideal_thrusters_only_meter_and_change_no_number(controller):
     thr = p.scenario.thrusters
     ideal = closed_loop(*p.args, **{**p.kwargs, "conditions": None})
     metered = closed_loop(*p.args, **{**p.kwargs, "conditions": Conditions(thrusters=thr, actuation="ideal")})
+    # equal to rounding: metering adds the allocation to the compiled step, and XLA may then fuse (and round) the
+    # same arithmetic of the paper's loop in another order (differences of a few ulp, never of the physics)
     for k in PAPER:
-        assert np.array_equal(np.asarray(ideal.metrics[k]), np.asarray(metered.metrics[k])), k
+        np.testing.assert_allclose(np.asarray(metered.metrics[k]), np.asarray(ideal.metrics[k]), rtol=1e-13,
+                                   atol=0, err_msg=k)
     for k in ("x", "f"):
-        assert np.array_equal(np.asarray(ideal.records[k]), np.asarray(metered.records[k])), k
+        np.testing.assert_allclose(np.asarray(metered.records[k]), np.asarray(ideal.records[k]), rtol=1e-12,
+                                   atol=1e-12, err_msg=k)
     assert float(metered.metrics["thruster_energy_Wh"]) > 0
 
 

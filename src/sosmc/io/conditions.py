@@ -33,8 +33,8 @@ class CurrentSpec:
 
     def build(self, seed: int | None = None, key=None) -> Current:
         """The loop's :class:`~sosmc.model.current.Current` (``key`` or ``PRNGKey(seed)`` for its random walk)."""
-        if key is None:
-            key = jax.random.PRNGKey(self.seed if seed is None else seed)
+        if key is None:  # tagged 1: its own stream even when the sensors' seed is the same
+            key = jax.random.fold_in(jax.random.PRNGKey(self.seed if seed is None else seed), 1)
         a = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         return Current(a(self.velocity), a(self.speed_tau), a(self.speed_sigma), a(self.direction_tau),
                        a(np.radians(self.direction_sigma_deg)), key, self.known)
@@ -50,7 +50,7 @@ class SensorSpec:
     """``[sensors]``: sample period ``dt`` (s) and the noise standard deviations ``velocity_sigma`` (u v w in m/s,
     p q r in deg/s) and ``pose_sigma`` (x y z in m, phi theta psi in deg); ``seed``."""
 
-    dt: float = 0.1
+    dt: float = 0.1  # s (the TOML's default is the run's dt; this is the study's 10 Hz)
     velocity_sigma: tuple[float, ...] = (0.0,) * 6
     pose_sigma: tuple[float, ...] = (0.0,) * 6
     seed: int = 0
@@ -66,8 +66,8 @@ class SensorSpec:
     def build(self, veh, dt: float, seed: int | None = None, key=None) -> Sensors:
         """The loop's :class:`~sosmc.sim.conditions.Sensors` for a run of step ``dt``."""
         check_multiple(self.dt, dt, "sensors.dt")
-        if key is None:
-            key = jax.random.PRNGKey(self.seed if seed is None else seed)
+        if key is None:  # tagged 2, as the current's is 1 (sim.batch.with_streams tags a study's keys alike)
+            key = jax.random.fold_in(jax.random.PRNGKey(self.seed if seed is None else seed), 2)
         return Sensors(jnp.asarray(self.sigma(veh)), key, int(round(self.dt / dt)))
 
     def to_dict(self) -> dict:
@@ -92,7 +92,7 @@ def current_from_table(t: Table) -> CurrentSpec:
         raise ConfigError(f"'{w('known')}' must be true or false (got {known!r})")
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
-    if max(abs(v) for v in velocity) + 3 * speed_sigma > 5.0:
+    if float(np.linalg.norm(velocity)) + 3 * speed_sigma > 5.0:
         raise ConfigError(f"'{w('velocity')}' = {_list(velocity)} m/s with speed_sigma = {speed_sigma:g} m/s reaches "
                           "beyond 5 m/s (10 knots), more than an AUV of this class can hold against; give the "
                           "current in m/s")

@@ -8,15 +8,10 @@ from .._jax import jnp
 from ..control.nmpc import DEFAULTS, MAX_ITERATIONS, NMPC, NMPCSettings, make_nmpc
 from ..errors import ConfigError
 from ..model.vehicle import Vehicle
+from ..sim.loop import check_multiple
 from .toml import Table
 
 MAX_HORIZON_STEPS = 2000  # horizon / dt: the horizon's nodes are held in the controller's state
-
-
-def _multiple(value: float, step: float, name: str, step_name: str) -> None:
-    k = value / step
-    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
-        raise ConfigError(f"'{name}' = {value:g} s must be a whole multiple of {step_name} = {step:g} s")
 
 
 def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
@@ -41,7 +36,7 @@ def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
                               "instant; a warm-started solve needs a few)")
     if dt > horizon:
         raise ConfigError(f"'{w('dt')}' = {dt:g} s must be <= '{w('horizon')}' = {horizon:g} s")
-    _multiple(horizon, dt, w("horizon"), f"'{w('dt')}'")
+    check_multiple(horizon, dt, w("horizon"), f"'{w('dt')}'")
     if horizon / dt > MAX_HORIZON_STEPS:
         raise ConfigError(f"'{w('horizon')}' / '{w('dt')}' = {horizon / dt:.3g} steps; use at most "
                           f"{MAX_HORIZON_STEPS} (a larger dt or a shorter horizon)")
@@ -52,9 +47,9 @@ def nmpc_controller(scn) -> NMPC:
     """The scenario's NMPC: its ``[nmpc]`` settings (defaults if none), Q and U of Eq. 20, on the nominal model;
     the control interval is the scenario's ``control_dt``, else the MPC step."""
     s = scn.nmpc or NMPCSettings()
-    _multiple(s.dt, scn.dt, "nmpc.dt", "the scenario's 'dt'")
+    check_multiple(s.dt, scn.dt, "nmpc.dt", "the scenario's 'dt'")
     if scn.control_dt is not None:
-        _multiple(scn.control_dt, s.dt, "control_dt", "'nmpc.dt'")
+        check_multiple(scn.control_dt, s.dt, "control_dt", "'nmpc.dt'")
     if scn.t_final < s.dt:
         raise ConfigError(f"'nmpc.dt' = {s.dt:g} s must be <= 't_final' = {scn.t_final:g} s")
     Q, U = scn.cost_weights()

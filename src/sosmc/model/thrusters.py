@@ -105,7 +105,8 @@ def allocate(thr: Thrusters, tau_r):
     limit is reached: T_r u = tau_r). Each following pass fixes the thrusters whose command left its
     limits at that limit and allocates what they leave undone, tau_r - T_r u_fixed, over the others;
     after p passes (or when every thruster is fixed) the commands are clipped to the limits.
-    Returns (u, saturated): ``saturated`` is true when the demand exceeded what the limits allow.
+    Returns (u, saturated): ``saturated`` is true when the thrusters cannot deliver ``tau_r``: T_r u misses it
+    by more than rounding (a demand the redistribution meets within the limits is not saturated).
     """
     Tr = thr.T[list(thr.free), :]
     u = thr.alloc @ tau_r
@@ -118,7 +119,10 @@ def allocate(thr: Thrusters, tau_r):
         share = _weighted_pinv(Tr, thr.weight, ~fixed) @ rest
         u = jnp.where(fixed, u_fixed, share)
         fixed = fixed | (u > hi) | (u < lo)
-    return jnp.clip(u, lo, hi), jnp.any(over)
+    u = jnp.clip(u, lo, hi)
+    miss = tau_r - Tr @ u
+    scale = jnp.sum(jnp.abs(Tr), axis=1) * jnp.maximum(thr.forward.max(), thr.reverse.max())
+    return u, jnp.any(jnp.abs(miss) > 1e-9 * scale)
 
 
 def thrust_rate(thr: Thrusters, u, command):

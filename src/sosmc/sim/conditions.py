@@ -109,13 +109,14 @@ def next_deviation(cond: Conditions, env: EnvState, k, h):
 def thrust_demand(veh, thr: Thrusters, f, limited: bool):
     """The thrusts for the controller's force f: allocated and saturated (``limited``) or unlimited least-norm.
 
-    Returns (u, saturated): ``saturated`` when B f asks more than the limits allow.
+    Returns (u, saturated): ``saturated`` when the thrusters, within their limits, cannot deliver B f
+    (:func:`~sosmc.model.thrusters.allocate`; with ideal actuation: would not have delivered it).
     """
     tau_r = veh.B_r @ f
+    limited_u, saturated = allocate(thr, tau_r)
     if limited:
-        return allocate(thr, tau_r)
-    u = thr.alloc @ tau_r
-    return u, jnp.any((u > thr.forward) | (u < -thr.reverse))
+        return limited_u, saturated
+    return thr.alloc @ tau_r, saturated
 
 
 __all__ = ["ACTUATION", "Conditions", "Sensors", "Current", "Thrusters", "EnvState"]

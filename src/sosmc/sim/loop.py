@@ -180,8 +180,11 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         raise ConfigError("a controller that plans (e.g. NMPC) runs with a held control: numerics 'exact'")
     planned_dt = getattr(ctrl, "control_dt", None)  # a planner's own interval (NMPC: its warm start's shift)
     if planned_dt is not None and abs(control_every * dt - planned_dt) > 1e-9 * planned_dt:
+        ratio = planned_dt / dt
+        fix = (f"use control_every = {round(ratio)}" if abs(ratio - round(ratio)) < 1e-9 * ratio and round(ratio) >= 1
+               else f"use a dt that divides {planned_dt:g} s")
         raise ConfigError(f"the controller plans for a control interval of {planned_dt:g} s but the loop holds "
-                          f"control_every * dt = {control_every * dt:g} s; use control_every = {planned_dt / dt:g}")
+                          f"control_every * dt = {control_every * dt:g} s; {fix}")
     cond = conditions
     if cond is not None and not num.hold:
         raise ConfigError("thrusters, a current or sensors run with numerics 'exact' (a held control) only")

@@ -30,7 +30,8 @@ ENERGY_METRICS = {
     "thruster_energy_Wh": ("Wh", "electrical energy of the thrusters"),
     "energy_Wh": ("Wh", "electrical energy of the thrusters and the hotel load"),
     "endurance_h": ("h", "hours the battery lasts at this run's mean electrical power"),
-    "saturated_share": ("1", "share of the time the demanded force exceeded the thrust limits"),
+    "saturated_share": ("1", "share of the time the thrusters, within their limits, could not deliver the demanded "
+                        "force"),
 }
 
 

@@ -82,7 +82,8 @@ DEFAULT_CURRENT = CurrentSpec(
 # survey-grade fibre-optic INS: velocity 0.003 m/s (a DVL's 0.3 % of the 0.4 m/s survey speed, filtered),
 # rates 0.02 deg/s, position 0.02 m horizontally (the filtered solution is smooth; its slow drift, metres an
 # hour, is not modelled), depth 0.01 m (0.01 % of a 100 m pressure sensor), roll and pitch 0.02 deg, heading
-# 0.05 deg. Raw sensors fed back unfiltered (e.g. a USBL's 0.1 m) cost far more energy: docs/realism.md.
+# 0.05 deg. Raw sensors fed back unfiltered (e.g. a USBL's 0.1 m) cost far more energy (README, "Energy on a
+# real vehicle").
 DEFAULT_SENSORS = SensorSpec(
     dt=0.1,
     velocity_sigma=(0.003, 0.003, 0.003, 0.02, 0.02, 0.02),
@@ -188,9 +189,11 @@ def make_spec(scenario: str, *, conditions="ideal,thrusters,current,noise,all", 
         check_multiple(scn.control_dt, h, "control_dt", "--dt" if dt is not None else "dt")
     if any(CONDITIONS[c][2] for c in conds):
         sensors = (scn.sensors or DEFAULT_SENSORS).dt
-        if abs(sensors / h - round(sensors / h)) > 1e-6 * max(1.0, sensors / h) or round(sensors / h) < 1:
-            raise ConfigError(f"the sensors' sample period {sensors:g} s is not a whole multiple of the step "
-                              f"{h:g} s; choose a --dt that divides {sensors:g} s (or leave out 'noise' and 'all')")
+        try:
+            check_multiple(sensors, h, "the sensors' sample period", "--dt" if dt is not None else "dt")
+        except ConfigError as exc:
+            raise ConfigError(f"{exc}; choose a --dt that divides {sensors:g} s (or leave out 'noise' and 'all')") \
+                from None
     return EnergySpec(scenario=scenario, conditions=conds, runs=int(runs), seed=int(seed),
                       controllers=CONTROLLERS if controller == "both" else (controller,), t_final=t_final, dt=dt)
 
@@ -376,6 +379,7 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     scn, origin = study_scenario(load_scenario(spec.scenario))
     dt = spec.dt if spec.dt is not None else scn.dt
     t_final = spec.t_final if spec.t_final is not None else scn.t_final
+    scn = scn.replace(dt=dt, t_final=t_final)  # the conditions (sensor period in steps, lag check) at the study's step
     n_draws = draws(spec, scn)
     total = sum(n_draws.values()) * len(spec.controllers)
     tell = progress or (lambda _d, _t, _l: None)

@@ -98,6 +98,8 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         seed = check_seed(seed, "seed")
     if uncertainty is not None or seed is not None:
         scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else seed)
+    if actuation is not None:  # before the controller: the NMPC takes its force box from the thrusters
+        scn = scn.replace(actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
     ctrl = scn.controller(controller, costate)
     control_every = 1
     control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
@@ -110,8 +112,6 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
-    if actuation is not None:
-        scn = scn.replace(actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
     conditions = scn.conditions()
     if conditions is not None and scn.numerics != "exact":
         raise ConfigError("thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a held control) only")
