@@ -46,7 +46,7 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
     [
         (["run", "nosuch"], "unknown scenario 'nosuch'"),
         (["run", "missing.toml"], "does not exist"),
-        (["run", "heading", "--controller", "pid"], "unknown controller 'pid'"),
+        (["run", "heading", "--controller", "lqr"], "unknown controller 'lqr'"),
         (["run", "heading", "--costate", "forward"], "unknown costate mode 'forward'"),
         (["run", "heading", "--uncertainty", "huge"], "unknown uncertainty 'huge'"),
         (["run", "heading", "--dt", "0"], "--dt must be a finite number > 0"),

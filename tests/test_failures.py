@@ -220,3 +220,25 @@ def test_tune_searches_delta_below_one_only():
 
     with pytest.raises(ConfigError, match=r"delta_max must be in \(0, 1\)"):
         tune(load_scenario("heading"), path_error_mm=5.0, delta_max=1.0)
+
+
+def test_ctrl_c_during_an_atomic_write_waits_for_the_writer_then_leaves_nothing(tmp_path):
+    """A SIGINT that arrives while a file is being written is held until the writer returns (a C library
+    interrupted mid-write can hang), then raised: the temporary file is removed and the target never made."""
+    import signal as sig
+
+    from sosmc.io.files import atomic_write
+
+    target = tmp_path / "out.nc"
+    finished = []
+
+    def writer(p):
+        os.kill(os.getpid(), sig.SIGINT)  # Ctrl-C in the middle of the write
+        time.sleep(0.05)
+        Path(p).write_text("complete")
+        finished.append(True)
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(target, writer)
+    assert finished == [True]  # the writer was not cut short
+    assert sorted(q.name for q in tmp_path.iterdir()) == []  # no output, no temporary file

@@ -318,12 +318,17 @@ def inputs(ds: xr.Dataset, part: str = "f") -> np.ndarray:
     return np.stack([ds[f"{part}_{k}"].values for k in ds.attrs["inputs"].split()], axis=-1)
 
 
-def write_netcdf(ds: xr.Dataset, path) -> None:
-    """Write a dataset to netCDF-4 (zlib level 4 on every variable) through a temporary file, so an existing
-    file is never half-written."""
-    encoding = {k: dict(COMPRESSION) for k in ds.data_vars}
-    encoding.update({k: {**COMPRESSION, "_FillValue": None} for k in ds.coords})  # CF: no fill on coordinates
-    atomic_write(Path(path), lambda p: ds.to_netcdf(p, engine="netcdf4", encoding=encoding))
+def write_netcdf(ds, path) -> None:
+    """Write a dataset (or a function making it) to netCDF-4 (zlib level 4 on every variable) through a temporary
+    file, so an existing file is never half-written; Ctrl-C waits for the write (io.files.interrupts_held)."""
+
+    def write(p):
+        data = ds() if callable(ds) else ds
+        encoding = {k: dict(COMPRESSION) for k in data.data_vars}
+        encoding.update({k: {**COMPRESSION, "_FillValue": None} for k in data.coords})  # CF: no fill on coordinates
+        data.to_netcdf(p, engine="netcdf4", encoding=encoding)
+
+    atomic_write(Path(path), write)
 
 
 def optimal_dataset(res, scn) -> xr.Dataset:

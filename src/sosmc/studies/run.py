@@ -51,7 +51,7 @@ class Run:
     def to_netcdf(self, path) -> None:
         from ..io.results import write_netcdf
 
-        write_netcdf(self.dataset(), path)
+        write_netcdf(self.dataset, path)  # built inside the write, where Ctrl-C is held off
 
 
 class Plan(NamedTuple):
