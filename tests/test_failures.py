@@ -238,7 +238,12 @@ def test_ctrl_c_during_an_atomic_write_waits_for_the_writer_then_leaves_nothing(
         Path(p).write_text("complete")
         finished.append(True)
 
-    with pytest.raises(KeyboardInterrupt):
-        atomic_write(target, writer)
+    # Python's own Ctrl-C handler, whatever the test runner inherited (a background job starts with SIGINT ignored)
+    previous = sig.signal(sig.SIGINT, sig.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            atomic_write(target, writer)
+    finally:
+        sig.signal(sig.SIGINT, previous)
     assert finished == [True]  # the writer was not cut short
     assert sorted(q.name for q in tmp_path.iterdir()) == []  # no output, no temporary file

@@ -37,24 +37,24 @@ def atomic_write(path: str | Path, writer) -> None:
 def interrupts_held():
     """Hold Ctrl-C (SIGINT) off while the block runs, then raise the KeyboardInterrupt it brought, if any.
 
-    A SIGINT that lands inside a C library's write (HDF5 under netCDF4) can leave the process hung; blocked, it
-    waits until the library has returned, and the caller's cleanup then removes the temporary file. Only in the
-    main thread, where Python handles signals; elsewhere (or without pthread_sigmask) the block just runs.
+    A KeyboardInterrupt raised inside a C library's write (HDF5 under netCDF4, through its Python callbacks)
+    can leave a lock held and the process hung. While the block runs, Python's SIGINT handler only records the
+    signal (its handlers run in the main thread, between bytecodes, so a thread mask would not do); afterwards
+    the previous handler gets it, and the caller's cleanup removes the temporary file. In the main thread and
+    with a Python handler installed only (an ignored SIGINT stays ignored).
     """
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or not callable(previous):
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    caught = []
+    signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        pending = signal.SIGINT in signal.sigpending()
-        if pending:
-            signal.sigwait({signal.SIGINT})  # consume it here, so it is raised once, now
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-        handler = signal.getsignal(signal.SIGINT)
-        if pending and callable(handler):
-            handler(signal.SIGINT, None)  # Python's default raises KeyboardInterrupt
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            previous(signal.SIGINT, None)  # Python's default raises KeyboardInterrupt
 
 
 def write_problem(folder: str | Path) -> str | None:
