@@ -4,27 +4,50 @@ XLA's CPU runtime launches every fused kernel of a loop body separately (about 1
 a closed-loop step is a few hundred such kernels but only a few thousand flops. XLA can
 instead compile a whole ``while`` loop as one function when its buffers are "small"
 (``xla_cpu_small_while_loop_byte_threshold``, default far below a simulation's). Raising the
-threshold makes a single run ~5x faster (BENCHMARKS.md). It is read when JAX's CPU backend
-starts, so it only applies if sosmc is imported before JAX runs its first computation; set
-``SOSMC_XLA_DEFAULTS=0`` to leave ``XLA_FLAGS`` untouched.
+threshold makes a single run ~5x faster (BENCHMARKS.md). A second backend option,
+``xla_cpu_flatten_after_fusion``, flattens the call graph after fusion, so that one fused
+value feeds its consumers instead of being recomputed in each (about 2x on a single run and
+1.7x batched, BENCHMARKS.md). On a CPU with AVX-512, XLA is also
+asked for 512-bit vectors (``xla_cpu_prefer_vector_width``; its default is 256): a batched loop
+is elementwise across its runs, and the wider vectors make it ~1.7x faster. Both are read when
+JAX's CPU backend starts, so they only apply if sosmc is imported before JAX runs its first
+computation; a flag the user set is kept, and ``SOSMC_XLA_DEFAULTS=0`` leaves ``XLA_FLAGS`` untouched.
 """
 
 import os
 
 _SMALL_LOOP = "xla_cpu_small_while_loop_byte_threshold"
+_FLATTEN = "xla_cpu_flatten_after_fusion"
+_BACKEND_OPTIONS = {_SMALL_LOOP: "1000000000000", _FLATTEN: "true"}
+_VECTOR_WIDTH = "xla_cpu_prefer_vector_width"
 
 
-def _add_xla_defaults() -> None:
+def _has_avx512() -> bool:
+    """Whether this CPU has AVX-512F (Linux' /proc/cpuinfo; False where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def _add_xla_defaults(avx512: bool | None = None) -> None:
     if os.environ.get("SOSMC_XLA_DEFAULTS", "1") == "0":
         return
     flags = os.environ.get("XLA_FLAGS", "")
-    if _SMALL_LOOP in flags:
-        return
-    option = f"{_SMALL_LOOP}=1000000000000"
-    if "--xla_backend_extra_options=" in flags:  # extend the user's list of backend options
-        flags = flags.replace("--xla_backend_extra_options=", f"--xla_backend_extra_options={option},", 1)
-    else:
-        flags = f"{flags} --xla_backend_extra_options={option}".strip()
+    for name, value in _BACKEND_OPTIONS.items():
+        if name in flags:
+            continue
+        option = f"{name}={value}"
+        if "--xla_backend_extra_options=" in flags:  # extend the user's list of backend options
+            flags = flags.replace("--xla_backend_extra_options=", f"--xla_backend_extra_options={option},", 1)
+        else:
+            flags = f"{flags} --xla_backend_extra_options={option}".strip()
+    if _VECTOR_WIDTH not in flags and (_has_avx512() if avx512 is None else avx512):
+        flags = f"{flags} --{_VECTOR_WIDTH}=512"
     os.environ["XLA_FLAGS"] = flags
 
 

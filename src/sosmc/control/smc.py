@@ -8,6 +8,7 @@ from typing import NamedTuple
 import jax
 
 from .._jax import jnp
+from ..model import elementary
 from ..model.ops import eta_rate, forces, matvec
 from ..model.reference import RefPoint
 from ..model.terms import jacobian
@@ -88,7 +89,7 @@ class SMCParts(NamedTuple):
 
 def switching(ctrl: SMC, sigma):
     """Smooth switching F_i = lam_i (1 - e^{-gamma sigma_i}) / (1 + e^{-gamma sigma_i}) = lam_i tanh(gamma sigma_i / 2) (Eq. 11)."""
-    return ctrl.lam * jnp.tanh(0.5 * ctrl.gamma * sigma)
+    return ctrl.lam * elementary.tanh(0.5 * ctrl.gamma * sigma)
 
 
 def _position_error(veh: Vehicle, ctrl: SMC, eta_r, rp: RefPoint):

@@ -17,6 +17,7 @@ import math
 from typing import NamedTuple
 
 from .._jax import jnp
+from . import elementary as E
 
 
 # --------------------------------------------------------------------------- static-aware arithmetic
@@ -55,15 +56,15 @@ def sub(a, b):
 
 
 def sin(a):
-    return math.sin(a) if isinstance(a, float) else jnp.sin(a)
+    return math.sin(a) if isinstance(a, float) else E.sin(a)
 
 
 def cos(a):
-    return math.cos(a) if isinstance(a, float) else jnp.cos(a)
+    return math.cos(a) if isinstance(a, float) else E.cos(a)
 
 
 def tan(a):
-    return math.tan(a) if isinstance(a, float) else jnp.tan(a)
+    return math.tan(a) if isinstance(a, float) else E.tan(a)
 
 
 def absolute(a):
@@ -71,7 +72,7 @@ def absolute(a):
 
 
 def tanh(a):
-    return math.tanh(a) if isinstance(a, float) else jnp.tanh(a)
+    return math.tanh(a) if isinstance(a, float) else E.tanh(a)
 
 
 def dot(row, vec):

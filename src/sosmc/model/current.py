@@ -18,6 +18,7 @@ import dataclasses
 import jax
 
 from .._jax import jnp
+from . import elementary
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,4 +79,4 @@ def current_ned(cur: Current, dev):
     beta0 = jnp.arctan2(ve, vn)
     speed = jnp.maximum(speed0 + dev[0], 0.0)
     beta = beta0 + dev[1]
-    return jnp.stack([speed * jnp.cos(beta), speed * jnp.sin(beta), vd])
+    return jnp.stack([speed * elementary.cos(beta), speed * elementary.sin(beta), vd])

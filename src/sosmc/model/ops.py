@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from .._jax import jnp
 from . import _components as C
+from . import elementary
 
 
 def matvec(A, v):
@@ -42,7 +43,7 @@ def pose_errors(veh, x, eta_d):
     eta, ref = C.full(veh, x[n:]), C.full(veh, eta_d)
     d = [C.sub(eta[i], ref[i]) for i in range(3)]
     dpsi = C.sub(eta[5], ref[5])
-    yaw = jnp.abs(jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)))  # = |angle(exp(i dpsi))| without complex numbers
+    yaw = elementary.wrapped_abs(dpsi)
     return jnp.sqrt(C.dot(d, d)), yaw, jnp.abs(d[0])
 
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from .._jax import jnp
 from . import _components as C
+from . import elementary
 from .terms import coriolis_force, damping_force, restoring
 from .vehicle import Vehicle
 
@@ -102,7 +103,7 @@ def coriolis_force_deviation(unc: Uncertainty, nu: list) -> list:
 # --------------------------------------------------------------------------- plant equations
 def excitation(unc: Uncertainty, t):
     """e(t) = amplitude |sin(frequency t)| (docs/uncertainty.md; Fig. 3's payload profile)."""
-    return unc.amplitude * jnp.abs(jnp.sin(unc.frequency * t))
+    return unc.amplitude * jnp.abs(elementary.sin(unc.frequency * t))
 
 
 def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):

@@ -17,6 +17,7 @@ from jax.custom_derivatives import SymbolicZero
 from .._jax import jnp
 from ..errors import ConfigError
 from . import _components as C
+from . import elementary
 from .vehicle import Vehicle
 
 REFERENCE_KINDS = ("depth", "heading", "lawnmower")
@@ -87,7 +88,7 @@ def trig_series(a, theta, phase: int = 0):
 @jax.jit
 def _clenshaw(a, theta):
     """(sum a_n sin(n theta), sum a_n cos(n theta)) by b_k = a_k + 2 cos(theta) b_{k+1} - b_{k+2}."""
-    c = jnp.cos(theta)
+    c = elementary.cos(theta)
 
     def step(carry, a_k):
         b1, b2 = carry
@@ -95,7 +96,7 @@ def _clenshaw(a, theta):
 
     z = jnp.zeros_like(theta)
     (b1, b2), _ = jax.lax.scan(step, (z, z), a, reverse=True)
-    return b1 * jnp.sin(theta), b1 * c - b2
+    return b1 * elementary.sin(theta), b1 * c - b2
 
 
 def _trig_series_jvp(phase, primals, tangents):
@@ -116,7 +117,7 @@ trig_series.defjvp(_trig_series_jvp, symbolic_zeros=True)
 
 def _lawnmower_xy(p, t):
     W, S = p[0], p[1]
-    return jnp.stack([2.5 * jnp.sin(0.1 * t) + 0.25 * (S / 15.0) * t, 0.5 * W * jnp.cos(0.05 * t)])
+    return jnp.stack([2.5 * elementary.sin(0.1 * t) + 0.25 * (S / 15.0) * t, 0.5 * W * elementary.cos(0.05 * t)])
 
 
 def eta_d(ref: Reference, t):

@@ -1,0 +1,90 @@
+"""The polynomial sin, cos, tan, tanh of the compiled loop: accurate to the last bits, differentiable, and the
+reason a batched loop has no library calls left in it."""
+
+import jax
+import numpy as np
+import pytest
+
+import sosmc  # noqa: F401  (float64)
+from sosmc.model import elementary as E
+
+RNG = np.random.default_rng(12)
+
+
+def ulps(got, want):
+    got, want = np.asarray(got), np.asarray(want)
+    return np.abs(got - want) / np.spacing(np.maximum(np.abs(want), np.finfo(float).tiny))
+
+
+def sample(bound, n=100_000):
+    x = RNG.uniform(-bound, bound, n)
+    return np.concatenate([x, RNG.uniform(-1e-9, 1e-9, 1000), [0.0, -0.0]])
+
+
+@pytest.mark.parametrize("bound", [np.pi / 4, 4.0, 1e3, 1e5, E.EXACT_REDUCTION])
+@pytest.mark.parametrize("name", ["sin", "cos"])
+def test_sin_cos_within_one_ulp_of_numpy(name, bound):
+    x = sample(bound)
+    assert ulps(jax.jit(getattr(E, name))(x), getattr(np, name)(x)).max() <= 1.0
+
+
+def test_sin_cos_near_the_quadrant_boundaries():
+    """Next to k pi/2 the reduction cancels most bits: the double-double remainder keeps them."""
+    k = np.arange(1, 100_000, dtype=float)
+    x = np.concatenate([np.nextafter(k * np.pi / 2, 0), np.nextafter(k * np.pi / 2, np.inf)])
+    assert ulps(jax.jit(E.sin)(x), np.sin(x)).max() <= 1.0
+    assert ulps(jax.jit(E.cos)(x), np.cos(x)).max() <= 1.0
+
+
+@pytest.mark.parametrize("bound", [0.1, 0.625, 3.0, 25.0, 1e3])
+def test_tanh_within_two_ulp_of_numpy(bound):
+    x = sample(bound)
+    assert ulps(jax.jit(E.tanh)(x), np.tanh(x)).max() <= 2.0
+
+
+def test_tan_within_three_ulp_of_numpy():
+    x = sample(1.5)
+    assert ulps(jax.jit(E.tan)(x), np.tan(x)).max() <= 3.0
+
+
+def test_special_values():
+    assert float(E.tanh(np.inf)) == 1.0 and float(E.tanh(-np.inf)) == -1.0
+    assert np.isnan(float(E.tanh(np.nan))) and np.isnan(float(E.sin(np.nan))) and np.isnan(float(E.cos(np.inf)))
+    assert float(E.sin(0.0)) == 0.0 and float(E.cos(0.0)) == 1.0 and float(E.tanh(0.0)) == 0.0
+
+
+def test_derivatives_are_the_analytic_ones_at_every_order():
+    x = np.linspace(-7.0, 7.0, 41)
+    d = jax.vmap(jax.grad(E.sin))(x)
+    np.testing.assert_array_equal(d, jax.vmap(E.cos)(x))
+    np.testing.assert_allclose(jax.vmap(jax.grad(jax.grad(E.sin)))(x), -np.sin(x), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(jax.vmap(jax.grad(jax.grad(jax.grad(E.cos))))(x), np.sin(x), rtol=0, atol=1e-15)
+    t = np.tanh(x)
+    # 1 - tanh^2 cancels where tanh ~ 1: a 1-ulp tanh is then a 1e-16 absolute (not relative) difference
+    np.testing.assert_allclose(jax.vmap(jax.grad(E.tanh))(x), 1 - t**2, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(jax.vmap(jax.grad(jax.grad(E.tanh)))(x), -2 * t * (1 - t**2), rtol=0, atol=1e-15)
+
+
+def test_wrapped_abs_is_the_angle_between_headings():
+    a = RNG.uniform(-50.0, 50.0, 10_000)
+    want = np.abs(np.arctan2(np.sin(a), np.cos(a)))
+    np.testing.assert_allclose(E.wrapped_abs(a), want, rtol=0, atol=2e-14)
+    assert float(E.wrapped_abs(np.pi)) == pytest.approx(np.pi) and float(E.wrapped_abs(-2 * np.pi)) == 0.0
+
+
+def test_a_batched_closed_loop_calls_no_library_function():
+    """The compiled batched SMC loop (model, controller, payload excitation, reference, metrics) holds no
+    sine, cosine, tanh or atan2 operation: each would be a scalar library call per run and step."""
+    from sosmc.io.scenarios import load_scenario
+    from sosmc.model.plant import draw_random
+    from sosmc.io.uncertainty import random_bounds
+    from sosmc.sim.batch import _kernel
+    from sosmc.sim.loop import numerics_of
+
+    scn = load_scenario("lawnmower_25x15")
+    uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), random_bounds()))(
+        np.arange(8))
+    fn = _kernel(frozenset({"unc"}), scn.dt, 10, False, 1, 1, True, numerics_of("exact"))
+    hlo = fn.lower(scn.vehicle, uncs, scn.reference, scn.controller("smc"), scn.initial_state(), None).as_text()
+    for op in ("sine", "cosine", "tanh", "atan2", "tan"):
+        assert f"stablehlo.{op} " not in hlo and f"= {op}(" not in hlo, op
