@@ -3,7 +3,8 @@
 ``benchmarks/c/smc_loop.c`` is the held-control SMC loop of ``lawnmower_25x15`` (the uncertain plant of
 docs/uncertainty.md, RK4 with the force held over each step, effort = sum f'f h) written again in C99:
 a scalar single run (libm sin/cos/tanh) and a batched loop over B plants (structure of arrays, tiles of
-8 runs in one ``omp simd`` lane loop with inline polynomial sin/cos/tanh, OpenMP over the tiles).
+8 runs, each number of the model a GCC vector of 8 doubles, inline polynomial sin/cos/tanh, OpenMP over
+the tiles).
 This script builds it with the system gcc (``-O3 -march=native -ffp-contract=off -fopenmp``, into a
 cache directory), loads it with ctypes and
 
@@ -104,10 +105,8 @@ _L = ctypes.POINTER(ctypes.c_long)
 
 def load(lib: Path):
     so = ctypes.CDLL(str(lib))
-    for name in ("smc_run_scalar", "smc_run_scalar_poly"):
-        fn = getattr(so, name)
-        fn.restype = ctypes.c_double
-        fn.argtypes = [_D, _D, _D, _D, _D, ctypes.c_double, ctypes.c_long, _D, _L]
+    so.smc_run_scalar.restype = ctypes.c_double
+    so.smc_run_scalar.argtypes = [_D, _D, _D, _D, _D, ctypes.c_double, ctypes.c_long, _D, _L]
     so.smc_run_batch.restype = None
     so.smc_run_batch.argtypes = [_D, _D, ctypes.c_long, _D, _D, _D, ctypes.c_double, ctypes.c_long, ctypes.c_int,
                                  _D, _D, _L]
@@ -204,15 +203,14 @@ class CLoop:
             raise RuntimeError("lawnmower_table: unsupported reference")
         return out
 
-    def scalar(self, unc=None, n_steps: int | None = None, poly: bool = False, table=None):
+    def scalar(self, unc=None, n_steps: int | None = None, table=None):
         unc = self.unc_ref if unc is None else unc
         n_steps = self.scn.n_steps if n_steps is None else n_steps
         u = np.ascontiguousarray(pack_uncertainty(unc, self.pattern)[:, 0])
         tab = self.table(n_steps) if table is None else table
         x = np.empty(10)
         fail = ctypes.c_long(0)
-        fn = self.so.smc_run_scalar_poly if poly else self.so.smc_run_scalar
-        eff = fn(_p(self.veh), _p(u), _p(self.ctrl), _p(tab), _p(self.x0), self.h, n_steps, _p(x),
+        eff = self.so.smc_run_scalar(_p(self.veh), _p(u), _p(self.ctrl), _p(tab), _p(self.x0), self.h, n_steps, _p(x),
                  ctypes.byref(fail))
         return eff, x, fail.value
 
@@ -272,8 +270,8 @@ def check(loop: CLoop, batch_B: int = 1024, batch_steps: int = 1000) -> dict:
     pk = jax.block_until_ready(closed_loop(veh, loop.unc_ref, ref, ctrl, x0, dt=scn.dt, n_steps=scn.n_steps,
                                            record=False))
     e_pkg, x_pkg = float(pk.metrics["effort"]), np.asarray(pk.x_final)
-    for label, poly in (("scalar_libm", False), ("scalar_poly", True)):
-        eff, x, fail = loop.scalar(poly=poly)
+    for label in ("scalar_libm",):
+        eff, x, fail = loop.scalar()
         res[label] = {"n_steps": scn.n_steps, "effort_c": eff, "effort_package": e_pkg,
                       "effort_rel": abs(eff - e_pkg) / abs(e_pkg), "state_rel": state_rel(x, x_pkg),
                       "failed": int(fail != 0)}
@@ -295,7 +293,7 @@ def check(loop: CLoop, batch_B: int = 1024, batch_steps: int = 1000) -> dict:
                          "state_rel": state_rel(x[ok], np.asarray(r.x_final)[ok]),
                          "failed_package": int(np.sum(r.failed)), "failed_c": int(np.sum(fail != 0)),
                          "failed_agree": bool(np.array_equal(np.asarray(r.failed), fail != 0))}
-    worst = max(v for k in ("scalar_libm", "scalar_poly", "batch_simd") for v in
+    worst = max(v for k in ("scalar_libm", "batch_simd") for v in
                 (res[k]["effort_rel"], res[k]["state_rel"]))
     worst = max(worst, res["scalar_libm_c_table"]["effort_rel"], res["scalar_libm_c_table"]["state_rel"])
     res["worst_rel"] = worst
@@ -355,7 +353,7 @@ def main() -> int:
     chk = check(loop)
     out["agreement"] = chk
     print("agreement with the package (relative differences):")
-    for k in ("scalar_libm", "scalar_poly", "scalar_libm_c_table", "batch_simd"):
+    for k in ("scalar_libm", "scalar_libm_c_table", "batch_simd"):
         print(f"  {k:20s} effort {chk[k]['effort_rel']:.2e}  final state {chk[k]['state_rel']:.2e}")
     print("  reference table (C vs sosmc): " + ", ".join(f"{k} {v:.1e}" for k, v in chk["reference_table_rel"].items()))
     b = chk["batch_simd"]
