@@ -176,6 +176,7 @@ class CLoop:
         if rnd_pattern != pattern:
             raise SystemExit("error: the random set's Delta C pattern differs from the reference set's")
         self.pattern = pattern
+        self.flags = list(flags) + list(extra_flags)
         self.lib = build(pattern, extra_flags, flags)
         self.so = load(self.lib)
         assert self.so.smc_lanes() == LANES
@@ -328,7 +329,7 @@ def measure(n_steps: int = 20000, B: int = 1024, threads: int = 1, repeats: int 
     U, Bv = loop.pack_batch(loop.random_plants(B))
     loop.table(batch_steps)
     t_batch = _median_time(lambda: loop.batch(U, batch_steps, threads=threads), repeats)
-    return {"scenario": scenario, "library": str(loop.lib), "flags": list(FLAGS), "repeats": repeats,
+    return {"scenario": scenario, "library": str(loop.lib), "flags": loop.flags, "repeats": repeats,
             "scalar": {"n_steps": n_steps, "run_s_median": t_scalar, "steps_per_s": n_steps / t_scalar},
             "scalar_with_c_table": {"n_steps": n_steps, "run_s_median": t_scalar_tab,
                                     "steps_per_s": n_steps / t_scalar_tab, "table_s_median": t_table},
