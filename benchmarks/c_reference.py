@@ -105,8 +105,9 @@ _L = ctypes.POINTER(ctypes.c_long)
 
 def load(lib: Path):
     so = ctypes.CDLL(str(lib))
-    so.smc_run_scalar.restype = ctypes.c_double
-    so.smc_run_scalar.argtypes = [_D, _D, _D, _D, _D, ctypes.c_double, ctypes.c_long, _D, _L]
+    for fn in (so.smc_run_scalar, so.smc_run_scalar_poly):
+        fn.restype = ctypes.c_double
+        fn.argtypes = [_D, _D, _D, _D, _D, ctypes.c_double, ctypes.c_long, _D, _L]
     so.smc_run_batch.restype = None
     so.smc_run_batch.argtypes = [_D, _D, ctypes.c_long, _D, _D, _D, ctypes.c_double, ctypes.c_long, ctypes.c_int,
                                  _D, _D, _L]
@@ -204,14 +205,20 @@ class CLoop:
             raise RuntimeError("lawnmower_table: unsupported reference")
         return out
 
-    def scalar(self, unc=None, n_steps: int | None = None, table=None):
-        unc = self.unc_ref if unc is None else unc
+    def scalar(self, unc=None, n_steps: int | None = None, table=None, poly: bool = False):
+        """One run: libm's sin/cos/tanh, or (``poly``) the tiles' polynomial ones."""
         n_steps = self.scn.n_steps if n_steps is None else n_steps
-        u = np.ascontiguousarray(pack_uncertainty(unc, self.pattern)[:, 0])
+        if unc is None:  # packed once: packing goes through JAX arrays and costs more than the C run itself
+            if getattr(self, "_u_ref", None) is None:
+                self._u_ref = np.ascontiguousarray(pack_uncertainty(self.unc_ref, self.pattern)[:, 0])
+            u = self._u_ref
+        else:
+            u = np.ascontiguousarray(pack_uncertainty(unc, self.pattern)[:, 0])
         tab = self.table(n_steps) if table is None else table
         x = np.empty(10)
         fail = ctypes.c_long(0)
-        eff = self.so.smc_run_scalar(_p(self.veh), _p(u), _p(self.ctrl), _p(tab), _p(self.x0), self.h, n_steps, _p(x),
+        run = self.so.smc_run_scalar_poly if poly else self.so.smc_run_scalar
+        eff = run(_p(self.veh), _p(u), _p(self.ctrl), _p(tab), _p(self.x0), self.h, n_steps, _p(x),
                  ctypes.byref(fail))
         return eff, x, fail.value
 
@@ -271,8 +278,8 @@ def check(loop: CLoop, batch_B: int = 1024, batch_steps: int = 1000) -> dict:
     pk = jax.block_until_ready(closed_loop(veh, loop.unc_ref, ref, ctrl, x0, dt=scn.dt, n_steps=scn.n_steps,
                                            record=False))
     e_pkg, x_pkg = float(pk.metrics["effort"]), np.asarray(pk.x_final)
-    for label in ("scalar_libm",):
-        eff, x, fail = loop.scalar()
+    for label, poly in (("scalar_libm", False), ("scalar_poly", True)):
+        eff, x, fail = loop.scalar(poly=poly)
         res[label] = {"n_steps": scn.n_steps, "effort_c": eff, "effort_package": e_pkg,
                       "effort_rel": abs(eff - e_pkg) / abs(e_pkg), "state_rel": state_rel(x, x_pkg),
                       "failed": int(fail != 0)}
@@ -294,7 +301,7 @@ def check(loop: CLoop, batch_B: int = 1024, batch_steps: int = 1000) -> dict:
                          "state_rel": state_rel(x[ok], np.asarray(r.x_final)[ok]),
                          "failed_package": int(np.sum(r.failed)), "failed_c": int(np.sum(fail != 0)),
                          "failed_agree": bool(np.array_equal(np.asarray(r.failed), fail != 0))}
-    worst = max(v for k in ("scalar_libm", "batch_simd") for v in
+    worst = max(v for k in ("scalar_libm", "scalar_poly", "batch_simd") for v in
                 (res[k]["effort_rel"], res[k]["state_rel"]))
     worst = max(worst, res["scalar_libm_c_table"]["effort_rel"], res["scalar_libm_c_table"]["state_rel"])
     res["worst_rel"] = worst
@@ -323,6 +330,7 @@ def measure(n_steps: int = 20000, B: int = 1024, threads: int = 1, repeats: int 
     loop = _LOOPS.get(scenario) or _LOOPS.setdefault(scenario, CLoop(scenario))
     loop.table(n_steps)
     t_scalar = _median_time(lambda: loop.scalar(n_steps=n_steps), repeats)
+    t_poly = _median_time(lambda: loop.scalar(n_steps=n_steps, poly=True), repeats)
     t_table = _median_time(lambda: loop.c_table(n_steps), repeats)
     tab = loop.c_table(n_steps)
     t_scalar_tab = _median_time(lambda: (loop.c_table(n_steps), loop.scalar(n_steps=n_steps, table=tab)), repeats)
@@ -331,6 +339,7 @@ def measure(n_steps: int = 20000, B: int = 1024, threads: int = 1, repeats: int 
     t_batch = _median_time(lambda: loop.batch(U, batch_steps, threads=threads), repeats)
     return {"scenario": scenario, "library": str(loop.lib), "flags": loop.flags, "repeats": repeats,
             "scalar": {"n_steps": n_steps, "run_s_median": t_scalar, "steps_per_s": n_steps / t_scalar},
+            "scalar_poly": {"n_steps": n_steps, "run_s_median": t_poly, "steps_per_s": n_steps / t_poly},
             "scalar_with_c_table": {"n_steps": n_steps, "run_s_median": t_scalar_tab,
                                     "steps_per_s": n_steps / t_scalar_tab, "table_s_median": t_table},
             "batch": {"B": Bv, "B_padded": U.shape[1], "n_steps": batch_steps, "threads": threads,
@@ -354,7 +363,7 @@ def main() -> int:
     chk = check(loop)
     out["agreement"] = chk
     print("agreement with the package (relative differences):")
-    for k in ("scalar_libm", "scalar_libm_c_table", "batch_simd"):
+    for k in ("scalar_libm", "scalar_poly", "scalar_libm_c_table", "batch_simd"):
         print(f"  {k:20s} effort {chk[k]['effort_rel']:.2e}  final state {chk[k]['state_rel']:.2e}")
     print("  reference table (C vs sosmc): " + ", ".join(f"{k} {v:.1e}" for k, v in chk["reference_table_rel"].items()))
     b = chk["batch_simd"]
@@ -369,7 +378,8 @@ def main() -> int:
         t1 = measure(20000, 1024, 1, a.repeats)
         t2 = measure(20000, 1024, 2, a.repeats)
         out["timing"] = {"threads_1": t1, "threads_2": t2}
-        print(f"scalar single run (libm): {t1['scalar']['steps_per_s']:,.0f} steps/s"
+        print(f"scalar single run (libm): {t1['scalar']['steps_per_s']:,.0f} steps/s; polynomial trig: "
+              f"{t1['scalar_poly']['steps_per_s']:,.0f} steps/s"
               f" (with the C table: {t1['scalar_with_c_table']['steps_per_s']:,.0f} steps/s)")
         for t in (t1, t2):
             print(f"SIMD batch B={t['batch']['B']}, {t['batch']['threads']} thread(s): "

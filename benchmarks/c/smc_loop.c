@@ -241,6 +241,34 @@ static inline __attribute__((always_inline)) vd v_tanh(vd x)
 #define TANH(x) v_tanh(x)
 #include "smc_model.h"
 
+#undef FN
+#undef REAL
+#undef ZERO
+#undef BC
+#undef ABS
+#undef SINCOS
+#undef SIN
+#undef TANH
+
+/* The scalar loop again with the polynomial trig of the tiles (one lane used): libm's tanh, through
+   expm1, costs more here than the rest of the step. */
+static inline __attribute__((always_inline)) void s_sincos(double x, double *s, double *c)
+{
+    vd vs, vc;
+    v_sincos(VZERO + x, &vs, &vc);
+    *s = vs[0];
+    *c = vc[0];
+}
+#define FN(name) name##_poly
+#define REAL double
+#define ZERO 0.0
+#define BC(x) (x)
+#define ABS(x) fabs(x)
+#define SINCOS(x, s, c) s_sincos((x), &(s), &(c))
+#define SIN(x) (v_sin(VZERO + (x))[0])
+#define TANH(x) (v_tanh(VZERO + (x))[0])
+#include "smc_model.h"
+
 static const double THETA_LIMIT = 1.5533430342749532; /* radians(89) */
 
 static inline int valid_libm(const double *x)
@@ -317,6 +345,31 @@ double smc_run_scalar(const double *veh, const double *unc, const double *ctrl, 
     *fail_step = 0;
     for (long k = 0; k < n_steps; k++) {
         effort += step_libm(&V, &U, &C, k, x, ref + 20 * k, xn);
+        if (!valid_libm(xn)) {
+            *fail_step = k + 1;
+            break;
+        }
+        memcpy(x, xn, sizeof x);
+    }
+    memcpy(x_out, x, sizeof x);
+    return effort;
+}
+
+/* smc_run_scalar with the polynomial trig (same arguments). */
+double smc_run_scalar_poly(const double *veh, const double *unc, const double *ctrl, const double *ref,
+                           const double *x0, double h, long n_steps, double *x_out, long *fail_step)
+{
+    Veh V;
+    Ctrl C;
+    Unc_poly U;
+    veh_from(veh, &V);
+    ctrl_from(ctrl, h, &C);
+    unc_libm(unc, (Unc_libm *)&U); /* the same layout: REAL is double in both */
+    double x[10], xn[10], effort = 0.0;
+    memcpy(x, x0, sizeof x);
+    *fail_step = 0;
+    for (long k = 0; k < n_steps; k++) {
+        effort += step_poly(&V, &U, &C, k, x, ref + 20 * k, xn);
         if (!valid_libm(xn)) {
             *fail_step = k + 1;
             break;
