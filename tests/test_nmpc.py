@@ -131,16 +131,17 @@ def test_plan_iterates_from_the_shifted_plan():
 # --------------------------------------------------------------------------- the open-loop optimum
 @pytest.mark.slow
 def test_whole_run_horizon_recovers_the_open_loop_optimum():
-    """Nominal plant on the MPC's own grid (dt = 0.1 s), horizon = the run (depth, 5 s, Q x 1e3):
+    """Nominal plant on the MPC's own grid (dt = 0.1 s), horizon = the run (depth, 6 s, Q x 1e3; 6 s on the 0.1 s
+    grid like tests/test_optimal.py's depth and heading optima, so the optimum's DDP pieces compile once per suite):
 
     - the first solve (t = 0, 10 iterations from zero forces) is the open-loop optimum: its J equals J*;
     - with the horizon shrinking to the run's end, the closed loop's J is within 1 % of J* (the principle of
       optimality: each solve's optimum is the tail of the previous one);
     - a receding horizon of the same length looks past the end, so its closed loop, a feasible history of the
-      same problem, costs more than J* (measured: about 30 % more).
+      same problem, costs more than J* (measured: about 27 % more at 6 s).
     """
     q = 1e3
-    scn = load_scenario("depth").replace(t_final=5.0, dt=0.1, uncertainty="none")
+    scn = load_scenario("depth").replace(t_final=6.0, dt=0.1, uncertainty="none")
     opt = optimal(scn, q_scale=q, dt=0.1, closed_loop_check=False)
     assert opt.report.converged
     veh = scn.vehicle
@@ -148,7 +149,7 @@ def test_whole_run_horizon_recovers_the_open_loop_optimum():
     Q, U = scn.cost_weights()
     x0 = scn.initial_state()
     J_of = lambda F: float(discrete_cost(fun, x0, jnp.asarray(F), jnp.asarray(opt.xd), q * Q, U, 0.1, 1))  # noqa: E731
-    settings = NMPCSettings(horizon=5.0, dt=0.1, iterations=3, first_iterations=10, q_scale=q)
+    settings = NMPCSettings(horizon=6.0, dt=0.1, iterations=3, first_iterations=10, q_scale=q)
     ctrl = scn.replace(nmpc=settings).controller("nmpc")
     ctx = context_at(veh, scn.reference, ctrl, 0.0, k=0)
     F0 = jax.jit(lambda x: ctrl.plan(veh, ctx, x, ctrl.init(veh, x)))(x0)
@@ -156,7 +157,7 @@ def test_whole_run_horizon_recovers_the_open_loop_optimum():
     J = {}
     for shrinking in (True, False):
         r = simulate(scn.replace(nmpc=dataclasses.replace(settings, shrinking=shrinking)), "nmpc")
-        J[shrinking] = J_of(np.asarray(r.outcome.records["f"])[:50])
+        J[shrinking] = J_of(np.asarray(r.outcome.records["f"])[:60])
     assert opt.J * (1 - 1e-9) <= J[True] <= 1.01 * opt.J, (J, opt.J)
     assert J[False] > 1.01 * opt.J, (J, opt.J)
 
