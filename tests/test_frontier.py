@@ -11,7 +11,8 @@ from sosmc.io.tables import field_metadata
 
 
 def test_delta_sweep_matches_single_runs():
-    scn = load_scenario("heading").replace(t_final=5.0)
+    # 6 s at dt = 0.05 s, delta x (0, 1) windowed: the sweep test_frontier_outputs runs, one compilation
+    scn = load_scenario("heading").replace(t_final=6.0)
     rows = delta_sweep(scn, (0.0, 1.0), "windowed", dt=0.05)
     smc = sosmc.simulate(scn, "smc", dt=0.05, record=True)
     sos = sosmc.simulate(scn, "sosmc", dt=0.05, record=True)

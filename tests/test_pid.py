@@ -205,18 +205,19 @@ def test_pid_table_round_trips_and_is_used(tmp_path):
 def test_pid_sweep_is_one_vmap_equal_to_single_runs_and_scale_1_is_the_default():
     from sosmc.studies.frontier import pid_sweep
 
-    scn = load_scenario("heading").replace(t_final=5.0)
-    rows = pid_sweep(scn, (1.0, 4.0), dt=0.05)
+    # 6 s at dt = 0.05 s and the scales (0.5, 1, 2): the sweep test_pid_frontier_with_its_gap runs, one compilation
+    scn = load_scenario("heading").replace(t_final=6.0)
+    rows = pid_sweep(scn, (0.5, 1.0, 2.0), dt=0.05)
     one = sosmc.simulate(scn, "pid", dt=0.05, record=False)
-    assert np.isclose(rows[0]["effort"], one.metrics["effort"], rtol=1e-10)
-    assert np.isclose(rows[0]["path_error_avg_mm"], one.metrics["path_error_avg_mm"], rtol=1e-9)
-    # four times the bandwidth: the rule's gains at 4 omega, a stiffer loop that tracks closer with more effort
-    fast = scn.pid_controller(bandwidth_scale=4.0)
+    assert np.isclose(rows[1]["effort"], one.metrics["effort"], rtol=1e-10)
+    assert np.isclose(rows[1]["path_error_avg_mm"], one.metrics["path_error_avg_mm"], rtol=1e-9)
+    # twice the bandwidth: the rule's gains at 2 omega, a stiffer loop that tracks closer with more effort
+    fast = scn.pid_controller(bandwidth_scale=2.0)
     m, d, k = sosmc.control.linear_model(scn.vehicle, scn.default_pid_speed())
-    np.testing.assert_allclose(np.asarray(fast.Ki), 64.0 * m, rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(fast.Kd), 12.0 * m - d, rtol=1e-12)
-    assert rows[1]["path_error_rms_mm"] < rows[0]["path_error_rms_mm"]
-    assert rows[1]["effort"] > rows[0]["effort"]
+    np.testing.assert_allclose(np.asarray(fast.Ki), 8.0 * m, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(fast.Kd), 6.0 * m - d, rtol=1e-12)
+    assert rows[2]["path_error_rms_mm"] < rows[1]["path_error_rms_mm"] < rows[0]["path_error_rms_mm"]
+    assert rows[2]["effort"] > rows[1]["effort"] > rows[0]["effort"]
 
 
 @pytest.mark.parametrize(
