@@ -1,8 +1,11 @@
-"""sosmc benchmarks (issue 3): run ``python benchmarks/bench.py``; results go to BENCHMARKS.md by hand.
+"""sosmc benchmarks: run ``python benchmarks/bench.py``; results go to BENCHMARKS.md by hand.
 
 Measures, in one run, on this machine:
 
-1. a plain NumPy per-step loop of the SMC closed loop of ``lawnmower_25x15`` (the baseline);
+0. the yardstick: hand-written C loops of the same SMC closed loop (``benchmarks/c_reference.py``:
+   scalar with libm and with polynomial trig, SIMD across runs on 1 and 2 threads), checked for
+   agreement with the package first; every package speed is also given as a ratio to them;
+1. a plain NumPy per-step loop of the SMC closed loop of ``lawnmower_25x15``;
 2. single compiled runs of ``lawnmower_25x15`` (20 000 RK4 steps at h = 0.01 s) with SMC and
    SOSMC in each costate mode: compile time, steps/s, real-time factor;
 3. batched throughput (vehicle-steps/s) for B = 1, 64, 256, 1024, 4096 random plants,
@@ -30,6 +33,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # c_reference
 SCENARIO = "lawnmower_25x15"
 BATCH_SIZES = (1, 64, 256, 1024, 4096)
 
@@ -215,6 +219,20 @@ def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
             "vehicle_steps_per_s": B * n_steps / med, "peak_rss_MiB": peak_rss_mib(), "diverged": int(r.failed.sum())}
 
 
+def c_reference(repeats: int, batch_steps: int) -> dict:
+    """The C yardstick in this process: agreement with the package, then its timings (1 and 2 threads)."""
+    import c_reference as cref
+
+    loop = cref.CLoop()
+    cref._LOOPS[SCENARIO] = loop
+    agreement = cref.check(loop)
+    if not agreement["pass"]:
+        raise SystemExit(f"the C reference disagrees with the package (worst {agreement['worst_rel']:.2e})")
+    one = cref.measure(n_steps=20000, B=1024, threads=1, repeats=repeats, batch_steps=batch_steps)
+    two = cref.measure(n_steps=20000, B=1024, threads=2, repeats=repeats, batch_steps=batch_steps)
+    return {"agreement": agreement, "timing": one, "timing_2_threads": two}
+
+
 def peak_rss_mib() -> float:
     """This process's peak resident memory (VmHWM: reset at exec, unlike ru_maxrss, which a child inherits)."""
     try:
@@ -282,6 +300,7 @@ def main() -> None:
     ap.add_argument("--skip-reproduce", action="store_true")
     ap.add_argument("--batch-steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--mc-runs", type=int, default=1000, help="runs of the Monte Carlo study (default 1000)")
     ap.add_argument("--batched-worker", nargs=4, metavar=("B", "N", "R", "CTRL"))
     a = ap.parse_args()
     if a.batched_worker:
@@ -289,28 +308,40 @@ def main() -> None:
         print(json.dumps(batched_worker(int(B), int(N), int(R), C)))
         return
     res = {"machine": machine(), "scenario": SCENARIO}
+    print("C reference loops (agreement, then timing) ...", flush=True)
+    res["c_reference"] = c_reference(a.repeats, a.batch_steps)
     print("NumPy baseline ...", flush=True)
     res["numpy_baseline"] = numpy_baseline(20000)
     print("single runs ...", flush=True)
     res["single"] = single_runs(a.repeats)
     print("batched ...", flush=True)
     res["batched"] = batched(a.batch_steps, a.repeats)
-    print("Monte Carlo (1000 runs, both controllers; in-process and 2 worker processes) ...", flush=True)
-    res["montecarlo"] = [montecarlo_study(1000, 1), montecarlo_study(1000, 2)]
+    print(f"Monte Carlo ({a.mc_runs} runs, both controllers; in-process and 2 worker processes) ...", flush=True)
+    res["montecarlo"] = [montecarlo_study(a.mc_runs, 1), montecarlo_study(a.mc_runs, 2)]
     if not a.skip_reproduce:
         print("sosmc reproduce (cold) ...", flush=True)
         res["reproduce_cold"] = reproduce_cold()
     res["machine"]["load_average_at_end"] = os.getloadavg()
     base = res["numpy_baseline"]["steps_per_s"]
+    cr = res["c_reference"]
+    c_scalar, c_poly = cr["timing"]["scalar"]["steps_per_s"], cr["timing"]["scalar_poly"]["steps_per_s"]
+    c_simd = cr["timing"]["batch"]["vehicle_steps_per_s"]
     (HERE / "last_run.json").write_text(json.dumps(res, indent=2) + "\n")
-    print("\n| measurement | value | x NumPy baseline |\n|---|---|---|")
-    print(f"| NumPy loop, SMC | {base:,.0f} steps/s | 1 |")
+    print("\n| measurement | value | ÷ C (same kind) | x NumPy baseline |\n|---|---|---|---|")
+    print(f"| C scalar, libm | {c_scalar:,.0f} steps/s | 1 | {c_scalar / base:.0f} |")
+    print(f"| C scalar, polynomial trig | {c_poly:,.0f} steps/s | 1 | {c_poly / base:.0f} |")
+    print(f"| C SIMD B={cr['timing']['batch']['B']}, 1 thread | {c_simd:,.0f} vehicle-steps/s | 1 | {c_simd / base:.0f} |")
+    c2 = cr["timing_2_threads"]["batch"]["vehicle_steps_per_s"]
+    print(f"| C SIMD, 2 threads | {c2:,.0f} vehicle-steps/s | {c2 / c_simd:.2f} | {c2 / base:.0f} |")
+    print(f"| NumPy loop, SMC | {base:,.0f} steps/s | | 1 |")
     for k, v in res["single"].items():
         print(f"| single {k} | {v['steps_per_s']:,.0f} steps/s (RTF {v['real_time_factor']:,.0f}, compile "
-              f"{v['compile_s']:.2f} s) | {v['steps_per_s'] / base:.1f} |")
+              f"{v['compile_s']:.2f} s) | {v['steps_per_s'] / c_scalar:.2f} of libm C, {v['steps_per_s'] / c_poly:.2f} "
+              f"of polynomial C | {v['steps_per_s'] / base:.0f} |")
     for r in res["batched"]:
         print(f"| batched {r['controller']} B={r['B']} | {r['vehicle_steps_per_s']:,.0f} vehicle-steps/s "
-              f"(peak RSS {r['peak_rss_MiB']:.0f} MiB) | {r['vehicle_steps_per_s'] / base:.1f} |")
+              f"(peak RSS {r['peak_rss_MiB']:.0f} MiB) | {r['vehicle_steps_per_s'] / c_simd:.3f} of SIMD C | "
+              f"{r['vehicle_steps_per_s'] / base:.0f} |")
     for mc in res["montecarlo"]:
         print(f"| montecarlo {mc['runs']} runs x 2 controllers, workers={mc['workers']} | {mc['wall_s']:.1f} s "
               f"(10 000 runs: {mc['extrapolated_10000_runs_s'] / 60:.1f} min), peak RSS {mc['peak_rss_MiB']:.0f} MiB | |")
