@@ -129,3 +129,27 @@ def test_scenario_batch_and_errors(scn, plants):
                        dt=0.01, n_steps=10, mode="everything")
     with pytest.raises(ConfigError, match="gain"):
         with_gains(scn.vehicle, scn.controller("smc"), kappa=np.ones((2, 5)))
+
+
+def test_tiles_divide_the_chunk():
+    from sosmc.sim.batch import TILE, tile_for
+
+    assert tile_for(100) == 100 and tile_for(1024) == TILE and tile_for(250) == 125 and tile_for(4096) == TILE
+    assert tile_for(257) == 257  # a prime: one tile of the whole chunk
+    for size in range(1, 3000):
+        t = tile_for(size)
+        assert size % t == 0 and (t == size or TILE // 4 <= t <= TILE)
+
+
+def test_a_tiled_chunk_equals_its_runs_untiled(scn):
+    """A chunk of 136 runs is computed as 2 tiles of 68 (lax.map of the vmapped loop): every run's metrics and
+    final state equal those of the same runs in chunks of 68, one tile each."""
+    b = random_bounds()
+    uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(3), i), b))(np.arange(136))
+    args = (scn.vehicle, uncs, scn.reference, scn.controller("smc"), scn.initial_state())
+    tiled = simulate_batch(*args, dt=scn.dt, n_steps=40, chunk_size=136)
+    whole = simulate_batch(*args, dt=scn.dt, n_steps=40, chunk_size=68)
+    for k in KEYS:
+        assert_close(tiled.metrics[k], whole.metrics[k], k)
+    assert_close(tiled.x_final, whole.x_final, "x_final")
+    assert np.unique(np.round(tiled.metrics["effort"], 6)).size == 136

@@ -129,7 +129,8 @@ def with_reference_params(ref: Reference, params) -> Reference:
 @functools.lru_cache(maxsize=64)
 def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_every: int, control_every: int,
             precompute_reference: bool, numerics="exact") -> Callable:
-    """One jitted ``vmap`` of the closed loop per configuration; JAX caches it per input shape."""
+    """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
+    caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS)
 
     def one(veh, unc, ref, ctrl, x0, cond):
@@ -138,7 +139,37 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
                           numerics=numerics, conditions=cond)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
-    return jax.jit(jax.vmap(one, in_axes=(None,) + axes))
+    runs = jax.vmap(one, in_axes=(None,) + axes)
+
+    def tiled(veh, *args):
+        size = batch_size([a for a, ax in zip(args, axes) if ax == 0])
+        tile = tile_for(size)
+        if tile == size:
+            return runs(veh, *args)
+        split = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((size // tile, tile) + a.shape[1:]), tree)  # noqa: E731
+        tiles = [split(a) if ax == 0 else None for a, ax in zip(args, axes)]
+        out = jax.lax.map(lambda t: runs(veh, *(p if ax == 0 else a for p, a, ax in zip(t, args, axes))), tiles)
+        return jax.tree_util.tree_map(lambda a: a.reshape((size,) + a.shape[2:]), out)
+
+    return jax.jit(tiled)
+
+
+TILE = 128
+
+
+def tile_for(size: int) -> int:
+    """The runs computed together inside a chunk: the largest divisor of ``size`` in [TILE/4, TILE], else ``size``.
+
+    The compiled step is a few hundred elementwise loops over the runs of a tile; with at most
+    128 runs their intermediates stay in the core's caches (1.1-1.3x over one tile of 1024 or
+    4096 runs, BENCHMARKS.md), while 32 or more keep every 512-bit vector full.
+    """
+    if size <= TILE:
+        return size
+    for t in range(TILE, TILE // 4 - 1, -1):
+        if size % t == 0:
+            return t
+    return size
 
 
 def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", record_every: int = 1,
