@@ -308,14 +308,14 @@ def main() -> None:
         print(json.dumps(batched_worker(int(B), int(N), int(R), C)))
         return
     res = {"machine": machine(), "scenario": SCENARIO}
-    print("C reference loops (agreement, then timing) ...", flush=True)
-    res["c_reference"] = c_reference(a.repeats, a.batch_steps)
     print("NumPy baseline ...", flush=True)
     res["numpy_baseline"] = numpy_baseline(20000)
     print("single runs ...", flush=True)
     res["single"] = single_runs(a.repeats)
     print("batched ...", flush=True)
     res["batched"] = batched(a.batch_steps, a.repeats)
+    print("C reference loops (agreement, then timing) ...", flush=True)  # after the single runs: their compile
+    res["c_reference"] = c_reference(a.repeats, a.batch_steps)         # times would hit its check's cache
     print(f"Monte Carlo ({a.mc_runs} runs, both controllers; in-process and 2 worker processes) ...", flush=True)
     res["montecarlo"] = [montecarlo_study(a.mc_runs, 1), montecarlo_study(a.mc_runs, 2)]
     if not a.skip_reproduce:
