@@ -121,7 +121,7 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
 
 
 FLOAT = 8  # bytes of a float64
-TABLE_MARGIN = 1.6  # XLA's temporaries while it tabulates the reference (measured 488 B/step for 320 B of table)
+TABLE_MARGIN = 1.8  # XLA's temporaries while it tabulates the reference (measured 520 B/step for 320 B of table)
 RECORD_COPIES = 2  # the records on the device, then their NumPy/xarray copy for the netCDF file
 
 
