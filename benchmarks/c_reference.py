@@ -105,7 +105,7 @@ _L = ctypes.POINTER(ctypes.c_long)
 
 def load(lib: Path):
     so = ctypes.CDLL(str(lib))
-    for fn in (so.smc_run_scalar, so.smc_run_scalar_poly):
+    for fn in (so.smc_run_scalar_libm, so.smc_run_scalar_poly):
         fn.restype = ctypes.c_double
         fn.argtypes = [_D, _D, _D, _D, _D, ctypes.c_double, ctypes.c_long, _D, _L]
     so.smc_run_batch.restype = None
@@ -217,7 +217,7 @@ class CLoop:
         tab = self.table(n_steps) if table is None else table
         x = np.empty(10)
         fail = ctypes.c_long(0)
-        run = self.so.smc_run_scalar_poly if poly else self.so.smc_run_scalar
+        run = self.so.smc_run_scalar_poly if poly else self.so.smc_run_scalar_libm
         eff = run(_p(self.veh), _p(u), _p(self.ctrl), _p(tab), _p(self.x0), self.h, n_steps, _p(x),
                  ctypes.byref(fail))
         return eff, x, fail.value

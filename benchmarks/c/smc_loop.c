@@ -2,7 +2,7 @@
  *
  * The maths of sosmc's held-control loop on the lawnmower scenarios (docs/uncertainty.md, docs/control.md,
  * docs/numerics.md), written again in C99 from the equations, not generated from the package:
- *   - smc_run_scalar: one run, libm sin/cos/tanh;
+ *   - smc_run_scalar_libm, smc_run_scalar_poly: one run, libm sin/cos/tanh or the polynomial ones;
  *   - smc_run_batch:  B runs (B a multiple of LANES), structure of arrays with the run innermost, tiles of
  *                     LANES runs stepped together, every number of the model a GCC vector of LANES doubles
  *                     (each operation a lane loop the compiler emits as vector instructions; inline
@@ -329,56 +329,35 @@ static void unc_tile(const double *unc, long B, long base, Unc_tile *U)
 int smc_lanes(void) { return LANES; }
 int smc_unc_fields(void) { return UNC_FIELDS; }
 
-/* One run with libm trig.  ref: (n_steps + 1) x 20 rows [eta_d, eta_d', nu_d, nu_d'].  Returns the
-   effort sum f'f h; x_out: the final state; *fail_step: the failing step + 1 (0: none; the state before it kept). */
-double smc_run_scalar(const double *veh, const double *unc, const double *ctrl, const double *ref,
-                      const double *x0, double h, long n_steps, double *x_out, long *fail_step)
-{
-    Veh V;
-    Ctrl C;
-    Unc_libm U;
-    veh_from(veh, &V);
-    ctrl_from(ctrl, h, &C);
-    unc_libm(unc, &U);
-    double x[10], xn[10], effort = 0.0;
-    memcpy(x, x0, sizeof x);
-    *fail_step = 0;
-    for (long k = 0; k < n_steps; k++) {
-        effort += step_libm(&V, &U, &C, k, x, ref + 20 * k, xn);
-        if (!valid_libm(xn)) {
-            *fail_step = k + 1;
-            break;
-        }
-        memcpy(x, xn, sizeof x);
+/* One run.  ref: (n_steps + 1) x 20 rows [eta_d, eta_d', nu_d, nu_d'].  Returns the effort sum f'f h;
+   x_out: the final state; *fail_step: the failing step + 1 (0: none; the state before it kept).
+   SUFFIX: libm (libm's trig) or poly (the tiles' polynomial trig, one lane); Unc_poly has Unc_libm's layout. */
+#define SCALAR_RUN(SUFFIX)                                                                                      \
+    double smc_run_scalar_##SUFFIX(const double *veh, const double *unc, const double *ctrl, const double *ref, \
+                                   const double *x0, double h, long n_steps, double *x_out, long *fail_step)    \
+    {                                                                                                          \
+        Veh V;                                                                                                 \
+        Ctrl C;                                                                                                \
+        Unc_##SUFFIX U;                                                                                        \
+        veh_from(veh, &V);                                                                                     \
+        ctrl_from(ctrl, h, &C);                                                                                \
+        unc_libm(unc, (Unc_libm *)&U);                                                                         \
+        double x[10], xn[10], effort = 0.0;                                                                    \
+        memcpy(x, x0, sizeof x);                                                                               \
+        *fail_step = 0;                                                                                        \
+        for (long k = 0; k < n_steps; k++) {                                                                   \
+            effort += step_##SUFFIX(&V, &U, &C, k, x, ref + 20 * k, xn);                                       \
+            if (!valid_libm(xn)) {                                                                             \
+                *fail_step = k + 1;                                                                            \
+                break;                                                                                         \
+            }                                                                                                  \
+            memcpy(x, xn, sizeof x);                                                                           \
+        }                                                                                                      \
+        memcpy(x_out, x, sizeof x);                                                                            \
+        return effort;                                                                                         \
     }
-    memcpy(x_out, x, sizeof x);
-    return effort;
-}
-
-/* smc_run_scalar with the polynomial trig (same arguments). */
-double smc_run_scalar_poly(const double *veh, const double *unc, const double *ctrl, const double *ref,
-                           const double *x0, double h, long n_steps, double *x_out, long *fail_step)
-{
-    Veh V;
-    Ctrl C;
-    Unc_poly U;
-    veh_from(veh, &V);
-    ctrl_from(ctrl, h, &C);
-    unc_libm(unc, (Unc_libm *)&U); /* the same layout: REAL is double in both */
-    double x[10], xn[10], effort = 0.0;
-    memcpy(x, x0, sizeof x);
-    *fail_step = 0;
-    for (long k = 0; k < n_steps; k++) {
-        effort += step_poly(&V, &U, &C, k, x, ref + 20 * k, xn);
-        if (!valid_libm(xn)) {
-            *fail_step = k + 1;
-            break;
-        }
-        memcpy(x, xn, sizeof x);
-    }
-    memcpy(x_out, x, sizeof x);
-    return effort;
-}
+SCALAR_RUN(libm)
+SCALAR_RUN(poly)
 
 /* B runs (B % LANES == 0).  unc: UNC_FIELDS x B (run innermost); x0: 10 (shared); outputs effort (B),
    x_out: 10 x B, fail_step (B; 0: none, else the failing step + 1: the state held, the effort counted up
