@@ -1,17 +1,18 @@
-"""JAX set-up shared by every module: float64 everywhere (docs/numerics.md), and one XLA option for speed.
+"""JAX set-up shared by every module: float64 everywhere (docs/numerics.md), and XLA options for speed.
 
 XLA's CPU runtime launches every fused kernel of a loop body separately (about 100 ns each);
 a closed-loop step is a few hundred such kernels but only a few thousand flops. XLA can
 instead compile a whole ``while`` loop as one function when its buffers are "small"
 (``xla_cpu_small_while_loop_byte_threshold``, default far below a simulation's). Raising the
 threshold makes a single run ~5x faster (BENCHMARKS.md). A second backend option,
-``xla_cpu_flatten_after_fusion``, flattens the call graph after fusion, so that one fused
-value feeds its consumers instead of being recomputed in each (about 2x on a single run and
-1.7x batched, BENCHMARKS.md). On a CPU with AVX-512, XLA is also
-asked for 512-bit vectors (``xla_cpu_prefer_vector_width``; its default is 256): a batched loop
-is elementwise across its runs, and the wider vectors make it ~1.7x faster. Both are read when
-JAX's CPU backend starts, so they only apply if sosmc is imported before JAX runs its first
-computation; a flag the user set is kept, and ``SOSMC_XLA_DEFAULTS=0`` leaves ``XLA_FLAGS`` untouched.
+``xla_cpu_flatten_after_fusion``, flattens the call graph after fusion: the optimised loop
+then has ~40 % fewer multiplications, fewer values being recomputed inside several fusions
+(~1.9x on a single run, 1.5-1.7x batched). On a CPU with AVX-512, XLA is also asked for
+512-bit vectors (``xla_cpu_prefer_vector_width``; its default is 256): a batched loop is
+elementwise across its runs, and the wider vectors make it ~1.7x faster. The options are read
+when JAX's CPU backend starts, so they only apply if sosmc is imported before JAX runs its
+first computation; a flag the user set is kept, and ``SOSMC_XLA_DEFAULTS=0`` leaves
+``XLA_FLAGS`` untouched.
 """
 
 import os

@@ -161,8 +161,8 @@ def tile_for(size: int) -> int:
     """The runs computed together inside a chunk: the largest divisor of ``size`` in [TILE/4, TILE], else ``size``.
 
     The compiled step is a few hundred elementwise loops over the runs of a tile; with at most
-    128 runs their intermediates stay in the core's caches (1.1-1.3x over one tile of 1024 or
-    4096 runs, BENCHMARKS.md), while 32 or more keep every 512-bit vector full.
+    128 runs their intermediates stay in the core's caches (1.2x over one tile of 1024 runs,
+    1.4x over 4096, BENCHMARKS.md); at least 32 keep each loop's overhead small.
     """
     if size <= TILE:
         return size
