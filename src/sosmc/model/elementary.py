@@ -4,9 +4,9 @@ Why: XLA on the CPU evaluates ``jnp.sin``, ``jnp.cos`` and ``jnp.tanh`` in float
 a scalar library, one element at a time, so a batched closed loop that calls them cannot be
 vectorised across its runs (BENCHMARKS.md). These versions use only additions, multiplications,
 one division (tanh), rounding and selects, which XLA fuses and vectorises like any other
-elementwise arithmetic. They are accurate to the last bits: within 1 ulp of the correctly
-rounded value for sin and cos, 2 for tanh and 3 for tan (tested against NumPy over wide
-ranges, tests/test_elementary.py), so results agree with the library functions to rounding.
+elementwise arithmetic. They are accurate to the last bits: within 1 ulp of NumPy's values for
+sin and cos, 2 for tanh and 3 for tan (tested over wide ranges, tests/test_elementary.py), so
+results agree with the library functions to rounding.
 
 - sin, cos: the argument is reduced to r = x - n pi/2 with |r| <= pi/4 in double-double
   (pi/2 split into 33-bit pieces, Cody and Waite; every product n * piece is exact), then the
