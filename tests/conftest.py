@@ -1,6 +1,12 @@
+import os
+
 import pytest
 
-import sosmc
+# The suite runs the JAX loop, the reference: batched runs compile no C (each configuration's kernel
+# would cost a compiler run). tests/test_native.py asks for the compiled loop and compares the two.
+os.environ.setdefault("SOSMC_NATIVE", "0")
+
+import sosmc  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 from typing import Callable, Iterable, NamedTuple, Sequence
 
 import jax
@@ -30,11 +31,15 @@ from ..errors import ConfigError
 from ..model.plant import Uncertainty, with_common_pattern
 from ..model.reference import Reference
 from ..model.vehicle import Vehicle
+from . import native
 from .conditions import Conditions
 from .loop import closed_loop
 
+log = logging.getLogger("sosmc")
+
 INPUTS = ("unc", "ref", "ctrl", "x0", "cond")
 MODES = ("metrics", "trajectory")
+KERNELS = ("auto", "native", "jax")
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk
 MAX_CHUNK = 4096
 
@@ -127,18 +132,26 @@ def with_reference_params(ref: Reference, params) -> Reference:
 
 # --------------------------------------------------------------------------- compiled kernels
 @functools.lru_cache(maxsize=64)
-def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_every: int, control_every: int,
-            precompute_reference: bool, numerics="exact") -> Callable:
-    """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
-    caches it per input shape."""
-    axes = tuple(0 if name in batched else None for name in INPUTS)
-
+def _one(dt: float, n_steps: int, record: bool, record_every: int, control_every: int, precompute_reference: bool,
+         numerics="exact") -> Callable:
+    """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond)`` (one function per
+    configuration, so the compiled kernels built from it are cached by it)."""
     def one(veh, unc, ref, ctrl, x0, cond):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
                           numerics=numerics, conditions=cond)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
+    return one
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_every: int, control_every: int,
+            precompute_reference: bool, numerics="exact") -> Callable:
+    """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
+    caches it per input shape."""
+    axes = tuple(0 if name in batched else None for name in INPUTS)
+    one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics)
     runs = jax.vmap(one, in_axes=(None,) + axes)
 
     def tiled(veh, *args):
@@ -211,7 +224,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    control_every: int = 1, chunk_size: int | None = None,
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
-                   conditions: Conditions | None = None) -> BatchResult:
+                   conditions: Conditions | None = None, kernel: str = "auto") -> BatchResult:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
@@ -231,6 +244,11 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
         raise ConfigError(f"'batched' must name one or more of {', '.join(INPUTS)} (got {sorted(batched)})")
     if mode not in MODES:
         raise ConfigError(f"unknown output mode '{mode}'; choose 'metrics' or 'trajectory'")
+    if kernel not in KERNELS:
+        raise ConfigError(f"unknown kernel '{kernel}'; choose {', '.join(KERNELS)}")
+    if kernel == "native" and mode != "metrics":
+        raise ConfigError("the compiled loop (kernel='native') computes metrics only; use kernel='auto' or 'jax' "
+                          "for mode='trajectory'")
     if n_steps < 1 or not dt > 0:
         raise ConfigError(f"need n_steps >= 1 and dt > 0 (got {n_steps}, {dt})")
     record = mode == "trajectory"
@@ -248,8 +266,20 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     if chunk_size < 1:
         raise ConfigError(f"chunk size must be >= 1 (got {chunk_size})")
     size = min(int(chunk_size), B)
-    fn = _kernel(batched, float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
-                 bool(precompute_reference), numerics)
+    config = (float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
+              bool(precompute_reference), numerics)
+    fn = None
+    if kernel == "native" or (kernel == "auto" and not record and native.enabled()):
+        axes = tuple(0 if k in batched else None for k in INPUTS)
+        example = [(_take(inputs[k], 0, size, size) if k in batched else inputs[k]) for k in INPUTS]
+        try:
+            fn = native.loop_function(_one(*config), veh, example, axes)
+        except native.Unavailable as exc:
+            if kernel == "native":
+                raise ConfigError(f"the compiled loop cannot run this batch: {exc}; use kernel='jax'") from None
+            log.info("batched runs in JAX: %s", exc)
+    if fn is None:
+        fn = _kernel(batched, *config)
     pieces = []
     for lo in range(0, B, size):
         hi = min(B, lo + size)

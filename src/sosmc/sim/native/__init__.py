@@ -1,0 +1,221 @@
+"""The closed loop as generated C: the batched loop's hot ``scan``, compiled per configuration.
+
+:func:`sosmc.sim.batch.simulate_batch` runs B closed loops as ``vmap`` of
+:func:`sosmc.sim.loop.closed_loop`. This package takes the jaxpr of one run, finds its loop (the
+``scan`` over the steps), translates the loop body into C (:mod:`.emit`: one SIMD lane per run,
+tiles of 4 or 8 runs), compiles it once for this CPU (:mod:`.build`) and runs everything else (the
+reference table, the controller's preparation, the final metrics) in JAX as before: the compiled
+loop is called from inside the same jitted, vmapped function through ``jax.pure_callback`` on the
+host's NumPy buffers.
+
+There is one definition of the physics, the JAX model; the C is generated from it, never written
+by hand, and agrees with the JAX loop to rounding (tests/test_native.py). Where the loop uses
+something the generator does not translate, no compiler is found, or ``SOSMC_NATIVE=0`` is set, the
+JAX loop runs (``kernel="jax"`` in ``simulate_batch`` asks for it; ``kernel="native"`` insists).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from .emit import ENTRY, Program, Unsupported, scan_program, vary_of
+from .toolchain import BuildError, build, compiler, lanes_for_cpu
+
+__all__ = ["BuildError", "Unavailable", "Unsupported", "compiler", "enabled", "loop_function"]
+
+
+class Unavailable(Exception):
+    """The compiled loop cannot serve this batch (the message says why); the JAX loop runs instead."""
+
+
+def enabled() -> bool:
+    """Whether batched runs try the compiled loop: on the CPU backend, unless ``SOSMC_NATIVE=0``."""
+    if os.environ.get("SOSMC_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    return jax.default_backend() == "cpu"
+
+
+# --------------------------------------------------------------------------- finding the loop
+def _subjaxpr(eqn):
+    if eqn.primitive.name in ("jit", "pjit"):
+        return eqn.params["jaxpr"]
+    return None
+
+
+def _main_scan(jaxpr, path=()):
+    """The longest ``scan`` reached through ``jit`` calls only (the loop over the steps), as a path of equations."""
+    best = None
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            cand = (int(eqn.params["length"]), path + (eqn,))
+        elif _subjaxpr(eqn) is not None:
+            cand = _main_scan(_subjaxpr(eqn).jaxpr, path + (eqn,))
+        else:
+            continue
+        if cand is not None and (best is None or cand[0] >= best[0]):
+            best = cand
+    return best
+
+
+def _flags_at(jaxpr, flags, path) -> list[bool]:
+    """Which operands of the last equation on ``path`` vary between runs, given which inputs of ``jaxpr`` do."""
+    env = dict(zip(jaxpr.invars, flags))
+    lit = lambda v: type(v).__name__ == "Literal"
+    for eqn in jaxpr.eqns:
+        ins = [False if lit(v) else env.get(v, False) for v in eqn.invars]
+        if eqn is path[0]:
+            if len(path) == 1:
+                return ins
+            return _flags_at(_subjaxpr(eqn).jaxpr, ins, path[1:])
+        sub = _subjaxpr(eqn)
+        outs = vary_of(sub.jaxpr, ins) if sub is not None else [any(ins)] * len(eqn.outvars)
+        env.update(zip(eqn.outvars, outs))
+    raise Unavailable("the loop was not found where it was traced")
+
+
+def _interpret(jaxpr, consts, args, path, replace):
+    """Evaluate ``jaxpr`` (under the caller's vmap and jit), with the equation at the end of ``path`` replaced."""
+    env = {}
+    read = lambda v: v.val if type(v).__name__ == "Literal" else env[v]
+    env.update(zip(jaxpr.constvars, consts))
+    env.update(zip(jaxpr.invars, args))
+    for eqn in jaxpr.eqns:
+        ins = [read(v) for v in eqn.invars]
+        if path and eqn is path[0]:
+            if len(path) == 1:
+                outs = replace(ins)
+            else:
+                sub = _subjaxpr(eqn)
+                outs = _interpret(sub.jaxpr, sub.consts, ins, path[1:], replace)
+        else:
+            bound = eqn.primitive.get_bind_params(eqn.params)  # (subfuns, params) before JAX 0.7, params after
+            subfuns, params = bound if isinstance(bound, tuple) else ((), bound)
+            with eqn.ctx.manager:
+                outs = eqn.primitive.bind(*subfuns, *ins, **params)
+            if not eqn.primitive.multiple_results:
+                outs = [outs]
+        for v, o in zip(eqn.outvars, outs):
+            if type(v).__name__ != "DropVar":
+                env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+# --------------------------------------------------------------------------- the host side
+class Kernel:
+    """A compiled loop and the buffer layout it expects (:func:`sosmc.sim.native.emit.scan_program`)."""
+
+    def __init__(self, program: Program):
+        self.program = program
+        self.fn = build(program.source, ENTRY)
+
+    def __call__(self, *arrays):
+        p, L = self.program, self.program.lanes
+        B = max([int(np.shape(a)[0]) for a in arrays] + [1])
+        n_tiles = math.ceil(B / L)
+        Bp = n_tiles * L
+        bufs = []
+        for a, vary, kind, shape in zip(arrays, p.in_vary, p.in_kinds, p.in_shapes):
+            a = np.asarray(a)
+            size = int(np.prod(shape, dtype=np.int64))
+            dtype = np.float64 if kind == "f" else np.int64
+            if vary:
+                a = np.broadcast_to(a, (B,) + a.shape[1:]).reshape(B, size)
+                if Bp > B:  # pad the last tile with copies of the last run
+                    a = np.concatenate([a, np.repeat(a[-1:], Bp - B, axis=0)], 0)
+                a = a.astype(dtype)
+                if kind == "b":
+                    a = -a
+                bufs.append(np.ascontiguousarray(a.reshape(n_tiles, L, size).transpose(0, 2, 1)))
+            else:
+                if a.shape[0] != 1:
+                    raise RuntimeError("a loop operand taken as shared arrived with one value per run")
+                bufs.append(np.ascontiguousarray(a.reshape(size), dtype=dtype))
+        outs = []
+        for vary, kind, shape in zip(p.out_vary, p.out_kinds, p.out_shapes):
+            size = int(np.prod(shape, dtype=np.int64))
+            dtype = np.float64 if kind == "f" else np.int64
+            outs.append(np.empty((n_tiles, size, L) if vary else (size,), dtype=dtype))
+        in_ptrs = (ctypes.c_void_p * max(1, len(bufs)))(*[b.ctypes.data for b in bufs])
+        out_ptrs = (ctypes.c_void_p * max(1, len(outs)))(*[o.ctypes.data for o in outs])
+        self.fn(n_tiles, ctypes.cast(in_ptrs, ctypes.c_void_p), ctypes.cast(out_ptrs, ctypes.c_void_p))
+        results = []
+        for o, vary, kind, shape in zip(outs, p.out_vary, p.out_kinds, p.out_shapes):
+            o = o.transpose(0, 2, 1).reshape(Bp, -1)[:B] if vary else np.broadcast_to(o, (B, o.size))
+            o = o.reshape((B,) + tuple(shape))
+            results.append(o != 0 if kind == "b" else o)
+        return results
+
+
+_CACHE: dict = {}
+
+
+def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
+    """A jitted ``f(veh, *args)`` equal to ``jax.vmap(one, in_axes=(None,) + axes)`` whose loop is compiled C.
+
+    ``args``: example batched inputs (their per-run shapes and structure define the kernel); ``axes``:
+    0 for an input with a leading run axis, None for a shared one. Raises :class:`Unavailable` with the
+    reason when the loop cannot be compiled.
+    """
+    leaves, tree = jax.tree_util.tree_flatten((veh, *args))
+    leaf_axes = _leaf_axes(veh, args, axes)
+    per_run = [jax.ShapeDtypeStruct(np.shape(x)[1:] if ax == 0 else np.shape(x), jax.numpy.result_type(x))
+               for x, ax in zip(leaves, leaf_axes)]
+    key = (one, tree, tuple((s.shape, str(s.dtype)) for s in per_run), tuple(leaf_axes))
+    if key in _CACHE:
+        hit = _CACHE[key]
+        if isinstance(hit, Unavailable):
+            raise hit
+        return hit
+    try:
+        fn = _build(one, tree, per_run, leaf_axes)
+    except (Unsupported, BuildError) as exc:
+        _CACHE[key] = Unavailable(str(exc))
+        raise _CACHE[key] from None
+    _CACHE[key] = fn
+    return fn
+
+
+def _leaf_axes(veh, args, axes) -> list:
+    out = [None] * len(jax.tree_util.tree_leaves(veh))
+    for a, ax in zip(args, axes):
+        out += [ax] * len(jax.tree_util.tree_leaves(a))
+    return out
+
+
+def _build(one, tree, per_run, leaf_axes) -> Callable:
+    def flat_one(*flat):
+        veh, *rest = jax.tree_util.tree_unflatten(tree, flat)
+        return one(veh, *rest)
+
+    closed, out_shape = jax.make_jaxpr(flat_one, return_shape=True)(*per_run)
+    out_tree = jax.tree_util.tree_structure(out_shape)
+    found = _main_scan(closed.jaxpr)
+    if found is None:
+        raise Unsupported("the run has no loop over its steps")
+    path = found[1]
+    scan = path[-1]
+    flags = _flags_at(closed.jaxpr, [ax == 0 for ax in leaf_axes], path)
+    kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()))
+    shapes = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in scan.outvars]
+
+    def replace(ins):
+        return jax.pure_callback(kernel, shapes, *ins, vmap_method="expand_dims")
+
+    def run_one(*flat):
+        return _interpret(closed.jaxpr, closed.consts, flat, path, replace)
+
+    batched = jax.vmap(run_one, in_axes=tuple(leaf_axes))
+
+    @jax.jit
+    def run(veh, *args):
+        flat = jax.tree_util.tree_leaves((veh, *args))
+        return jax.tree_util.tree_unflatten(out_tree, batched(*flat))
+
+    run.kernel = kernel
+    return run

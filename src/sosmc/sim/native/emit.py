@@ -1,0 +1,903 @@
+"""C from a jaxpr: the body of the closed loop's ``scan`` as straight-line SIMD code over a tile of runs.
+
+The loop body is traced once, for one run, by JAX (:mod:`sosmc.sim.loop`); this module turns that
+jaxpr into one C function. Every array of the body is small (a state, a 6 x 6 matrix), so it is
+scalarised: each element becomes one C variable and each operation one assignment, in static single
+assignment form. Values that differ between runs ("varying": the state, a drawn uncertainty) are
+GCC vectors of ``LANES`` doubles, one lane per run; values shared by the runs of a batch ("uniform":
+the step index, the tabulated reference, the vehicle) are plain scalars. Reshapes, slices,
+transposes and broadcasts emit no code: they only rearrange the element lists. Inner scans (the RK4
+stages), ``jit`` and ``custom_jvp`` calls are inlined, ``cond`` evaluates its branches and selects.
+
+The floating-point operations are the jaxpr's own, one for one and in its order; sums over an axis
+(``reduce_sum``, ``dot_general``) add left to right. The result agrees with XLA's to rounding
+(tests/test_native.py). A primitive this module does not know raises :class:`Unsupported`, and the
+caller keeps the JAX loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LIMIT = 4096  # the most elements an array may have to be scalarised (the tabulated reference is read, not copied)
+
+
+class Unsupported(Exception):
+    """The jaxpr uses something this generator cannot translate; the JAX loop runs instead."""
+
+
+def kind_of(aval) -> str:
+    """'f' (float64), 'i' (int32/int64) or 'b' (bool) for an abstract value; anything else is unsupported."""
+    dt = np.dtype(aval.dtype)
+    if dt == np.float64:
+        return "f"
+    if dt in (np.int64, np.int32):
+        return "i"
+    if dt == np.bool_:
+        return "b"
+    raise Unsupported(f"dtype {dt} (the generator handles float64, int32/int64 and bool)")
+
+
+def ctype(kind: str, vary: bool) -> str:
+    return ("vd" if kind == "f" else "vi") if vary else ("double" if kind == "f" else "long long")
+
+
+def literal(value, kind: str) -> str:
+    """A C literal for a scalar of this kind (bools as 0/1)."""
+    if kind == "b":
+        return "1" if bool(value) else "0"
+    if kind == "i":
+        return f"{int(value)}LL"
+    v = float(value)
+    if math.isnan(v):
+        return "NAN"
+    if math.isinf(v):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
+    s = repr(v)
+    return f"({s})" if s.startswith("-") else s
+
+
+@dataclass
+class Val:
+    """One array of the trace: its shape, kind, whether it varies between runs, and its elements.
+
+    ``el``: an object array (of ``shape``) of C expressions, one per element; or None for a large array
+    read in place from memory at ``mem`` (row-major; varying ones store the lanes of an element together).
+    ``known``: the values, where they are fixed when the code is generated (literals, constants, iota).
+    """
+
+    shape: tuple
+    kind: str
+    vary: bool
+    el: np.ndarray | None = None
+    mem: str | None = None
+    known: np.ndarray | None = None
+    local: bool = False  # ``mem`` is a local C array of this value's own type (not a strided input buffer)
+
+    def __post_init__(self):
+        if self.el is not None and not (isinstance(self.el, np.ndarray) and self.el.dtype == object):
+            el = np.empty((), dtype=object) if isinstance(self.el, str) else None
+            if el is not None:
+                el[()] = self.el
+                self.el = el
+            else:
+                self.el = np.array(self.el, dtype=object)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64))
+
+    def elements(self) -> np.ndarray:
+        if self.el is not None:
+            return self.el
+        if self.size > LIMIT:
+            raise Unsupported(f"an array of {self.size} elements used element by element")
+        return np.array([self.load(str(i)) for i in range(self.size)], dtype=object).reshape(self.shape)
+
+    def load(self, offset: str) -> str:
+        if self.local or not self.vary:
+            return f"{self.mem}[{offset}]"
+        return f"LD{'V' if self.kind == 'f' else 'I'}({self.mem} + ({offset}) * LANES)"
+
+
+def const_val(value) -> Val:
+    """A value fixed at generation time (a literal or a closed-over constant of the jaxpr)."""
+    a = np.asarray(value)
+    k = kind_of(a)
+    if a.size > LIMIT:
+        raise Unsupported(f"a constant of {a.size} elements")
+    el = np.array([literal(v, k) for v in a.ravel()], dtype=object).reshape(a.shape)
+    return Val(tuple(a.shape), k, False, el, known=a.copy())
+
+
+def widen(expr: str, kind: str) -> str:
+    """A uniform expression as a varying one (bools become lane masks -1/0)."""
+    if kind == "f":
+        return f"BD({expr})"
+    return f"BI(-({expr}))" if kind == "b" else f"BI({expr})"
+
+
+def as_vary(v: Val, vary: bool) -> np.ndarray:
+    """The elements of ``v``, widened to varying when ``vary`` and v is uniform."""
+    el = v.elements()
+    if vary and not v.vary:
+        out = np.empty(el.shape, dtype=object)
+        for idx in np.ndindex(*el.shape):
+            out[idx] = widen(el[idx], v.kind)
+        return out
+    return el
+
+
+# --------------------------------------------------------------------------- elementwise operations
+UNARY_F = {  # primitive -> C function on one double (its lane-wise vector version is "v_" + name)
+    "floor": "floor", "ceil": "ceil", "sqrt": "sqrt", "exp": "exp", "log": "log", "log1p": "log1p",
+    "expm1": "expm1", "tanh": "tanh", "sin": "sin", "cos": "cos", "tan": "tan", "atan": "atan", "asin": "asin",
+    "acos": "acos", "sinh": "sinh", "cosh": "cosh", "cbrt": "cbrt", "exp2": "exp2", "erf": "erf",
+    "abs": "fabs", "sign": "sgn", "rsqrt": "rsqrt", "logistic": "logistic", "is_finite": None,
+}
+BINARY_F = {"pow": "pow", "atan2": "atan2", "nextafter": "nextafter", "rem": "fmod", "max": "maxd", "min": "mind"}
+INFIX = {"add": "+", "add_any": "+", "sub": "-", "mul": "*", "div": "/", "and": "&", "or": "|", "xor": "^",
+         "eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">=", "shift_left": "<<",
+         "shift_right_arithmetic": ">>"}
+COMPARE = {"eq", "ne", "lt", "le", "gt", "ge"}
+FOLD = {  # integer and bool operations evaluated at generation time when their inputs are known
+    "add": np.add, "sub": np.subtract, "mul": np.multiply, "and": np.bitwise_and, "or": np.bitwise_or,
+    "eq": np.equal, "ne": np.not_equal, "lt": np.less, "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal,
+    "max": np.maximum, "min": np.minimum, "neg": np.negative,
+}
+
+
+class Emitter:
+    """Collects the C statements of one function body; every value is a fresh ``const`` temporary."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self.count = 0
+
+    def tmp(self, kind: str, vary: bool, expr: str) -> str:
+        name = f"t{self.count}"
+        self.count += 1
+        self.lines.append(f"const {ctype(kind, vary)} {name} = {expr};")
+        return name
+
+    def fresh(self, prefix: str = "a") -> str:
+        self.count += 1
+        return f"{prefix}{self.count}"
+
+    # ---- one operation on scalars (C expressions of the given kinds), returning an expression
+    def scalar_op(self, prim: str, args: list[str], kinds: list[str], vary: bool, out_kind: str, params: dict) -> str:
+        k0 = kinds[0] if kinds else out_kind
+        if prim in INFIX:
+            if prim in ("shift_left", "shift_right_arithmetic") and out_kind != "i":
+                raise Unsupported(prim)
+            e = f"({args[0]} {INFIX[prim]} {args[1]})"
+            if prim in COMPARE and not vary:
+                return e  # 0/1 in a long long
+            return e
+        if prim == "neg":
+            return f"(-{args[0]})"
+        if prim == "not":
+            if k0 == "b":
+                return f"(~{args[0]})" if vary else f"(!{args[0]})"
+            return f"(~{args[0]})"
+        if prim == "integer_pow":
+            return self.integer_pow(args[0], params["y"], out_kind, vary)
+        if prim == "square":
+            return f"({args[0]} * {args[0]})"
+        if prim == "round":
+            fn = "round" if int(params.get("rounding_method", 0)) == 0 else "rint"
+            return f"v_{fn}({args[0]})" if vary else f"{fn}({args[0]})"
+        if prim == "is_finite":
+            return f"(({args[0]} - {args[0]}) == 0.0)" if vary else f"((long long)isfinite({args[0]}))"
+        if prim in UNARY_F and k0 == "f":
+            fn = UNARY_F[prim]
+            return f"v_{fn}({args[0]})" if vary else f"{fn}({args[0]})"
+        if prim == "abs" and k0 == "i":
+            return f"vabsi({args[0]})" if vary else f"llabs({args[0]})"
+        if prim in ("max", "min"):
+            fn = prim + ("d" if k0 == "f" else "i")
+            return f"v_{fn}({args[0]}, {args[1]})" if vary else f"s_{fn}({args[0]}, {args[1]})"
+        if prim in BINARY_F and k0 == "f":
+            fn = BINARY_F[prim]
+            return f"v_{fn}({args[0]}, {args[1]})" if vary else f"{fn}({args[0]}, {args[1]})"
+        if prim == "rem" and k0 == "i":
+            return f"({args[0]} % {args[1]})"
+        if prim == "clamp":  # clamp(lo, x, hi) = min(max(x, lo), hi)
+            sfx = "d" if kinds[1] == "f" else "i"
+            pre = "v_" if vary else "s_"
+            return f"{pre}min{sfx}({pre}max{sfx}({args[1]}, {args[0]}), {args[2]})"
+        if prim == "convert_element_type":
+            return self.convert(args[0], k0, out_kind, vary)
+        if prim == "bitcast_convert_type":
+            if {k0, out_kind} != {"f", "i"}:
+                raise Unsupported("bitcast_convert_type other than float64 <-> int64")
+            if vary:
+                return f"((vi){args[0]})" if out_kind == "i" else f"((vd){args[0]})"
+            return f"d2i({args[0]})" if out_kind == "i" else f"i2d({args[0]})"
+        raise Unsupported(f"primitive '{prim}'")
+
+    def integer_pow(self, x: str, y: int, kind: str, vary: bool) -> str:
+        """x**y by binary powering, as JAX lowers ``integer_pow``."""
+        recip, y = y < 0, abs(int(y))
+        if y == 0:
+            one = literal(1, kind)
+            return widen(one, kind) if vary else one
+        acc = None
+        base = x
+        while y > 0:
+            if y & 1:
+                acc = base if acc is None else self.tmp(kind, vary, f"({acc} * {base})")
+            y >>= 1
+            if y > 0:
+                base = self.tmp(kind, vary, f"({base} * {base})")
+        return f"(1.0 / {acc})" if recip else acc
+
+    def convert(self, x: str, src: str, dst: str, vary: bool) -> str:
+        if src == dst:
+            return x
+        if vary:
+            if dst == "b":
+                return f"({x} != {'0.0' if src == 'f' else '0'})"
+            if src == "b":  # mask -1/0 -> 1/0
+                return "__builtin_convertvector(-(" + x + "), vd)" if dst == "f" else f"(-({x}))"
+            return f"__builtin_convertvector({x}, {'vd' if dst == 'f' else 'vi'})"
+        if dst == "b":
+            return f"((long long)({x} != 0))"
+        return f"((double)({x}))" if dst == "f" else f"((long long)({x}))"
+
+    def select(self, pred: str, pred_kind: str, pred_vary: bool, cases: list[str], case_kind: str) -> str:
+        """select_n(pred, *cases): cases[pred] (a bool pred picks cases[1] when true)."""
+        if not pred_vary:
+            e = cases[-1]
+            for i in range(len(cases) - 2, -1, -1):
+                cond = f"!{pred}" if (pred_kind == "b" and i == 0) else f"{pred} == {i}"
+                e = f"(({cond}) ? {cases[i]} : {e})"
+            return e
+        blend = "vseld" if case_kind == "f" else "vseli"
+        if pred_kind == "b":
+            return f"{blend}({pred}, {cases[1]}, {cases[0]})"
+        e = cases[-1]
+        for i in range(len(cases) - 2, -1, -1):
+            e = f"{blend}(({pred} == {i}), {cases[i]}, {e})"
+        return e
+
+
+@dataclass
+class Program:
+    """The generated kernel: its C source and how its inputs and outputs are laid out."""
+
+    source: str
+    in_vary: list[bool]
+    in_kinds: list[str]
+    in_shapes: list[tuple]
+    out_vary: list[bool]
+    out_kinds: list[str]
+    out_shapes: list[tuple]
+    lanes: int
+    stats: dict = field(default_factory=dict)
+
+# --------------------------------------------------------------------------- walking a jaxpr
+SUBJAXPR = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
+            "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
+            "checkpoint": "jaxpr", "remat": "jaxpr"}
+ELEMENTWISE = (set(INFIX) | set(UNARY_F) | set(BINARY_F)
+               | {"neg", "not", "integer_pow", "square", "round", "convert_element_type", "bitcast_convert_type",
+                  "clamp"})
+REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduce_and": "and", "reduce_or": "or",
+          "reduce_prod": "mul"}
+UNROLL = 8  # inner scans up to this length are unrolled (the RK4 stages); longer ones become C loops
+MAX_LINES = 400_000
+
+
+def _is_literal(v) -> bool:
+    return type(v).__name__ == "Literal"
+
+
+def vary_of(jaxpr, flags) -> list[bool]:
+    """Which outputs of ``jaxpr`` may differ between runs, given which inputs do (any varying input taints)."""
+    env = dict(zip(jaxpr.invars, flags))
+    for e in jaxpr.eqns:
+        f = any(env.get(v, False) for v in e.invars if not _is_literal(v))
+        for o in e.outvars:
+            env[o] = f
+    return [False if _is_literal(v) else env.get(v, False) for v in jaxpr.outvars]
+
+
+def _strides(shape) -> list[int]:
+    out, acc = [], 1
+    for d in reversed(shape):
+        out.append(acc)
+        acc *= d
+    return out[::-1]
+
+
+class Translator:
+    """Emits the C of a jaxpr's equations into an :class:`Emitter`, value by value."""
+
+    def __init__(self, em: Emitter):
+        self.em = em
+
+    # ---- jaxprs
+    def run(self, jaxpr, consts: list[Val], args: list[Val]) -> list[Val]:
+        env = {}
+
+        def read(v):
+            return const_val(np.asarray(v.val, dtype=v.aval.dtype)) if _is_literal(v) else env[v]
+
+        env.update(zip(jaxpr.constvars, consts))
+        env.update(zip(jaxpr.invars, args))
+        for eqn in jaxpr.eqns:
+            outs = self.eqn(eqn, [read(v) for v in eqn.invars])
+            for v, o in zip(eqn.outvars, outs):
+                if type(v).__name__ != "DropVar":
+                    env[v] = o
+            if len(self.em.lines) > MAX_LINES:
+                raise Unsupported(f"the loop body exceeds {MAX_LINES} C statements")
+        return [read(v) for v in jaxpr.outvars]
+
+    def closed(self, cj, args: list[Val]) -> list[Val]:
+        return self.run(cj.jaxpr, [self.constant(c) for c in cj.consts], args)
+
+    def constant(self, c) -> Val:
+        a = np.asarray(c)
+        if a.size <= LIMIT:
+            return const_val(a)
+        k = kind_of(a)
+        name = self.em.fresh("k")
+        data = ", ".join(literal(v, k) for v in a.ravel())
+        self.em.lines.append(f"static const {ctype(k, False)} {name}[{a.size}] = {{{data}}};")
+        return Val(tuple(a.shape), k, False, mem=name)
+
+    # ---- one equation
+    def eqn(self, e, ins: list[Val]) -> list[Val]:
+        p, params = e.primitive.name, e.params
+        avals = [v.aval for v in e.outvars]
+        if p in SUBJAXPR:
+            sub = params[SUBJAXPR[p]]
+            return self.closed(sub, ins) if hasattr(sub, "consts") else self.run(sub, [], ins)
+        if p == "scan":
+            return self.scan(ins, params)
+        if p == "cond":
+            return self.cond(ins, params, avals)
+        if p in ("copy", "copy_p", "optimization_barrier"):
+            return list(ins)
+        if p == "select_n":
+            return [self.select_n(ins, avals[0])]
+        if p in ELEMENTWISE:
+            return [self.elementwise(p, ins, avals[0], params)]
+        if p in REDUCE:
+            return [self.reduce(REDUCE[p], ins[0], params["axes"], avals[0])]
+        method = getattr(self, "op_" + p.replace("-", "_"), None)
+        if method is None:
+            raise Unsupported(f"primitive '{p}'")
+        out = method(ins, params, avals)
+        return out if isinstance(out, list) else [out]
+
+    # ---- elementwise
+    def elementwise(self, p: str, ins: list[Val], aval, params) -> Val:
+        out_kind, shape = kind_of(aval), tuple(aval.shape)
+        kinds = [v.kind for v in ins]
+        if p == "convert_element_type" and out_kind == ins[0].kind:
+            return ins[0]
+        if all(v.known is not None for v in ins) and out_kind in "ib" and all(k in "ib" for k in kinds):
+            if p in FOLD:
+                return const_val(FOLD[p](*[v.known for v in ins]).astype(aval.dtype))
+            if p == "convert_element_type":
+                return const_val(ins[0].known.astype(aval.dtype))
+            if p == "not":
+                return const_val(~ins[0].known)
+        vary = any(v.vary for v in ins)
+        els = [np.broadcast_to(as_vary(v, vary), shape) for v in ins]
+        out = np.empty(shape, dtype=object)
+        for idx in np.ndindex(*shape):
+            expr = self.em.scalar_op(p, [el[idx] for el in els], kinds, vary, out_kind, params)
+            out[idx] = self.em.tmp(out_kind, vary, expr)
+        return Val(shape, out_kind, vary, out)
+
+    def select_n(self, ins: list[Val], aval) -> Val:
+        pred, cases = ins[0], ins[1:]
+        shape, kind = tuple(aval.shape), kind_of(aval)
+        vary = any(v.vary for v in ins)
+        ces = [np.broadcast_to(as_vary(c, vary), shape) for c in cases]
+        if pred.known is not None:
+            which = np.broadcast_to(pred.known.astype(np.int64), shape)
+            out = np.empty(shape, dtype=object)
+            for idx in np.ndindex(*shape):
+                out[idx] = ces[int(which[idx])][idx]
+            known = None
+            if all(c.known is not None for c in cases):
+                known = np.choose(which, [np.broadcast_to(c.known, shape) for c in cases])
+            return Val(shape, kind, vary, out, known=known)
+        pe = np.broadcast_to(pred.elements(), shape)
+        out = np.empty(shape, dtype=object)
+        for idx in np.ndindex(*shape):
+            expr = self.em.select(pe[idx], pred.kind, pred.vary, [c[idx] for c in ces], kind)
+            out[idx] = self.em.tmp(kind, vary, expr)
+        return Val(shape, kind, vary, out)
+
+    def reduce(self, op: str, v: Val, axes, aval) -> Val:
+        axes = tuple(axes)
+        el = v.elements()
+        moved = np.moveaxis(el, axes, tuple(range(el.ndim - len(axes), el.ndim)))
+        shape = tuple(aval.shape)
+        groups = moved.reshape(shape + (-1,))
+        out = np.empty(shape, dtype=object)
+        for idx in np.ndindex(*shape):
+            g = groups[idx]
+            if g.size == 0:
+                raise Unsupported("a reduction over an empty axis")
+            acc = g[0]
+            for x in g[1:]:
+                acc = self.em.tmp(v.kind, v.vary, self.em.scalar_op(op, [acc, x], [v.kind] * 2, v.vary, v.kind, {}))
+            out[idx] = acc
+        return Val(shape, v.kind, v.vary, out)
+
+    # ---- rearrangements: no code, the element lists move
+    def _restructure(self, v: Val, fn) -> Val:
+        el = Val((), v.kind, v.vary, fn(v.elements())).el  # (a 0-d result comes back as one string)
+        known = None if v.known is None else np.asarray(fn(v.known))
+        return Val(tuple(el.shape), v.kind, v.vary, el, known=known)
+
+    def _flat(self, v: Val, shape) -> Val:
+        if v.el is None:  # a large array in memory keeps its row-major layout
+            return Val(tuple(shape), v.kind, v.vary, mem=v.mem, local=v.local)
+        return self._restructure(v, lambda a: a.reshape(shape))
+
+    def op_squeeze(self, ins, params, avals):
+        return self._flat(ins[0], avals[0].shape)
+
+    def op_reshape(self, ins, params, avals):
+        if params.get("dimensions") is not None:
+            raise Unsupported("reshape with dimensions")
+        return self._flat(ins[0], avals[0].shape)
+
+    def op_broadcast_in_dim(self, ins, params, avals):
+        shape, dims = tuple(params["shape"]), tuple(params["broadcast_dimensions"])
+        if list(dims) != sorted(dims):
+            raise Unsupported("broadcast_in_dim with permuted dimensions")
+        full = [1] * len(shape)
+        for j, d in enumerate(dims):
+            full[d] = ins[0].shape[j]
+        return self._restructure(ins[0], lambda a: np.broadcast_to(a.reshape(full), shape))
+
+    def op_slice(self, ins, params, avals):
+        strides = params.get("strides") or (1,) * len(params["start_indices"])
+        sl = tuple(slice(s, e, st) for s, e, st in zip(params["start_indices"], params["limit_indices"], strides))
+        return self._restructure(ins[0], lambda a: a[sl])
+
+    def op_transpose(self, ins, params, avals):
+        return self._restructure(ins[0], lambda a: a.transpose(params["permutation"]))
+
+    def op_rev(self, ins, params, avals):
+        return self._restructure(ins[0], lambda a: np.flip(a, tuple(params["dimensions"])))
+
+    def _join(self, ins, fn, aval) -> Val:
+        vary = any(v.vary for v in ins)
+        el = fn([as_vary(v, vary) for v in ins])
+        known = fn([v.known for v in ins]) if all(v.known is not None for v in ins) else None
+        return Val(tuple(aval.shape), kind_of(aval), vary, el.reshape(aval.shape), known=known)
+
+    def op_concatenate(self, ins, params, avals):
+        return self._join(ins, lambda xs: np.concatenate(xs, params["dimension"]), avals[0])
+
+    def op_stack(self, ins, params, avals):
+        return self._join(ins, lambda xs: np.stack(xs, params["axis"]), avals[0])
+
+    def op_split(self, ins, params, avals):
+        cuts = np.cumsum(params["sizes"])[:-1]
+        parts = np.split(np.arange(ins[0].shape[params["axis"]]), cuts)
+        return [self._restructure(ins[0], lambda a, ix=ix: np.take(a, ix, axis=params["axis"])) for ix in parts]
+
+    def op_unstack(self, ins, params, avals):
+        ax = params["axis"]
+        return [self._restructure(ins[0], lambda a, i=i: np.take(a, i, axis=ax)) for i in range(ins[0].shape[ax])]
+
+    def op_pad(self, ins, params, avals):
+        v, pv = ins
+        cfg = params["padding_config"]
+        if any(lo < 0 or hi < 0 or mid != 0 for lo, hi, mid in cfg):
+            raise Unsupported("pad with negative or interior padding")
+        vary = v.vary or pv.vary
+        fill = as_vary(pv, vary).reshape(())[()]
+        el = np.pad(as_vary(v, vary), [(lo, hi) for lo, hi, _ in cfg], constant_values=None)
+        el[el == None] = fill
+        return Val(tuple(avals[0].shape), v.kind, vary, el)
+
+    def op_iota(self, ins, params, avals):
+        shape, dim = tuple(params["shape"]), params["dimension"]
+        a = np.arange(shape[dim]).reshape([-1 if i == dim else 1 for i in range(len(shape))])
+        return const_val(np.broadcast_to(a, shape).astype(params["dtype"]))
+
+    # ---- indexing with the step number and other run-independent indices
+    def _base(self, v: Val) -> tuple[str, bool]:
+        """A name to index v's elements at run time: its memory, or a local array built from its elements."""
+        if v.el is None:
+            return v.mem, True
+        name = self.em.fresh("m")
+        el = v.elements().ravel()
+        self.em.lines.append(f"const {ctype(v.kind, v.vary)} {name}[{max(1, el.size)}] = {{{', '.join(el)}}};")
+        return name, False
+
+    def _read(self, v: Val, base: str, in_memory: bool, offset: str) -> str:
+        return v.load(offset) if in_memory else f"{base}[{offset}]"
+
+    def _index(self, s: Val, hi: int) -> str | int:
+        """One start index, clamped into [0, hi] as XLA clamps them: an int if known, else a C temporary."""
+        if s.vary:
+            raise Unsupported("an index that differs between runs")
+        if s.known is not None:
+            return int(np.clip(int(s.known), 0, hi))
+        e = s.elements().reshape(())[()]
+        return self.em.tmp("i", False, f"s_mini(s_maxi((long long)({e}), 0LL), {hi}LL)")
+
+    def op_dynamic_slice(self, ins, params, avals):
+        v, starts, sizes = ins[0], ins[1:], params["slice_sizes"]
+        st = [self._index(s, d - n) for s, d, n in zip(starts, v.shape, sizes)]
+        if all(isinstance(x, int) for x in st):
+            sl = tuple(slice(a, a + n) for a, n in zip(st, sizes))
+            if v.el is None and v.size > LIMIT:
+                return self._gather_static(v, [np.arange(a, a + n) for a, n in zip(st, sizes)], avals[0])
+            return self._restructure(v, lambda a: a[sl])
+        strides = _strides(v.shape)
+        off = self.em.tmp("i", False, " + ".join(f"({x}) * {s}LL" for x, s in zip(st, strides)))
+        base, mem = self._base(v)
+        out = np.empty(tuple(sizes), dtype=object)
+        for idx in np.ndindex(*sizes):
+            c = sum(i * s for i, s in zip(idx, strides))
+            out[idx] = self.em.tmp(v.kind, v.vary, self._read(v, base, mem, f"{off} + {c}"))
+        return Val(tuple(sizes), v.kind, v.vary, out)
+
+    def _gather_static(self, v: Val, ranges, aval) -> Val:
+        grid = np.ix_(*ranges)
+        flat = sum(g * s for g, s in zip(grid, _strides(v.shape)))
+        out = np.vectorize(lambda i: self.em.tmp(v.kind, v.vary, v.load(str(int(i)))), otypes=[object])(flat)
+        return Val(tuple(out.shape), v.kind, v.vary, out)
+
+    def op_dynamic_update_slice(self, ins, params, avals):
+        v, upd, starts = ins[0], ins[1], ins[2:]
+        vary = v.vary or upd.vary
+        st = [self._index(s, d - n) for s, d, n in zip(starts, v.shape, upd.shape)]
+        el = np.array(as_vary(v, vary), dtype=object)
+        uel = as_vary(upd, vary)
+        if all(isinstance(x, int) for x in st):
+            el[tuple(slice(a, a + n) for a, n in zip(st, upd.shape))] = uel
+            return Val(v.shape, v.kind, vary, el)
+        strides = _strides(v.shape)
+        off = self.em.tmp("i", False, " + ".join(f"({x}) * {s}LL" for x, s in zip(st, strides)))
+        name = self.em.fresh("m")
+        self.em.lines.append(f"{ctype(v.kind, vary)} {name}[{max(1, el.size)}] = {{{', '.join(el.ravel())}}};")
+        for idx in np.ndindex(*upd.shape):
+            c = sum(i * s for i, s in zip(idx, strides))
+            self.em.lines.append(f"{name}[{off} + {c}] = {uel[idx]};")
+        out = np.array([self.em.tmp(v.kind, vary, f"{name}[{i}]") for i in range(el.size)], dtype=object)
+        return Val(v.shape, v.kind, vary, out.reshape(v.shape))
+
+    def op_gather(self, ins, params, avals):
+        v, ix = ins
+        dn, sizes = params["dimension_numbers"], params["slice_sizes"]
+        if getattr(dn, "operand_batching_dims", ()) or ix.vary:
+            raise Unsupported("a gather with batching dimensions or per-run indices")
+        mode = str(params.get("mode", ""))
+        out_shape = tuple(avals[0].shape)
+        offset_dims, collapsed, smap = tuple(dn.offset_dims), tuple(dn.collapsed_slice_dims), tuple(dn.start_index_map)
+        batch_dims = [d for d in range(len(out_shape)) if d not in offset_dims]
+        kept = [d for d in range(len(v.shape)) if d not in collapsed]
+        strides = _strides(v.shape)
+        ixel = ix.elements() if ix.known is None else None
+        starts_cache = {}
+
+        def starts(g):
+            if g not in starts_cache:
+                st = [0] * len(v.shape)
+                for k, d in enumerate(smap):
+                    hi = v.shape[d] - sizes[d]
+                    if ix.known is not None:
+                        raw = int(ix.known[g + (k,)])
+                        if "FILL" in mode and not 0 <= raw <= hi:
+                            raise Unsupported("a gather that fills out-of-bounds indices")
+                        st[d] = int(np.clip(raw, 0, hi))
+                    else:
+                        st[d] = self.em.tmp("i", False, f"s_mini(s_maxi((long long)({ixel[g + (k,)]}), 0LL), {hi}LL)")
+                starts_cache[g] = st
+            return starts_cache[g]
+
+        base, mem = (None, True) if ix.known is not None else self._base(v)
+        src = v.elements() if (ix.known is not None and v.el is not None) else None
+        out = np.empty(out_shape, dtype=object)
+        for o in np.ndindex(*out_shape):
+            st = starts(tuple(o[d] for d in batch_dims))
+            pos = list(st)
+            for j, d in enumerate(kept):
+                pos[d] = (pos[d], o[offset_dims[j]])
+            static = sum((p[1] if isinstance(p, tuple) else 0) * s for p, s in zip(pos, strides))
+            dyn = [((p[0] if isinstance(p, tuple) else p), s) for p, s in zip(pos, strides)]
+            if all(isinstance(x, int) for x, _ in dyn):
+                flat = static + sum(x * s for x, s in dyn)
+                out[o] = src.ravel()[flat] if src is not None else self.em.tmp(v.kind, v.vary, v.load(str(flat)))
+            else:
+                expr = " + ".join([f"({x}) * {s}LL" for x, s in dyn if not (isinstance(x, int) and x == 0)] + [str(static)])
+                out[o] = self.em.tmp(v.kind, v.vary, self._read(v, base, mem, expr))
+        return Val(out_shape, v.kind, v.vary, out)
+
+    def op_scatter(self, ins, params, avals, combine=None):
+        """``x.at[i].set(u)`` (and ``.add`` with ``combine``) at run-independent indices; out-of-bounds
+        updates are dropped (FILL_OR_DROP) or clamped (CLIP) as in XLA."""
+        v, ix, upd = ins[:3]
+        dn = params["dimension_numbers"]
+        if getattr(dn, "operand_batching_dims", ()) or ix.vary:
+            raise Unsupported("a scatter with batching dimensions or per-run indices")
+        mode = str(params.get("mode", ""))
+        vary = v.vary or upd.vary
+        el = np.array(as_vary(v, vary), dtype=object)
+        uel = as_vary(upd, vary)
+        window, inserted, to_operand = (tuple(dn.update_window_dims), tuple(dn.inserted_window_dims),
+                                        tuple(dn.scatter_dims_to_operand_dims))
+        scatter_dims = [d for d in range(upd.el.ndim if upd.el is not None else len(upd.shape)) if d not in window]
+        kept = [d for d in range(len(v.shape)) if d not in inserted]
+        wsize = {d: 1 for d in range(len(v.shape))}
+        for j, d in enumerate(kept):
+            wsize[d] = upd.shape[window[j]]
+        strides = _strides(v.shape)
+        ixel = ix.elements()
+        dynamic = ix.known is None
+        name = None
+        if dynamic:
+            name = self.em.fresh("m")
+            self.em.lines.append(f"{ctype(v.kind, vary)} {name}[{max(1, el.size)}] = {{{', '.join(el.ravel())}}};")
+        for u in np.ndindex(*upd.shape):
+            g = tuple(u[d] for d in scatter_dims)
+            pos, checks = [], []
+            for d in range(len(v.shape)):
+                off = u[window[kept.index(d)]] if d in kept else 0
+                if d in to_operand:
+                    k = to_operand.index(d)
+                    hi = v.shape[d] - wsize[d]
+                    if not dynamic:
+                        raw = int(ix.known[g + (k,)])
+                        if "CLIP" in mode:
+                            raw = int(np.clip(raw, 0, hi))
+                        elif not 0 <= raw <= hi:
+                            pos = None
+                            break
+                        pos.append(raw + off)
+                    else:
+                        e = f"(long long)({ixel[g + (k,)]})"
+                        if "CLIP" in mode:
+                            e = f"s_mini(s_maxi({e}, 0LL), {hi}LL)"
+                        elif "PROMISE" not in mode:
+                            checks.append(f"({e}) >= 0 && ({e}) <= {hi}LL")
+                        pos.append(f"{e} + {off}")
+                else:
+                    pos.append(off)
+            if pos is None:
+                continue
+            if not dynamic:
+                i = tuple(pos)
+                el[i] = uel[u] if combine is None else self.em.tmp(
+                    v.kind, vary, self.em.scalar_op(combine, [el[i], uel[u]], [v.kind] * 2, vary, v.kind, {}))
+                continue
+            flat = " + ".join(f"({x}) * {st}LL" for x, st in zip(pos, strides))
+            rhs = uel[u] if combine is None else self.em.scalar_op(combine, [f"{name}[{flat}]", uel[u]], [v.kind] * 2,
+                                                                  vary, v.kind, {})
+            guard = f"if ({' && '.join(checks)}) " if checks else ""
+            self.em.lines.append(f"{guard}{name}[{flat}] = {rhs};")
+        if dynamic:
+            el = np.array([self.em.tmp(v.kind, vary, f"{name}[{i}]") for i in range(el.size)],
+                          dtype=object).reshape(v.shape)
+        return Val(tuple(v.shape), v.kind, vary, el)
+
+    def op_scatter_add(self, ins, params, avals):
+        return self.op_scatter(ins, params, avals, combine="add")
+
+    def op_dot_general(self, ins, params, avals):
+        (lc, rc), (lb, rb) = params["dimension_numbers"]
+        lhs, rhs = ins
+        vary = lhs.vary or rhs.vary
+        L, R = as_vary(lhs, vary), as_vary(rhs, vary)
+        lf = [d for d in range(L.ndim) if d not in lc and d not in lb]
+        rf = [d for d in range(R.ndim) if d not in rc and d not in rb]
+        nb = int(np.prod([L.shape[d] for d in lb], dtype=np.int64))
+        nk = int(np.prod([L.shape[d] for d in lc], dtype=np.int64))
+        Lt = L.transpose(list(lb) + lf + list(lc)).reshape(nb, -1, nk)
+        Rt = R.transpose(list(rb) + rf + list(rc)).reshape(nb, -1, nk)
+        kind = kind_of(avals[0])
+        out = np.empty((nb, Lt.shape[1], Rt.shape[1]), dtype=object)
+        for b, i, j in np.ndindex(*out.shape):
+            if nk == 0:
+                out[b, i, j] = widen(literal(0, kind), kind) if vary else literal(0, kind)
+                continue
+            acc = self.em.tmp(kind, vary, f"({Lt[b, i, 0]} * {Rt[b, j, 0]})")
+            for k in range(1, nk):
+                acc = self.em.tmp(kind, vary, f"({acc} + {Lt[b, i, k]} * {Rt[b, j, k]})")
+            out[b, i, j] = acc
+        return Val(tuple(avals[0].shape), kind, vary, out.reshape(avals[0].shape))
+
+    # ---- control flow
+    def cond(self, ins, params, avals) -> list[Val]:
+        """lax.cond / switch: a known index picks its branch; otherwise every branch runs and the outputs are selected."""
+        index, ops = ins[0], ins[1:]
+        branches = params["branches"]
+        if index.known is not None:
+            return self.closed(branches[int(np.clip(int(index.known), 0, len(branches) - 1))], ops)
+        outs = [self.closed(b, ops) for b in branches]
+        idx = index
+        if index.kind == "i" and len(branches) > 1:  # lax.switch clamps its index
+            idx = self.elementwise("clamp", [const_val(np.int64(0)), index, const_val(np.int64(len(branches) - 1))],
+                                   _Aval((), np.int64), {})
+        return [self.select_n([idx] + [o[j] for o in outs], avals[j]) for j in range(len(avals))]
+
+    def scan(self, ins, params, force_loop: bool = False) -> list[Val]:
+        nc, nk, length = params["num_consts"], params["num_carry"], int(params["length"])
+        body, reverse = params["jaxpr"], params["reverse"]
+        consts, carry, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
+        if length <= UNROLL and not force_loop:
+            steps = [None] * length
+            for i in (range(length - 1, -1, -1) if reverse else range(length)):
+                outs = self.closed(body, consts + carry + [self._row(x, i) for x in xs])
+                carry, steps[i] = outs[:nk], outs[nk:]
+            ys = [self._join([s[j] for s in steps], lambda a: np.stack(a, 0), _Aval((length,) + s0.shape, None, s0.kind))
+                  for j, s0 in enumerate(steps[0] if steps else [])]
+            return carry + ys
+        return self.loop(consts, carry, xs, body, length, reverse)
+
+    def _row(self, x: Val, i) -> Val:
+        """Row i of an array scanned over (its leading axis); i is an int or a C expression."""
+        shape = tuple(x.shape[1:])
+        if isinstance(i, int) and x.el is not None:
+            return Val(shape, x.kind, x.vary, x.el[i], known=None if x.known is None else x.known[i])
+        size = int(np.prod(shape, dtype=np.int64))
+        base, mem = self._base(x) if x.el is not None else (x.mem, True)
+        out = np.array([self.em.tmp(x.kind, x.vary, self._read(x, base, mem, f"({i}) * {size}LL + {j}"))
+                        for j in range(size)], dtype=object)
+        return Val(shape, x.kind, x.vary, out.reshape(shape))
+
+    def loop(self, consts, init, xs, body, length: int, reverse: bool) -> list[Val]:
+        """A scan as a C ``for`` loop: the carry in local arrays, the body emitted once."""
+        nk = len(init)
+        fixed = [v.vary for v in consts]
+        cflags = [v.vary for v in init]
+        while True:
+            out = vary_of(body.jaxpr, fixed + cflags + [x.vary for x in xs])
+            new = [a or b for a, b in zip(cflags, out[:nk])]
+            if new == cflags:
+                break
+            cflags = new
+        yflags = out[nk:]
+        carries = []
+        for v, fl in zip(init, cflags):
+            name = self.em.fresh("c")
+            el = as_vary(v, fl).ravel()
+            self.em.lines.append(f"{ctype(v.kind, fl)} {name}[{max(1, el.size)}] = {{{', '.join(el) or '0'}}};")
+            carries.append(Val(v.shape, v.kind, fl, np.array([f"{name}[{i}]" for i in range(el.size)],
+                                                             dtype=object).reshape(v.shape)))
+        yavals = [a for a in body.jaxpr.outvars[nk:]]
+        ys = []
+        for a, fl in zip(yavals, yflags):
+            size = int(np.prod(a.aval.shape, dtype=np.int64)) * length
+            name = self.em.fresh("y")
+            self.em.lines.append(f"{ctype(kind_of(a.aval), fl)} {name}[{max(1, size)}];")
+            ys.append(Val((length,) + tuple(a.aval.shape), kind_of(a.aval), fl, mem=name))
+        k = self.em.fresh("k")
+        self.em.lines.append(f"for (long long {k} = 0; {k} < {length}LL; ++{k}) {{")
+        row = f"({length - 1}LL - {k})" if reverse else k
+        outs = self.closed(body, list(consts) + carries + [self._row(x, row) for x in xs])
+        news = []
+        for o, c in zip(outs[:nk], carries):
+            if o.vary and not c.vary:
+                raise Unsupported("a carry that the analysis took as shared varies")  # vary_of is conservative
+            news.append([self.em.tmp(c.kind, c.vary, e) for e in as_vary(o, c.vary).ravel()])
+        for o, y in zip(outs[nk:], ys):  # before the carry moves on: an output may be the carry itself
+            rs = int(np.prod(o.shape, dtype=np.int64))
+            for j, e in enumerate(as_vary(o, y.vary).ravel()):
+                self.em.lines.append(f"{y.mem}[({row}) * {rs}LL + {j}] = {e};")
+        for c, vals in zip(carries, news):
+            for dst, src in zip(c.el.ravel(), vals):
+                self.em.lines.append(f"{dst} = {src};")
+        self.em.lines.append("}")
+        return carries + [Val(y.shape, y.kind, y.vary, mem=y.mem, local=True) for y in ys]
+
+
+class _Aval:
+    """The shape and kind of a value made inside the generator (stacked scan outputs, a clamped index)."""
+
+    def __init__(self, shape, dtype, kind=None):
+        self.shape = tuple(shape)
+        self.dtype = dtype if dtype is not None else {"f": np.float64, "i": np.int64, "b": np.bool_}[kind]
+
+
+# --------------------------------------------------------------------------- the kernel
+PRELUDE = r"""/* generated by sosmc.sim.native from the jaxpr of the closed loop; do not edit */
+#include <math.h>
+#include <string.h>
+#include <stdlib.h>
+#define LANES {lanes}
+typedef double vd __attribute__((vector_size(8 * LANES)));
+typedef long long vi __attribute__((vector_size(8 * LANES)));
+static inline vd BD(double x) {{ vd r; for (int l = 0; l < LANES; l++) r[l] = x; return r; }}
+static inline vi BI(long long x) {{ vi r; for (int l = 0; l < LANES; l++) r[l] = x; return r; }}
+static inline vd LDV(const double *p) {{ vd r; memcpy(&r, p, sizeof r); return r; }}
+static inline vi LDI(const long long *p) {{ vi r; memcpy(&r, p, sizeof r); return r; }}
+static inline void STV(double *p, vd v) {{ memcpy(p, &v, sizeof v); }}
+static inline void STI(long long *p, vi v) {{ memcpy(p, &v, sizeof v); }}
+static inline long long d2i(double x) {{ long long r; memcpy(&r, &x, sizeof r); return r; }}
+static inline double i2d(long long x) {{ double r; memcpy(&r, &x, sizeof r); return r; }}
+static inline vd vseld(vi m, vd a, vd b) {{ return (vd)((m & (vi)a) | (~m & (vi)b)); }}
+static inline vi vseli(vi m, vi a, vi b) {{ return (m & a) | (~m & b); }}
+/* max and min propagate NaN, as XLA's do */
+static inline double s_maxd(double a, double b) {{ return (a > b || a != a) ? a : b; }}
+static inline double s_mind(double a, double b) {{ return (a < b || a != a) ? a : b; }}
+static inline double maxd(double a, double b) {{ return s_maxd(a, b); }}
+static inline double mind(double a, double b) {{ return s_mind(a, b); }}
+static inline long long s_maxi(long long a, long long b) {{ return a > b ? a : b; }}
+static inline long long s_mini(long long a, long long b) {{ return a < b ? a : b; }}
+static inline vd v_maxd(vd a, vd b) {{ return vseld((a > b) | (a != a), a, b); }}
+static inline vd v_mind(vd a, vd b) {{ return vseld((a < b) | (a != a), a, b); }}
+static inline vi v_maxi(vi a, vi b) {{ return vseli(a > b, a, b); }}
+static inline vi v_mini(vi a, vi b) {{ return vseli(a < b, a, b); }}
+static inline vd v_fabs(vd a) {{ return (vd)((vi)a & BI(0x7fffffffffffffffLL)); }}
+static inline vi vabsi(vi a) {{ return vseli(a < 0, -a, a); }}
+static inline double sgn(double x) {{ return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }}
+static inline double rsqrt(double x) {{ return 1.0 / sqrt(x); }}
+static inline double logistic(double x) {{ return 1.0 / (1.0 + exp(-x)); }}
+#define LANEWISE1(fn) static inline vd v_##fn(vd a) {{ vd r; for (int l = 0; l < LANES; l++) r[l] = fn(a[l]); return r; }}
+#define LANEWISE2(fn) static inline vd v_##fn(vd a, vd b) {{ vd r; for (int l = 0; l < LANES; l++) r[l] = fn(a[l], b[l]); return r; }}
+LANEWISE1(floor) LANEWISE1(ceil) LANEWISE1(rint) LANEWISE1(round) LANEWISE1(sqrt) LANEWISE1(exp) LANEWISE1(log)
+LANEWISE1(log1p) LANEWISE1(expm1) LANEWISE1(tanh) LANEWISE1(sin) LANEWISE1(cos) LANEWISE1(tan) LANEWISE1(atan)
+LANEWISE1(asin) LANEWISE1(acos) LANEWISE1(sinh) LANEWISE1(cosh) LANEWISE1(cbrt) LANEWISE1(exp2) LANEWISE1(erf)
+LANEWISE1(sgn) LANEWISE1(rsqrt) LANEWISE1(logistic)
+LANEWISE2(pow) LANEWISE2(atan2) LANEWISE2(nextafter) LANEWISE2(fmod)
+"""
+
+ENTRY = "sosmc_kernel"
+
+
+def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
+    """The C of one ``scan`` equation (the closed loop): ``sosmc_kernel(n_tiles, in, out)`` runs it for
+    ``n_tiles`` tiles of ``lanes`` runs.
+
+    ``in``: one buffer per scan operand, in the equation's order; a varying operand of s elements holds,
+    per tile, s groups of ``lanes`` values (element-major, runs innermost), a uniform one its s values.
+    Floats are doubles, ints and bools 64-bit ints (a varying bool is a lane mask, -1 true). ``out``: the
+    final carry, laid out alike. The scan may have no per-step outputs.
+    """
+    nk = params["num_carry"]
+    body = params["jaxpr"]
+    if len(body.jaxpr.outvars) != nk:
+        raise Unsupported("a loop that records per-step outputs")
+    em = Emitter()
+    tr = Translator(em)
+    kinds = [kind_of(a) for a in in_avals]
+    shapes = [tuple(a.shape) for a in in_avals]
+    ins = []
+    for j, (k, shape, fl) in enumerate(zip(kinds, shapes, in_vary)):
+        size = int(np.prod(shape, dtype=np.int64))
+        base = "double" if k == "f" else "long long"
+        tile = f" + tile * {size}LL * LANES" if fl else ""
+        em.lines.append(f"const {base} *p{j} = (const {base} *)in[{j}]{tile};")
+        v = Val(shape, k, fl, mem=f"p{j}")
+        if size <= 256:  # small operands are read once per tile
+            el = np.array([em.tmp(k, fl, v.load(str(i))) for i in range(size)], dtype=object).reshape(shape)
+            v = Val(shape, k, fl, el)
+        ins.append(v)
+    outs = tr.scan(ins, params, force_loop=True)
+    out_vary = [o.vary for o in outs]
+    for j, o in enumerate(outs):
+        base = "double" if o.kind == "f" else "long long"
+        size = o.size
+        tile = f" + tile * {size}LL * LANES" if o.vary else ""
+        em.lines.append(f"{{ {base} *q = ({base} *)out[{j}]{tile};")
+        for i, e in enumerate(o.elements().ravel()):
+            if o.vary:
+                em.lines.append(f"ST{'V' if o.kind == 'f' else 'I'}(q + {i}LL * LANES, {e});")
+            else:
+                em.lines.append(f"q[{i}] = {e};")
+        em.lines.append("}")
+    body_c = "\n    ".join(em.lines)
+    source = (PRELUDE.format(lanes=lanes)
+              + f"\nvoid {ENTRY}(long long n_tiles, const void *const *in, void *const *out)\n{{\n"
+              + "  for (long long tile = 0; tile < n_tiles; ++tile) {\n    " + body_c + "\n  }\n}\n")
+    return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs], [o.shape for o in outs],
+                   lanes, {"statements": len(em.lines)})

@@ -1,0 +1,252 @@
+"""The compiled loop (sosmc.sim.native) is the JAX loop it is generated from, to rounding.
+
+Two kinds of check: small loops that exercise one translation rule each against ``jax.vmap`` of the
+same function (indices clamped as XLA clamps them, NaN propagation, scatters, conds, long inner
+scans), and the package's own batched closed loops against ``kernel="jax"``. Every comparison is to
+1e-12 of the quantity's scale; the rest of the suite runs the JAX loop (tests/conftest.py), so this
+file is where the two meet.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sosmc
+from sosmc.errors import ConfigError
+from sosmc.model import elementary
+from sosmc.model.plant import draw_random
+from sosmc.io.uncertainty import random_bounds
+from sosmc.sim import native
+from sosmc.sim.batch import scenario_batch, simulate_batch
+
+pytestmark = pytest.mark.skipif(native.compiler() is None, reason="no C compiler: the compiled loop is not built")
+
+TOL = 1e-12
+
+
+def assert_close(got, want, tol=TOL):
+    """Leaf by leaf: the same shapes, NaN in the same places, and |got - want| <= tol * max(1, max |want|)."""
+    gl, wl = jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)
+    assert len(gl) == len(wl)
+    for g, w in zip(gl, wl):
+        g, w = np.asarray(g, dtype=float), np.asarray(w, dtype=float)
+        assert g.shape == w.shape
+        np.testing.assert_array_equal(np.isnan(g), np.isnan(w))
+        finite = np.isfinite(w)
+        np.testing.assert_array_equal(g[np.isinf(w)], w[np.isinf(w)])
+        if finite.any():
+            scale = max(1.0, float(np.abs(w[finite]).max()))
+            assert float(np.abs(g[finite] - w[finite]).max()) <= tol * scale
+
+
+def both(step, *args, axes=None, n=30):
+    """A loop of n steps ``c = step(c, k, *args)`` from c = args[0]: (compiled, JAX), batched over ``axes``."""
+    axes = axes or (0,) + (None,) * (len(args) - 1)
+
+    def one(veh, *a):
+        c, _ = jax.lax.scan(lambda c, k: (step(c, k, *a[1:]), None), a[0], jnp.arange(n))
+        return c
+
+    fn = native.loop_function(one, None, list(args), axes)
+    return fn(None, *args), jax.vmap(lambda *a: one(None, *a), in_axes=axes)(*args)
+
+
+X = jnp.linspace(0.1, 0.9, 5 * 3).reshape(5, 3)  # 5 runs of a 3-vector
+
+
+# --------------------------------------------------------------------------- translation rules
+def test_inner_scans_unrolled_and_as_loops_with_outputs_that_are_the_carry():
+    def step(c, k):
+        short, ys4 = jax.lax.scan(lambda s, x: (0.5 * s + x, s), c[0], 0.1 * c)  # 3 steps: unrolled
+        long_, ys = jax.lax.scan(lambda s, x: (0.9 * s + x, s), c[1], jnp.arange(20.0) * 1e-2)  # a C loop
+        back, yb = jax.lax.scan(lambda s, x: (0.8 * s - x, s * x), c[2], jnp.arange(12.0) * 1e-2, reverse=True)
+        return 0.5 * c + 0.01 * (short + ys4[1] + long_ + ys[7] + ys.sum() + back + yb[0] + yb[-1])
+
+    assert_close(*both(step, X))
+
+
+def test_indices_from_the_step_clamp_as_xla_does():
+    table = jnp.arange(40.0 * 3).reshape(40, 3) / 7.0
+
+    def step(c, k, tab):
+        ahead = tab[k + 25]  # past the end from k = 15 on: dynamic_slice clamps to the last row
+        back = jax.lax.dynamic_slice(tab, (k - 3, 0), (2, 3)).sum(0)  # before the start: clamped to row 0
+        taken = jnp.take(tab, 2 * k, axis=0, mode="clip")
+        return 0.5 * c + 1e-3 * (ahead + back + taken)
+
+    assert_close(*both(step, X, table))
+    per_run = jnp.stack([table * (i + 1) for i in range(5)])  # a table per run: read from the lanes
+    assert_close(*both(step, X, per_run, axes=(0, 0)))
+
+
+def test_scatter_sets_adds_and_drops_out_of_bounds_updates():
+    def step(c, k):
+        buf = jnp.zeros(6).at[k % 6].set(c[0]).at[(k + 1) % 6].add(c[1])
+        buf = buf.at[k + 10].set(99.0, mode="drop")  # always out of bounds: dropped
+        buf = buf.at[2].add(c[2])
+        return 0.5 * c + 0.1 * buf[:3] + 0.01 * buf[3:]
+
+    assert_close(*both(step, X))
+
+
+def test_cond_switch_and_select_on_shared_and_per_run_predicates():
+    def step(c, k):
+        a = jax.lax.cond(k % 3 == 0, lambda: c * 0.9, lambda: c + 0.01)  # the same branch for every run
+        b = jax.lax.cond(c[0] > 0.3, lambda: a * 0.5, lambda: a - 0.02)  # a branch per run: both, then select
+        s = jax.lax.switch(k % 4, [lambda: b, lambda: -b, lambda: 2 * b, lambda: b * b])
+        return jnp.where(s > 0.4, s * 0.7, jnp.sin(s)) * 0.9
+
+    assert_close(*both(step, X))
+
+
+def test_nan_and_infinity_propagate_as_in_xla():
+    start = X.at[2, 1].set(jnp.nan).at[4, 0].set(jnp.inf)
+
+    def step(c, k):
+        m = jnp.maximum(c, 0.2) + jnp.minimum(c[::-1], 0.6)
+        return jnp.where(jnp.isfinite(c), 0.5 * m, c) + 0.0 * jnp.minimum(c[1], 1.0)  # min(NaN, 1) is NaN
+
+    got, want = both(step, start)
+    want_ = np.asarray(want)
+    assert np.isnan(want_[2]).all() and np.isinf(want_[4, 0]) and np.isfinite(want_[[0, 1, 3]]).all()
+    assert_close(got, want)
+
+
+def test_integers_bools_and_bit_patterns():
+    def step(c, k):
+        x, count, flag = c
+        kk = jnp.round(x * 3.0).astype(jnp.int64)
+        two_k = jax.lax.bitcast_convert_type((kk + 1023) << 52, jnp.float64)  # 2**kk, as elementary.tanh builds it
+        flag = flag | (x[0] < 0.4)  # x decays: the runs cross 0.4 at steps of their own
+        count = jnp.where(flag & (count < 0), k + 1, count)
+        return (0.97 * x + 1e-3 * two_k, count, flag)
+
+    init = (X, -jnp.ones(5, dtype=jnp.int64), jnp.zeros(5, dtype=bool))
+    got, want = both(step, init)
+    assert_close(got, want)
+    steps = np.asarray(want[1])
+    assert len(set(steps[steps > 1])) >= 2  # runs raised the flag at different steps
+
+
+def test_the_package_elementary_functions_over_wide_ranges():
+    x = jnp.concatenate([jnp.linspace(-40.0, 40.0, 61), jnp.array([1e5, -3e5, 22.5, -0.6, 0.62])])
+
+    def step(c, k):
+        return (elementary.sin(c * 1.01) + elementary.cos(c) * 0.5 + elementary.tanh(c) + elementary.tan(0.3 * c)
+                + elementary.wrapped_abs(c)) * 0.3 + c
+
+    assert_close(*both(step, x.reshape(-1, 1), n=5), tol=1e-13)
+
+
+@pytest.mark.parametrize("runs", [1, 7, 9])
+def test_any_number_of_runs_fills_the_last_tile(runs):
+    x = jnp.linspace(0.1, 0.9, runs * 3).reshape(runs, 3)
+    assert_close(*both(lambda c, k: 0.9 * c + 0.01 * jnp.cos(c[::-1]), x))
+
+
+def test_a_loop_it_cannot_translate_is_refused_with_the_reason():
+    def step(c, k):
+        return jax.lax.while_loop(lambda s: s[0] < 0.95, lambda s: s * 1.1, c)
+
+    with pytest.raises(native.Unavailable, match="while"):
+        both(step, X)
+
+
+# --------------------------------------------------------------------------- the package's closed loops
+@pytest.fixture(scope="module")
+def lawnmower():
+    return sosmc.load_scenario("lawnmower_25x15")
+
+
+def plants(runs: int):
+    keys = jnp.arange(runs)
+    return jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(3), i), random_bounds()))(keys)
+
+
+@pytest.mark.parametrize("controller", ["smc", "sosmc", "pid"])
+def test_batched_closed_loops_equal_the_jax_loop(lawnmower, controller):
+    kw = dict(uncertainties=plants(11), t_final=1.0)
+    got = scenario_batch(lawnmower, controller, kernel="native", **kw)
+    want = scenario_batch(lawnmower, controller, kernel="jax", **kw)
+    assert_close((got.metrics, got.x_final, got.fail_step), (want.metrics, want.x_final, want.fail_step))
+    np.testing.assert_array_equal(got.failed, want.failed)
+
+
+def test_per_run_reference_gains_and_start_equal_the_jax_loop(lawnmower):
+    runs = 6
+    params = np.asarray(lawnmower.reference.params)[None] * np.linspace(0.9, 1.1, runs)[:, None]
+    lam = np.asarray(lawnmower.controller("smc").lam)[None] * np.linspace(0.8, 1.2, runs)[:, None]
+    x0 = np.tile(np.asarray(lawnmower.initial_state()), (runs, 1))
+    x0[:, 0] += np.linspace(0.0, 0.3, runs)
+    kw = dict(reference_params=params, gains={"lam": lam}, x0=x0, t_final=0.5)
+    got = scenario_batch(lawnmower, "smc", kernel="native", **kw)
+    want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
+    assert_close((got.metrics, got.x_final), (want.metrics, want.x_final))
+
+
+def test_diverging_runs_fail_at_the_same_step(lawnmower):
+    runs = 5
+    x0 = np.tile(np.asarray(lawnmower.initial_state()), (runs, 1))
+    n = lawnmower.vehicle.n_free
+    theta = n + lawnmower.vehicle.free.index(4)
+    x0[:2, theta] = np.radians(88.9)  # two runs start next to the pitch limit, pitching up
+    x0[:2, lawnmower.vehicle.free.index(4)] = 1.0
+    got = scenario_batch(lawnmower, "smc", x0=x0, t_final=0.5, kernel="native")
+    want = scenario_batch(lawnmower, "smc", x0=x0, t_final=0.5, kernel="jax")
+    assert want.failed[:2].all() and not want.failed[2:].any()
+    np.testing.assert_array_equal(got.failed, want.failed)
+    np.testing.assert_array_equal(got.fail_step, want.fail_step)
+    assert_close((got.metrics, got.x_final), (want.metrics, want.x_final))
+
+
+def test_auto_falls_back_to_jax_and_native_names_the_reason(lawnmower, monkeypatch):
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    kw = dict(uncertainties=plants(4), t_final=0.3)
+    want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
+
+    def unavailable(*a, **k):
+        raise native.Unavailable("no C compiler found (set CC, or install gcc or clang)")
+
+    monkeypatch.setattr(native, "loop_function", unavailable)
+    got = scenario_batch(lawnmower, "smc", kernel="auto", **kw)
+    assert_close(got.metrics, want.metrics, tol=0.0)  # the JAX loop itself
+    with pytest.raises(ConfigError, match=r"no C compiler.*kernel='jax'"):
+        scenario_batch(lawnmower, "smc", kernel="native", **kw)
+
+
+def test_without_a_compiler_the_loop_is_unavailable(monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.raises(native.Unavailable, match="no C compiler"):
+        both(lambda c, k: c * 0.5, X)
+
+
+def test_kernel_choices_are_validated(lawnmower):
+    kw = dict(uncertainties=plants(2), t_final=0.1)
+    with pytest.raises(ConfigError, match="unknown kernel 'fast'"):
+        scenario_batch(lawnmower, "smc", kernel="fast", **kw)
+    with pytest.raises(ConfigError, match="metrics only"):
+        scenario_batch(lawnmower, "smc", kernel="native", mode="trajectory", **kw)
+
+
+def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypatch):
+    """``auto`` takes the compiled loop when SOSMC_NATIVE allows it (the suite's default is 0, the JAX loop)."""
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    calls = []
+    real = native.loop_function
+
+    def spy(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(native, "loop_function", spy)
+    veh, unc = lawnmower.vehicle, plants(3)
+    args = (veh, unc, lawnmower.reference, lawnmower.controller("smc"), lawnmower.initial_state())
+    got = simulate_batch(*args, dt=lawnmower.dt, n_steps=30)
+    assert calls
+    monkeypatch.setenv("SOSMC_NATIVE", "0")
+    want = simulate_batch(*args, dt=lawnmower.dt, n_steps=30)
+    assert len(calls) == 1
+    assert_close(got.metrics, want.metrics)
