@@ -203,7 +203,10 @@ def test_diverging_runs_fail_at_the_same_step(lawnmower):
 
 
 def test_auto_falls_back_to_jax_and_native_names_the_reason(lawnmower, monkeypatch):
+    import sosmc.sim.batch as batch
+
     monkeypatch.setenv("SOSMC_NATIVE", "1")
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
     kw = dict(uncertainties=plants(4), t_final=0.3)
     want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
 
@@ -232,8 +235,12 @@ def test_kernel_choices_are_validated(lawnmower):
 
 
 def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypatch):
-    """``auto`` takes the compiled loop when SOSMC_NATIVE allows it (the suite's default is 0, the JAX loop)."""
+    """``auto`` takes the compiled loop when SOSMC_NATIVE allows it (the suite's default is 0, the JAX loop) and
+    the batch is large enough to repay building it."""
+    import sosmc.sim.batch as batch
+
     monkeypatch.setenv("SOSMC_NATIVE", "1")
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 90)  # 3 runs x 30 steps
     calls = []
     real = native.loop_function
 
@@ -250,3 +257,22 @@ def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypat
     want = simulate_batch(*args, dt=lawnmower.dt, n_steps=30)
     assert len(calls) == 1
     assert_close(got.metrics, want.metrics)
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    simulate_batch(*args, dt=lawnmower.dt, n_steps=29)  # 87 vehicle-steps: below the threshold, the JAX loop
+    assert len(calls) == 1
+
+
+def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch):
+    import sosmc.sim.batch as batch
+    from sosmc.studies.montecarlo.draws import run_chunk
+    from sosmc.studies.montecarlo.spec import StudySpec
+
+    spec = StudySpec(scenario="lawnmower_25x15", runs=11, chunk_size=11, t_final=1.0).to_dict()
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    got = run_chunk(spec, 0)
+    monkeypatch.setenv("SOSMC_NATIVE", "0")
+    want = run_chunk(spec, 0)
+    assert list(got.columns) == list(want.columns)
+    for col in want.columns:
+        assert_close(got[col].to_numpy(dtype=float), want[col].to_numpy(dtype=float))

@@ -19,7 +19,8 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-from collections.abc import Callable
+import time
+from typing import Callable
 
 import jax
 import numpy as np
@@ -27,7 +28,9 @@ import numpy as np
 from .emit import ENTRY, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu
 
-__all__ = ["BuildError", "Unavailable", "Unsupported", "compiler", "enabled", "loop_function"]
+__all__ = ["Unavailable", "enabled", "loop_function", "Unsupported", "BuildError", "compiler", "BUILD_EVENT"]
+
+BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: tracing, generating and compiling a kernel
 
 
 class Unavailable(Exception):
@@ -172,11 +175,14 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
         if isinstance(hit, Unavailable):
             raise hit
         return hit
+    t0 = time.perf_counter()
     try:
         fn = _build(one, tree, per_run, leaf_axes)
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None
+    finally:
+        jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
     _CACHE[key] = fn
     return fn
 

@@ -25,10 +25,12 @@ SCHEDULER_LOST_TIMEOUT_S = 10  # a scheduler unreachable for this long stops the
 POLL_S = 0.25  # how often the cluster's state is looked at
 LOOPBACK = "127.0.0.1"
 
-# JAX's compile-time events (seconds): tracing, lowering and XLA compilation of a jitted function
+# compile-time events (seconds): tracing, lowering and XLA compilation of a jitted function, and building
+# the generated C loop (sosmc.sim.native)
 _COMPILE_EVENTS = frozenset({"/jax/core/compile/jaxpr_trace_duration",
                              "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                             "/jax/core/compile/backend_compile_duration"})
+                             "/jax/core/compile/backend_compile_duration",
+                             "/sosmc/native/build_duration"})
 _compile_s = [0.0]
 _listening = [False]
 
