@@ -9,8 +9,10 @@ Measures, in one run, on this machine:
 2. single compiled runs of ``lawnmower_25x15`` (20 000 RK4 steps at h = 0.01 s) with SMC and
    SOSMC in each costate mode: compile time, steps/s, real-time factor;
 3. batched throughput (vehicle-steps/s) for B = 1, 64, 256, 1024, 4096 random plants,
-   metrics-only mode, each B in a fresh subprocess so its peak RSS is its own; a 1000-run
-   Monte Carlo study (both controllers) in a fresh process, in-process and on 2 worker processes;
+   metrics-only mode, with the XLA loop and with the generated C loop (``kernel="native"``), each
+   in a fresh subprocess so its peak RSS is its own; a Monte Carlo study (both controllers,
+   ``--mc-runs``, default 1000) in a fresh process: on 2 worker processes with an empty kernel
+   cache (so it builds the C loops), then in-process and on 2 workers with the cache filled;
 4. wall time of ``sosmc reproduce`` from a cold start (a fresh process, no compilation cache).
 
 Every speed is also given as a ratio to the NumPy baseline. Writes ``benchmarks/last_run.json``
@@ -190,8 +192,10 @@ def single_runs(repeats: int) -> dict:
 
 
 # --------------------------------------------------------------------------- batched
-def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
-    """One batch size in this (fresh) process: compile, then the median of ``repeats`` runs."""
+def batched_worker(B: int, n_steps: int, repeats: int, controller: str, kernel: str = "jax") -> dict:
+    """One batch size in this (fresh) process: compile, then the median of ``repeats`` runs. ``kernel``:
+    ``jax`` (the XLA loop) or ``native`` (the generated C loop; its first call includes building it, unless
+    the kernel cache already holds it)."""
     import jax
 
     import sosmc  # noqa: F401
@@ -205,7 +209,7 @@ def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
     uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), bounds))(jax.numpy.arange(B))
     ctrl = scn.controller(controller)
     args = (scn.vehicle, uncs, scn.reference, ctrl, scn.initial_state())
-    kw = dict(dt=scn.dt, n_steps=n_steps, chunk_size=B, mode="metrics")
+    kw = dict(dt=scn.dt, n_steps=n_steps, chunk_size=B, mode="metrics", kernel=kernel)
     t0 = time.perf_counter()
     simulate_batch(*args, **kw)
     first = time.perf_counter() - t0
@@ -215,7 +219,8 @@ def batched_worker(B: int, n_steps: int, repeats: int, controller: str) -> dict:
         r = simulate_batch(*args, **kw)
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    return {"B": B, "controller": controller, "n_steps": n_steps, "first_call_s": first, "run_s_median": med,
+    return {"B": B, "controller": controller, "kernel": kernel, "n_steps": n_steps, "first_call_s": first,
+            "run_s_median": med,
             "vehicle_steps_per_s": B * n_steps / med, "peak_rss_MiB": peak_rss_mib(), "diverged": int(r.failed.sum())}
 
 
@@ -256,31 +261,49 @@ print(json.dumps(dict(wall_s=time.perf_counter() - t0, peak_rss_MiB=peak_rss_mib
 """
 
 
-def montecarlo_study(runs: int, workers: int, chunk: int = 250) -> dict:
+def montecarlo_study(runs: int, workers: int, chunk: int = 250, cache: str | None = None) -> dict:
     """A ``runs``-run study (both controllers, full 200 s) in a fresh process, ``workers`` worker
-    processes (1: in-process); the 10 000-run time is extrapolated linearly from it (the compile
-    and worker start-up included once per ``runs``, so the extrapolation is conservative).
-    Peak RSS is the main process's (with workers, each worker process holds about as much)."""
+    processes (1: in-process), its C kernels in ``cache`` (``SOSMC_CACHE_DIR``); the 10 000-run time is
+    extrapolated linearly from it (the compile and worker start-up included once per ``runs``, so the
+    extrapolation is conservative). Peak RSS is the main process's (with workers, each worker process
+    holds about as much)."""
+    env = dict(os.environ, **({"SOSMC_CACHE_DIR": cache} if cache else {}))
     with tempfile.TemporaryDirectory() as tmp:
         code = MC_SNIPPET.format(here=str(HERE), scenario=SCENARIO, runs=runs, out=str(Path(tmp) / "mc"),
                                  chunk=chunk, workers=workers)
-        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    r = {"runs": runs, "workers": workers, "chunk_size": chunk, **json.loads(p.stdout.strip().splitlines()[-1])}
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    r = {"runs": runs, "workers": workers, "chunk_size": chunk, "kernel_cache": "filled" if cache and any(
+        Path(cache).iterdir()) else "empty", **json.loads(p.stdout.strip().splitlines()[-1])}
     r["extrapolated_10000_runs_s"] = r["wall_s"] * 10000 / runs
     return r
 
 
+def montecarlo(runs: int) -> list[dict]:
+    """The study cold (an empty kernel cache, 2 workers), then warm in-process and on 2 workers."""
+    with tempfile.TemporaryDirectory() as cache:
+        cold = montecarlo_study(runs, 2, cache=cache)
+        cold["kernel_cache"] = "empty"
+        return [cold, montecarlo_study(runs, 1, cache=cache), montecarlo_study(runs, 2, cache=cache)]
+
+
 def batched(n_steps: int, repeats: int) -> list[dict]:
+    """Both loops (XLA and the generated C) per controller and batch size, each in a fresh process; the C
+    kernels are built into a fresh cache, so the first native call of a controller includes its build."""
     rows = []
-    for controller in ("smc", "sosmc"):
-        for B in BATCH_SIZES:
-            if controller == "sosmc" and B not in (1, 1024):
-                continue
-            reps = repeats if B * n_steps <= 300_000 else max(2, repeats // 2)
-            cmd = [sys.executable, __file__, "--batched-worker", str(B), str(n_steps), str(reps), controller]
-            p = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
-            print(f"  batched {controller} B={B}: {rows[-1]['vehicle_steps_per_s']:.0f} vehicle-steps/s", flush=True)
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, SOSMC_CACHE_DIR=cache)
+        for controller in ("smc", "sosmc"):
+            for B in BATCH_SIZES:
+                if controller == "sosmc" and B not in (1, 1024):
+                    continue
+                for kernel in ("jax", "native"):
+                    reps = repeats if B * n_steps <= 300_000 else max(2, repeats // 2)
+                    cmd = [sys.executable, __file__, "--batched-worker", str(B), str(n_steps), str(reps), controller,
+                           kernel]
+                    p = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+                    rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+                    print(f"  batched {controller} {kernel} B={B}: {rows[-1]['vehicle_steps_per_s']:.0f} "
+                          f"vehicle-steps/s (first call {rows[-1]['first_call_s']:.1f} s)", flush=True)
     return rows
 
 
@@ -301,11 +324,11 @@ def main() -> None:
     ap.add_argument("--batch-steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--mc-runs", type=int, default=1000, help="runs of the Monte Carlo study (default 1000)")
-    ap.add_argument("--batched-worker", nargs=4, metavar=("B", "N", "R", "CTRL"))
+    ap.add_argument("--batched-worker", nargs=5, metavar=("B", "N", "R", "CTRL", "KERNEL"))
     a = ap.parse_args()
     if a.batched_worker:
-        B, N, R, C = a.batched_worker
-        print(json.dumps(batched_worker(int(B), int(N), int(R), C)))
+        B, N, R, C, K = a.batched_worker
+        print(json.dumps(batched_worker(int(B), int(N), int(R), C, K)))
         return
     res = {"machine": machine(), "scenario": SCENARIO}
     print("NumPy baseline ...", flush=True)
@@ -316,8 +339,9 @@ def main() -> None:
     res["batched"] = batched(a.batch_steps, a.repeats)
     print("C reference loops (agreement, then timing) ...", flush=True)  # after the single runs: their compile
     res["c_reference"] = c_reference(a.repeats, a.batch_steps)         # times would hit its check's cache
-    print(f"Monte Carlo ({a.mc_runs} runs, both controllers; in-process and 2 worker processes) ...", flush=True)
-    res["montecarlo"] = [montecarlo_study(a.mc_runs, 1), montecarlo_study(a.mc_runs, 2)]
+    print(f"Monte Carlo ({a.mc_runs} runs, both controllers; cold on 2 workers, then warm in-process and on 2) ...",
+          flush=True)
+    res["montecarlo"] = montecarlo(a.mc_runs)
     if not a.skip_reproduce:
         print("sosmc reproduce (cold) ...", flush=True)
         res["reproduce_cold"] = reproduce_cold()
@@ -339,11 +363,13 @@ def main() -> None:
               f"{v['compile_s']:.2f} s) | {v['steps_per_s'] / c_scalar:.2f} of libm C, {v['steps_per_s'] / c_poly:.2f} "
               f"of polynomial C | {v['steps_per_s'] / base:.0f} |")
     for r in res["batched"]:
-        print(f"| batched {r['controller']} B={r['B']} | {r['vehicle_steps_per_s']:,.0f} vehicle-steps/s "
-              f"(peak RSS {r['peak_rss_MiB']:.0f} MiB) | {r['vehicle_steps_per_s'] / c_simd:.3f} of SIMD C | "
+        print(f"| batched {r['controller']} {r['kernel']} B={r['B']} | {r['vehicle_steps_per_s']:,.0f} vehicle-steps/s "
+              f"(first call {r['first_call_s']:.1f} s, peak RSS {r['peak_rss_MiB']:.0f} MiB) | "
+              f"{r['vehicle_steps_per_s'] / c_simd:.3f} of SIMD C | "
               f"{r['vehicle_steps_per_s'] / base:.0f} |")
     for mc in res["montecarlo"]:
-        print(f"| montecarlo {mc['runs']} runs x 2 controllers, workers={mc['workers']} | {mc['wall_s']:.1f} s "
+        print(f"| montecarlo {mc['runs']} runs x 2 controllers, workers={mc['workers']}, kernel cache "
+              f"{mc['kernel_cache']} | {mc['wall_s']:.1f} s "
               f"(10 000 runs: {mc['extrapolated_10000_runs_s'] / 60:.1f} min), peak RSS {mc['peak_rss_MiB']:.0f} MiB | |")
     if "reproduce_cold" in res:
         print(f"| sosmc reproduce, cold | {res['reproduce_cold']['wall_s']:.1f} s (rc {res['reproduce_cold']['returncode']}) | |")

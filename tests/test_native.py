@@ -276,3 +276,14 @@ def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch):
     assert list(got.columns) == list(want.columns)
     for col in want.columns:
         assert_close(got[col].to_numpy(dtype=float), want[col].to_numpy(dtype=float))
+
+
+def test_rounding_keeps_the_sign_of_zero_and_leaves_large_values():
+    x = jnp.array([-0.3, -0.0, 0.0, 0.5, 1.5, 2.5, -2.5, -0.7, 2.0**52 + 1.0, -(2.0**53), 3e300, 0.49999999999999994])
+
+    def step(c, k):
+        return c * 0.0 + 1.0 / jnp.round(x) + jnp.floor(x)  # 1 / round(-0.3) is -inf, 1 / round(0.5) is +inf
+
+    got, want = both(step, jnp.zeros((2, x.size)), n=1)
+    assert np.isneginf(np.asarray(want)[:, 0]).all() and np.isposinf(np.asarray(want)[:, 3]).all()
+    assert_close(got, want, tol=0.0)
