@@ -207,6 +207,7 @@ def test_auto_falls_back_to_jax_and_native_names_the_reason(lawnmower, monkeypat
 
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
     kw = dict(uncertainties=plants(4), t_final=0.3)
     want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
 
@@ -241,6 +242,7 @@ def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypat
 
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 90)  # 3 runs x 30 steps
+    monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
     calls = []
     real = native.loop_function
 
@@ -269,6 +271,7 @@ def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch):
 
     spec = StudySpec(scenario="lawnmower_25x15", runs=11, chunk_size=11, t_final=1.0).to_dict()
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     got = run_chunk(spec, 0)
     monkeypatch.setenv("SOSMC_NATIVE", "0")
@@ -287,3 +290,12 @@ def test_rounding_keeps_the_sign_of_zero_and_leaves_large_values():
     got, want = both(step, jnp.zeros((2, x.size)), n=1)
     assert np.isneginf(np.asarray(want)[:, 0]).all() and np.isposinf(np.asarray(want)[:, 3]).all()
     assert_close(got, want, tol=0.0)
+
+
+def test_a_generator_failure_falls_back_instead_of_failing_the_run(monkeypatch):
+    def broken(*a, **k):
+        raise IndexError("a rule that does not fit")
+
+    monkeypatch.setattr(native, "scan_program", broken)
+    with pytest.raises(native.Unavailable, match=r"could not be translated \(IndexError"):
+        both(lambda c, k: c * 0.25, X)

@@ -41,6 +41,7 @@ INPUTS = ("unc", "ref", "ctrl", "x0", "cond")
 MODES = ("metrics", "trajectory")
 KERNELS = ("auto", "native", "jax")
 NATIVE_MIN_WORK = 1_000_000  # vehicle-steps (runs x steps) from which "auto" builds the compiled loop
+NATIVE_MIN_RUNS = 8          # and runs: fewer leave most of a tile of SIMD lanes idle (slower than JAX)
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk
 MAX_CHUNK = 4096
 
@@ -270,7 +271,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     config = (float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
               bool(precompute_reference), numerics)
     fn = None
-    worth = B * int(n_steps) >= NATIVE_MIN_WORK  # a smaller batch does not repay a compiler run
+    worth = B * int(n_steps) >= NATIVE_MIN_WORK and B >= NATIVE_MIN_RUNS  # else it does not repay the compiler
     if kernel == "native" or (kernel == "auto" and worth and not record and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
         example = [(_take(inputs[k], 0, size, size) if k in batched else inputs[k]) for k in INPUTS]

@@ -113,8 +113,9 @@ def _interpret(jaxpr, consts, args, path, replace):
 class Kernel:
     """A compiled loop and the buffer layout it expects (:func:`sosmc.sim.native.emit.scan_program`)."""
 
-    def __init__(self, program: Program):
+    def __init__(self, program: Program, out_dtypes):
         self.program = program
+        self.out_dtypes = list(out_dtypes)
         self.fn = build(program.source, ENTRY)
 
     def __call__(self, *arrays):
@@ -148,10 +149,10 @@ class Kernel:
         out_ptrs = (ctypes.c_void_p * max(1, len(outs)))(*[o.ctypes.data for o in outs])
         self.fn(n_tiles, ctypes.cast(in_ptrs, ctypes.c_void_p), ctypes.cast(out_ptrs, ctypes.c_void_p))
         results = []
-        for o, vary, kind, shape in zip(outs, p.out_vary, p.out_kinds, p.out_shapes):
+        for o, vary, kind, shape, dtype in zip(outs, p.out_vary, p.out_kinds, p.out_shapes, self.out_dtypes):
             o = o.transpose(0, 2, 1).reshape(Bp, -1)[:B] if vary else np.broadcast_to(o, (B, o.size))
             o = o.reshape((B,) + tuple(shape))
-            results.append(o != 0 if kind == "b" else o)
+            results.append(np.ascontiguousarray(o != 0 if kind == "b" else o, dtype=dtype))
         return results
 
 
@@ -181,6 +182,9 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None
+    except Exception as exc:  # a generator bug must cost speed, not the run: the JAX loop takes over
+        _CACHE[key] = Unavailable(f"the loop could not be translated ({type(exc).__name__}: {exc})")
+        raise _CACHE[key] from None
     finally:
         jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
     _CACHE[key] = fn
@@ -207,7 +211,8 @@ def _build(one, tree, per_run, leaf_axes) -> Callable:
     path = found[1]
     scan = path[-1]
     flags = _flags_at(closed.jaxpr, [ax == 0 for ax in leaf_axes], path)
-    kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()))
+    kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()),
+                    [v.aval.dtype for v in scan.outvars])
     shapes = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in scan.outvars]
 
     def replace(ins):
