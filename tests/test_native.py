@@ -299,3 +299,31 @@ def test_a_generator_failure_falls_back_instead_of_failing_the_run(monkeypatch):
     monkeypatch.setattr(native, "scan_program", broken)
     with pytest.raises(native.Unavailable, match=r"could not be translated \(IndexError"):
         both(lambda c, k: c * 0.25, X)
+
+
+def test_tiles_shared_out_to_threads_give_the_same_runs(monkeypatch):
+    x = jnp.linspace(0.1, 0.9, 37 * 3).reshape(37, 3)  # 5 tiles of 8 lanes, the last one padded
+
+    def step(c, k):
+        return 0.9 * c + 0.01 * jnp.sin(c[::-1] * (k + 1.0))
+
+    monkeypatch.setenv("SOSMC_NATIVE_THREADS", "1")
+    one_thread, want = both(step, x)
+    monkeypatch.setenv("SOSMC_NATIVE_THREADS", "3")
+    assert native.threads() == 3
+    got, _ = both(step, x)
+    assert_close(got, one_thread, tol=0.0)
+    assert_close(got, want)
+
+
+def test_a_chunk_counts_its_compile_time_once(monkeypatch):
+    """The kernel's build is compile time of the chunk (the study's estimate subtracts it), counted once."""
+    import sosmc.sim.batch as batch
+    from sosmc.studies.montecarlo.cluster import timed_chunk
+    from sosmc.studies.montecarlo.spec import StudySpec
+
+    spec = StudySpec(scenario="lawnmower_25x15", runs=11, chunk_size=11, t_final=0.7).to_dict()
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    _, wall, compile_s = timed_chunk(spec, 0)
+    assert 0.0 < compile_s < wall

@@ -28,13 +28,37 @@ import numpy as np
 from .emit import ENTRY, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu
 
-__all__ = ["Unavailable", "enabled", "loop_function", "Unsupported", "BuildError", "compiler", "BUILD_EVENT"]
+__all__ = ["Unavailable", "enabled", "threads", "loop_function", "Unsupported", "BuildError", "compiler",
+           "BUILD_EVENT"]
 
-BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: tracing, generating and compiling a kernel
+BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: generating and compiling a kernel
 
 
 class Unavailable(Exception):
     """The compiled loop cannot serve this batch (the message says why); the JAX loop runs instead."""
+
+
+def threads() -> int:
+    """Threads a compiled loop shares its tiles out to: ``$SOSMC_NATIVE_THREADS``, else the cores this process
+    may use (a study's worker processes are started with 1: the workers already share the cores)."""
+    value = os.environ.get("SOSMC_NATIVE_THREADS", "").strip()
+    if value.isdigit() and int(value) >= 1:
+        return int(value)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_POOL: list = [None, 0]
+
+
+def _pool(n: int):
+    from concurrent.futures import ThreadPoolExecutor
+
+    if _POOL[1] != n:
+        _POOL[0], _POOL[1] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="sosmc-native"), n
+    return _POOL[0]
 
 
 def enabled() -> bool:
@@ -147,7 +171,13 @@ class Kernel:
             outs.append(np.empty((n_tiles, size, L) if vary else (size,), dtype=dtype))
         in_ptrs = (ctypes.c_void_p * max(1, len(bufs)))(*[b.ctypes.data for b in bufs])
         out_ptrs = (ctypes.c_void_p * max(1, len(outs)))(*[o.ctypes.data for o in outs])
-        self.fn(n_tiles, ctypes.cast(in_ptrs, ctypes.c_void_p), ctypes.cast(out_ptrs, ctypes.c_void_p))
+        ins, outs_p = ctypes.cast(in_ptrs, ctypes.c_void_p), ctypes.cast(out_ptrs, ctypes.c_void_p)
+        n = min(threads(), n_tiles)
+        if n <= 1:
+            self.fn(0, n_tiles, ins, outs_p)
+        else:  # ctypes lets go of the GIL during the call, so the threads run the tiles in parallel
+            cuts = np.linspace(0, n_tiles, n + 1).round().astype(int)
+            list(_pool(n).map(lambda i: self.fn(int(cuts[i]), int(cuts[i + 1]), ins, outs_p), range(n)))
         results = []
         for o, vary, kind, shape, dtype in zip(outs, p.out_vary, p.out_kinds, p.out_shapes, self.out_dtypes):
             o = o.transpose(0, 2, 1).reshape(Bp, -1)[:B] if vary else np.broadcast_to(o, (B, o.size))
@@ -176,7 +206,6 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
         if isinstance(hit, Unavailable):
             raise hit
         return hit
-    t0 = time.perf_counter()
     try:
         fn = _build(one, tree, per_run, leaf_axes)
     except (Unsupported, BuildError) as exc:
@@ -185,8 +214,6 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     except Exception as exc:  # a generator bug must cost speed, not the run: the JAX loop takes over
         _CACHE[key] = Unavailable(f"the loop could not be translated ({type(exc).__name__}: {exc})")
         raise _CACHE[key] from None
-    finally:
-        jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
     _CACHE[key] = fn
     return fn
 
@@ -211,8 +238,12 @@ def _build(one, tree, per_run, leaf_axes) -> Callable:
     path = found[1]
     scan = path[-1]
     flags = _flags_at(closed.jaxpr, [ax == 0 for ax in leaf_axes], path)
-    kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()),
-                    [v.aval.dtype for v in scan.outvars])
+    t0 = time.perf_counter()  # JAX reports its own tracing; this is the generator's and the compiler's time
+    try:
+        kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()),
+                        [v.aval.dtype for v in scan.outvars])
+    finally:
+        jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
     shapes = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in scan.outvars]
 
     def replace(ins):

@@ -861,8 +861,8 @@ ENTRY = "sosmc_kernel"
 
 
 def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
-    """The C of one ``scan`` equation (the closed loop): ``sosmc_kernel(n_tiles, in, out)`` runs it for
-    ``n_tiles`` tiles of ``lanes`` runs.
+    """The C of one ``scan`` equation (the closed loop): ``sosmc_kernel(first, end, in, out)`` runs it for
+    tiles ``first`` to ``end - 1`` of ``lanes`` runs each (tiles are independent: threads may share them out).
 
     ``in``: one buffer per scan operand, in the equation's order; a varying operand of s elements holds,
     per tile, s groups of ``lanes`` values (element-major, runs innermost), a uniform one its s values.
@@ -903,7 +903,7 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
         em.lines.append("}")
     body_c = "\n    ".join(em.lines)
     source = (PRELUDE.format(lanes=lanes, bd=", ".join(["x"] * lanes))
-              + f"\nvoid {ENTRY}(long long n_tiles, const void *const *in, void *const *out)\n{{\n"
-              + "  for (long long tile = 0; tile < n_tiles; ++tile) {\n    " + body_c + "\n  }\n}\n")
+              + f"\nvoid {ENTRY}(long long first, long long end, const void *const *in, void *const *out)\n{{\n"
+              + "  for (long long tile = first; tile < end; ++tile) {\n    " + body_c + "\n  }\n}\n")
     return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs], [o.shape for o in outs],
                    lanes, {"statements": len(em.lines)})

@@ -95,5 +95,5 @@ def build(source: str, entry: str):
         _LOADED[str(lib)] = ctypes.CDLL(str(lib))
     fn = getattr(_LOADED[str(lib)], entry)
     fn.restype = None
-    fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
+    fn.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
     return fn

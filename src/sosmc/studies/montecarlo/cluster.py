@@ -83,7 +83,8 @@ def quiet_dask():
 
 
 def local_cluster(n_workers: int):
-    """A Dask ``LocalCluster`` of ``n_workers`` single-threaded worker processes, listening on 127.0.0.1 only
+    """A Dask ``LocalCluster`` of ``n_workers`` single-threaded worker processes (the compiled loop on 1 thread
+    in each), listening on 127.0.0.1 only
     (scheduler, nannies, workers and their HTTP endpoints), without a dashboard.
 
     The scheduler's HTTP server (health and metrics routes) always starts: it gets a free loopback port
@@ -92,7 +93,8 @@ def local_cluster(n_workers: int):
 
     return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
                         dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL,
-                        scheduler_kwargs={"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"})
+                        scheduler_kwargs={"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"},
+                        env={"SOSMC_NATIVE_THREADS": "1"})  # the workers share the cores; the C loop, not again
 
 
 def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, scheduler: str | None = None,
