@@ -211,7 +211,7 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None
-    except Exception as exc:  # a generator bug must cost speed, not the run: the JAX loop takes over
+    except Exception as exc:  # noqa: BLE001 -- a generator bug must cost speed, not the run: JAX takes over
         _CACHE[key] = Unavailable(f"the loop could not be translated ({type(exc).__name__}: {exc})")
         raise _CACHE[key] from None
     _CACHE[key] = fn
