@@ -35,7 +35,7 @@ def montecarlo(
                                             "(needs pip install 'sosmc[dask]')"),
     workers: int = typer.Option(_R["workers"], "--workers", "-j", help="worker processes on this machine (one core "
                                 "each, loopback only; ignored with --scheduler; > 1 needs pip install "
-                                "'sosmc[dask]')"),
+                                "'sosmc[dask]'); without, a compiled loop uses every core"),
     resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
     chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
                                              help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
