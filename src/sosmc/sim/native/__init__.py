@@ -3,7 +3,7 @@
 :func:`sosmc.sim.batch.simulate_batch` runs B closed loops as ``vmap`` of
 :func:`sosmc.sim.loop.closed_loop`. This package takes the jaxpr of one run, finds its loop (the
 ``scan`` over the steps), translates the loop body into C (:mod:`.emit`: one SIMD lane per run,
-tiles of 4 or 8 runs), compiles it once for this CPU (:mod:`.build`) and runs everything else (the
+tiles of 4 or 8 runs), compiles it once for this CPU (:mod:`.toolchain`) and runs everything else (the
 reference table, the controller's preparation, the final metrics) in JAX as before: the compiled
 loop is called from inside the same jitted, vmapped function through ``jax.pure_callback`` on the
 host's NumPy buffers.
@@ -57,6 +57,8 @@ def _pool(n: int):
     from concurrent.futures import ThreadPoolExecutor
 
     if _POOL[1] != n:
+        if _POOL[0] is not None:
+            _POOL[0].shutdown(wait=False)
         _POOL[0], _POOL[1] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="sosmc-native"), n
     return _POOL[0]
 

@@ -142,7 +142,6 @@ BINARY_F = {"pow": "pow", "atan2": "atan2", "nextafter": "nextafter", "rem": "fm
 INFIX = {"add": "+", "add_any": "+", "sub": "-", "mul": "*", "div": "/", "and": "&", "or": "|", "xor": "^",
          "eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">=", "shift_left": "<<",
          "shift_right_arithmetic": ">>"}
-COMPARE = {"eq", "ne", "lt", "le", "gt", "ge"}
 FOLD = {  # integer and bool operations evaluated at generation time when their inputs are known
     "add": np.add, "sub": np.subtract, "mul": np.multiply, "and": np.bitwise_and, "or": np.bitwise_or,
     "eq": np.equal, "ne": np.not_equal, "lt": np.less, "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal,
@@ -173,10 +172,7 @@ class Emitter:
         if prim in INFIX:
             if prim in ("shift_left", "shift_right_arithmetic") and out_kind != "i":
                 raise Unsupported(prim)
-            e = f"({args[0]} {INFIX[prim]} {args[1]})"
-            if prim in COMPARE and not vary:
-                return e  # 0/1 in a long long
-            return e
+            return f"({args[0]} {INFIX[prim]} {args[1]})"  # a comparison: 0/1 shared, a -1/0 mask varying
         if prim == "neg":
             return f"(-{args[0]})"
         if prim == "not":
