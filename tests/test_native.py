@@ -327,3 +327,11 @@ def test_a_chunk_counts_its_compile_time_once(monkeypatch):
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     _, wall, compile_s = timed_chunk(spec, 0)
     assert 0.0 < compile_s < wall
+
+
+def test_chunked_batches_equal_one_chunk(lawnmower):
+    """Chunks of 4 (the last one padded) run the kernel built for the batch's per-run shapes."""
+    kw = dict(uncertainties=plants(11), t_final=1.0, kernel="native")
+    whole = scenario_batch(lawnmower, "smc", **kw)
+    chunked = scenario_batch(lawnmower, "smc", chunk_size=4, **kw)
+    assert_close((chunked.metrics, chunked.x_final), (whole.metrics, whole.x_final), tol=0.0)

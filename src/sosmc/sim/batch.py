@@ -274,9 +274,8 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     worth = B * int(n_steps) >= NATIVE_MIN_WORK and B >= NATIVE_MIN_RUNS  # else it does not repay the compiler
     if kernel == "native" or (kernel == "auto" and worth and not record and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
-        example = [(_take(inputs[k], 0, size, size) if k in batched else inputs[k]) for k in INPUTS]
-        try:
-            fn = native.loop_function(_one(*config), veh, example, axes)
+        try:  # the kernel depends on the per-run shapes only, which the whole batch shows as well as a chunk
+            fn = native.loop_function(_one(*config), veh, [inputs[k] for k in INPUTS], axes)
         except native.Unavailable as exc:
             if kernel == "native":
                 raise ConfigError(f"the compiled loop cannot run this batch: {exc}; use kernel='jax'") from None
