@@ -72,9 +72,16 @@ def prepare(veh: Vehicle, ctrl):
     """
     if not isinstance(ctrl, SMC):
         return ctrl.replace(smc=prepare(veh, ctrl.smc))
+    Minv, A, K = _factors(veh, ctrl.S1)
+    return ctrl.replace(A=A, K=K, Minv=Minv)
+
+
+@jax.jit
+def _factors(veh: Vehicle, S1):
+    """(M_r^-1, A, K) of :func:`prepare`, compiled as one program (op by op, a scenario took seconds to load)."""
     Minv = jnp.linalg.inv(veh.reduce_matrix(veh.M))
-    A = jnp.linalg.inv(ctrl.S1 @ Minv @ veh.B_r)
-    return ctrl.replace(A=A, K=A @ ctrl.S1 @ Minv, Minv=Minv)
+    A = jnp.linalg.inv(S1 @ Minv @ veh.B_r)
+    return Minv, A, A @ S1 @ Minv
 
 
 class SMCParts(NamedTuple):

@@ -175,6 +175,10 @@ class RandomBounds:
     table2_scale: float
 
 
+jax.tree_util.register_dataclass(RandomBounds, data_fields=["reference", "table2", "lo", "hi", "table2_scale"],
+                                 meta_fields=[])
+
+
 def draw_random(key, bounds: RandomBounds) -> Uncertainty:
     """One plant from the ``random`` set (jit- and vmap-able in ``key``)."""
     ref, t2 = bounds.reference, bounds.table2

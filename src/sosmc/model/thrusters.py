@@ -95,7 +95,10 @@ def _weighted_pinv(Tr, weight, active):
 def prepare_thrusters(thr: Thrusters) -> Thrusters:
     """Fill in the least-norm allocation matrix W^-1 T_r' (T_r W^-1 T_r')^-1 on the free DOFs (once, outside the loop)."""
     Tr = thr.T[list(thr.free), :]
-    return thr.replace(alloc=_weighted_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)))
+    return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)))
+
+
+_prepared_pinv = jax.jit(_weighted_pinv)  # one compiled program at load time, not a dispatch per operation
 
 
 def allocate(thr: Thrusters, tau_r):

@@ -26,9 +26,12 @@ _PARAM_LABELS = {
 
 def draws(spec: StudySpec, start: int, count: int) -> Uncertainty:
     """The plants of runs start .. start+count-1 (batched; run i from fold_in(PRNGKey(seed), i))."""
-    base = jax.random.PRNGKey(spec.seed)
-    bounds = spec.bounds()
-    idx = jnp.arange(start, start + count)
+    return _draw(jax.random.PRNGKey(spec.seed), spec.bounds(), jnp.arange(start, start + count))
+
+
+@jax.jit
+def _draw(base, bounds, idx):
+    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch)."""
     return jax.vmap(lambda i: draw_random(jax.random.fold_in(base, i), bounds))(idx)
 
 
