@@ -5,6 +5,7 @@ import pytest
 # The suite runs the JAX loop, the reference: batched runs compile no C (each configuration's kernel
 # would cost a compiler run). tests/test_native.py asks for the compiled loop and compares the two.
 os.environ.setdefault("SOSMC_NATIVE", "0")
+os.environ.setdefault("SOSMC_JAX_CACHE", "0")  # no compiled programs kept in ~/.cache by a test
 
 import sosmc  # noqa: E402
 

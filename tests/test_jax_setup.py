@@ -33,3 +33,49 @@ def test_wide_vectors_on_an_avx512_cpu(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "")
     _jax._add_xla_defaults(avx512=True)
     assert _jax.os.environ["XLA_FLAGS"].split()[-1] == f"--{_jax._VECTOR_WIDTH}=512"
+
+
+def _cache_in_a_fresh_process(env_changes: dict, code: str) -> str:
+    """The last line printed by ``code`` in a fresh interpreter (JAX's cache state is per process)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("SOSMC_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    env.update(env_changes)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return out.stdout.strip().splitlines()[-1]
+
+
+_PROBE = ("import jax, sosmc; from sosmc._jax import enable_compilation_cache as e; "
+          "print(e(), jax.config.jax_compilation_cache_dir)")
+
+
+def test_the_command_keeps_compiled_programs_where_asked_and_only_there(tmp_path):
+    """The sosmc command's persistent compilation cache: a path given, turned off, an unwritable place."""
+    where = tmp_path / "jax-cache"
+    assert _cache_in_a_fresh_process({"SOSMC_JAX_CACHE": str(where)}, _PROBE) == f"{where} {where}"
+    assert where.is_dir()
+    assert _cache_in_a_fresh_process({"SOSMC_JAX_CACHE": "0"}, _PROBE) == "None None"
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    assert _cache_in_a_fresh_process({"SOSMC_JAX_CACHE": str(blocked / "cache")}, _PROBE) == "None None"
+    theirs = tmp_path / "theirs"  # a cache the user set up for JAX itself is the one used
+    assert _cache_in_a_fresh_process({"JAX_COMPILATION_CACHE_DIR": str(theirs)}, _PROBE) == f"{theirs} {theirs}"
+    home = tmp_path / "xdg"
+    assert _cache_in_a_fresh_process({"XDG_CACHE_HOME": str(home)}, _PROBE).split()[0] == str(home / "sosmc" / "jax")
+
+
+def test_a_second_process_reads_the_compiled_program_back(tmp_path):
+    """An entry written by one process is found by the next (JAX's cache hit counter), with the same result."""
+    code = ("import jax, jax.numpy as jnp, sosmc; from sosmc._jax import enable_compilation_cache as e; e(); "
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
+            "from jax._src import monitoring; hits = []; "
+            "monitoring.register_event_listener(lambda name, **kw: hits.append(name)); "
+            "f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T); print(float(f(jnp.ones((3, 3))).sum()), "
+            "'/jax/compilation_cache/cache_hits' in hits)")
+    env = {"SOSMC_JAX_CACHE": str(tmp_path)}
+    first = _cache_in_a_fresh_process(env, code)
+    second = _cache_in_a_fresh_process(env, code)
+    assert first.split()[1] == "False" and second.split()[1] == "True"
+    assert first.split()[0] == second.split()[0]

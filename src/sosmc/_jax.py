@@ -60,4 +60,45 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-__all__ = ["jax", "jnp"]
+
+#: programs that took longer than this to compile are kept (a 500-run study: 5 programs, 13 s -> 9 s compiling)
+MIN_CACHED_COMPILE_S = 0.1
+
+
+def enable_compilation_cache() -> str | None:
+    """Keep XLA's compiled programs between processes (JAX's persistent compilation cache); the directory used.
+
+    The ``sosmc`` command calls this: a second ``sosmc run`` of a scenario then skips most of its compiling
+    (``sosmc run depth``: 9 s -> 6 s). Where: ``$SOSMC_JAX_CACHE`` if it is a path, else
+    ``$XDG_CACHE_HOME/sosmc/jax`` (``~/.cache/sosmc/jax``); ``SOSMC_JAX_CACHE=0`` turns it off, and a cache
+    the user configured for JAX (``JAX_COMPILATION_CACHE_DIR``) is kept. JAX keys every entry by the program,
+    the jax and jaxlib versions and the XLA flags, so a stale entry is never used. A directory that cannot be
+    written leaves the cache off; an entry that cannot be read is compiled again (JAX's warning silenced).
+    """
+    import warnings
+    from pathlib import Path
+
+    setting = os.environ.get("SOSMC_JAX_CACHE", "")
+    if setting == "0":
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    if setting:
+        path = Path(setting)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        path = (Path(xdg) if xdg else Path.home() / ".cache") / "sosmc" / "jax"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(path, os.W_OK | os.X_OK):
+        return None
+    warnings.filterwarnings("ignore", message="Error (reading|writing) persistent compilation cache")
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:  # JAX's default, 1 s, keeps too few
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_S)
+    return str(path)
+
+
+__all__ = ["jax", "jnp", "enable_compilation_cache"]

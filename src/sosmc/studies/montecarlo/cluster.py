@@ -94,7 +94,19 @@ def local_cluster(n_workers: int):
     return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
                         dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL,
                         scheduler_kwargs={"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"},
-                        env={"SOSMC_NATIVE_THREADS": "1"})  # the workers share the cores; the C loop, not again
+                        env=_worker_env())
+
+
+def _worker_env() -> dict:
+    """The local workers' environment: they share the cores, so the C loop runs on 1 thread in each; and
+    they keep compiled programs where this process does (the ``sosmc`` command's cache), if it does."""
+    import jax
+
+    env = {"SOSMC_NATIVE_THREADS": "1"}
+    if jax.config.jax_compilation_cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
+    return env
 
 
 def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, scheduler: str | None = None,
