@@ -1,8 +1,9 @@
 """What the SOSMC costate costs in the compiled batch loop: ``python benchmarks/costate_cost.py``.
 
 Each variant of the windowed SOSMC loop is built as generated C (``sosmc.sim.native``) in a fresh
-process and its kernel timed directly (ctypes, one thread, 256 runs x 1000 steps of
-``lawnmower_25x15``, the minimum of 15 calls: robust on a shared machine), next to SMC:
+process, which saves its C and one call's input buffers (256 runs x 1000 steps of ``lawnmower_25x15``).
+This process compiles them all and times the kernels directly (ctypes, one thread), 25 calls each,
+interleaved, so that a busy spell on a shared machine slows every variant alike; next to SMC:
 
 - ``smc``: the SMC loop;
 - ``sosmc_none``: SOSMC with P = 0 (the step on the Hamiltonian, no costate);
@@ -10,7 +11,7 @@ process and its kernel timed directly (ctypes, one thread, 256 runs x 1000 steps
 - ``costate_diagonal_Q``: the same with Q's diagonal only (the scenario's Q is diagonal);
 - ``still_water_nonsmooth``: (dF/dx)' P of F with D instead of D_mod (no tanh);
 - ``sosmc_windowed``: the package's loop, (dF/dx)' P by reverse-mode AD;
-- ``closed_form``: (dF/dx)' P in closed form (below; equal to AD to 2e-16, tested here first).
+- ``closed_form``: (dF/dx)' P in closed form (below; checked against AD first, 1.3e-15).
 
 Prints a Markdown table; nothing of this is shipped: the closed form is kept here as the experiment.
 """

@@ -70,8 +70,7 @@ def test_a_second_process_reads_the_compiled_program_back(tmp_path):
     """An entry written by one process is found by the next (JAX's cache hit counter), with the same result."""
     code = ("import jax, jax.numpy as jnp, sosmc; from sosmc._jax import enable_compilation_cache as e; e(); "
             "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
-            "from jax._src import monitoring; hits = []; "
-            "monitoring.register_event_listener(lambda name, **kw: hits.append(name)); "
+            "hits = []; jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name)); "
             "f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T); print(float(f(jnp.ones((3, 3))).sum()), "
             "'/jax/compilation_cache/cache_hits' in hits)")
     env = {"SOSMC_JAX_CACHE": str(tmp_path)}
