@@ -107,7 +107,7 @@ jax.tree_util.register_dataclass(
 
 def validate_vehicle(veh: Vehicle) -> None:
     """Check the properties the model and the controllers rely on; raise ConfigError naming the field."""
-    M, Mr = (np.asarray(a) for a in _mass_matrices(veh))
+    M, Mr, Br = (np.asarray(a) for a in _validated_matrices(veh))
     if not np.allclose(M, M.T, atol=1e-9 * np.abs(M).max()):
         raise ConfigError("mass matrix M = M_RB + M_A is not symmetric; check 'added_mass'")
     if np.any(np.linalg.eigvalsh(Mr) <= 0):
@@ -123,12 +123,11 @@ def validate_vehicle(veh: Vehicle) -> None:
     if veh.locked and np.any(np.asarray(veh.B)[list(veh.locked), :] != 0):
         names = ", ".join(DOF_NAMES[i] for i in veh.locked)
         raise ConfigError(f"'actuation.B' has non-zero rows for the locked DOF(s) {names}; zero them or unlock")
-    Br = np.asarray(veh.B)[list(veh.free), :]
     if abs(np.linalg.det(Br)) < 1e-12:
         raise ConfigError("'actuation.B' restricted to the free DOFs is singular; every free DOF needs an input")
 
 
 @jax.jit
-def _mass_matrices(veh: Vehicle):
-    """M and its free-DOF block, compiled as one program (op by op, loading a vehicle took a second)."""
-    return veh.M, veh.reduce_matrix(veh.M)
+def _validated_matrices(veh: Vehicle):
+    """M, its free-DOF block and B_r, compiled as one program (op by op, loading a vehicle took a second)."""
+    return veh.M, veh.reduce_matrix(veh.M), veh.B_r
