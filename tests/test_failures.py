@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import xarray as xr
 
 import sosmc
 from sosmc.errors import ConfigError
@@ -72,7 +73,15 @@ def test_ctrl_c_while_computing_ends_in_one_line_and_status_2(tmp_path):
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert lines == ["error: interrupted; outputs already written are complete, nothing was left "
                          "half-written"], err
-        assert sorted(q.name for q in tmp_path.iterdir()) == [], "no output and no temporary file"
+        # the signal may land after the output was renamed into place and before "wrote" was printed: then
+        # the file is the whole run; otherwise there is none, and never a temporary file
+        left = sorted(q.name for q in tmp_path.iterdir())
+        assert left in ([], ["X.nc"]), left
+        if left:
+            with xr.open_dataset(out) as ds:
+                complete = ds.sizes["time"] == 30001 and "metric_effort" in ds.attrs  # 300 s at 0.01 s
+            assert complete, "an output that is there is the whole run"
+            out.unlink()
     assert interrupted >= 2, "the runs ended before the signal; nothing was tested"
 
 
