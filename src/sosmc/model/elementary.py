@@ -3,7 +3,7 @@
 Why: XLA on the CPU evaluates ``jnp.sin``, ``jnp.cos`` and ``jnp.tanh`` in float64 as calls into
 a scalar library, one element at a time, so a batched closed loop that calls them cannot be
 vectorised across its runs (BENCHMARKS.md). These versions use only additions, multiplications,
-one division (tanh), rounding and selects, which XLA fuses and vectorises like any other
+one division (tanh, for either branch), rounding and selects, which XLA fuses and vectorises like any other
 elementwise arithmetic. They are accurate to the last bits: within 1 ulp of NumPy's values for
 sin and cos, 2 for tanh and 3 for tan (tested over wide ranges, tests/test_elementary.py), so
 results agree with the library functions to rounding.
@@ -15,7 +15,9 @@ results agree with the library functions to rounding.
   |x| < 2^20 pi/2 ~ 1.6e6 rad; the model's arguments (angles, w t for runs of hours) are far
   inside it.
 - tanh: x + x z P(z)/Q(z) (z = x^2, Cephes' rational form) for |x| < 0.625, else
-  1 - 2/(e^{2|x|} + 1) with exp by fdlibm's reduction e^y = 2^k e^r; +-1 beyond |x| = 22.
+  1 - 2/(e^{2|x|} + 1) with exp by fdlibm's reduction e^y = 2^k e^r and e^r as one quotient, so
+  that either branch is a single division (a vector division costs many multiplications);
+  +-1 beyond |x| = 22.
 - Derivatives are the analytic ones (``custom_jvp``: sin' = cos, cos' = -sin, tanh' = 1 - tanh^2),
   so automatic differentiation (the costate, DDP, gradients of a study) sees the same functions.
 """
@@ -130,29 +132,29 @@ def tan(x):
     return sin(x) / cos(x)
 
 
-def _exp_reduced(y):
-    """e^y for 0 <= y <= 44 (fdlibm's e^y = 2^k e^r, |r| <= ln2/2)."""
-    k = jnp.round(y * _INV_LN2)
-    hi = y - k * _LN2_HI  # exact for the small k here
-    lo = k * _LN2_LO
-    r = hi - lo
-    t = r * r
-    c = r - t * _horner(t, _E)
-    e_r = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
-    two_k = jax.lax.bitcast_convert_type((k.astype(jnp.int64) + 1023) << 52, jnp.float64)
-    return e_r * two_k
-
-
 @jax.custom_jvp
 def tanh(x):
-    """tanh(x) in float64, polynomial and rational (vectorises); within 2 ulp."""
+    """tanh(x) in float64, polynomial and rational with one division (vectorises); within 2 ulp.
+
+    |x| < 0.625: x + x z P(z)/Q(z). Else 1 - 2/(e^y + 1) with y = 2|x| = k ln2 + r (fdlibm's
+    reduction) and e^r = (2 + r + s)/(2 - r + s), s = r^2 R(r^2) (fdlibm's minimax), i.e.
+    1 - 2 D / (2^k N + D). Both branches are a quotient, so one division serves either.
+    """
     x = jnp.asarray(x, dtype=float)
     a = jnp.abs(x)
     z = x * x
-    small = x + x * z * (_horner(z, _TANH_P[::-1]) / (_horner(z, _TANH_Q[::-1] + (1.0,))))
-    e = _exp_reduced(2.0 * jnp.minimum(a, 22.0))
-    large = jnp.where(a >= 22.0, 1.0, 1.0 - 2.0 / (e + 1.0))
-    return jnp.where(a < 0.625, small, jnp.where(x < 0, -large, large))
+    y = 2.0 * jnp.minimum(a, 22.0)  # beyond 22, 1 - tanh < 2^-62: the quotient rounds 1 - q to 1
+    k = jnp.round(y * _INV_LN2)
+    r = (y - k * _LN2_HI) - k * _LN2_LO  # exact head for the small k here
+    t = r * r
+    s = t * _horner(t, _E)
+    two_k = jax.lax.bitcast_convert_type((k.astype(jnp.int64) + 1023) << 52, jnp.float64)
+    den_r = 2.0 - r + s
+    small = a < 0.625
+    q = (jnp.where(small, _horner(z, _TANH_P[::-1]), 2.0 * den_r)
+         / jnp.where(small, _horner(z, _TANH_Q[::-1] + (1.0,)), two_k * (2.0 + r + s) + den_r))
+    large = 1.0 - q
+    return jnp.where(small, x + x * z * q, jnp.where(x < 0, -large, large))
 
 
 @tanh.defjvp
