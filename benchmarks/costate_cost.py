@@ -149,11 +149,11 @@ def worker(variant: str, runs: int, steps: int, out: str) -> None:
     from sosmc.sim.batch import simulate_batch
 
     saved: dict = {}
-    init = N.Kernel.__init__
+    built = N.Kernel._variant
 
-    def capturing_init(self, program, out_dtypes):
-        init(self, program, out_dtypes)
-        fn, L = self.fn, program.lanes
+    def capturing_variant(self, zeros):
+        program, fn = built(self, zeros)
+        L = program.lanes
 
         def capture(first, end, ins, outs):
             n_tiles = end - first
@@ -165,9 +165,9 @@ def worker(variant: str, runs: int, steps: int, out: str) -> None:
                              for shape, vary in zip(program.out_shapes, program.out_vary)]
             saved["n_tiles"], saved["source"] = n_tiles, program.source
             fn(first, end, ins, outs)
-        self.fn = capture
+        return program, capture
 
-    N.Kernel.__init__ = capturing_init
+    N.Kernel._variant = capturing_variant
     scn = load_scenario("lawnmower_25x15")
     bounds = random_bounds()
     uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), bounds))(jax.numpy.arange(runs))

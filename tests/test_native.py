@@ -107,12 +107,22 @@ def test_nan_and_infinity_propagate_as_in_xla():
 
     def step(c, k):
         m = jnp.maximum(c, 0.2) + jnp.minimum(c[::-1], 0.6)
-        return jnp.where(jnp.isfinite(c), 0.5 * m, c) + 0.0 * jnp.minimum(c[1], 1.0)  # min(NaN, 1) is NaN
+        return jnp.where(jnp.isfinite(c), 0.5 * m, c) + 1e-3 * jnp.minimum(c[1], 1.0)  # min(NaN, 1) is NaN
 
     got, want = both(step, start)
     want_ = np.asarray(want)
     assert np.isnan(want_[2]).all() and np.isinf(want_[4, 0]) and np.isfinite(want_[[0, 1, 3]]).all()
     assert_close(got, want)
+
+
+def test_a_known_zero_times_nan_is_zero_and_the_run_stays_not_finite():
+    """The one departure from XLA (emit.fold_zero): a product with a zero known when the code is generated
+    is not computed, so NaN x 0 is 0 there; the run's own NaN stays."""
+    start = X.at[2, 1].set(jnp.nan)
+    got, want = both(lambda c, k: 0.5 * c + 0.0 * jnp.minimum(c[1], 1.0), start)
+    got, want = np.asarray(got), np.asarray(want)
+    assert np.isnan(want[2]).all() and np.isnan(got[2]).tolist() == [False, True, False]
+    np.testing.assert_array_equal(np.delete(got, 2, axis=0), np.delete(want, 2, axis=0))
 
 
 def test_integers_bools_and_bit_patterns():
@@ -145,6 +155,26 @@ def test_the_package_elementary_functions_over_wide_ranges():
 def test_any_number_of_runs_fills_the_last_tile(runs):
     x = jnp.linspace(0.1, 0.9, runs * 3).reshape(runs, 3)
     assert_close(*both(lambda c, k: 0.9 * c + 0.01 * jnp.cos(c[::-1]), x))
+
+
+def test_the_kernel_follows_the_zeros_of_a_shared_matrix_when_they_move():
+    """Specialised on a shared matrix's exact zeros (no products with them), the kernel given the same shapes
+    with zeros elsewhere builds the variant for those: every call equals the JAX loop. A NaN times such a
+    zero is 0, not NaN (emit.fold_zero), but a run whose state is not finite stays so."""
+    diagonal = jnp.diag(jnp.array([0.5, -0.6, 0.7]))
+    coupled = diagonal.at[0, 2].set(0.3)
+
+    def one(veh, c0, A):
+        c, _ = jax.lax.scan(lambda c, k: (0.9 * c + 0.05 * (A @ jnp.cos(c)), None), c0, jnp.arange(30))
+        return c
+
+    fn = native.loop_function(one, None, [X, diagonal], (0, None))
+    for A in (diagonal, coupled, diagonal):
+        assert_close(fn(None, X, A), jax.vmap(lambda c: one(None, c, A))(X))
+    got = np.asarray(fn(None, X.at[1, 2].set(jnp.nan), diagonal))
+    assert np.isnan(got[1, 2]) and np.isfinite(np.delete(got, 1, axis=0)).all()
+    built = [p.stats["statements"] for p, _ in fn.kernel._variants.values()]
+    assert len(built) == 2 and built[0] < built[1], built  # the diagonal's variant computes fewer products
 
 
 def test_a_loop_it_cannot_translate_is_refused_with_the_reason():

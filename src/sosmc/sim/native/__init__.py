@@ -19,13 +19,14 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import threading
 import time
 from typing import Callable
 
 import jax
 import numpy as np
 
-from .emit import ENTRY, Program, Unsupported, scan_program, vary_of
+from .emit import ENTRY, SMALL, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu
 
 __all__ = ["Unavailable", "enabled", "threads", "loop_function", "Unsupported", "BuildError", "compiler",
@@ -135,17 +136,52 @@ def _interpret(jaxpr, consts, args, path, replace):
     return [read(v) for v in jaxpr.outvars]
 
 
+def _sources(jaxpr, path, names=None) -> list:
+    """For each operand of the equation at the end of ``path``: the index of the input of ``jaxpr`` it is
+    (passed on unchanged through the ``jit`` calls on the path), else None (computed before the loop)."""
+    names = dict((v, i) for i, v in enumerate(jaxpr.invars)) if names is None else names
+    lit = lambda v: type(v).__name__ == "Literal"
+    eqn = path[0]
+    ins = [None if lit(v) else names.get(v) for v in eqn.invars]
+    if len(path) == 1:
+        return ins
+    sub = _subjaxpr(eqn).jaxpr
+    return _sources(sub, path[1:], {v: i for v, i in zip(sub.invars, ins) if i is not None})
+
+
 # --------------------------------------------------------------------------- the host side
 class Kernel:
-    """A compiled loop and the buffer layout it expects (:func:`sosmc.sim.native.emit.scan_program`)."""
+    """A compiled loop and the buffer layout it expects (:func:`sosmc.sim.native.emit.scan_program`),
+    specialised on the exact zeros of the shared matrices it is given (a vehicle's M_A and D, the gains).
 
-    def __init__(self, program: Program, out_dtypes):
-        self.program = program
-        self.out_dtypes = list(out_dtypes)
-        self.fn = build(program.source, ENTRY)
+    ``generate(zeros)`` makes the program for ``zeros`` ({operand: mask of its zero entries}); ``special``
+    names the operands that may be specialised (small shared float operands passed in unchanged) and
+    ``zeros`` the masks expected. Every call reads the zeros of the operands it is given and runs the
+    variant made for exactly those, building it first where it is new: a kernel never computes with zeros
+    that are not there.
+    """
+
+    def __init__(self, generate: Callable, out_dtypes, special=(), zeros=None):
+        self.generate, self.out_dtypes, self.special = generate, list(out_dtypes), tuple(special)
+        self._variants: dict = {}
+        self._lock = threading.Lock()
+        self.program, self.fn = self._variant(dict(zeros or {}))
+
+    def _variant(self, zeros: dict):
+        key = tuple((j, np.packbits(zeros[j]).tobytes()) for j in self.special if j in zeros)
+        with self._lock:
+            if key not in self._variants:
+                t0 = time.perf_counter()  # JAX reports its own tracing; this is the generator's and the compiler's
+                try:
+                    program = self.generate(zeros)
+                    self._variants[key] = (program, build(program.source, ENTRY))
+                finally:
+                    jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
+            return self._variants[key]
 
     def __call__(self, *arrays):
-        p, L = self.program, self.program.lanes
+        p, fn = self._variant({j: np.asarray(arrays[j]).reshape(-1) == 0.0 for j in self.special})
+        L = p.lanes
         B = max([int(np.shape(a)[0]) for a in arrays] + [1])
         n_tiles = math.ceil(B / L)
         Bp = n_tiles * L
@@ -176,10 +212,10 @@ class Kernel:
         ins, outs_p = ctypes.cast(in_ptrs, ctypes.c_void_p), ctypes.cast(out_ptrs, ctypes.c_void_p)
         n = min(threads(), n_tiles)
         if n <= 1:
-            self.fn(0, n_tiles, ins, outs_p)
+            fn(0, n_tiles, ins, outs_p)
         else:  # ctypes lets go of the GIL during the call, so the threads run the tiles in parallel
             cuts = np.linspace(0, n_tiles, n + 1).round().astype(int)
-            list(_pool(n).map(lambda i: self.fn(int(cuts[i]), int(cuts[i + 1]), ins, outs_p), range(n)))
+            list(_pool(n).map(lambda i: fn(int(cuts[i]), int(cuts[i + 1]), ins, outs_p), range(n)))
         results = []
         for o, vary, kind, shape, dtype in zip(outs, p.out_vary, p.out_kinds, p.out_shapes, self.out_dtypes):
             o = o.transpose(0, 2, 1).reshape(Bp, -1)[:B] if vary else np.broadcast_to(o, (B, o.size))
@@ -209,7 +245,7 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
             raise hit
         return hit
     try:
-        fn = _build(one, tree, per_run, leaf_axes)
+        fn = _build(one, tree, per_run, leaf_axes, leaves)
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None
@@ -227,7 +263,7 @@ def _leaf_axes(veh, args, axes) -> list:
     return out
 
 
-def _build(one, tree, per_run, leaf_axes) -> Callable:
+def _build(one, tree, per_run, leaf_axes, leaves) -> Callable:
     def flat_one(*flat):
         veh, *rest = jax.tree_util.tree_unflatten(tree, flat)
         return one(veh, *rest)
@@ -240,12 +276,19 @@ def _build(one, tree, per_run, leaf_axes) -> Callable:
     path = found[1]
     scan = path[-1]
     flags = _flags_at(closed.jaxpr, [ax == 0 for ax in leaf_axes], path)
-    t0 = time.perf_counter()  # JAX reports its own tracing; this is the generator's and the compiler's time
-    try:
-        kernel = Kernel(scan_program(scan.params, [v.aval for v in scan.invars], flags, lanes_for_cpu()),
-                        [v.aval.dtype for v in scan.outvars])
-    finally:
-        jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
+    avals, lanes = [v.aval for v in scan.invars], lanes_for_cpu()
+    special, zeros = [], {}
+    for j, (src, a, fl) in enumerate(zip(_sources(closed.jaxpr, path), avals, flags)):
+        if src is None or fl or a.dtype != np.float64 or not 0 < a.size <= SMALL:
+            continue
+        special.append(j)
+        if not isinstance(leaves[src], jax.core.Tracer):  # the zeros the first call will see
+            zeros[j] = np.asarray(leaves[src]).reshape(-1) == 0.0
+
+    def generate(zeros: dict) -> Program:
+        return scan_program(scan.params, avals, flags, lanes, zeros=[zeros.get(j) for j in range(len(avals))])
+
+    kernel = Kernel(generate, [v.aval.dtype for v in scan.outvars], special, zeros)
     shapes = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in scan.outvars]
 
     def replace(ins):

@@ -9,8 +9,9 @@ the step index, the tabulated reference, the vehicle) are plain scalars. Reshape
 transposes and broadcasts emit no code: they only rearrange the element lists. Inner scans (the RK4
 stages), ``jit`` and ``custom_jvp`` calls are inlined, ``cond`` evaluates its branches and selects.
 
-The floating-point operations are the jaxpr's own, one for one and in its order; sums over an axis
-(``reduce_sum``, ``dot_general``) add left to right. The result agrees with XLA's to rounding
+The floating-point operations are the jaxpr's own, one for one and in its order, less those with a
+zero known when the code is written (:func:`fold_zero`); sums over an axis (``reduce_sum``,
+``dot_general``) add left to right. The result agrees with XLA's to rounding
 (tests/test_native.py). A primitive this module does not know raises :class:`Unsupported`, and the
 caller keeps the JAX loop.
 """
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+SMALL = 256  # operands of at most this many elements are read into variables once per tile
 LIMIT = 4096  # the most elements an array may have to be scalarised (the tabulated reference is read, not copied)
 
 
@@ -109,14 +111,15 @@ def const_val(value) -> Val:
     k = kind_of(a)
     if a.size > LIMIT:
         raise Unsupported(f"a constant of {a.size} elements")
-    el = np.array([literal(v, k) for v in a.ravel()], dtype=object).reshape(a.shape)
+    el = np.array([ZERO[False] if k == "f" and v == 0.0 and not np.signbit(v) else literal(v, k) for v in a.ravel()],
+                  dtype=object).reshape(a.shape)
     return Val(tuple(a.shape), k, False, el, known=a.copy())
 
 
 def widen(expr: str, kind: str) -> str:
     """A uniform expression as a varying one (bools become lane masks -1/0)."""
     if kind == "f":
-        return f"BD({expr})"
+        return ZERO[True] if isinstance(expr, Zero) else f"BD({expr})"
     return f"BI(-({expr}))" if kind == "b" else f"BI({expr})"
 
 
@@ -129,6 +132,37 @@ def as_vary(v: Val, vary: bool) -> np.ndarray:
             out[idx] = widen(el[idx], v.kind)
         return out
     return el
+
+
+class Zero(str):
+    """An element known to be exactly +0 when the code is generated: a literal or constant zero of the
+    jaxpr, or an entry of a shared operand the kernel is specialised on (:func:`scan_program`). The
+    operations of :func:`fold_zero` on it emit no code."""
+
+
+ZERO = {False: Zero("0.0"), True: Zero("BD(0.0)")}  # uniform and varying
+
+
+def fold_zero(p: str, a: str, b: str | None, vary: bool) -> str | None:
+    """The float operation ``p`` on elements a, b where one is a :class:`Zero`, without code; else None.
+
+    x * 0 -> 0, x + 0 -> x, x - 0 -> x, 0 - x -> -x, -0 -> 0: IEEE arithmetic for every finite x, up to
+    the sign of a zero result. A NaN or infinite x times such a zero is 0 here, where XLA gives NaN; a run
+    whose state is not finite has diverged, and its state still says so. Folding cascades: a product
+    with a zero is a zero for the next operation, so whole expressions that only feed zero products go.
+    """
+    za, zb = isinstance(a, Zero), isinstance(b, Zero)
+    if p == "mul" and (za or zb):
+        return ZERO[vary]
+    if p in ("add", "add_any") and (za or zb):
+        return b if za else a
+    if p == "sub" and zb:
+        return a
+    if p == "sub" and za:
+        return f"(-{b})"
+    if p == "neg" and za:
+        return ZERO[vary]
+    return None
 
 
 # --------------------------------------------------------------------------- elementwise operations
@@ -388,9 +422,14 @@ class Translator:
         vary = any(v.vary for v in ins)
         els = [np.broadcast_to(as_vary(v, vary), shape) for v in ins]
         out = np.empty(shape, dtype=object)
+        foldable = p in ("mul", "add", "add_any", "sub", "neg")
         for idx in np.ndindex(*shape):
-            expr = self.em.scalar_op(p, [el[idx] for el in els], kinds, vary, out_kind, params)
-            out[idx] = self.em.tmp(out_kind, vary, expr)
+            args = [el[idx] for el in els]
+            folded = fold_zero(p, args[0], args[1] if len(args) > 1 else None, vary) if foldable else None
+            if folded is not None:
+                out[idx] = folded
+                continue
+            out[idx] = self.em.tmp(out_kind, vary, self.em.scalar_op(p, args, kinds, vary, out_kind, params))
         return Val(shape, out_kind, vary, out)
 
     def select_n(self, ins: list[Val], aval) -> Val:
@@ -427,7 +466,9 @@ class Translator:
                 raise Unsupported("a reduction over an empty axis")
             acc = g[0]
             for x in g[1:]:
-                acc = self.em.tmp(v.kind, v.vary, self.em.scalar_op(op, [acc, x], [v.kind] * 2, v.vary, v.kind, {}))
+                folded = fold_zero(op, acc, x, v.vary) if op == "add" else None
+                acc = folded if folded is not None else self.em.tmp(
+                    v.kind, v.vary, self.em.scalar_op(op, [acc, x], [v.kind] * 2, v.vary, v.kind, {}))
             out[idx] = acc
         return Val(shape, v.kind, v.vary, out)
 
@@ -705,8 +746,12 @@ class Translator:
             if nk == 0:
                 out[b, i, j] = widen(literal(0, kind), kind) if vary else literal(0, kind)
                 continue
-            acc = self.em.tmp(kind, vary, f"({Lt[b, i, 0]} * {Rt[b, j, 0]})")
-            for k in range(1, nk):
+            terms = [k for k in range(nk) if not (isinstance(Lt[b, i, k], Zero) or isinstance(Rt[b, j, k], Zero))]
+            if not terms:  # every product has a known zero factor
+                out[b, i, j] = ZERO[vary]
+                continue
+            acc = self.em.tmp(kind, vary, f"({Lt[b, i, terms[0]]} * {Rt[b, j, terms[0]]})")
+            for k in terms[1:]:
                 acc = self.em.tmp(kind, vary, f"({acc} + {Lt[b, i, k]} * {Rt[b, j, k]})")
             out[b, i, j] = acc
         return Val(tuple(avals[0].shape), kind, vary, out.reshape(avals[0].shape))
@@ -856,7 +901,7 @@ LANEWISE2(pow) LANEWISE2(atan2) LANEWISE2(nextafter) LANEWISE2(fmod)
 ENTRY = "sosmc_kernel"
 
 
-def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
+def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Program:
     """The C of one ``scan`` equation (the closed loop): ``sosmc_kernel(first, end, in, out)`` runs it for
     tiles ``first`` to ``end - 1`` of ``lanes`` runs each (tiles are independent: threads may share them out).
 
@@ -864,6 +909,11 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
     per tile, s groups of ``lanes`` values (element-major, runs innermost), a uniform one its s values.
     Floats are doubles, ints and bools 64-bit ints (a varying bool is a lane mask, -1 true). ``out``: the
     final carry, laid out alike. The scan may have no per-step outputs.
+
+    ``zeros``: per operand, None or a boolean mask of the entries of a small shared float operand that
+    are exactly zero (a vehicle's or a controller's matrices); the kernel is specialised on them (no
+    products with them are computed, :func:`fold_zero`) and serves only operands with zeros exactly
+    there (:class:`sosmc.sim.native.Kernel` checks at every call).
     """
     nk = params["num_carry"]
     body = params["jaxpr"]
@@ -880,8 +930,10 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8) -> Program:
         tile = f" + tile * {size}LL * LANES" if fl else ""
         em.lines.append(f"const {base} *p{j} = (const {base} *)in[{j}]{tile};")
         v = Val(shape, k, fl, mem=f"p{j}")
-        if size <= 256:  # small operands are read once per tile
-            el = np.array([em.tmp(k, fl, v.load(str(i))) for i in range(size)], dtype=object).reshape(shape)
+        if size <= SMALL:  # small operands are read once per tile
+            zero = zeros[j] if zeros is not None and zeros[j] is not None else np.zeros(size, bool)
+            el = np.array([ZERO[False] if z else em.tmp(k, fl, v.load(str(i))) for i, z in enumerate(np.ravel(zero))],
+                          dtype=object).reshape(shape)
             v = Val(shape, k, fl, el)
         ins.append(v)
     outs = tr.scan(ins, params, force_loop=True)
