@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=25)
     a = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from sosmc.sim.native.toolchain import FLAGS, compiler
+    from costate_cost import load_kernel  # this checkout's, beside this script
 
     trees = dict(c.split("=", 1) for c in a.checkouts)
     runs, steps = 256, 1000
@@ -49,16 +49,7 @@ def main() -> None:
                 subprocess.run([sys.executable, str(root / "benchmarks" / "costate_cost.py"), "--worker", v, str(runs),
                                 str(steps), str(dump)], check=True, env=env, capture_output=True, text=True)
                 saved = pickle.loads(dump.read_bytes())
-                src, lib = Path(tmp) / f"{name}_{v}.c", Path(tmp) / f"{name}_{v}.so"
-                src.write_text(saved["source"])
-                subprocess.run([compiler(), *FLAGS, str(src), "-o", str(lib), "-lm"], check=True)
-                fn = ctypes.CDLL(str(lib)).sosmc_kernel
-                fn.restype, fn.argtypes = None, [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
-                ins = [ctypes.create_string_buffer(b, len(b)) for b in saved["ins"]]
-                outs = [ctypes.create_string_buffer(n) for n in saved["outs"]]
-                ip = (ctypes.c_void_p * len(ins))(*[ctypes.addressof(b) for b in ins])
-                op = (ctypes.c_void_p * len(outs))(*[ctypes.addressof(b) for b in outs])
-                kernels[f"{name} {v}"] = dict(call=(fn, saved["n_tiles"], ip, op, ins, outs),
+                kernels[f"{name} {v}"] = dict(call=load_kernel(saved, Path(tmp) / f"{name}_{v}"),
                                               statements=saved["source"].count(";"),
                                               divisions=saved["source"].count(" / "), effort_sum=saved["effort_sum"])
                 print(f"  built {name} {v}", flush=True)

@@ -180,6 +180,25 @@ def worker(variant: str, runs: int, steps: int, out: str) -> None:
     Path(out).write_bytes(pickle.dumps(saved))
 
 
+def load_kernel(saved: dict, stem: Path) -> tuple:
+    """Compile a saved kernel's C (``stem``.c, .so) with the package's flags and bind it to copies of its saved
+    buffers: ``(fn, n_tiles, in_pointers, out_pointers, ins, outs)``; call ``fn(0, n_tiles, in, out)``."""
+    import ctypes
+
+    from sosmc.sim.native.toolchain import FLAGS, compiler
+
+    src, lib = stem.with_suffix(".c"), stem.with_suffix(".so")
+    src.write_text(saved["source"])
+    subprocess.run([compiler(), *FLAGS, str(src), "-o", str(lib), "-lm"], check=True)
+    fn = ctypes.CDLL(str(lib)).sosmc_kernel
+    fn.restype, fn.argtypes = None, [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
+    ins = [ctypes.create_string_buffer(b, len(b)) for b in saved["ins"]]
+    outs = [ctypes.create_string_buffer(n) for n in saved["outs"]]
+    ip = (ctypes.c_void_p * len(ins))(*[ctypes.addressof(b) for b in ins])
+    op = (ctypes.c_void_p * len(outs))(*[ctypes.addressof(b) for b in outs])
+    return fn, saved["n_tiles"], ip, op, ins, outs
+
+
 def main() -> None:
     if sys.argv[1:2] == ["--worker"]:
         worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
@@ -187,8 +206,6 @@ def main() -> None:
     import ctypes
     import os
     import tempfile
-
-    from sosmc.sim.native.toolchain import FLAGS, compiler
 
     runs, steps, rounds = 256, 1000, 25
     print(f"closed form against AD: worst relative difference {_check_closed_form():.1e}", flush=True)
@@ -200,16 +217,7 @@ def main() -> None:
             subprocess.run([sys.executable, __file__, "--worker", v, str(runs), str(steps), str(dump)], check=True,
                            env=env, capture_output=True, text=True)
             saved = pickle.loads(dump.read_bytes())
-            src, lib = Path(tmp) / f"{v}.c", Path(tmp) / f"{v}.so"
-            src.write_text(saved["source"])
-            subprocess.run([compiler(), *FLAGS, str(src), "-o", str(lib), "-lm"], check=True)
-            fn = ctypes.CDLL(str(lib)).sosmc_kernel
-            fn.restype, fn.argtypes = None, [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
-            ins = [ctypes.create_string_buffer(b, len(b)) for b in saved["ins"]]
-            outs = [ctypes.create_string_buffer(n) for n in saved["outs"]]
-            ip = (ctypes.c_void_p * len(ins))(*[ctypes.addressof(b) for b in ins])
-            op = (ctypes.c_void_p * len(outs))(*[ctypes.addressof(b) for b in outs])
-            kernels[v] = (fn, saved["n_tiles"], ip, op, ins, outs, saved["effort_sum"], saved["source"].count(";"))
+            kernels[v] = (*load_kernel(saved, Path(tmp) / v), saved["effort_sum"], saved["source"].count(";"))
             print(f"  built {v}", flush=True)
         times: dict = {v: [] for v in VARIANTS}
         for _ in range(rounds):  # interleaved: a busy spell on the shared machine slows every variant alike
