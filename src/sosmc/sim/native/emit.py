@@ -932,7 +932,7 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
         v = Val(shape, k, fl, mem=f"p{j}")
         if size <= SMALL:  # small operands are read once per tile
             zero = zeros[j] if zeros is not None and zeros[j] is not None else np.zeros(size, bool)
-            el = np.array([ZERO[False] if z else em.tmp(k, fl, v.load(str(i))) for i, z in enumerate(np.ravel(zero))],
+            el = np.array([ZERO[fl] if z else em.tmp(k, fl, v.load(str(i))) for i, z in enumerate(np.ravel(zero))],
                           dtype=object).reshape(shape)
             v = Val(shape, k, fl, el)
         ins.append(v)
