@@ -165,7 +165,7 @@ class Kernel:
         self.generate, self.out_dtypes, self.special = generate, list(out_dtypes), tuple(special)
         self._variants: dict = {}
         self._lock = threading.Lock()
-        self.program, self.fn = self._variant(dict(zeros or {}))
+        self._variant(dict(zeros or {}))  # built while tracing, so that a failed build still falls back to JAX
 
     def _variant(self, zeros: dict):
         key = tuple((j, np.packbits(zeros[j]).tobytes()) for j in self.special if j in zeros)
