@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from ..._jax import jnp
+from ..._jax import jit_unoptimised, jnp
 from ...io.scenarios import load_scenario
 from ...model.plant import Uncertainty, draw_random
 from ...sim.metrics import METRICS
@@ -29,9 +29,10 @@ def draws(spec: StudySpec, start: int, count: int) -> Uncertainty:
     return _draw(jax.random.PRNGKey(spec.seed), spec.bounds(), jnp.arange(start, start + count))
 
 
-@jax.jit
+@jit_unoptimised
 def _draw(base, bounds, idx):
-    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch)."""
+    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch); XLA's
+    optimisation would take four times longer than the draws of a 10 000-run study."""
     return jax.vmap(lambda i: draw_random(jax.random.fold_in(base, i), bounds))(idx)
 
 
