@@ -365,3 +365,32 @@ def test_chunked_batches_equal_one_chunk(lawnmower):
     whole = scenario_batch(lawnmower, "smc", **kw)
     chunked = scenario_batch(lawnmower, "smc", chunk_size=4, **kw)
     assert_close((chunked.metrics, chunked.x_final), (whole.metrics, whole.x_final), tol=0.0)
+
+
+def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_beside_xla(lawnmower, monkeypatch):
+    """The C compiler runs while XLA compiles the rest of the batch; when it refuses the kernel, ``auto`` runs the
+    batch in JAX (and that configuration from then on) and ``native`` names the compiler's message."""
+    import sosmc.sim.batch as batch
+
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    monkeypatch.setattr(native, "_CACHE", {})
+    calls = []
+
+    def refused(source, entry):
+        calls.append(entry)
+        raise native.BuildError("cc failed on the generated kernel: error: something it did not like")
+
+    monkeypatch.setattr(native, "build", refused)
+    kw = dict(uncertainties=plants(4), t_final=0.3)
+    want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
+    got = scenario_batch(lawnmower, "smc", kernel="auto", **kw)
+    assert_close(got.metrics, want.metrics, tol=0.0)  # the JAX loop itself
+    assert calls == [native.ENTRY]
+    again = scenario_batch(lawnmower, "smc", kernel="auto", **kw)  # known to fail: no second build
+    assert_close(again.metrics, want.metrics, tol=0.0)
+    assert calls == [native.ENTRY]
+    monkeypatch.setattr(native, "_CACHE", {})
+    with pytest.raises(ConfigError, match=r"cc failed on the generated kernel: error: something.*kernel='jax'"):
+        scenario_batch(lawnmower, "smc", kernel="native", **kw)
