@@ -394,3 +394,23 @@ def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_beside_xla(lawn
     monkeypatch.setattr(native, "_CACHE", {})
     with pytest.raises(ConfigError, match=r"cc failed on the generated kernel: error: something.*kernel='jax'"):
         scenario_batch(lawnmower, "smc", kernel="native", **kw)
+
+
+def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower, monkeypatch):
+    """``prepare=True`` traces the loop and starts its build, returning nothing; the run that follows uses that
+    kernel (no second build) and gives what the JAX loop gives."""
+    monkeypatch.setattr(native, "_CACHE", {})
+    built, real = [], native.build
+
+    def counting(source, entry):
+        built.append(entry)
+        return real(source, entry)
+
+    monkeypatch.setattr(native, "build", counting)
+    kw = dict(uncertainties=plants(4), t_final=0.3)
+    assert scenario_batch(lawnmower, "sosmc", kernel="native", prepare=True, **kw) is None
+    assert built == [native.ENTRY]
+    got = scenario_batch(lawnmower, "sosmc", kernel="native", **kw)
+    assert built == [native.ENTRY]
+    want = scenario_batch(lawnmower, "sosmc", kernel="jax", **kw)
+    assert_close((got.metrics, got.x_final), (want.metrics, want.x_final))

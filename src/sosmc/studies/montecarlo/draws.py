@@ -151,11 +151,13 @@ def run_chunk(spec_dict: dict, chunk: int):
         rows[col] = np.asarray(getattr(unc, field)).reshape(spec.chunk_size, -1)[: hi - lo, j]
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
     veh = scn.vehicle
+    ctrls = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
+    common = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
+                  numerics=spec.numerics)
+    for kind in spec.controllers:  # every loop traced first: its C compiler then runs while XLA compiles the rest
+        simulate_batch(veh, unc, scn.reference, ctrls[kind], scn.initial_state(), prepare=True, **common)
     for kind in spec.controllers:
-        ctrl = scn.controller(kind, spec.costate)
-        res = simulate_batch(veh, unc, scn.reference, ctrl, scn.initial_state(), dt=dt, n_steps=n_steps,
-                             batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
-                             numerics=spec.numerics)
+        res = simulate_batch(veh, unc, scn.reference, ctrls[kind], scn.initial_state(), **common)
         for key in METRICS:
             rows[f"{kind}_{key}"] = np.asarray(res.metrics[key])[: hi - lo]
         eff = np.asarray(res.metrics["effort_input"])[: hi - lo]
