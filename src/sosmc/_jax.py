@@ -104,7 +104,7 @@ def enable_compilation_cache() -> str | None:
 def jit_unoptimised(fun):
     """``jax.jit(fun)`` compiled without LLVM's optimisation (XLA's backend level 0), for a program that runs
     a few times and costs more to optimise than to run: a study's draws compile in 0.4 s instead of 1.8 s
-    and run in 7 ms instead of 2 ms per chunk (BENCHMARKS.md). Use it only where the result does not depend
+    and run in 9 ms instead of 2 ms per chunk (BENCHMARKS.md). Use it only where the result does not depend
     on the level (integer and exactly rounded operations: tests/test_montecarlo.py compares the draws)."""
     import inspect
 
