@@ -237,9 +237,10 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     at most 4096); every chunk has the same shape, so one compilation serves them all.
     ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
     ``failed`` and stop only themselves. ``numerics``: ``exact`` or ``authors`` (see
-    :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: only trace the loop and start compiling its C kernel in
-    the background, and return None; a later call with the same configuration finds it (so that the
-    builds of several configurations overlap, as a study's controllers do).
+    :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: return None after tracing the loop and starting to compile
+    its C kernel in the background (where the compiled loop is to run); a later call with the same
+    configuration finds it, so that the builds of several configurations overlap, as a study's
+    controllers' do.
     """
     from .loop import numerics_of
 

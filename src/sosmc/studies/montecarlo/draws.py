@@ -33,8 +33,8 @@ def draws(spec: StudySpec, start: int, count: int, bounds=None) -> Uncertainty:
 
 @jit_unoptimised
 def _draw(base, bounds, idx):
-    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch); XLA's
-    optimisation would take four times longer than the draws of a 10 000-run study."""
+    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch), compiled
+    without XLA's optimisation: 0.4 s instead of 1.8 s, for draws that then take 9 ms a chunk instead of 2."""
     return jax.vmap(lambda i: draw_random(jax.random.fold_in(base, i), bounds))(idx)
 
 
