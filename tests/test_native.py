@@ -367,9 +367,9 @@ def test_chunked_batches_equal_one_chunk(lawnmower):
     assert_close((chunked.metrics, chunked.x_final), (whole.metrics, whole.x_final), tol=0.0)
 
 
-def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_beside_xla(lawnmower, monkeypatch):
-    """The C compiler runs while XLA compiles the rest of the batch; when it refuses the kernel, ``auto`` runs the
-    batch in JAX (and that configuration from then on) and ``native`` names the compiler's message."""
+def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_in_the_background(lawnmower, monkeypatch):
+    """The C compiler runs in the background from the trace on; when it refuses the kernel, ``auto`` runs the batch
+    in JAX (and that configuration from then on) and ``native`` names the compiler's message."""
     import sosmc.sim.batch as batch
 
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)

@@ -286,23 +286,20 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             log.info("batched runs in JAX: %s", exc)
     if prepare:
         return None
+    if fn is not None:
+        why = native.ready(fn)  # the C compiler started when the loop was traced
+        if why is not None:
+            if kernel == "native":
+                raise ConfigError(f"the compiled loop cannot run this batch: {why}; use kernel='jax'")
+            log.info("batched runs in JAX: %s", why)
+            fn = None
     if fn is None:
         fn = _kernel(batched, *config)
     pieces = []
     for lo in range(0, B, size):
         hi = min(B, lo + size)
         args = [(_take(inputs[k], lo, hi, size) if k in batched else inputs[k]) for k in INPUTS]
-        try:
-            out = jax.device_get(fn(veh, *args))
-        except Exception:
-            why = native.build_failure(fn)  # the C compiler, which ran beside XLA's, refused the kernel
-            if why is None:
-                raise
-            if kernel == "native":
-                raise ConfigError(f"the compiled loop cannot run this batch: {why}; use kernel='jax'") from None
-            log.info("batched runs in JAX: %s", why)
-            fn = _kernel(batched, *config)
-            out = jax.device_get(fn(veh, *args))
+        out = jax.device_get(fn(veh, *args))
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: hi - lo], out))
         if on_chunk is not None:
             on_chunk(hi, B)

@@ -31,7 +31,7 @@ import numpy as np
 from .emit import ENTRY, SMALL, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu, required_compiler
 
-__all__ = ["Unavailable", "enabled", "threads", "loop_function", "build_failure", "Unsupported", "BuildError",
+__all__ = ["Unavailable", "enabled", "threads", "loop_function", "ready", "Unsupported", "BuildError",
            "compiler", "BUILD_EVENT"]
 
 BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: generating and compiling a kernel
@@ -58,7 +58,7 @@ _BUILDER: list = [None]
 
 
 def _builder() -> ThreadPoolExecutor:
-    """Where the C compiler runs while JAX compiles the rest of the batch (its own process: a core of its own)."""
+    """Where the C compiler runs while the caller goes on (its own process: a core of its own)."""
     if _BUILDER[0] is None:
         _BUILDER[0] = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sosmc-build")
     return _BUILDER[0]
@@ -169,9 +169,9 @@ class Kernel:
     that are not there.
 
     The expected variant is generated here, while the loop is traced (a generator error falls back to JAX
-    there), and handed to the C compiler in the background: XLA compiles the rest of the batch meanwhile,
-    and the first call waits for the compiler. A compiler error then surfaces from that call
-    (:func:`build_failure` tells it from other errors).
+    there), and handed to the C compiler in the background, so that the caller can trace other loops
+    meanwhile; :func:`ready` waits for it before the loop first runs, so a compiler error falls back
+    to JAX too, and never surfaces from inside a running XLA program.
     """
 
     def __init__(self, generate: Callable, out_dtypes, special=(), zeros=None):
@@ -193,19 +193,26 @@ class Kernel:
                 with _timed():
                     program = self.generate(zeros)
                     self._variants[key] = (program, build(program.source, ENTRY))
+        return self._variant_of(key)
+
+    def wait(self) -> str | None:
+        """Wait for the build started at trace time; why it failed, or None."""
+        for key, (_, fn) in list(self._variants.items()):
+            if isinstance(fn, Future):
+                try:
+                    self._variant_of(key)
+                except BuildError as exc:
+                    return str(exc)
+        return None
+
+    def _variant_of(self, key):
+        with self._lock:
             program, fn = self._variants[key]
             if isinstance(fn, Future):  # the build started at trace time: wait for it (the time waited is counted)
                 with _timed():
                     fn = fn.result()
                 self._variants[key] = (program, fn)
             return program, fn
-
-    def failure(self) -> str | None:
-        """Why the build started at trace time failed, if it did (and has finished)."""
-        for _, fn in self._variants.values():
-            if isinstance(fn, Future) and fn.done() and fn.exception() is not None:
-                return str(fn.exception())
-        return None
 
     def __call__(self, *arrays):
         p, fn = self._variant({j: np.asarray(arrays[j]).reshape(-1) == 0.0 for j in self.special})
@@ -262,11 +269,10 @@ def _timed():
         jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
 
 
-def build_failure(fn) -> str | None:
-    """Why the C compiler failed on the kernel of ``fn`` (a :func:`loop_function`), or None if it did not; on a
+def ready(fn) -> str | None:
+    """Wait for the C compiler on the kernel of ``fn`` (a :func:`loop_function`); why it failed, or None. On a
     failure, later batches of that configuration run in JAX at once."""
-    kernel = getattr(fn, "kernel", None)
-    why = kernel.failure() if kernel is not None else None
+    why = fn.kernel.wait()
     if why is not None:
         _CACHE[fn.cache_key] = Unavailable(why)
     return why
