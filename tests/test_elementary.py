@@ -65,22 +65,6 @@ def test_derivatives_are_the_analytic_ones_at_every_order():
     np.testing.assert_allclose(jax.vmap(jax.grad(jax.grad(E.tanh)))(x), -2 * t * (1 - t**2), rtol=0, atol=1e-15)
 
 
-def test_the_jitted_functions_are_inlined_and_compute_what_their_bodies_do():
-    """sin, cos, tan and tanh are jit functions (traced once per shape) inlined where they are called: a traced
-    model holds their operations, not calls, and computes bit for bit what the bare bodies compute."""
-    x = RNG.uniform(-30.0, 30.0, 4001)
-
-    def model(sin, cos, tanh, tan):
-        return lambda x: sin(0.1 * x) * cos(x) + 2.5 * tanh(0.3 * x) - tan(0.01 * x) * x
-
-    jitted = model(E.sin, E.cos, E.tanh, E.tan)
-    bare = model(E._sin, E._cos, E._tanh, lambda a: E._sin(a) / E._cos(a))
-    calls = {str(e.params.get("name")) for e in jax.make_jaxpr(jitted)(x).jaxpr.eqns if e.primitive.name in ("jit", "pjit")}
-    assert not calls & {"_sin", "_cos", "_tanh", "tan"}, calls
-    np.testing.assert_array_equal(jax.jit(jitted)(x), jax.jit(bare)(x))
-    np.testing.assert_array_equal(jax.jit(jax.vmap(jax.grad(jitted)))(x), jax.jit(jax.vmap(jax.grad(bare)))(x))
-
-
 def test_wrapped_abs_is_the_angle_between_headings():
     a = RNG.uniform(-50.0, 50.0, 10_000)
     want = np.abs(np.arctan2(np.sin(a), np.cos(a)))

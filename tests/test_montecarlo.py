@@ -87,8 +87,8 @@ def test_rows_equal_single_runs_on_the_documented_draws(reference_table):
 
 
 def test_a_chunks_draws_are_the_documented_recipe_to_the_bit():
-    """A chunk's draws are one program compiled without XLA's optimisation (it runs once per chunk); they are
-    the per-run recipe draw_random(fold_in(PRNGKey(seed), i)), jitted as usual, in every bit."""
+    """A chunk's draws (one program for the chunk) are the per-run recipe draw_random(fold_in(PRNGKey(seed), i)),
+    in every bit."""
     from sosmc.studies.montecarlo.draws import draws
 
     sp = spec()

@@ -101,16 +101,4 @@ def enable_compilation_cache() -> str | None:
     return str(path)
 
 
-def jit_unoptimised(fun):
-    """``jax.jit(fun)`` compiled without LLVM's optimisation (XLA's backend level 0), for a program that runs
-    a few times and costs more to optimise than to run: a study's draws compile in 0.4 s instead of 1.8 s
-    and run in 9 ms instead of 2 ms per chunk (BENCHMARKS.md). Use it only where the result does not depend
-    on the level (integer and exactly rounded operations: tests/test_montecarlo.py compares the draws)."""
-    import inspect
-
-    if "compiler_options" not in inspect.signature(jax.jit).parameters:  # an older JAX: the plain jit
-        return jax.jit(fun)
-    return jax.jit(fun, compiler_options={"xla_backend_optimization_level": 0})
-
-
-__all__ = ["jax", "jnp", "enable_compilation_cache", "jit_unoptimised"]
+__all__ = ["jax", "jnp", "enable_compilation_cache"]

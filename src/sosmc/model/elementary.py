@@ -20,14 +20,9 @@ results agree with the library functions to rounding.
   +-1 beyond |x| = 22.
 - Derivatives are the analytic ones (``custom_jvp``: sin' = cos, cos' = -sin, tanh' = 1 - tanh^2),
   so automatic differentiation (the costate, DDP, gradients of a study) sees the same functions.
-- Each is a ``jit`` function, so its body is traced once per argument shape, not at every call: the
-  closed loop calls them hundreds of times (every angle at every RK4 stage, again in the costate's
-  derivative). Compiled, the calls are inlined (XLA, and the generated C of :mod:`sosmc.sim.native`).
 """
 
 from __future__ import annotations
-
-from functools import partial
 
 import jax
 
@@ -109,40 +104,36 @@ def _sincos(x):
 
 
 @jax.custom_jvp
-def _sin(x):
+def sin(x):
     """sin(x) in float64, polynomial (vectorises); within 1 ulp for |x| < EXACT_REDUCTION."""
     return _sincos(x)[0]
 
 
 @jax.custom_jvp
-def _cos(x):
+def cos(x):
     """cos(x) in float64, polynomial (vectorises); within 1 ulp for |x| < EXACT_REDUCTION."""
     return _sincos(x)[1]
 
 
-sin, cos = jax.jit(_sin, inline=True), jax.jit(_cos, inline=True)
-
-
-@_sin.defjvp
+@sin.defjvp
 def _sin_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return sin(x), cos(x) * dx  # the functions themselves: derivatives of any order stay analytic
 
 
-@_cos.defjvp
+@cos.defjvp
 def _cos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     return cos(x), -sin(x) * dx
 
 
-@partial(jax.jit, inline=True)
 def tan(x):
     """tan(x) = sin(x) / cos(x), within 3 ulp."""
     return sin(x) / cos(x)
 
 
 @jax.custom_jvp
-def _tanh(x):
+def tanh(x):
     """tanh(x) in float64, polynomial and rational with one division (vectorises); within 2 ulp.
 
     |x| < 0.625: x + x z P(z)/Q(z). Else 1 - 2/(e^y + 1) with y = 2|x| = k ln2 + r (fdlibm's
@@ -166,10 +157,7 @@ def _tanh(x):
     return jnp.where(small, x + x * z * q, jnp.where(x < 0, -large, large))
 
 
-tanh = jax.jit(_tanh, inline=True)
-
-
-@_tanh.defjvp
+@tanh.defjvp
 def _tanh_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     t = tanh(x)

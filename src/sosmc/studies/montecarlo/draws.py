@@ -9,7 +9,6 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from ..._jax import jit_unoptimised
 from ...io.scenarios import load_scenario
 from ...model.plant import Uncertainty, draw_random
 from ...sim.metrics import METRICS
@@ -31,10 +30,9 @@ def draws(spec: StudySpec, start: int, count: int, bounds=None) -> Uncertainty:
     return _draw(jax.random.PRNGKey(spec.seed), bounds, np.arange(start, start + count, dtype=np.int64))
 
 
-@jit_unoptimised
+@jax.jit
 def _draw(base, bounds, idx):
-    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch), compiled
-    without XLA's optimisation: 0.4 s instead of 1.8 s, for draws that then take 9 ms a chunk instead of 2."""
+    """One compiled program for a chunk's draws (op by op, the first chunk took seconds to dispatch)."""
     return jax.vmap(lambda i: draw_random(jax.random.fold_in(base, i), bounds))(idx)
 
 
