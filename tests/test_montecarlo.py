@@ -86,6 +86,19 @@ def test_rows_equal_single_runs_on_the_documented_draws(reference_table):
         assert t.loc[i, "effort_improvement_pct"] == pytest.approx(want, rel=1e-8, abs=1e-10)
 
 
+def test_a_chunks_draws_are_the_documented_recipe_to_the_bit():
+    """A chunk's draws (one program for the chunk) are the per-run recipe draw_random(fold_in(PRNGKey(seed), i)),
+    in every bit."""
+    from sosmc.studies.montecarlo.draws import draws
+
+    sp = spec()
+    got = draws(sp, 2, 3)
+    one = jax.jit(lambda i, bounds: draw_random(jax.random.fold_in(jax.random.PRNGKey(sp.seed), i), bounds))
+    for k, i in enumerate((2, 3, 4)):
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(one(i, sp.bounds())), strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[k], np.asarray(b))
+
+
 def test_same_seed_same_table_other_chunking(reference_table, tmp_path):
     out, _ = reference_table
     run_study(spec(chunk_size=3), tmp_path / "b", figures=False)

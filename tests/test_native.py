@@ -365,3 +365,52 @@ def test_chunked_batches_equal_one_chunk(lawnmower):
     whole = scenario_batch(lawnmower, "smc", **kw)
     chunked = scenario_batch(lawnmower, "smc", chunk_size=4, **kw)
     assert_close((chunked.metrics, chunked.x_final), (whole.metrics, whole.x_final), tol=0.0)
+
+
+def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_in_the_background(lawnmower, monkeypatch):
+    """The C compiler runs in the background from the trace on; when it refuses the kernel, ``auto`` runs the batch
+    in JAX (and that configuration from then on) and ``native`` names the compiler's message."""
+    import sosmc.sim.batch as batch
+
+    monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
+    monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
+    monkeypatch.setenv("SOSMC_NATIVE", "1")
+    monkeypatch.setattr(native, "_CACHE", {})
+    calls = []
+
+    def refused(source, entry):
+        calls.append(entry)
+        raise native.BuildError("cc failed on the generated kernel: error: something it did not like")
+
+    monkeypatch.setattr(native, "build", refused)
+    kw = dict(uncertainties=plants(4), t_final=0.3)
+    want = scenario_batch(lawnmower, "smc", kernel="jax", **kw)
+    got = scenario_batch(lawnmower, "smc", kernel="auto", **kw)
+    assert_close(got.metrics, want.metrics, tol=0.0)  # the JAX loop itself
+    assert calls == [native.ENTRY]
+    again = scenario_batch(lawnmower, "smc", kernel="auto", **kw)  # known to fail: no second build
+    assert_close(again.metrics, want.metrics, tol=0.0)
+    assert calls == [native.ENTRY]
+    monkeypatch.setattr(native, "_CACHE", {})
+    with pytest.raises(ConfigError, match=r"cc failed on the generated kernel: error: something.*kernel='jax'"):
+        scenario_batch(lawnmower, "smc", kernel="native", **kw)
+
+
+def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower, monkeypatch):
+    """``prepare=True`` traces the loop and starts its build, returning nothing; the run that follows uses that
+    kernel (no second build) and gives what the JAX loop gives."""
+    monkeypatch.setattr(native, "_CACHE", {})
+    built, real = [], native.build
+
+    def counting(source, entry):
+        built.append(entry)
+        return real(source, entry)
+
+    monkeypatch.setattr(native, "build", counting)
+    kw = dict(uncertainties=plants(4), t_final=0.3)
+    assert scenario_batch(lawnmower, "sosmc", kernel="native", prepare=True, **kw) is None
+    assert built == [native.ENTRY]
+    got = scenario_batch(lawnmower, "sosmc", kernel="native", **kw)
+    assert built == [native.ENTRY]
+    want = scenario_batch(lawnmower, "sosmc", kernel="jax", **kw)
+    assert_close((got.metrics, got.x_final), (want.metrics, want.x_final))

@@ -226,7 +226,8 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    control_every: int = 1, chunk_size: int | None = None,
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
-                   conditions: Conditions | None = None, kernel: str = "auto") -> BatchResult:
+                   conditions: Conditions | None = None, kernel: str = "auto",
+                   prepare: bool = False) -> BatchResult | None:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
@@ -236,7 +237,10 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     at most 4096); every chunk has the same shape, so one compilation serves them all.
     ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
     ``failed`` and stop only themselves. ``numerics``: ``exact`` or ``authors`` (see
-    :func:`~sosmc.sim.loop.closed_loop`).
+    :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: return None after tracing the loop and starting to compile
+    its C kernel in the background (where the compiled loop is to run); a later call with the same
+    configuration finds it, so that the builds of several configurations overlap, as a study's
+    controllers' do.
     """
     from .loop import numerics_of
 
@@ -280,6 +284,15 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             if kernel == "native":
                 raise ConfigError(f"the compiled loop cannot run this batch: {exc}; use kernel='jax'") from None
             log.info("batched runs in JAX: %s", exc)
+    if prepare:
+        return None
+    if fn is not None:
+        why = native.ready(fn)  # the C compiler started when the loop was traced
+        if why is not None:
+            if kernel == "native":
+                raise ConfigError(f"the compiled loop cannot run this batch: {why}; use kernel='jax'")
+            log.info("batched runs in JAX: %s", why)
+            fn = None
     if fn is None:
         fn = _kernel(batched, *config)
     pieces = []

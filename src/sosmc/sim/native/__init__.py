@@ -16,21 +16,23 @@ JAX loop runs (``kernel="jax"`` in ``simulate_batch`` asks for it; ``kernel="nat
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 import os
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable
 
 import jax
 import numpy as np
 
 from .emit import ENTRY, SMALL, Program, Unsupported, scan_program, vary_of
-from .toolchain import BuildError, build, compiler, lanes_for_cpu
+from .toolchain import BuildError, build, compiler, lanes_for_cpu, required_compiler
 
-__all__ = ["Unavailable", "enabled", "threads", "loop_function", "Unsupported", "BuildError", "compiler",
-           "BUILD_EVENT"]
+__all__ = ["Unavailable", "enabled", "threads", "loop_function", "ready", "Unsupported", "BuildError",
+           "compiler", "BUILD_EVENT"]
 
 BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: generating and compiling a kernel
 
@@ -52,11 +54,17 @@ def threads() -> int:
 
 
 _POOL: list = [None, 0]
+_BUILDER: list = [None]
+
+
+def _builder() -> ThreadPoolExecutor:
+    """Where the C compiler runs while the caller goes on (its own process: a core of its own)."""
+    if _BUILDER[0] is None:
+        _BUILDER[0] = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sosmc-build")
+    return _BUILDER[0]
 
 
 def _pool(n: int):
-    from concurrent.futures import ThreadPoolExecutor
-
     if _POOL[1] != n:
         if _POOL[0] is not None:
             _POOL[0].shutdown(wait=False)
@@ -159,25 +167,52 @@ class Kernel:
     ``zeros`` the masks expected. Every call reads the zeros of the operands it is given and runs the
     variant made for exactly those, building it first where it is new: a kernel never computes with zeros
     that are not there.
+
+    The expected variant is generated here, while the loop is traced (a generator error falls back to JAX
+    there), and handed to the C compiler in the background, so that the caller can trace other loops
+    meanwhile; :func:`ready` waits for it before the loop first runs, so a compiler error falls back
+    to JAX too, and never surfaces from inside a running XLA program.
     """
 
     def __init__(self, generate: Callable, out_dtypes, special=(), zeros=None):
         self.generate, self.out_dtypes, self.special = generate, list(out_dtypes), tuple(special)
-        self._variants: dict = {}
         self._lock = threading.Lock()
-        self._variant(dict(zeros or {}))  # built while tracing, so that a failed build still falls back to JAX
+        zeros = dict(zeros or {})
+        with _timed():  # JAX reports its own tracing; this is the generator's and the compiler's
+            program = generate(zeros)
+            required_compiler()
+        self._variants: dict = {self._key(zeros): (program, _builder().submit(build, program.source, ENTRY))}
+
+    def _key(self, zeros: dict) -> tuple:
+        return tuple((j, np.packbits(zeros[j]).tobytes()) for j in self.special if j in zeros)
 
     def _variant(self, zeros: dict):
-        key = tuple((j, np.packbits(zeros[j]).tobytes()) for j in self.special if j in zeros)
+        key = self._key(zeros)
         with self._lock:
             if key not in self._variants:
-                t0 = time.perf_counter()  # JAX reports its own tracing; this is the generator's and the compiler's
-                try:
+                with _timed():
                     program = self.generate(zeros)
                     self._variants[key] = (program, build(program.source, ENTRY))
-                finally:
-                    jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
-            return self._variants[key]
+        return self._variant_of(key)
+
+    def wait(self) -> str | None:
+        """Wait for the build started at trace time; why it failed, or None."""
+        for key, (_, fn) in list(self._variants.items()):
+            if isinstance(fn, Future):
+                try:
+                    self._variant_of(key)
+                except BuildError as exc:
+                    return str(exc)
+        return None
+
+    def _variant_of(self, key):
+        with self._lock:
+            program, fn = self._variants[key]
+            if isinstance(fn, Future):  # the build started at trace time: wait for it (the time waited is counted)
+                with _timed():
+                    fn = fn.result()
+                self._variants[key] = (program, fn)
+            return program, fn
 
     def __call__(self, *arrays):
         p, fn = self._variant({j: np.asarray(arrays[j]).reshape(-1) == 0.0 for j in self.special})
@@ -224,6 +259,25 @@ class Kernel:
         return results
 
 
+@contextlib.contextmanager
+def _timed():
+    """Record the time spent inside as a :data:`BUILD_EVENT` (compile time of a study's chunk)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        jax.monitoring.record_event_duration_secs(BUILD_EVENT, time.perf_counter() - t0)
+
+
+def ready(fn) -> str | None:
+    """Wait for the C compiler on the kernel of ``fn`` (a :func:`loop_function`); why it failed, or None. On a
+    failure, later batches of that configuration run in JAX at once."""
+    why = fn.kernel.wait()
+    if why is not None:
+        _CACHE[fn.cache_key] = Unavailable(why)
+    return why
+
+
 _CACHE: dict = {}
 
 
@@ -246,6 +300,7 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
         return hit
     try:
         fn = _build(one, tree, per_run, leaf_axes, leaves)
+        fn.cache_key = key
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None

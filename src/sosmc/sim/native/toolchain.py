@@ -69,11 +69,17 @@ def cache_dir() -> Path:
 _LOADED: dict[str, ctypes.CDLL] = {}
 
 
-def build(source: str, entry: str):
-    """The function ``entry`` of ``source`` compiled into a shared library (cached); raises :class:`BuildError`."""
+def required_compiler() -> str:
+    """:func:`compiler`, or :class:`BuildError` saying how to get one."""
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler found (set CC, or install gcc or clang)")
+    return cc
+
+
+def build(source: str, entry: str):
+    """The function ``entry`` of ``source`` compiled into a shared library (cached); raises :class:`BuildError`."""
+    cc = required_compiler()
     key = hashlib.sha256("\0".join([source, cc, " ".join(FLAGS), cpu_signature()]).encode()).hexdigest()[:24]
     out_dir = cache_dir()
     lib = out_dir / f"kernel_{key}.so"

@@ -9,7 +9,6 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from ..._jax import jnp
 from ...io.scenarios import load_scenario
 from ...model.plant import Uncertainty, draw_random
 from ...sim.metrics import METRICS
@@ -24,9 +23,11 @@ _PARAM_LABELS = {
 }
 
 
-def draws(spec: StudySpec, start: int, count: int) -> Uncertainty:
-    """The plants of runs start .. start+count-1 (batched; run i from fold_in(PRNGKey(seed), i))."""
-    return _draw(jax.random.PRNGKey(spec.seed), spec.bounds(), jnp.arange(start, start + count))
+def draws(spec: StudySpec, start: int, count: int, bounds=None) -> Uncertainty:
+    """The plants of runs start .. start+count-1 (batched; run i from fold_in(PRNGKey(seed), i)); ``bounds``:
+    ``spec.bounds()``, if at hand."""
+    bounds = spec.bounds() if bounds is None else bounds
+    return _draw(jax.random.PRNGKey(spec.seed), bounds, np.arange(start, start + count, dtype=np.int64))
 
 
 @jax.jit
@@ -35,9 +36,9 @@ def _draw(base, bounds, idx):
     return jax.vmap(lambda i: draw_random(jax.random.fold_in(base, i), bounds))(idx)
 
 
-def _param_columns(spec: StudySpec):
-    """(column name, field, flat index) of every drawn parameter whose bound is not zero."""
-    b = spec.bounds()
+def _param_columns(spec: StudySpec, b=None):
+    """(column name, field, flat index) of every drawn parameter whose bound is not zero (``b``: spec.bounds())."""
+    b = spec.bounds() if b is None else b
     cols = []
     for field, labels in _PARAM_LABELS.items():
         from_reference = field in ("payload", "d_quad", "d_restoring", "d_coriolis")
@@ -144,17 +145,20 @@ def run_chunk(spec_dict: dict, chunk: int):
     n_steps = int(round(t_final / dt))
     lo = chunk * spec.chunk_size
     hi = min(spec.runs, lo + spec.chunk_size)
-    unc = draws(spec, lo, spec.chunk_size)  # always a full chunk: one compiled shape for every chunk
+    bounds = spec.bounds()
+    unc = draws(spec, lo, spec.chunk_size, bounds)  # always a full chunk: one compiled shape for every chunk
     rows: dict[str, np.ndarray] = {"run": np.arange(lo, hi), "seed": np.full(hi - lo, spec.seed)}
-    for col, field, j in _param_columns(spec):
+    for col, field, j in _param_columns(spec, bounds):
         rows[col] = np.asarray(getattr(unc, field)).reshape(spec.chunk_size, -1)[: hi - lo, j]
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
-    veh = scn.vehicle
+    veh, x0 = scn.vehicle, scn.initial_state()
+    ctrls = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
+    common = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
+                  numerics=spec.numerics)
+    for kind in spec.controllers:  # every loop traced first: its C compiler then runs while XLA compiles the rest
+        simulate_batch(veh, unc, scn.reference, ctrls[kind], x0, prepare=True, **common)
     for kind in spec.controllers:
-        ctrl = scn.controller(kind, spec.costate)
-        res = simulate_batch(veh, unc, scn.reference, ctrl, scn.initial_state(), dt=dt, n_steps=n_steps,
-                             batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
-                             numerics=spec.numerics)
+        res = simulate_batch(veh, unc, scn.reference, ctrls[kind], x0, **common)
         for key in METRICS:
             rows[f"{kind}_{key}"] = np.asarray(res.metrics[key])[: hi - lo]
         eff = np.asarray(res.metrics["effort_input"])[: hi - lo]

@@ -23,9 +23,9 @@ def describe(values) -> dict:
     std = float(v.std(ddof=1)) if n > 1 else 0.0
     p5, p50, p95 = (float(x) for x in np.percentile(v, [5, 50, 95]))
     if n > 1:
-        from scipy.stats import t as student_t
+        from scipy.special import stdtrit  # Student t's quantile (scipy.stats.t.ppf's own; 0.2 s to import, not 0.9)
 
-        half = float(student_t.ppf(0.975, n - 1) * std / math.sqrt(n))
+        half = float(stdtrit(n - 1, 0.975) * std / math.sqrt(n))
         ci = [mean - half, mean + half]
     else:
         ci = [None, None]
