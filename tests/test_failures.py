@@ -121,6 +121,30 @@ def test_ctrl_c_inside_an_ignored_callback_still_interrupts(tmp_path):
                                              "left half-written"], p.stderr
 
 
+LATE_INTERRUPT = """
+import os, signal, time
+from sosmc.cli import main
+
+class Late:  # destroyed in the interpreter's exit, after Python has handed SIGINT back to its default
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)
+
+late = Late()
+main()
+"""
+
+
+def test_a_ctrl_c_in_the_exit_of_a_finished_command_is_ignored():
+    """A Ctrl-C that lands as a finished command's process exits killed it by the signal (status -2, no line),
+    after its outputs were written: it must end with the command's own status."""
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-c", LATE_INTERRUPT, "scenarios"], capture_output=True, text=True,
+                       env=env, timeout=120, preexec_fn=_default_sigint)
+    assert p.returncode == 0, (p.returncode, p.stderr)
+    assert "lawnmower_25x15" in p.stdout and p.stderr == "", p.stderr
+
+
 def builtin_text(name):
     import importlib.resources as res
 

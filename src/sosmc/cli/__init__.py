@@ -11,7 +11,7 @@ from .._jax import enable_compilation_cache
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
 from . import run, montecarlo, energy, optimal, frontier, tune  # noqa: F401
-from .app import app, err_console, interrupted
+from .app import PROCESS, app, at_exit_ignore_ctrl_c, err_console, interrupted
 
 __all__ = ["app", "main"]
 
@@ -19,6 +19,7 @@ __all__ = ["app", "main"]
 def main() -> None:
     """Console-script entry point."""
     enable_compilation_cache()
+    PROCESS["console_script"] = True
     try:
         app()
     except SosmcError as exc:  # errors raised while typer parses
@@ -26,3 +27,5 @@ def main() -> None:
         sys.exit(2)
     except KeyboardInterrupt:  # a Ctrl-C while typer parses, outside any command
         interrupted()
+    finally:
+        at_exit_ignore_ctrl_c()

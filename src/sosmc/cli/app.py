@@ -113,6 +113,7 @@ def user_errors(fn):
     def wrapper(*args, **kwargs):
         if not getattr(sys.unraisablehook, "sosmc", False):
             sys.unraisablehook = _unraisable(sys.unraisablehook)
+        PROCESS["depth"] += 1
         try:
             return fn(*args, **kwargs)
         except SosmcError as exc:
@@ -122,8 +123,24 @@ def user_errors(fn):
             fail(f"cannot write or read{where}: {exc.strerror or exc}; check the path and its permissions")
         except KeyboardInterrupt:
             interrupted()
+        finally:
+            PROCESS["depth"] -= 1
+            if PROCESS["console_script"] and not PROCESS["depth"]:  # the outermost command is over
+                at_exit_ignore_ctrl_c()
 
     return wrapper
+
+
+# console_script: set by sosmc.cli.main (this process is the ``sosmc`` command); depth: commands running
+PROCESS = {"console_script": False, "depth": 0}
+
+
+def at_exit_ignore_ctrl_c() -> None:
+    """The command's work is over (its outputs written, its line printed): a Ctrl-C from now on is ignored.
+
+    Python hands SIGINT back to its default action late in the interpreter's exit, so a Ctrl-C landing there
+    killed the finished process (status -2, no message) after it had written everything."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def check_output_file(path, option: str = "--out") -> None:
