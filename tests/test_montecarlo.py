@@ -108,6 +108,22 @@ def test_same_seed_same_table_other_chunking(reference_table, tmp_path):
     assert not np.allclose(table(tmp_path / "c")["smc_effort"], a["smc_effort"])
 
 
+def test_a_study_reads_its_scenario_once_and_the_next_study_afresh(reference_table, tmp_path, monkeypatch):
+    """The chunks of one study in one process share the scenario they read (once, at the first chunk); another
+    study reads its files again, so an edited scenario or vehicle is seen. The table is the same."""
+    import importlib
+
+    mc_draws = importlib.import_module("sosmc.studies.montecarlo.draws")  # the module (the package exports draws())
+    reads = []
+    real = mc_draws._setup  # a chunk's scenario, bounds, initial state and controllers
+    monkeypatch.setattr(mc_draws, "_setup", lambda key: reads.append(key) or real(key))
+    run_study(spec(), tmp_path / "a", figures=False)  # 3 chunks
+    assert len(reads) == 1
+    run_study(spec(), tmp_path / "b", figures=False)
+    assert len(reads) == 2
+    pd.testing.assert_frame_equal(table(tmp_path / "b"), table(reference_table[0]))
+
+
 def test_resume_continues_an_interrupted_study(reference_table, tmp_path):
     out, _ = reference_table
     part = run_study(spec(), tmp_path / "r", max_chunks=1, figures=False)

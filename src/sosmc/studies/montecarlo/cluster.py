@@ -13,6 +13,7 @@ import contextlib
 import logging
 import math
 import time
+import uuid
 from typing import Callable, NamedTuple
 
 from ...errors import SosmcError
@@ -49,7 +50,7 @@ def _on_event(name: str, seconds: float, **_kw) -> None:
         _compile_s[0] += seconds
 
 
-def timed_chunk(spec_dict: dict, chunk: int):
+def timed_chunk(spec_dict: dict, chunk: int, study: str | None = None):
     """``run_chunk`` and (wall time, compile time) of it in this process (runs on any worker)."""
     if not _listening[0]:
         import jax
@@ -57,7 +58,7 @@ def timed_chunk(spec_dict: dict, chunk: int):
         jax.monitoring.register_event_duration_secs_listener(_on_event)
         _listening[0] = True
     c0, t0 = _compile_s[0], time.perf_counter()
-    df = run_chunk(spec_dict, chunk)
+    df = run_chunk(spec_dict, chunk, study)
     return df, time.perf_counter() - t0, _compile_s[0] - c0
 
 
@@ -120,18 +121,19 @@ def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, schedule
     """
     if scheduler or workers > 1:
         require("distributed", "--scheduler" if scheduler else f"--workers {workers}")
+    study = uuid.uuid4().hex  # the chunks of this call share their set-up in each process, and no later study's
     if not scheduler and (workers == 1 or len(todo) <= 1):
         for c in todo:
-            df, wall, comp = timed_chunk(spec_dict, c)
+            df, wall, comp = timed_chunk(spec_dict, c, study)
             finished(c, df, Timing(wall, comp, 1))
         return
     if not todo:
         return
     with quiet_dask():
-        _run_on_cluster(spec_dict, todo, finished, scheduler, workers)
+        _run_on_cluster(spec_dict, todo, finished, scheduler, workers, study)
 
 
-def _run_on_cluster(spec_dict, todo, finished, scheduler, workers) -> None:
+def _run_on_cluster(spec_dict, todo, finished, scheduler, workers, study) -> None:
     from distributed import Client
 
     cluster = None
@@ -150,7 +152,7 @@ def _run_on_cluster(spec_dict, todo, finished, scheduler, workers) -> None:
         except (OSError, TimeoutError, ValueError) as exc:
             raise SosmcError(f"cannot reach {where} ({exc}); check --scheduler") from None
         try:
-            _watch(client, spec_dict, todo, finished, where)
+            _watch(client, spec_dict, todo, finished, where, study)
         finally:
             with contextlib.suppress(Exception):
                 client.close(timeout=5)
@@ -168,7 +170,7 @@ def _n_workers(client) -> int | None:
         return None
 
 
-def _watch(client, spec_dict, todo, finished, where) -> None:
+def _watch(client, spec_dict, todo, finished, where, study) -> None:
     """Submit the chunks (a few per worker in flight, so a huge study is not queued whole), hand each result to
     ``finished`` and stop on a lost scheduler or lost workers."""
     chunks = iter(todo)
@@ -182,7 +184,7 @@ def _watch(client, spec_dict, todo, finished, where) -> None:
             c = next(chunks, None)
             if c is None:
                 return
-            fut = client.submit(timed_chunk, spec_dict, c, pure=False, key=f"sosmc-chunk-{c}-{time.time_ns()}")
+            fut = client.submit(timed_chunk, spec_dict, c, study, pure=False, key=f"sosmc-chunk-{c}-{time.time_ns()}")
             pending[fut] = c
 
     try:

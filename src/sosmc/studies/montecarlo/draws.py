@@ -6,6 +6,9 @@ run's plant depends only on (seed, i), whatever the chunking, the scheduler or a
 
 from __future__ import annotations
 
+import functools
+import json
+
 import jax
 import numpy as np
 
@@ -132,27 +135,41 @@ def table_fields(spec: StudySpec) -> dict[str, tuple[str, str]]:
     return fields
 
 
-def run_chunk(spec_dict: dict, chunk: int):
-    """Simulate chunk ``chunk`` of a study and return its rows (a pandas DataFrame); runs on any worker."""
+def _setup(spec_json: str):
+    """What every chunk of a study shares: the spec, its scenario (its files read and checked), the draws'
+    bounds, the initial state, the prepared controllers and the step."""
+    spec = StudySpec.from_dict(json.loads(spec_json))
+    scn = load_scenario(spec.scenario)
+    ctrls = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
+    return spec, scn, spec.bounds(), scn.initial_state(), ctrls, spec.step or scn.dt
+
+
+@functools.lru_cache(maxsize=2)
+def _study_setup(spec_json: str, study: str):
+    """:func:`_setup` once per study and process (it took about 40 ms, every chunk)."""
+    return _setup(spec_json)
+
+
+def run_chunk(spec_dict: dict, chunk: int, study: str | None = None):
+    """Simulate chunk ``chunk`` of a study and return its rows (a pandas DataFrame); runs on any worker.
+
+    ``study``: a token naming one study; the chunks of a study that run in one process then share what they
+    would all make alike (the scenario read once, at the first of them). None reads everything afresh."""
     import pandas as pd
 
     from ...sim.batch import simulate_batch
 
-    spec = StudySpec.from_dict(spec_dict)
-    scn = load_scenario(spec.scenario)
-    dt = spec.step or scn.dt
-    t_final = spec.t_final or scn.t_final
-    n_steps = int(round(t_final / dt))
+    key = json.dumps(spec_dict, sort_keys=True)
+    spec, scn, bounds, x0, ctrls, dt = _setup(key) if study is None else _study_setup(key, study)
+    n_steps = int(round((spec.t_final or scn.t_final) / dt))
     lo = chunk * spec.chunk_size
     hi = min(spec.runs, lo + spec.chunk_size)
-    bounds = spec.bounds()
     unc = draws(spec, lo, spec.chunk_size, bounds)  # always a full chunk: one compiled shape for every chunk
     rows: dict[str, np.ndarray] = {"run": np.arange(lo, hi), "seed": np.full(hi - lo, spec.seed)}
     for col, field, j in _param_columns(spec, bounds):
         rows[col] = np.asarray(getattr(unc, field)).reshape(spec.chunk_size, -1)[: hi - lo, j]
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
-    veh, x0 = scn.vehicle, scn.initial_state()
-    ctrls = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
+    veh = scn.vehicle
     common = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
                   numerics=spec.numerics)
     for kind in spec.controllers:  # every loop traced first: its C compiler then runs while XLA compiles the rest
