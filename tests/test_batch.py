@@ -153,3 +153,29 @@ def test_a_tiled_chunk_equals_its_runs_untiled(scn):
         assert_close(tiled.metrics[k], whole.metrics[k], k)
     assert_close(tiled.x_final, whole.x_final, "x_final")
     assert np.unique(np.round(tiled.metrics["effort"], 6)).size == 136
+
+
+@pytest.mark.parametrize("kind,mode", [("smc", "metrics"), ("sosmc", "trajectory")])
+def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, kind, mode):
+    """A reference table made once (reference_table, as a study's chunks share it) gives every batch what that
+    batch computes with its own table, to the bit; a table of the wrong length is refused in one line."""
+    from sosmc.sim.loop import reference_table
+
+    ctrl = scn.controller(kind)
+    veh, ref, x0 = scn.vehicle, scn.reference, scn.initial_state()
+    record = mode == "trajectory"
+    kw = dict(dt=scn.dt, n_steps=N_STEPS, mode=mode, record_every=10, chunk_size=2)
+    table = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, record_every=10, record=record)
+    rows = 2 * (N_STEPS + 10 * record) + 1 if kind == "sosmc" else N_STEPS + 1  # SOSMC's costate: half steps
+    assert table.eta.shape[0] == rows
+    own = simulate_batch(veh, stack(plants), ref, ctrl, x0, **kw)
+    shared = simulate_batch(veh, stack(plants), ref, ctrl, x0, table=table, **kw)
+    for k in KEYS:
+        np.testing.assert_array_equal(shared.metrics[k], own.metrics[k], err_msg=k)
+    np.testing.assert_array_equal(shared.x_final, own.x_final)
+    short = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS - 10, record_every=10, record=record)
+    with pytest.raises(ConfigError, match="reference table has .* rows; this loop reads"):
+        simulate_batch(veh, stack(plants), ref, ctrl, x0, table=short, **kw)
+    with pytest.raises(ConfigError, match="needs the reference, controller and x0 shared"):
+        simulate_batch(veh, stack(plants), ref, ctrl, jax.numpy.stack([x0] * 5), batched=("unc", "x0"), table=table,
+                       **kw)

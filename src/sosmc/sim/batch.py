@@ -136,12 +136,13 @@ def with_reference_params(ref: Reference, params) -> Reference:
 @functools.lru_cache(maxsize=64)
 def _one(dt: float, n_steps: int, record: bool, record_every: int, control_every: int, precompute_reference: bool,
          numerics="exact") -> Callable:
-    """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond)`` (one function per
-    configuration, so the compiled kernels built from it are cached by it)."""
-    def one(veh, unc, ref, ctrl, x0, cond):
+    """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond, table)`` (one function per
+    configuration, so the compiled kernels built from it are cached by it); ``table``: the shared reference
+    table, or None (tabulated in the loop)."""
+    def one(veh, unc, ref, ctrl, x0, cond, table):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
-                          numerics=numerics, conditions=cond)
+                          numerics=numerics, conditions=cond, table=table)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
     return one
@@ -152,7 +153,7 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
             precompute_reference: bool, numerics="exact") -> Callable:
     """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
     caches it per input shape."""
-    axes = tuple(0 if name in batched else None for name in INPUTS)
+    axes = tuple(0 if name in batched else None for name in INPUTS) + (None,)  # the table is shared
     one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics)
     runs = jax.vmap(one, in_axes=(None,) + axes)
 
@@ -227,7 +228,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
                    conditions: Conditions | None = None, kernel: str = "auto",
-                   prepare: bool = False) -> BatchResult | None:
+                   prepare: bool = False, table=None) -> BatchResult | None:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
@@ -240,7 +241,9 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: return None after tracing the loop and starting to compile
     its C kernel in the background (where the compiled loop is to run); a later call with the same
     configuration finds it, so that the builds of several configurations overlap, as a study's
-    controllers' do.
+    controllers' do. ``table``: the runs' reference table (:func:`~sosmc.sim.loop.reference_table`), made
+    once for many batches that share the vehicle, reference and controller (a study's chunks); None makes it
+    once per chunk where the reference is shared.
     """
     from .loop import numerics_of
 
@@ -264,6 +267,9 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     B = batch_size([inputs[k] for k in sorted(batched)])
     if precompute_reference is None:
         precompute_reference = "ref" not in batched  # a shared reference is tabulated once for all runs
+    if table is not None and (not precompute_reference or batched & {"ref", "ctrl", "x0"}):
+        raise ConfigError("a shared reference table needs the reference, controller and x0 shared by the runs "
+                          "(not batched) and precompute_reference; leave table=None")
     n, m = veh.n_free, veh.B.shape[1]
     if chunk_size is None:
         per = run_bytes(n, m, n_steps, mode=mode, record_every=record_every, ref_batched="ref" in batched,
@@ -279,7 +285,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     if kernel == "native" or (kernel == "auto" and worth and not record and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
         try:  # the kernel depends on the per-run shapes only, which the whole batch shows as well as a chunk
-            fn = native.loop_function(_one(*config), veh, [inputs[k] for k in INPUTS], axes)
+            fn = native.loop_function(_one(*config), veh, [inputs[k] for k in INPUTS] + [table], axes + (None,))
         except native.Unavailable as exc:
             if kernel == "native":
                 raise ConfigError(f"the compiled loop cannot run this batch: {exc}; use kernel='jax'") from None
@@ -299,7 +305,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     for lo in range(0, B, size):
         hi = min(B, lo + size)
         args = [(_take(inputs[k], lo, hi, size) if k in batched else inputs[k]) for k in INPUTS]
-        out = jax.device_get(fn(veh, *args))
+        out = jax.device_get(fn(veh, *args, table))
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: hi - lo], out))
         if on_chunk is not None:
             on_chunk(hi, B)

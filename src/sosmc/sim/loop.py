@@ -22,7 +22,7 @@ from ..control.protocol import Context, Controller, Output
 from ..errors import ConfigError
 from ..model.ops import dot, matvec
 from ..model.plant import Uncertainty, nominal_derivative, plant_derivative
-from ..model.reference import Reference, reference_point
+from ..model.reference import RefPoint, Reference, reference_point
 from ..model.vehicle import Vehicle
 from ..model.thrusters import delivered_force, endurance_hours, power, thrust_rate
 from . import conditions as env_
@@ -132,6 +132,36 @@ def control_instant(veh: Vehicle, ctrl: Controller, ctx: Context, x, state, held
     return jax.lax.cond(k % control_every == 0, fresh, lambda: (held, state))
 
 
+def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float]:
+    """(rows, spacing) of the reference table of a held-control loop that reads ``steps`` steps of ``h`` past t = 0:
+    every step, or every half step where the controller's state is integrated by RK4 beside the plant."""
+    return (2 * steps + 1, 0.5 * h) if has_rate else (steps + 1, h)
+
+
+def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> RefPoint:
+    """The reference at t = i * spacing, i = 0 .. rows - 1 (one vectorised evaluation over the grid)."""
+    return jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing)
+
+
+def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
+                    record_every: int = 1, record: bool = True, numerics: str | Numerics = "exact"):
+    """The reference table :func:`closed_loop` reads with these arguments (its ``table``), or None where it reads
+    none (a controller evaluated at every stage); computing it once serves every loop that shares it."""
+    num = numerics_of(numerics)
+    if not num.hold:
+        return None
+    stride, look_steps = 0, 0
+    if ctrl.lookahead is not None:
+        look_steps, look_h = ctrl.lookahead
+        r = look_h / dt
+        stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
+    extra = record_every if record else 0
+    return _tabulated(veh, ref, *table_grid(n_steps + extra + look_steps * stride, dt, _has_rate(veh, ctrl, x0)))
+
+
+_tabulated = jax.jit(tabulate, static_argnums=(2, 3))
+
+
 def context_at(veh: Vehicle, ref: Reference, ctrl: Controller, t, k=0) -> Context:
     """The loop's :class:`~sosmc.control.protocol.Context` at time t with the exact reference (to call a controller
     outside the loop, e.g. ``ctrl.output(veh, context_at(veh, ref, ctrl, t), x, state)``)."""
@@ -155,7 +185,7 @@ def numerics_of(numerics) -> Numerics:
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
                 record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,
-                conditions: Conditions | None = None) -> Outcome:
+                conditions: Conditions | None = None, table: RefPoint | None = None) -> Outcome:
     """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
     ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
@@ -167,7 +197,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     are returned every ``record_every`` steps (plus the final instant); the metrics are always
     accumulated in the loop (``effort_late``: the effort of the samples with t >= ``effort_cut``).
     ``conditions``: thrusters, current and sensors (:mod:`sosmc.sim.conditions`, docs/realism.md; held
-    control only); ``None`` is the paper's ideal loop, unchanged.
+    control only); ``None`` is the paper's ideal loop, unchanged. ``table``: the reference tabulated once for
+    many loops (:func:`reference_table`); None tabulates it here.
     """
     num = numerics_of(numerics)
     if num.integrator not in ("rk4", "ode5"):
@@ -207,16 +238,20 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         look_steps, look_h = ctrl.lookahead
         r = look_h / dt
         stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
-    ref_at = jax.vmap(lambda tt: reference_point(veh, ref, tt))
     # the every-stage numerics evaluate their feed-forward in the step; only a held control reads a table
     precompute_reference = precompute_reference and num.hold
+    if precompute_reference:
+        grid = table_grid(n_steps + extra + look_steps * stride, h, has_rate)
+        if table is None:
+            table = tabulate(veh, ref, *grid)
+        elif jax.tree_util.tree_leaves(table)[0].shape[0] != grid[0]:
+            raise ConfigError(f"the reference table has {jax.tree_util.tree_leaves(table)[0].shape[0]} rows; this "
+                              f"loop reads {grid[0]} (make it with reference_table)")
     if precompute_reference and has_rate:  # the controller state's RK4 needs x_d at the half steps too
-        half = ref_at(jnp.arange(2 * (n_steps + extra + look_steps * stride) + 1) * (0.5 * h))
-        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], half)  # noqa: E731
-        xd_half = lambda j: jnp.concatenate([half.nu[j], half.eta[j]])  # noqa: E731
-    elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of the one above
-        full = ref_at(jnp.arange(n_steps + extra + 1 + look_steps * stride) * h)
-        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], full)  # noqa: E731
+        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], table)  # noqa: E731
+        xd_half = lambda j: jnp.concatenate([table.nu[j], table.eta[j]])  # noqa: E731
+    elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of a half-step one
+        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], table)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
         xd_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731

@@ -137,16 +137,25 @@ def table_fields(spec: StudySpec) -> dict[str, tuple[str, str]]:
 
 def _setup(spec_json: str):
     """What every chunk of a study shares: the spec, its scenario (its files read and checked), the draws'
-    bounds, the initial state, the prepared controllers and the step."""
+    bounds, the initial state, the step, the steps, and each controller prepared with its reference table."""
+    from ...sim.loop import reference_table
+
     spec = StudySpec.from_dict(json.loads(spec_json))
     scn = load_scenario(spec.scenario)
-    ctrls = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
-    return spec, scn, spec.bounds(), scn.initial_state(), ctrls, spec.step or scn.dt
+    dt = spec.step or scn.dt
+    n_steps = int(round((spec.t_final or scn.t_final) / dt))
+    x0 = scn.initial_state()
+    ctrls = {}
+    for kind in spec.controllers:
+        ctrl = scn.controller(kind, spec.costate)
+        ctrls[kind] = ctrl, reference_table(scn.vehicle, scn.reference, ctrl, x0, dt=dt, n_steps=n_steps,
+                                            record=False, numerics=spec.numerics)
+    return spec, scn, spec.bounds(), x0, ctrls, dt, n_steps
 
 
 @functools.lru_cache(maxsize=2)
 def _study_setup(spec_json: str, study: str):
-    """:func:`_setup` once per study and process (it took about 40 ms, every chunk)."""
+    """:func:`_setup` once per study and process (about 65 ms when it ran in every chunk)."""
     return _setup(spec_json)
 
 
@@ -160,8 +169,7 @@ def run_chunk(spec_dict: dict, chunk: int, study: str | None = None):
     from ...sim.batch import simulate_batch
 
     key = json.dumps(spec_dict, sort_keys=True)
-    spec, scn, bounds, x0, ctrls, dt = _setup(key) if study is None else _study_setup(key, study)
-    n_steps = int(round((spec.t_final or scn.t_final) / dt))
+    spec, scn, bounds, x0, ctrls, dt, n_steps = _setup(key) if study is None else _study_setup(key, study)
     lo = chunk * spec.chunk_size
     hi = min(spec.runs, lo + spec.chunk_size)
     unc = draws(spec, lo, spec.chunk_size, bounds)  # always a full chunk: one compiled shape for every chunk
@@ -173,9 +181,11 @@ def run_chunk(spec_dict: dict, chunk: int, study: str | None = None):
     common = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
                   numerics=spec.numerics)
     for kind in spec.controllers:  # every loop traced first: its C compiler then runs while XLA compiles the rest
-        simulate_batch(veh, unc, scn.reference, ctrls[kind], x0, prepare=True, **common)
+        ctrl, table = ctrls[kind]
+        simulate_batch(veh, unc, scn.reference, ctrl, x0, prepare=True, table=table, **common)
     for kind in spec.controllers:
-        res = simulate_batch(veh, unc, scn.reference, ctrls[kind], x0, **common)
+        ctrl, table = ctrls[kind]
+        res = simulate_batch(veh, unc, scn.reference, ctrl, x0, table=table, **common)
         for key in METRICS:
             rows[f"{kind}_{key}"] = np.asarray(res.metrics[key])[: hi - lo]
         eff = np.asarray(res.metrics["effort_input"])[: hi - lo]
