@@ -158,7 +158,7 @@ def test_a_tiled_chunk_equals_its_runs_untiled(scn):
 @pytest.mark.parametrize("kind,mode", [("smc", "metrics"), ("sosmc", "trajectory")])
 def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, kind, mode):
     """A reference table made once (reference_table, as a study's chunks share it) gives every batch what that
-    batch computes with its own table, to the bit; a table of the wrong length is refused in one line."""
+    batch computes with its own table, to the bit; a table made for other steps is refused in one line."""
     from sosmc.sim.loop import reference_table
 
     ctrl = scn.controller(kind)
@@ -167,15 +167,19 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
     kw = dict(dt=scn.dt, n_steps=N_STEPS, mode=mode, record_every=10, chunk_size=2)
     table = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, record_every=10, record=record)
     rows = 2 * (N_STEPS + 10 * record) + 1 if kind == "sosmc" else N_STEPS + 1  # SOSMC's costate: half steps
-    assert table.eta.shape[0] == rows
+    assert table.rows == rows and table.points.eta.shape[0] == rows
     own = simulate_batch(veh, stack(plants), ref, ctrl, x0, **kw)
     shared = simulate_batch(veh, stack(plants), ref, ctrl, x0, table=table, **kw)
     for k in KEYS:
         np.testing.assert_array_equal(shared.metrics[k], own.metrics[k], err_msg=k)
     np.testing.assert_array_equal(shared.x_final, own.x_final)
     short = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS - 10, record_every=10, record=record)
-    with pytest.raises(ConfigError, match="reference table has .* rows; this loop reads"):
+    with pytest.raises(ConfigError, match="reference table has .* rows .* apart; this loop reads"):
         simulate_batch(veh, stack(plants), ref, ctrl, x0, table=short, **kw)
+    other_dt = reference_table(veh, ref, ctrl, x0, dt=2 * scn.dt, n_steps=N_STEPS, record_every=10, record=record)
+    assert other_dt.rows == rows  # as many rows, at other times: refused too
+    with pytest.raises(ConfigError, match="reference table has .* rows .* apart; this loop reads"):
+        simulate_batch(veh, stack(plants), ref, ctrl, x0, table=other_dt, **kw)
     with pytest.raises(ConfigError, match="needs the reference, controller and x0 shared"):
         simulate_batch(veh, stack(plants), ref, ctrl, jax.numpy.stack([x0] * 5), batched=("unc", "x0"), table=table,
                        **kw)

@@ -138,15 +138,35 @@ def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float]:
     return (2 * steps + 1, 0.5 * h) if has_rate else (steps + 1, h)
 
 
-def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> RefPoint:
+@jax.tree_util.register_pytree_node_class
+class ReferenceTable:
+    """The reference at t = i * ``spacing``, i = 0 .. rows - 1: ``points``, a RefPoint of arrays, rows first."""
+
+    def __init__(self, points: RefPoint, spacing: float):
+        self.points, self.spacing = points, spacing
+
+    @property
+    def rows(self) -> int:
+        return int(np.shape(self.points.eta)[0])
+
+    def tree_flatten(self):
+        return (self.points,), self.spacing
+
+    @classmethod
+    def tree_unflatten(cls, spacing, children):
+        return cls(children[0], spacing)
+
+
+def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> ReferenceTable:
     """The reference at t = i * spacing, i = 0 .. rows - 1 (one vectorised evaluation over the grid)."""
-    return jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing)
+    return ReferenceTable(jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing), spacing)
 
 
 def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                     record_every: int = 1, record: bool = True, numerics: str | Numerics = "exact"):
-    """The reference table :func:`closed_loop` reads with these arguments (its ``table``), or None where it reads
-    none (a controller evaluated at every stage); computing it once serves every loop that shares it."""
+    """The :class:`ReferenceTable` that :func:`closed_loop` reads with these arguments (its ``table``), or None where
+    it reads none (a controller evaluated at every stage); made once, it serves every loop of this vehicle,
+    reference and controller."""
     num = numerics_of(numerics)
     if not num.hold:
         return None
@@ -185,7 +205,7 @@ def numerics_of(numerics) -> Numerics:
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
                 record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,
-                conditions: Conditions | None = None, table: RefPoint | None = None) -> Outcome:
+                conditions: Conditions | None = None, table: ReferenceTable | None = None) -> Outcome:
     """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
     ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
@@ -244,14 +264,16 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         grid = table_grid(n_steps + extra + look_steps * stride, h, has_rate)
         if table is None:
             table = tabulate(veh, ref, *grid)
-        elif jax.tree_util.tree_leaves(table)[0].shape[0] != grid[0]:
-            raise ConfigError(f"the reference table has {jax.tree_util.tree_leaves(table)[0].shape[0]} rows; this "
-                              f"loop reads {grid[0]} (make it with reference_table)")
+        elif (table.rows, table.spacing) != grid:
+            raise ConfigError(f"the reference table has {table.rows} rows {table.spacing:g} s apart; this loop reads "
+                              f"{grid[0]} rows {grid[1]:g} s apart (make it with reference_table and this loop's "
+                              "arguments)")
+        points = table.points
     if precompute_reference and has_rate:  # the controller state's RK4 needs x_d at the half steps too
-        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], table)  # noqa: E731
-        xd_half = lambda j: jnp.concatenate([table.nu[j], table.eta[j]])  # noqa: E731
+        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], points)  # noqa: E731
+        xd_half = lambda j: jnp.concatenate([points.nu[j], points.eta[j]])  # noqa: E731
     elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of a half-step one
-        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], table)  # noqa: E731
+        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], points)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
         xd_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
