@@ -132,6 +132,16 @@ def control_instant(veh: Vehicle, ctrl: Controller, ctx: Context, x, state, held
     return jax.lax.cond(k % control_every == 0, fresh, lambda: (held, state))
 
 
+def lookahead_grid(ctrl: Controller, dt: float) -> tuple[int, float, int]:
+    """(steps, spacing, stride) of the controller's lookahead: a lookahead on the step grid (spacing a whole
+    ``stride`` of steps) is read from the reference table, extended by it; stride 0: evaluated in the step."""
+    if ctrl.lookahead is None:
+        return 0, 0.0, 0
+    look_steps, look_h = ctrl.lookahead
+    r = look_h / dt
+    return look_steps, look_h, int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
+
+
 def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float]:
     """(rows, spacing) of the reference table of a held-control loop that reads ``steps`` steps of ``h`` past t = 0:
     every step, or every half step where the controller's state is integrated by RK4 beside the plant."""
@@ -170,11 +180,7 @@ def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: f
     num = numerics_of(numerics)
     if not num.hold:
         return None
-    stride, look_steps = 0, 0
-    if ctrl.lookahead is not None:
-        look_steps, look_h = ctrl.lookahead
-        r = look_h / dt
-        stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
+    look_steps, _, stride = lookahead_grid(ctrl, dt)
     extra = record_every if record else 0
     return _tabulated(veh, ref, *table_grid(n_steps + extra + look_steps * stride, dt, _has_rate(veh, ctrl, x0)))
 
@@ -253,11 +259,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         extra = max(extra, 1)  # the final sample t = N h is logged (and counted in the effort) too
     blocks0 = Derivatives.empty(n) if num.feedforward == "derivative" else ()
     # a lookahead grid t + j h_a on the step grid (h_a / dt whole) is read from the table, extended by it
-    stride, look_steps, look_h = 0, 0, 0.0
-    if ctrl.lookahead is not None:
-        look_steps, look_h = ctrl.lookahead
-        r = look_h / dt
-        stride = int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
+    look_steps, look_h, stride = lookahead_grid(ctrl, dt)
     # the every-stage numerics evaluate their feed-forward in the step; only a held control reads a table
     precompute_reference = precompute_reference and num.hold
     if precompute_reference:
