@@ -396,9 +396,11 @@ def test_a_compiler_error_falls_back_to_jax_though_the_build_ran_in_the_backgrou
         scenario_batch(lawnmower, "smc", kernel="native", **kw)
 
 
-def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower, monkeypatch):
-    """``prepare=True`` traces the loop and starts its build, returning nothing; the run that follows uses that
-    kernel (no second build) and gives what the JAX loop gives."""
+@pytest.mark.parametrize("given", ["arrays", "shapes"])
+def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower, monkeypatch, given):
+    """``prepare=True`` traces the loop and starts its build, returning nothing, from the batched inputs or their
+    shapes alone (a study prepares before it draws its plants); the run that follows uses that kernel (no
+    second build) and gives what the JAX loop gives."""
     monkeypatch.setattr(native, "_CACHE", {})
     built, real = [], native.build
 
@@ -408,7 +410,9 @@ def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower
 
     monkeypatch.setattr(native, "build", counting)
     kw = dict(uncertainties=plants(4), t_final=0.3)
-    assert scenario_batch(lawnmower, "sosmc", kernel="native", prepare=True, **kw) is None
+    shape_of = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)  # noqa: E731
+    shapes = dict(kw, uncertainties=jax.tree_util.tree_map(shape_of, kw["uncertainties"])) if given == "shapes" else kw
+    assert scenario_batch(lawnmower, "sosmc", kernel="native", prepare=True, **shapes) is None
     assert built == [native.ENTRY]
     got = scenario_batch(lawnmower, "sosmc", kernel="native", **kw)
     assert built == [native.ENTRY]

@@ -241,7 +241,8 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: return None after tracing the loop and starting to compile
     its C kernel in the background (where the compiled loop is to run); a later call with the same
     configuration finds it, so that the builds of several configurations overlap, as a study's
-    controllers' do. ``table``: the runs' reference table (:func:`~sosmc.sim.loop.reference_table`), made
+    controllers' do; batched inputs may then be given as their shapes (``jax.eval_shape`` of them), so that
+    the compiler starts before they are computed. ``table``: the runs' reference table (:func:`~sosmc.sim.loop.reference_table`), made
     once for many batches that share the vehicle, reference and controller (a study's chunks); None makes it
     once per chunk where the reference is shared.
     """

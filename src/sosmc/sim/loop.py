@@ -80,10 +80,15 @@ def _valid(veh: Vehicle, x):
     return ok
 
 
-def _has_rate(veh: Vehicle, ctrl: Controller, x0) -> bool:
-    """Whether the controller has a continuous state to integrate beside the plant (traced abstractly only)."""
-    probe = jax.eval_shape(lambda x: ctrl.rate(veh, x, ctrl.init(veh, x), x), x0)
-    return probe is not None
+def controller_has_rate(veh: Vehicle, ctrl: Controller, x0) -> bool:
+    """Whether the controller has a continuous state to integrate beside the plant (traced abstractly only, once
+    per controller type and shapes: SOSMC's costate rate takes 0.3 s to trace)."""
+    return _rate_probe.eval_shape(veh, ctrl, x0) is not None
+
+
+@jax.jit
+def _rate_probe(veh: Vehicle, ctrl: Controller, x):
+    return ctrl.rate(veh, x, ctrl.init(veh, x), x)
 
 
 def zoh_step(rhs, ctrl: Controller, veh: Vehicle, x, state, f, t, h, x_d=None):
@@ -172,17 +177,22 @@ def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> Referen
     return ReferenceTable(jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing), spacing)
 
 
+def _grid_of(veh: Vehicle, ctrl: Controller, x0, dt: float, n_steps: int, record_every: int, record: bool):
+    """(rows, spacing) of the table a held-control :func:`closed_loop` with these arguments reads: its steps, the
+    frozen steps after the end where it records, and the lookahead past the last step."""
+    look_steps, _, stride = lookahead_grid(ctrl, dt)
+    extra = record_every if record else 0
+    return table_grid(n_steps + extra + look_steps * stride, dt, controller_has_rate(veh, ctrl, x0))
+
+
 def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                     record_every: int = 1, record: bool = True, numerics: str | Numerics = "exact"):
     """The :class:`ReferenceTable` that :func:`closed_loop` reads with these arguments (its ``table``), or None where
     it reads none (a controller evaluated at every stage); made once, it serves every loop of this vehicle,
     reference and controller."""
-    num = numerics_of(numerics)
-    if not num.hold:
+    if not numerics_of(numerics).hold:
         return None
-    look_steps, _, stride = lookahead_grid(ctrl, dt)
-    extra = record_every if record else 0
-    return _tabulated(veh, ref, *table_grid(n_steps + extra + look_steps * stride, dt, _has_rate(veh, ctrl, x0)))
+    return _tabulated(veh, ref, *_grid_of(veh, ctrl, x0, dt, n_steps, record_every, record))
 
 
 _tabulated = jax.jit(tabulate, static_argnums=(2, 3))
@@ -253,7 +263,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     m = veh.B.shape[1]
     h = dt
     state0 = ctrl.init(veh, x0)
-    has_rate = _has_rate(veh, ctrl, x0)
+    has_rate = controller_has_rate(veh, ctrl, x0)
     extra = record_every if record else 0  # frozen steps after the end (see the scan below)
     if not num.hold:
         extra = max(extra, 1)  # the final sample t = N h is logged (and counted in the effort) too
@@ -263,7 +273,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     # the every-stage numerics evaluate their feed-forward in the step; only a held control reads a table
     precompute_reference = precompute_reference and num.hold
     if precompute_reference:
-        grid = table_grid(n_steps + extra + look_steps * stride, h, has_rate)
+        grid = _grid_of(veh, ctrl, x0, dt, n_steps, record_every, record)
         if table is None:
             table = tabulate(veh, ref, *grid)
         elif (table.rows, table.spacing) != grid:

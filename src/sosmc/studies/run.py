@@ -13,7 +13,7 @@ from ..errors import ConfigError, DivergenceError, SosmcError
 from ..io.conditions import actuation_of
 from ..io.scenarios import check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import Outcome, check_multiple, check_steps, closed_loop, divergence_message
+from ..sim.loop import Outcome, check_multiple, check_steps, closed_loop, controller_has_rate, divergence_message
 
 AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
@@ -136,7 +136,7 @@ def memory_estimate(p: Plan) -> dict:
     n, m = veh.n_free, veh.B.shape[1]
     n_steps, every = kw["n_steps"], kw["record_every"]
     num = NUMERICS[kw["numerics"]] if isinstance(kw["numerics"], str) else kw["numerics"]
-    has_rate = jax.eval_shape(lambda x: ctrl.rate(veh, x, ctrl.init(veh, x), x), x0) is not None
+    has_rate = controller_has_rate(veh, ctrl, x0)
     look = ctrl.lookahead[0] if ctrl.lookahead is not None else 0
     rows = 0
     if num.hold:

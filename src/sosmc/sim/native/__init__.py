@@ -337,7 +337,7 @@ def _build(one, tree, per_run, leaf_axes, leaves) -> Callable:
         if src is None or fl or a.dtype != np.float64 or not 0 < a.size <= SMALL:
             continue
         special.append(j)
-        if not isinstance(leaves[src], jax.core.Tracer):  # the zeros the first call will see
+        if not isinstance(leaves[src], (jax.core.Tracer, jax.ShapeDtypeStruct)):  # the zeros the first call will see
             zeros[j] = np.asarray(leaves[src]).reshape(-1) == 0.0
 
     def generate(zeros: dict) -> Program:

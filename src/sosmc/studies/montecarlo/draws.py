@@ -137,7 +137,12 @@ def table_fields(spec: StudySpec) -> dict[str, tuple[str, str]]:
 
 def _setup(spec_json: str):
     """What every chunk of a study shares: the spec, its scenario (its files read and checked), the draws'
-    bounds, the initial state, the step, the steps, and each controller prepared with its reference table."""
+    bounds, the initial state, the step, the steps, and each controller prepared with its reference table.
+
+    Every loop is traced first, on the shapes of a chunk (:func:`~sosmc.sim.batch.simulate_batch` with
+    ``prepare``), so that its C compiler runs in the background while the tables and the draws are computed
+    and compiled; the first chunk then finds the kernels built, or waits less for them."""
+    from ...sim.batch import simulate_batch
     from ...sim.loop import reference_table
 
     spec = StudySpec.from_dict(json.loads(spec_json))
@@ -145,12 +150,24 @@ def _setup(spec_json: str):
     dt = spec.step or scn.dt
     n_steps = int(round((spec.t_final or scn.t_final) / dt))
     x0 = scn.initial_state()
-    ctrls = {}
-    for kind in spec.controllers:
-        ctrl = scn.controller(kind, spec.costate)
-        ctrls[kind] = ctrl, reference_table(scn.vehicle, scn.reference, ctrl, x0, dt=dt, n_steps=n_steps,
+    bounds = spec.bounds()
+    common = _batch_options(spec, scn, dt, n_steps)
+    made = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
+    tabulate = lambda ctrl: reference_table(scn.vehicle, scn.reference, ctrl, x0, dt=dt, n_steps=n_steps,  # noqa: E731
                                             record=False, numerics=spec.numerics)
-    return spec, scn, spec.bounds(), x0, ctrls, dt, n_steps
+    shape = jax.eval_shape(lambda: draws(spec, 0, spec.chunk_size, bounds))
+    for ctrl in made.values():
+        simulate_batch(scn.vehicle, shape, scn.reference, ctrl, x0, prepare=True,
+                       table=jax.eval_shape(lambda: tabulate(ctrl)), **common)
+    ctrls = {kind: (ctrl, tabulate(ctrl)) for kind, ctrl in made.items()}
+    return spec, scn, bounds, x0, ctrls, dt, n_steps
+
+
+def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int) -> dict:
+    """The :func:`~sosmc.sim.batch.simulate_batch` options of a study's chunks."""
+    control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
+    return dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
+                numerics=spec.numerics)
 
 
 @functools.lru_cache(maxsize=2)
@@ -176,13 +193,8 @@ def run_chunk(spec_dict: dict, chunk: int, study: str | None = None):
     rows: dict[str, np.ndarray] = {"run": np.arange(lo, hi), "seed": np.full(hi - lo, spec.seed)}
     for col, field, j in _param_columns(spec, bounds):
         rows[col] = np.asarray(getattr(unc, field)).reshape(spec.chunk_size, -1)[: hi - lo, j]
-    control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
     veh = scn.vehicle
-    common = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
-                  numerics=spec.numerics)
-    for kind in spec.controllers:  # every loop traced first: its C compiler then runs while XLA compiles the rest
-        ctrl, table = ctrls[kind]
-        simulate_batch(veh, unc, scn.reference, ctrl, x0, prepare=True, table=table, **common)
+    common = _batch_options(spec, scn, dt, n_steps)
     for kind in spec.controllers:
         ctrl, table = ctrls[kind]
         res = simulate_batch(veh, unc, scn.reference, ctrl, x0, table=table, **common)
