@@ -177,12 +177,12 @@ def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> Referen
     return ReferenceTable(jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing), spacing)
 
 
-def _grid_of(veh: Vehicle, ctrl: Controller, x0, dt: float, n_steps: int, record_every: int, record: bool):
+def _grid_of(ctrl: Controller, dt: float, n_steps: int, record_every: int, record: bool, has_rate: bool):
     """(rows, spacing) of the table a held-control :func:`closed_loop` with these arguments reads: its steps, the
     frozen steps after the end where it records, and the lookahead past the last step."""
     look_steps, _, stride = lookahead_grid(ctrl, dt)
     extra = record_every if record else 0
-    return table_grid(n_steps + extra + look_steps * stride, dt, controller_has_rate(veh, ctrl, x0))
+    return table_grid(n_steps + extra + look_steps * stride, dt, has_rate)
 
 
 def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
@@ -192,7 +192,7 @@ def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: f
     reference and controller."""
     if not numerics_of(numerics).hold:
         return None
-    return _tabulated(veh, ref, *_grid_of(veh, ctrl, x0, dt, n_steps, record_every, record))
+    return _tabulated(veh, ref, *_grid_of(ctrl, dt, n_steps, record_every, record, controller_has_rate(veh, ctrl, x0)))
 
 
 _tabulated = jax.jit(tabulate, static_argnums=(2, 3))
@@ -273,7 +273,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     # the every-stage numerics evaluate their feed-forward in the step; only a held control reads a table
     precompute_reference = precompute_reference and num.hold
     if precompute_reference:
-        grid = _grid_of(veh, ctrl, x0, dt, n_steps, record_every, record)
+        grid = _grid_of(ctrl, dt, n_steps, record_every, record, has_rate)
         if table is None:
             table = tabulate(veh, ref, *grid)
         elif (table.rows, table.spacing) != grid:
