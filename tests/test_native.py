@@ -413,6 +413,8 @@ def test_a_prepared_batch_is_built_once_and_runs_as_the_unprepared_one(lawnmower
     shape_of = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)  # noqa: E731
     shapes = dict(kw, uncertainties=jax.tree_util.tree_map(shape_of, kw["uncertainties"])) if given == "shapes" else kw
     assert scenario_batch(lawnmower, "sosmc", kernel="native", prepare=True, **shapes) is None
+    (prepared,) = [fn for fn in native._CACHE.values() if callable(fn)]
+    assert native.ready(prepared) is None  # the build runs in the background: wait for it, then count
     assert built == [native.ENTRY]
     got = scenario_batch(lawnmower, "sosmc", kernel="native", **kw)
     assert built == [native.ENTRY]
