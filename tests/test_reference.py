@@ -1,5 +1,6 @@
 """Reference trajectories (docs/scenarios.md): exact derivatives and the yaw series."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -32,9 +33,9 @@ def test_reference_derivatives_match_finite_differences(auv150, name, t):
 
 
 def test_lawnmower_yaw_series_is_a_trapezoid_following_the_tangent():
-    t = np.linspace(0, 200, 2001)
-    series = np.array([float(eta_d(REFS["lawnmower_series"], s)[5]) for s in t])
-    tangent = np.array([float(eta_d(lawnmower_reference(25, 15, yaw="tangent"), s)[5]) for s in t])
+    t = jnp.linspace(0, 200, 2001)
+    yaw = lambda ref: np.asarray(jax.jit(jax.vmap(lambda s: eta_d(ref, s)[5]))(t))  # noqa: E731
+    series, tangent = yaw(REFS["lawnmower_series"]), yaw(lawnmower_reference(25, 15, yaw="tangent"))
     assert series.max() == pytest.approx(np.pi / 2, abs=0.03)
     assert series.min() == pytest.approx(-np.pi / 2, abs=0.03)
     assert np.degrees(np.abs(series - tangent)).max() < 8.0

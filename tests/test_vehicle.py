@@ -72,9 +72,11 @@ def test_vehicle_at_rest_with_zero_input_stays_at_rest(auv150):
     x = jnp.concatenate([jnp.zeros(5), jnp.array([10.0, -3.0, 40.0, 0.0, 1.2])])
     xdot = plant_derivative(auv150, Uncertainty.zero(), 0.0, x, jnp.zeros(5))
     assert np.all(np.asarray(xdot) == 0.0)
+    f = lambda t, z: plant_derivative(auv150, Uncertainty.zero(), t, z, jnp.zeros(5))  # noqa: E731
+    step = jax.jit(lambda t, z: rk4_step(f, t, z, 0.1))
     y = x
     for k in range(50):
-        y = rk4_step(lambda t, z: plant_derivative(auv150, Uncertainty.zero(), t, z, jnp.zeros(5)), 0.1 * k, y, 0.1)
+        y = step(0.1 * k, y)
     np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
 
 
