@@ -10,6 +10,16 @@ os.environ.setdefault("SOSMC_JAX_CACHE", "0")  # no compiled programs kept in ~/
 import sosmc  # noqa: E402
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject.toml): one worker per core this process may use, at most 8 (each worker compiles
+    the programs its tests need again, so more workers mostly repeat that work)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 8))
+
+
 @pytest.fixture(scope="session")
 def auv150():
     return sosmc.load_vehicle("auv150")
