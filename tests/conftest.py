@@ -11,8 +11,8 @@ import sosmc  # noqa: E402
 
 
 def pytest_xdist_auto_num_workers(config):
-    """``-n auto`` (pyproject.toml): one worker per core this process may use, at most 8 (each worker compiles
-    the programs its tests need again, so more workers mostly repeat that work)."""
+    """``-n auto`` (pyproject.toml): one worker per core this process may use (not the host's count), at most 8:
+    each worker imports JAX and compiles the programs of its tests itself, so each adds that memory and work."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
