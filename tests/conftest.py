@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -8,6 +10,21 @@ os.environ.setdefault("SOSMC_NATIVE", "0")
 os.environ.setdefault("SOSMC_JAX_CACHE", "0")  # no compiled programs kept in ~/.cache by a test
 
 import sosmc  # noqa: E402
+from sosmc._jax import MIN_CACHED_COMPILE_S, jax  # noqa: E402
+
+# The test processes (this one and pytest-xdist's workers, which inherit the variable) share one compilation
+# cache for the session, so that a program one worker compiled is read back by the others; pytest_unconfigure
+# removes it. The `sosmc` subprocesses of some tests keep SOSMC_JAX_CACHE=0: they compile as a user's first run.
+_OWN_CACHE = None
+if "SOSMC_TESTS_JAX_CACHE" not in os.environ:
+    _OWN_CACHE = os.environ["SOSMC_TESTS_JAX_CACHE"] = tempfile.mkdtemp(prefix="sosmc-tests-jax-")
+jax.config.update("jax_compilation_cache_dir", os.environ["SOSMC_TESTS_JAX_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_S)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None and not hasattr(config, "workerinput"):
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_xdist_auto_num_workers(config):
