@@ -23,7 +23,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPI
 
 
 def pytest_unconfigure(config):
-    if _OWN_CACHE is not None and not hasattr(config, "workerinput"):
+    if _OWN_CACHE is not None:  # only the process that made it: the workers inherit the variable
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
