@@ -25,6 +25,7 @@ results agree with the library functions to rounding.
 from __future__ import annotations
 
 import jax
+from jax import lax
 
 from .._jax import jnp
 
@@ -53,83 +54,92 @@ _E = (1.66666666666666019037e-01, -2.77777777770155933842e-03, 6.613756321437934
 EXACT_REDUCTION = 2.0**20 * 1.5707963267948966
 
 
+# The arithmetic calls jax.lax directly: the primitives that jax.numpy's operators record, without the jit wrapper
+# each jax.numpy call is traced through (tracing these functions was half of tracing a closed loop). ``where`` and
+# ``round`` stay jax.numpy's: XLA compiles their calls into a program slightly differently from the bare primitive
+# (a last-bit change in tanh), and keeping them keeps every result the same to the bit.
+_add, _sub, _mul, _div, _neg = lax.add, lax.sub, lax.mul, lax.div, lax.neg
+_select, _round = jnp.where, jnp.round
+
+
 def _horner(z, coeffs):
     out = coeffs[-1]
     for c in reversed(coeffs[:-1]):
-        out = c + z * out
+        out = _add(c, _mul(z, out))
     return out
 
 
 def _two_sum(a, b):
     """(s, e) with s = fl(a + b) and a + b = s + e exactly (Knuth)."""
-    s = a + b
-    bb = s - a
-    return s, (a - (s - bb)) + (b - bb)
+    s = _add(a, b)
+    bb = _sub(s, a)
+    return s, _add(_sub(a, _sub(s, bb)), _sub(b, bb))
 
 
 def _reduce(x):
     """(n, r, r_lo): x = n pi/2 + r + r_lo, |r| <= ~pi/4, r + r_lo a double-double."""
-    n = jnp.round(x * _INV_PIO2)
-    t = x - n * _PIO2_1  # exact: n * _PIO2_1 has <= 53 bits and t is within a factor 2 of x (Sterbenz)
-    hi, lo = _two_sum(t, -(n * _PIO2_2))
-    lo = lo - (n * _PIO2_3 + n * _PIO2_3T)
-    r = hi + lo
-    return n, r, lo - (r - hi)
+    n = _round(_mul(x, _INV_PIO2))
+    t = _sub(x, _mul(n, _PIO2_1))  # exact: n * _PIO2_1 has <= 53 bits and t is within a factor 2 of x (Sterbenz)
+    hi, lo = _two_sum(t, _neg(_mul(n, _PIO2_2)))
+    lo = _sub(lo, _add(_mul(n, _PIO2_3), _mul(n, _PIO2_3T)))
+    r = _add(hi, lo)
+    return n, r, _sub(lo, _sub(r, hi))
 
 
 def _kernel_sin(x, y):
-    z = x * x
-    v = z * x
+    z = _mul(x, x)
+    v = _mul(z, x)
     r = _horner(z, _S[1:])
-    return x - ((z * (0.5 * y - v * r) - y) - v * _S[0])
+    return _sub(x, _sub(_sub(_mul(z, _sub(_mul(0.5, y), _mul(v, r))), y), _mul(v, _S[0])))
 
 
 def _kernel_cos(x, y):
-    z = x * x
-    r = z * _horner(z, _C)
-    hz = 0.5 * z
-    w = 1.0 - hz
-    return w + (((1.0 - w) - hz) + (z * r - x * y))
+    z = _mul(x, x)
+    r = _mul(z, _horner(z, _C))
+    hz = _mul(0.5, z)
+    w = _sub(1.0, hz)
+    return _add(w, _add(_sub(_sub(1.0, w), hz), _sub(_mul(z, r), _mul(x, y))))
 
 
 def _sincos(x):
-    x = jnp.asarray(x, dtype=float)
     n, r, r_lo = _reduce(x)
     s, c = _kernel_sin(r, r_lo), _kernel_cos(r, r_lo)
-    q = n - 4.0 * jnp.floor(0.25 * n)  # n mod 4 in {0, 1, 2, 3}
-    odd = (q == 1.0) | (q == 3.0)
-    sin = jnp.where(odd, c, s)
-    cos = jnp.where(odd, s, c)
-    return jnp.where(q >= 2.0, -sin, sin), jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
+    q = _sub(n, _mul(4.0, lax.floor(_mul(0.25, n))))  # n mod 4 in {0, 1, 2, 3}
+    one, two = lax.eq(q, 1.0), lax.eq(q, 2.0)
+    odd = lax.bitwise_or(one, lax.eq(q, 3.0))
+    sin = _select(odd, c, s)
+    cos = _select(odd, s, c)
+    return _select(lax.ge(q, 2.0), _neg(sin), sin), _select(lax.bitwise_or(one, two), _neg(cos), cos)
 
 
 @jax.custom_jvp
+def sincos(x):
+    """(sin x, cos x) in float64 from one range reduction, polynomial (vectorises); within 1 ulp for
+    |x| < EXACT_REDUCTION."""
+    return _sincos(jnp.asarray(x, dtype=float))
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (_mul(c, dx), _mul(_neg(s), dx))  # the functions themselves: derivatives of any order analytic
+
+
 def sin(x):
-    """sin(x) in float64, polynomial (vectorises); within 1 ulp for |x| < EXACT_REDUCTION."""
-    return _sincos(x)[0]
+    """sin(x) in float64 (:func:`sincos`)."""
+    return sincos(x)[0]
 
 
-@jax.custom_jvp
 def cos(x):
-    """cos(x) in float64, polynomial (vectorises); within 1 ulp for |x| < EXACT_REDUCTION."""
-    return _sincos(x)[1]
-
-
-@sin.defjvp
-def _sin_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    return sin(x), cos(x) * dx  # the functions themselves: derivatives of any order stay analytic
-
-
-@cos.defjvp
-def _cos_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    return cos(x), -sin(x) * dx
+    """cos(x) in float64 (:func:`sincos`)."""
+    return sincos(x)[1]
 
 
 def tan(x):
     """tan(x) = sin(x) / cos(x), within 3 ulp."""
-    return sin(x) / cos(x)
+    s, c = sincos(x)
+    return _div(s, c)
 
 
 @jax.custom_jvp
@@ -141,27 +151,28 @@ def tanh(x):
     1 - 2 D / (2^k N + D). Both branches are a quotient, so one division serves either.
     """
     x = jnp.asarray(x, dtype=float)
-    a = jnp.abs(x)
-    z = x * x
-    y = 2.0 * jnp.minimum(a, 22.0)  # beyond 22, 1 - tanh < 2^-62: the quotient rounds 1 - q to 1
-    k = jnp.round(y * _INV_LN2)
-    r = (y - k * _LN2_HI) - k * _LN2_LO  # exact head for the small k here
-    t = r * r
-    s = t * _horner(t, _E)
-    two_k = jax.lax.bitcast_convert_type((k.astype(jnp.int64) + 1023) << 52, jnp.float64)
-    den_r = 2.0 - r + s
-    small = a < 0.625
-    q = (jnp.where(small, _horner(z, _TANH_P[::-1]), 2.0 * den_r)
-         / jnp.where(small, _horner(z, _TANH_Q[::-1] + (1.0,)), two_k * (2.0 + r + s) + den_r))
-    large = 1.0 - q
-    return jnp.where(small, x + x * z * q, jnp.where(x < 0, -large, large))
+    a = lax.abs(x)
+    z = _mul(x, x)
+    y = _mul(2.0, lax.min(a, 22.0))  # beyond 22, 1 - tanh < 2^-62: the quotient rounds 1 - q to 1
+    k = _round(_mul(y, _INV_LN2))
+    r = _sub(_sub(y, _mul(k, _LN2_HI)), _mul(k, _LN2_LO))  # exact head for the small k here
+    t = _mul(r, r)
+    s = _mul(t, _horner(t, _E))
+    two_k = lax.bitcast_convert_type(lax.shift_left(_add(lax.convert_element_type(k, jnp.int64), 1023), 52),
+                                     jnp.float64)
+    den_r = _add(_sub(2.0, r), s)
+    small = lax.lt(a, 0.625)
+    q = _div(_select(small, _horner(z, _TANH_P[::-1]), _mul(2.0, den_r)),
+             _select(small, _horner(z, _TANH_Q[::-1] + (1.0,)), _add(_mul(two_k, _add(_add(2.0, r), s)), den_r)))
+    large = _sub(1.0, q)
+    return _select(small, _add(x, _mul(_mul(x, z), q)), _select(lax.lt(x, 0.0), _neg(large), large))
 
 
 @tanh.defjvp
 def _tanh_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     t = tanh(x)
-    return t, (1.0 - t * t) * dx
+    return t, _mul(_sub(1.0, _mul(t, t)), dx)
 
 
 _TWO_PI = 6.283185307179586
@@ -172,4 +183,4 @@ def wrapped_abs(a):
     return jnp.abs(a - _TWO_PI * jnp.round(a * (1.0 / _TWO_PI)))
 
 
-__all__ = ["sin", "cos", "tan", "tanh", "wrapped_abs", "EXACT_REDUCTION"]
+__all__ = ["sincos", "sin", "cos", "tan", "tanh", "wrapped_abs", "EXACT_REDUCTION"]
