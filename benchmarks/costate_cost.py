@@ -37,8 +37,8 @@ def closed_form_vjp(veh, x, P, smooth: bool = False):
     [a1 x w2; a1 x w1 + a2 x w2] + M' [w1 x nu2 + w2 x nu1; w2 x nu2] (a = M nu); R = R_z R_y R_x, each
     factor's derivative S(axis) R_axis.
     """
-    from sosmc.model._components import (absolute, add, comps, cos, cross, dot, entries, free, full, matvec, mul,
-                                         neg, reduced, rigid_body_mass, sin, solve_spd, stack, sub, tanh, vadd)
+    from sosmc.model._components import (absolute, add, attitude, comps, cross, dot, entries, free, full, matvec, mul,
+                                         neg, reduced, rigid_body_mass, solve_spd, stack, sub, tanh, vadd)
 
     def transpose(A):
         return [list(col) for col in zip(*A)]
@@ -46,8 +46,7 @@ def closed_form_vjp(veh, x, P, smooth: bool = False):
     nf = veh.n_free
     nu, eta = full(veh, x[:nf]), full(veh, x[nf:])
     p_lin, p_ang = full(veh, P[nf:])[:3], full(veh, P[nf:])[3:]
-    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
-    spsi, cpsi = sin(eta[5]), cos(eta[5])
+    sphi, cphi, sth, cth, spsi, cpsi = attitude(eta)[:6]
     M_RB = rigid_body_mass(veh.mass, [veh.r_G[i] for i in range(3)], entries(veh.inertia, range(3), range(3)))
     M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, entries(veh.M_A))]
     w = full(veh, solve_spd(transpose(reduced(veh, M, [0.0] * 6).M), comps(P[:nf])))

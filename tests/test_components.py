@@ -41,20 +41,20 @@ def test_fossen_terms_match_matrix_form():
                                    np.asarray(damping_matrix(jnp.asarray(D_L), jnp.asarray(d), jnp.asarray(nu), smooth)) @ nu,
                                    rtol=1e-12)
     r_B = rng.normal(0, 0.05, 3)
-    np.testing.assert_allclose(arr(C.restoring(4800.0, 4810.0, list(r_G), list(r_B), list(eta))),
+    np.testing.assert_allclose(arr(C.restoring(4800.0, 4810.0, list(r_G), list(r_B), C.attitude(list(eta)))),
                                np.asarray(restoring(4800.0, 4810.0, jnp.asarray(r_G), jnp.asarray(r_B), jnp.asarray(eta))),
                                rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(np.array(C.rotation(list(eta)), dtype=float), np.asarray(rotation(*eta[3:])), rtol=1e-14)
-    np.testing.assert_allclose(np.array(C.rate_transform(list(eta)), dtype=float),
+    np.testing.assert_allclose(np.array(C.rotation(C.attitude(list(eta))), dtype=float), np.asarray(rotation(*eta[3:])), rtol=1e-14)
+    np.testing.assert_allclose(np.array(C.rate_transform(C.attitude(list(eta))), dtype=float),
                                np.asarray(euler_rate_transform(eta[3], eta[4])), rtol=1e-14)
-    np.testing.assert_allclose(arr(C.kinematics(list(eta), list(nu))), np.asarray(kinematics(jnp.asarray(eta), jnp.asarray(nu))),
+    np.testing.assert_allclose(arr(C.kinematics(C.attitude(list(eta)), list(nu))), np.asarray(kinematics(jnp.asarray(eta), jnp.asarray(nu))),
                                rtol=1e-13)
 
 
 def test_inverse_kinematics_inverts_the_reduced_jacobian(auv150):
     eta = np.array([1.0, -2.0, 30.0, 0.0, 0.3, 2.0])  # roll locked: phi = 0
     eta_dot = rng.normal(0, 0.3, 6)
-    nu_r = arr(C.inverse_kinematics(auv150, list(eta), list(eta_dot)))
+    nu_r = arr(C.inverse_kinematics(auv150, C.attitude(list(eta)), list(eta_dot)))
     J_r = np.asarray(auv150.reduce_matrix(jacobian(jnp.asarray(eta))))
     np.testing.assert_allclose(J_r @ nu_r, eta_dot[list(auv150.free)], rtol=1e-12, atol=1e-14)
 

@@ -78,8 +78,8 @@ def test_rotation_and_rate_transform_equal_fossen_rzyx_tzyx(c):
     """R(Theta) (Fossen Eq. 2.18) and T(Theta) (Eq. 2.29) equal gnc.Rzyx and gnc.Tzyx, in both forms and inside J."""
     _close(terms.rotation(c["phi"], c["theta"], c["psi"]), c["Rzyx"])
     _close(terms.euler_rate_transform(c["phi"], c["theta"]), c["Tzyx"])
-    _close(_stack(C.rotation(_eta_list(c))), c["Rzyx"])
-    _close(_stack(C.rate_transform(_eta_list(c))), c["Tzyx"])
+    _close(_stack(C.rotation(C.attitude(_eta_list(c)))), c["Rzyx"])
+    _close(_stack(C.rate_transform(C.attitude(_eta_list(c)))), c["Tzyx"])
     J = np.asarray(terms.jacobian(_eta(c)))
     _close(J[:3, :3], c["Rzyx"])
     _close(J[3:, 3:], c["Tzyx"])
@@ -87,7 +87,7 @@ def test_rotation_and_rate_transform_equal_fossen_rzyx_tzyx(c):
     # eta' = J(eta) nu, the product the loop computes without forming J
     want = np.concatenate([_a(c["Rzyx"]) @ _a(c["nu"][:3]), _a(c["Tzyx"]) @ _a(c["nu"][3:])])
     _close(terms.kinematics(_eta(c), jnp.asarray(c["nu"])), want)
-    _close([float(v) for v in C.kinematics(_eta_list(c), [jnp.asarray(v) for v in c["nu"]])], want)
+    _close([float(v) for v in C.kinematics(C.attitude(_eta_list(c)), [jnp.asarray(v) for v in c["nu"]])], want)
 
 
 # --------------------------------------------------------------------------- rigid-body mass
@@ -123,11 +123,11 @@ def test_restoring_forces_equal_fossen_gvect(c):
     _close(terms.restoring(W, B, jnp.asarray(r_G), jnp.asarray(r_B), _eta(c)), c["gvect"])
     _close(_vehicle(c).g(_eta(c)), c["gvect"])
     got = C.restoring(jnp.asarray(W), jnp.asarray(B), [jnp.asarray(v) for v in r_G], [jnp.asarray(v) for v in r_B],
-                      _eta_list(c))
+                      C.attitude(_eta_list(c)))
     _close([float(v) for v in got], c["gvect"])
     # and with plain Python numbers (the component form's static branch)
     got = C.restoring(float(W), float(B), [float(v) for v in r_G], [float(v) for v in r_B],
-                      [0.0, 0.0, 0.0, float(c["phi"]), float(c["theta"]), float(c["psi"])])
+                      C.attitude([0.0, 0.0, 0.0, float(c["phi"]), float(c["theta"]), float(c["psi"])]))
     _close([float(v) for v in got], c["gvect"])
 
 

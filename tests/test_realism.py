@@ -323,7 +323,7 @@ def test_damping_acts_on_the_relative_velocity(auv, u_c):
     d_u = float(veh.d_quad[0])
     zero = [jnp.asarray(0.0)] * 6
     nu_c = [jnp.asarray(u_c)] + zero[1:]
-    terms = C.nominal_terms(veh, zero, zero, nu_c=nu_c)  # n = C nu + D nu + g, subtracted from B f
+    terms = C.nominal_terms(veh, zero, C.attitude(zero), nu_c=nu_c)  # n = C nu + D nu + g, subtracted from B f
     assert float(terms.n[0]) == pytest.approx(-d_u * abs(u_c) * u_c, rel=1e-12)
     assert all(abs(float(v)) < 1e-12 for v in terms.n[1:])
     # through the plant: M nu' = d_u |u_c| u_c in surge at nu = 0, eta = 0
@@ -439,15 +439,15 @@ def test_current_rate_follows_the_frame_of_a_locked_roll_vehicle():
     for _ in range(5):
         nu = C.full(veh, jnp.asarray(rng.normal(size=veh.n_free) * 0.3))
         eta = C.full(veh, jnp.asarray(np.r_[rng.normal(size=3), rng.normal(size=2) * 0.4]))
-        eta_dot = C.full(veh, jnp.stack(C.free(veh, C.kinematics(eta, nu))))
+        eta_dot = C.full(veh, jnp.stack(C.free(veh, C.kinematics(C.attitude(eta), nu))))
 
         def along(e):
-            return jnp.stack(C.body_current(C.full(veh, e), v_c)[:3])
+            return jnp.stack(C.body_current(C.attitude(C.full(veh, e)), v_c)[:3])
 
         free_eta = jnp.stack(C.free(veh, eta))
         _, exact = jax.jvp(along, (free_eta,), (jnp.stack(C.free(veh, eta_dot)),))
-        nu_c = C.body_current(eta, v_c)
-        model = jnp.stack(C.cross(nu_c[:3], C.frame_rate(veh, eta, nu)))
+        nu_c = C.body_current(C.attitude(eta), v_c)
+        model = jnp.stack(C.cross(nu_c[:3], C.frame_rate(veh, C.attitude(eta), nu)))
         np.testing.assert_allclose(np.asarray(model), np.asarray(exact), rtol=1e-12, atol=1e-14)
         naive = jnp.stack(C.cross(nu_c[:3], nu[3:]))
         assert np.max(np.abs(np.asarray(naive - exact))) > 1e-4  # [0, q, r] would be wrong here

@@ -49,6 +49,7 @@ class PID:
     kind = "pid"
     GAINS = ("Kp", "Ki", "Kd", "limit")
     lookahead = None
+    has_rate = True  # the integral of the body-frame error
 
     def replace(self, **changes) -> "PID":
         return dataclasses.replace(self, **changes)
@@ -93,14 +94,15 @@ jax.tree_util.register_dataclass(PID, data_fields=["Kp", "Ki", "Kd", "limit", "B
 def body_error(veh: Vehicle, eta_r, eta_d_r):
     """e_b = J_r(eta)^-1 (eta - eta_d) on the free DOFs (the SMC's ``surface = "body"`` mapping)."""
     e = eta_r - eta_d_r
-    return jnp.stack(C.inverse_kinematics(veh, C.full(veh, eta_r), C.full(veh, e)))
+    return jnp.stack(C.inverse_kinematics(veh, C.attitude(C.full(veh, eta_r)), C.full(veh, e)))
 
 
 def feedforward_force(veh: Vehicle, eta_r, nu_d_r):
     """D(nu_d) nu_d + g(eta) of the nominal model on the free DOFs."""
     nu_d, eta = C.full(veh, nu_d_r), C.full(veh, eta_r)
     damp = C.damping_force(C.entries(veh.D_L), [veh.d_quad[i] for i in range(6)], nu_d)
-    g = C.restoring(veh.W, veh.B_f, [veh.r_G[i] for i in range(3)], [veh.r_B[i] for i in range(3)], eta)
+    g = C.restoring(veh.W, veh.B_f, [veh.r_G[i] for i in range(3)], [veh.r_B[i] for i in range(3)],
+                    C.attitude(eta))
     return C.stack(C.free(veh, [C.add(a, b) for a, b in zip(damp, g)]), eta_r[0])
 
 

@@ -16,13 +16,55 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
+import numpy as np
+from jax import lax
+
 from .._jax import jnp
 from . import elementary as E
 
 
 # --------------------------------------------------------------------------- static-aware arithmetic
+# The arithmetic on traced components calls jax.lax directly where jax.numpy's operator would record the same
+# primitive (float64 operands of one shape, or one a Python float): tracing it through the operators cost a
+# third of tracing a closed loop. Anything else (NumPy arrays, mixed shapes or dtypes) takes the operator.
+_F64 = np.dtype("float64")
+
+
 def _zero(a) -> bool:
     return isinstance(a, float) and a == 0.0
+
+
+def _direct(a, b) -> bool:
+    """Whether a op b may be recorded with jax.lax: JAX float64 arrays of one shape and weak type (else jax.numpy
+    records a conversion first), or one of them a Python float."""
+    fa, fb = type(a) is float, type(b) is float
+    ja = not fa and isinstance(a, jax.Array) and a.dtype == _F64
+    jb = not fb and isinstance(b, jax.Array) and b.dtype == _F64
+    return (ja and jb and a.shape == b.shape and a.weak_type == b.weak_type) or (ja and fb) or (fa and jb)
+
+
+def _times(a, b):
+    return lax.mul(a, b) if _direct(a, b) else a * b
+
+
+def _plus(a, b):
+    return lax.add(a, b) if _direct(a, b) else a + b
+
+
+def at(A, *idx):
+    """A[i, j, ...] for static non-negative indices: for a JAX array, the static slice and squeeze that
+    jax.numpy's indexing records, without its index analysis (anything else, a list or a NumPy array, indexed
+    as itself)."""
+    if not isinstance(A, jax.Array):
+        for i in idx:
+            A = A[i]
+        return A
+    k, shape = len(idx), A.shape
+    start = tuple(idx) + (0,) * (len(shape) - k)
+    limit = tuple(i + 1 for i in idx) + tuple(shape[k:])
+    part = A if not any(start) and limit == tuple(shape) else lax.slice(A, start, limit)
+    return lax.squeeze(part, tuple(range(k)))
 
 
 def mul(*factors):
@@ -33,7 +75,7 @@ def mul(*factors):
             return 0.0
         if isinstance(f, float) and f == 1.0:
             continue
-        out = f if isinstance(out, float) and out == 1.0 else out * f
+        out = f if isinstance(out, float) and out == 1.0 else _times(out, f)
     return out
 
 
@@ -43,28 +85,22 @@ def add(*terms):
     for t in terms:
         if _zero(t):
             continue
-        out = t if _zero(out) else out + t
+        out = t if _zero(out) else _plus(out, t)
     return out
 
 
 def neg(a):
-    return 0.0 if _zero(a) else -a
+    if _zero(a):
+        return 0.0
+    return lax.neg(a) if isinstance(a, jax.Array) and a.dtype == _F64 else -a
 
 
 def sub(a, b):
     return add(a, neg(b))
 
 
-def sin(a):
-    return math.sin(a) if isinstance(a, float) else E.sin(a)
-
-
-def cos(a):
-    return math.cos(a) if isinstance(a, float) else E.cos(a)
-
-
-def tan(a):
-    return math.tan(a) if isinstance(a, float) else E.tan(a)
+def sincos(a):
+    return (math.sin(a), math.cos(a)) if isinstance(a, float) else E.sincos(a)
 
 
 def absolute(a):
@@ -86,12 +122,12 @@ def matvec(A, vec):
 
 def comps(v) -> list:
     """An array's components along its first axis (static slices)."""
-    return [v[i] for i in range(v.shape[0])]
+    return [at(v, i) for i in range(v.shape[0])]
 
 
 def mv(M, vec: list) -> list:
     """M vec for a matrix array M (its entries read by static index: no dot kernel)."""
-    return [dot([M[i, j] for j in range(M.shape[1])], vec) for i in range(M.shape[0])]
+    return [dot([at(M, i, j) for j in range(M.shape[1])], vec) for i in range(M.shape[0])]
 
 
 def vadd(a: list, b: list) -> list:
@@ -112,7 +148,7 @@ def cross(a, b):
 def full(veh, v_r) -> list:
     """A free-DOF vector (n, ...) as the 6 components of the full vector (static 0.0 at locked DOFs)."""
     pos = {d: k for k, d in enumerate(veh.free)}
-    return [v_r[pos[d]] if d in pos else 0.0 for d in range(6)]
+    return [at(v_r, pos[d]) if d in pos else 0.0 for d in range(6)]
 
 
 def free(veh, v: list) -> list:
@@ -128,7 +164,7 @@ def stack(components: list, like):
 
 def entries(A, rows=range(6), cols=range(6)) -> list:
     """A matrix array as a list of lists of its entries (static indices: slices, no gather)."""
-    return [[A[i, j] for j in cols] for i in rows]
+    return [[at(A, i, j) for j in cols] for i in rows]
 
 
 def solve_spd(A: list, b: list) -> list:
@@ -175,6 +211,27 @@ def solve_small(A: list, b: list) -> list:
     return [det3(M) / det for M in cols]
 
 
+# --------------------------------------------------------------------------- the attitude
+class Attitude(NamedTuple):
+    """sin and cos of the Euler angles phi, theta, psi and tan(theta), each computed once per evaluation of the
+    model and shared by its terms (a locked angle's are the static numbers 0.0 and 1.0)."""
+
+    sphi: object
+    cphi: object
+    sth: object
+    cth: object
+    spsi: object
+    cpsi: object
+    tth: object
+
+
+def attitude(eta: list) -> Attitude:
+    """The :class:`Attitude` of a pose ``eta`` (6 components)."""
+    (sphi, cphi), (sth, cth), (spsi, cpsi) = (sincos(a) for a in eta[3:])
+    tth = math.tan(eta[4]) if isinstance(eta[4], float) else sth / cth  # elementary.tan's quotient
+    return Attitude(sphi, cphi, sth, cth, spsi, cpsi, tth)
+
+
 # --------------------------------------------------------------------------- the Fossen terms
 def rigid_body_mass(m, r_G: list, I_o: list) -> list:
     """M_RB about the body origin (Fossen Eq. 3.44) as a 6x6 list; ``I_o`` a 3x3 list."""
@@ -203,9 +260,9 @@ def damping_force(D_L: list, d_quad: list, nu: list, smooth: bool = False) -> li
     return [add(dot(D_L[i], nu), mul(d_quad[i], mag[i], nu[i])) for i in range(6)]
 
 
-def restoring(W, B_f, r_G: list, r_B: list, eta: list) -> list:
-    """g(eta) of weight W at r_G and buoyancy B_f at r_B (Fossen Eq. 4.6)."""
-    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
+def restoring(W, B_f, r_G: list, r_B: list, att: Attitude) -> list:
+    """g(eta) of weight W at r_G and buoyancy B_f at r_B (Fossen Eq. 4.6), at the attitude ``att``."""
+    sphi, cphi, sth, cth = att.sphi, att.cphi, att.sth, att.cth
     net = sub(W, B_f)
     mx, my, mz = (sub(mul(r_G[i], W), mul(r_B[i], B_f)) for i in range(3))
     return [
@@ -218,10 +275,9 @@ def restoring(W, B_f, r_G: list, r_B: list, eta: list) -> list:
     ]
 
 
-def rotation(eta: list) -> list:
+def rotation(att: Attitude) -> list:
     """R(Theta), body to NED, ZYX convention (Fossen Eq. 2.18), as a 3x3 list."""
-    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
-    spsi, cpsi = sin(eta[5]), cos(eta[5])
+    sphi, cphi, sth, cth, spsi, cpsi = att[:6]
     return [
         [mul(cpsi, cth), add(neg(mul(spsi, cphi)), mul(cpsi, sth, sphi)), add(mul(spsi, sphi), mul(cpsi, cphi, sth))],
         [mul(spsi, cth), add(mul(cpsi, cphi), mul(sphi, sth, spsi)), add(neg(mul(cpsi, sphi)), mul(sth, spsi, cphi))],
@@ -229,25 +285,25 @@ def rotation(eta: list) -> list:
     ]
 
 
-def rate_transform(eta: list) -> list:
+def rate_transform(att: Attitude) -> list:
     """T(Theta), body rates to Euler-angle rates (Fossen Eq. 2.29), as a 3x3 list."""
-    sphi, cphi, cth, tth = sin(eta[3]), cos(eta[3]), cos(eta[4]), tan(eta[4])
+    sphi, cphi, cth, tth = att.sphi, att.cphi, att.cth, att.tth
     return [[1.0, mul(sphi, tth), mul(cphi, tth)], [0.0, cphi, neg(sphi)], [0.0, sphi / cth, cphi / cth]]
 
 
-def inverse_kinematics(veh, eta: list, eta_dot: list) -> list:
+def inverse_kinematics(veh, att: Attitude, eta_dot: list) -> list:
     """nu on the free DOFs with J_r(eta) nu = eta' on the free DOFs (Eq. 2; J is block diagonal, R and T)."""
     lin = [d for d in veh.free if d < 3]
     ang = [d - 3 for d in veh.free if d >= 3]
-    R, T = rotation(eta), rate_transform(eta)
+    R, T = rotation(att), rate_transform(att)
     return (solve_small([[R[i][j] for j in lin] for i in lin], [eta_dot[i] for i in lin])
             + solve_small([[T[i][j] for j in ang] for i in ang], [eta_dot[i + 3] for i in ang]))
 
 
-def kinematics(eta: list, nu: list) -> list:
-    """eta' = J(eta) nu (Eq. 2): R(Theta) nu_1 (Fossen Eq. 2.18) and T(Theta) nu_2 (Eq. 2.29)."""
-    sphi, cphi, cth, tth = sin(eta[3]), cos(eta[3]), cos(eta[4]), tan(eta[4])
-    R = rotation(eta)
+def kinematics(att: Attitude, nu: list) -> list:
+    """eta' = J(eta) nu (Eq. 2) at the attitude ``att``: R(Theta) nu_1 (Fossen Eq. 2.18) and T(Theta) nu_2 (Eq. 2.29)."""
+    sphi, cphi, cth, tth = att.sphi, att.cphi, att.cth, att.tth
+    R = rotation(att)
     p, q, r = nu[3:]
     turn = add(mul(sphi, q), mul(cphi, r))
     rates = [add(p, mul(turn, tth)), sub(mul(cphi, q), mul(sphi, r)), turn / cth if not _zero(turn) else 0.0]
@@ -262,7 +318,7 @@ class Terms(NamedTuple):
     n: list
 
 
-def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: list, d_quad: list, W,
+def mass_and_forces(veh, nu: list, att: Attitude, *, m, r_G: list, I_o: list, M_A: list, d_quad: list, W,
                     smooth: bool = False, nu_c: list | None = None):
     """M_c = M_RB(m, r_G, I_o) + M_A (6x6) and the force terms [C(nu) nu, D(nu) nu, g(eta)] (6-vectors)
     of Eq. 1 for the given mass properties; the vehicle gives D_L, B_f and r_B.
@@ -274,31 +330,31 @@ def mass_and_forces(veh, nu: list, eta: list, *, m, r_G: list, I_o: list, M_A: l
     """
     M_RB = rigid_body_mass(m, r_G, I_o)
     M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
-    g = restoring(W, veh.B_f, r_G, [veh.r_B[i] for i in range(3)], eta)
+    g = restoring(W, veh.B_f, r_G, [at(veh.r_B, i) for i in range(3)], att)
     if nu_c is None:
         return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth), g]
     nu_r = vsub(nu, nu_c)
-    nu_c_dot = cross(nu_c[:3], frame_rate(veh, eta, nu)) + [0.0, 0.0, 0.0]
+    nu_c_dot = cross(nu_c[:3], frame_rate(veh, att, nu)) + [0.0, 0.0, 0.0]
     coriolis = vsub(vadd(coriolis_force(M_RB, nu), coriolis_force(M_A, nu_r)), matvec(M_A, nu_c_dot))
     return M, [coriolis, damping_force(entries(veh.D_L), d_quad, nu_r, smooth), g]
 
 
-def frame_rate(veh, eta: list, nu: list) -> list:
+def frame_rate(veh, att: Attitude, nu: list) -> list:
     """omega_f = T(Theta)^-1 Theta': the angular velocity of the body frame as the model's attitude moves.
 
     It is [p, q, r] when every angle is free. A locked angle stays 0 although T(Theta) [p, q, r] would turn
     it (a locked roll holds phi = 0 while phi' = tan(theta) r), so the frame then turns at omega_f, not omega.
     """
-    rates = kinematics(eta, nu)[3:]
+    rates = kinematics(att, nu)[3:]
     rates = [rates[i] if i + 3 in veh.free else 0.0 for i in range(3)]
-    sphi, cphi, sth, cth = sin(eta[3]), cos(eta[3]), sin(eta[4]), cos(eta[4])
+    sphi, cphi, sth, cth = att.sphi, att.cphi, att.sth, att.cth
     return [sub(rates[0], mul(sth, rates[2])), add(mul(cphi, rates[1]), mul(cth, sphi, rates[2])),
             sub(mul(cth, cphi, rates[2]), mul(sphi, rates[1]))]
 
 
-def body_current(eta: list, v_c) -> list:
+def body_current(att: Attitude, v_c) -> list:
     """nu_c = [R(Theta)' v_c; 0]: an NED current velocity v_c (3) in body axes, as 6 components."""
-    R = rotation(eta)
+    R = rotation(att)
     return [dot([R[j][i] for j in range(3)], [v_c[j] for j in range(3)]) for i in range(3)] + [0.0, 0.0, 0.0]
 
 
@@ -308,26 +364,25 @@ def reduced(veh, M: list, n: list) -> Terms:
     return Terms([[M[i][j] for j in fr] for i in fr], [n[i] for i in fr])
 
 
-def nominal_terms(veh, nu: list, eta: list, smooth: bool = False, nu_c: list | None = None) -> Terms:
+def nominal_terms(veh, nu: list, att: Attitude, smooth: bool = False, nu_c: list | None = None) -> Terms:
     """M and n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal vehicle (Eq. 1); in a current ``nu_c``
     (body frame) the hydrodynamic terms of :func:`mass_and_forces`."""
-    M, forces = mass_and_forces(veh, nu, eta, m=veh.mass, r_G=[veh.r_G[i] for i in range(3)],
+    M, forces = mass_and_forces(veh, nu, att, m=veh.mass, r_G=[at(veh.r_G, i) for i in range(3)],
                                 I_o=entries(veh.inertia, range(3), range(3)), M_A=entries(veh.M_A),
-                                d_quad=[veh.d_quad[i] for i in range(6)], W=veh.W, smooth=smooth, nu_c=nu_c)
+                                d_quad=[at(veh.d_quad, i) for i in range(6)], W=veh.W, smooth=smooth, nu_c=nu_c)
     return reduced(veh, M, [add(*terms) for terms in zip(*forces)])
 
 
 def input_force(veh, f) -> list:
     """B f on the free DOFs (Eq. 1)."""
     m = veh.B.shape[1]
-    return [dot([veh.B[i, j] for j in range(m)], [f[j] for j in range(m)]) for i in veh.free]
+    return [dot([at(veh.B, i, j) for j in range(m)], [at(f, j) for j in range(m)]) for i in veh.free]
 
 
-def derivative(veh, terms: Terms, x, f, tau=None):
-    """x' = [M^-1 (B f - n); J(eta) nu] on the free DOFs, as an array (2n, ...); ``tau`` (6, full DOFs), when
-    given, is the generalized force applied instead of B f (the thrusters' delivered force)."""
-    nf = veh.n_free
-    nu, eta = full(veh, x[:nf]), full(veh, x[nf:])
-    applied = input_force(veh, f) if tau is None else [tau[i] for i in veh.free]
+def derivative(veh, terms: Terms, nu: list, att: Attitude, f, like, tau=None):
+    """x' = [M^-1 (B f - n); J(eta) nu] on the free DOFs at velocity ``nu`` (6 components) and attitude ``att``, as
+    an array (2n, ...) shaped like ``like``; ``tau`` (6, full DOFs), when given, is the generalized force applied
+    instead of B f (the thrusters' delivered force)."""
+    applied = input_force(veh, f) if tau is None else [at(tau, i) for i in veh.free]
     nu_dot = solve_spd(terms.M, [sub(b, n) for b, n in zip(applied, terms.n)])
-    return stack(nu_dot + free(veh, kinematics(eta, nu)), x[0])
+    return stack(nu_dot + free(veh, kinematics(att, nu)), like)

@@ -26,15 +26,15 @@ def forces(veh, x, smooth: bool = False, v_c=None):
     """n(nu, eta) = C(nu) nu + D(nu) nu + g(eta) of the nominal model on the free DOFs (Eq. 1); ``smooth``: D_mod;
     ``v_c``: in an NED current (3, m/s), the hydrodynamic terms on the relative velocity (docs/realism.md)."""
     n = veh.n_free
-    nu, eta = C.full(veh, x[:n]), C.full(veh, x[n:])
-    nu_c = None if v_c is None else C.body_current(eta, v_c)
-    return C.stack(C.nominal_terms(veh, nu, eta, smooth, nu_c).n, x[0])
+    nu, att = C.full(veh, x[:n]), C.attitude(C.full(veh, x[n:]))
+    nu_c = None if v_c is None else C.body_current(att, v_c)
+    return C.stack(C.nominal_terms(veh, nu, att, smooth, nu_c).n, x[0])
 
 
 def eta_rate(veh, x):
     """eta' = J(eta) nu on the free DOFs (Eq. 2)."""
     n = veh.n_free
-    return C.stack(C.free(veh, C.kinematics(C.full(veh, x[n:]), C.full(veh, x[:n]))), x[0])
+    return C.stack(C.free(veh, C.kinematics(C.attitude(C.full(veh, x[n:])), C.full(veh, x[:n]))), x[0])
 
 
 def pose_errors(veh, x, eta_d):
@@ -49,4 +49,4 @@ def pose_errors(veh, x, eta_d):
 
 def body_velocity(veh, eta, eta_dot):
     """nu = J_r(eta)^-1 eta' on the free DOFs (Eq. 2 inverted; J is block diagonal, R and T)."""
-    return jnp.stack(C.inverse_kinematics(veh, C.full(veh, eta), C.full(veh, eta_dot)))
+    return jnp.stack(C.inverse_kinematics(veh, C.attitude(C.full(veh, eta)), C.full(veh, eta_dot)))

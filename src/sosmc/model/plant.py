@@ -96,7 +96,7 @@ def coriolis_force_deviation(unc: Uncertainty, nu: list) -> list:
         return list(jnp.einsum("ijk,k...,j...->i...", unc.d_coriolis, vec, vec))
     out: list = [0.0] * 6
     for i, j, k in unc.coriolis_terms:
-        out[i] = C.add(out[i], C.mul(unc.d_coriolis[i, j, k], nu[k], nu[j]))
+        out[i] = C.add(out[i], C.mul(C.at(unc.d_coriolis, i, j, k), nu[k], nu[j]))
     return out
 
 
@@ -118,7 +118,7 @@ def nominal_forces(veh: Vehicle, nu, eta, smooth: bool = False):
     )
 
 
-def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list, nu_c: list | None = None) -> C.Terms:
+def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, att: C.Attitude, nu_c: list | None = None) -> C.Terms:
     """M(t) and n(nu, eta, t) of the true plant (docs/uncertainty.md), in component form (:mod:`sosmc.model._components`).
 
     M_c = M_RB(m + dm e, r_G + dr_G e, I_o + dI e) + M_A + dM_A e; M = M_c + payload e;
@@ -128,17 +128,18 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, eta: list, nu_c: li
     """
     e = excitation(unc, t)
     m = veh.mass + unc.d_mass * e
-    r_G = [veh.r_G[i] + unc.d_r_G[i] * e for i in range(3)]
-    I_o = [[veh.inertia[i, j] + (unc.d_inertia[i] * e if i == j else 0.0) for j in range(3)] for i in range(3)]
-    M_A = [[veh.M_A[i, j] + (unc.d_added_mass[i] * e if i == j else 0.0) for j in range(6)] for i in range(6)]
-    d_quad = [veh.d_quad[i] + unc.d_quad[i] for i in range(6)]
+    at = C.at
+    r_G = [at(veh.r_G, i) + at(unc.d_r_G, i) * e for i in range(3)]
+    I_o = [[at(veh.inertia, i, j) + (at(unc.d_inertia, i) * e if i == j else 0.0) for j in range(3)] for i in range(3)]
+    M_A = [[at(veh.M_A, i, j) + (at(unc.d_added_mass, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    d_quad = [at(veh.d_quad, i) + at(unc.d_quad, i) for i in range(6)]
     W = veh.W + unc.d_mass * e * veh.g0
-    M_c, (coriolis, damping, g_eta) = C.mass_and_forces(veh, nu, eta, m=m, r_G=r_G, I_o=I_o, M_A=M_A,
+    M_c, (coriolis, damping, g_eta) = C.mass_and_forces(veh, nu, att, m=m, r_G=r_G, I_o=I_o, M_A=M_A,
                                                           d_quad=d_quad, W=W, nu_c=nu_c)
-    sphi, sth, cth = C.sin(eta[3]), C.sin(eta[4]), C.cos(eta[4])
+    sphi, sth, cth = att.sphi, att.sth, att.cth
     extra = [0.0, 0.0, 0.0, C.mul(unc.d_restoring, cth, sphi), C.mul(unc.d_restoring, sth), 0.0]
     n = [C.add(*terms) for terms in zip(coriolis, coriolis_force_deviation(unc, nu), damping, g_eta, extra)]
-    M = [[C.add(M_c[i][j], unc.payload[i] * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    M = [[C.add(M_c[i][j], at(unc.payload, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
     return C.reduced(veh, M, n)
 
 
@@ -149,18 +150,18 @@ def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f, *, v_c=None, tau=N
     deliver, applied instead of B f.
     """
     nf = veh.n_free
-    nu, eta = C.full(veh, x[:nf]), C.full(veh, x[nf:])
-    nu_c = None if v_c is None else C.body_current(eta, v_c)
-    return C.derivative(veh, plant_terms(veh, unc, t, nu, eta, nu_c), x, f, tau)
+    nu, att = C.full(veh, x[:nf]), C.attitude(C.full(veh, x[nf:]))
+    nu_c = None if v_c is None else C.body_current(att, v_c)
+    return C.derivative(veh, plant_terms(veh, unc, t, nu, att, nu_c), nu, att, f, x[0], tau)
 
 
 def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False, v_c=None):
     """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only; ``v_c``: in a
     known NED current."""
     nf = veh.n_free
-    nu, eta = C.full(veh, x[:nf]), C.full(veh, x[nf:])
-    nu_c = None if v_c is None else C.body_current(eta, v_c)
-    return C.derivative(veh, C.nominal_terms(veh, nu, eta, smooth, nu_c), x, f)
+    nu, att = C.full(veh, x[:nf]), C.attitude(C.full(veh, x[nf:]))
+    nu_c = None if v_c is None else C.body_current(att, v_c)
+    return C.derivative(veh, C.nominal_terms(veh, nu, att, smooth, nu_c), nu, att, f, x[0])
 
 
 

@@ -156,7 +156,7 @@ class RefPoint(NamedTuple):
 
 def _nu_d(veh: Vehicle, ref: Reference, t):
     eta, eta_dot = jax.jvp(lambda s: eta_d(ref, s), (t,), (jnp.ones_like(t),))
-    nu = C.inverse_kinematics(veh, [eta[i] for i in range(6)], [eta_dot[i] for i in range(6)])
+    nu = C.inverse_kinematics(veh, C.attitude([eta[i] for i in range(6)]), [eta_dot[i] for i in range(6)])
     return jnp.stack(nu), (eta, eta_dot)
 
 
