@@ -188,3 +188,21 @@ def test_plan_runs_at_each_control_instant_before_output():
                       dt=0.01, n_steps=20, control_every=5)
     seen = np.asarray(out.records["sigma"])[:20, 0]  # the state output() saw at each step
     np.testing.assert_array_equal(seen, np.repeat([1.0, 2.0, 3.0, 4.0], 5))
+
+
+def test_each_controller_says_whether_it_integrates_a_state():
+    """``has_rate`` (the protocol's optional member, which spares the loop tracing ``rate``) is what ``rate`` returns:
+    a derivative for the windowed costate and the PID's integral, None for every other controller."""
+    from sosmc.control.tracker import Tracker
+    from sosmc.sim.loop import controller_has_rate, rate_probe
+
+    scn = sosmc.load_scenario("depth")
+    veh, x0 = scn.vehicle, scn.initial_state()
+    ctrls = [scn.controller("smc"), scn.controller("pid"), scn.controller("nmpc")]
+    ctrls += [scn.controller("sosmc", costate) for costate in ("windowed", "receding", "none")]
+    ctrls.append(Tracker(smc=scn.controller("smc"), xs=jnp.zeros((3, x0.shape[0])), fs=jnp.zeros((3, veh.B.shape[1]))))
+    said = {(c.kind, getattr(c, "costate", "")): c.has_rate for c in ctrls}
+    assert said == {("smc", ""): False, ("pid", ""): True, ("nmpc", ""): False, ("sosmc", "windowed"): True,
+                    ("sosmc", "receding"): False, ("sosmc", "none"): False, ("tracker", ""): False}
+    for c in ctrls:
+        assert c.has_rate == rate_probe(veh, c, x0) == controller_has_rate(veh, c, x0), c.kind

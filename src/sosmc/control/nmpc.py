@@ -87,6 +87,7 @@ class NMPC:
 
     kind = "nmpc"
     GAINS = ("Q", "U", "lo", "hi")
+    has_rate = False
 
     def replace(self, **changes) -> "NMPC":
         return dataclasses.replace(self, **changes)

@@ -8,6 +8,8 @@ A controller is an immutable pytree (its gains can be batched with ``vmap``) wit
 - ``rate(veh, x, state, x_d) -> state'``: the time derivative of its continuous state,
   integrated by the loop beside the plant's with the same integrator (``None`` when the
   controller has no continuous state);
+- optionally ``has_rate``: whether ``rate`` gives a derivative (not ``None``), so that the loop need not
+  trace ``rate`` to find out (tests/test_control.py holds each controller's to what its ``rate`` returns);
 - ``update(veh, state, k, dt) -> state``: a discrete update after step k (e.g. a reset);
 - ``lookahead``: ``(K, h)`` if ``output`` reads the reference at t + j h, j = 0..K
   (``ctx.ahead(j)``), else ``None``;

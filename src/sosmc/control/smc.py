@@ -42,6 +42,7 @@ class SMC:
     kind = "smc"
     GAINS = ("S1", "S2", "lam", "gamma")
     lookahead = None
+    has_rate = False
 
     def replace(self, **changes) -> "SMC":
         return dataclasses.replace(self, **changes)

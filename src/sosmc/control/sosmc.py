@@ -62,6 +62,10 @@ class SOSMC:
     def lookahead(self):
         return (prediction_steps(self), self.prediction_dt) if self.costate == "receding" else None
 
+    @property
+    def has_rate(self) -> bool:
+        return self.costate == "windowed"
+
     def init(self, veh, x0):
         return jnp.zeros_like(x0) if self.costate == "windowed" else ()
 

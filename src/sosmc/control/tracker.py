@@ -30,6 +30,7 @@ class Tracker:
     kind = "tracker"
     GAINS = SMC.GAINS
     lookahead = None
+    has_rate = False
 
     def replace(self, **changes) -> "Tracker":
         return dataclasses.replace(self, **changes)

@@ -81,8 +81,14 @@ def _valid(veh: Vehicle, x):
 
 
 def controller_has_rate(veh: Vehicle, ctrl: Controller, x0) -> bool:
-    """Whether the controller has a continuous state to integrate beside the plant (traced abstractly only, once
-    per controller type and shapes: SOSMC's costate rate takes 0.3 s to trace)."""
+    """Whether the controller has a continuous state to integrate beside the plant: its ``has_rate``, else
+    ``rate`` traced abstractly, once per controller type and shapes (SOSMC's costate rate takes 0.3 s to trace)."""
+    known = getattr(ctrl, "has_rate", None)
+    return bool(known) if known is not None else rate_probe(veh, ctrl, x0)
+
+
+def rate_probe(veh: Vehicle, ctrl: Controller, x0) -> bool:
+    """Whether ``ctrl.rate`` returns a derivative (not None), found by tracing it abstractly."""
     return _rate_probe.eval_shape(veh, ctrl, x0) is not None
 
 
