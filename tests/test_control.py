@@ -105,7 +105,7 @@ def test_windowed_costate_resets_every_window():
 
 def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate():
     """One prediction step: P(t) = h/2 [Q e(t+h) + Q e(t) + h A(t)' Q e(t+h)] with P(t + h) = 0 (Eq. 24)."""
-    from sosmc.sim.integrators import rk4
+    from sosmc.model.integrators import rk4
 
     scn = sosmc.load_scenario("heading")
     veh = scn.vehicle

@@ -15,7 +15,7 @@ from sosmc._jax import jnp
 from sosmc.errors import ConfigError
 from sosmc.sim.batch import simulate_batch
 from sosmc.sim.feedforward import Derivatives, Numerics, slope, store
-from sosmc.sim.integrators import ODE5_C, ode5
+from sosmc.model.integrators import ODE5_C, ode5
 from sosmc.sim.loop import closed_loop
 from sosmc.model.reference import RefPoint
 

@@ -23,7 +23,7 @@ from sosmc._jax import jnp
 from sosmc.io.scenarios import load_scenario
 from sosmc.model.plant import Uncertainty, nominal_derivative, nominal_forces, plant_derivative
 from sosmc.sim.batch import simulate_batch
-from sosmc.sim.integrators import rk4
+from sosmc.model.integrators import rk4
 
 
 # --------------------------------------------------------------------------- power balance

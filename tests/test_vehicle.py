@@ -9,11 +9,11 @@ import sosmc
 from sosmc._jax import jnp
 from sosmc.model.plant import Uncertainty, plant_derivative
 from sosmc.model.terms import coriolis_force, euler_rate_transform, rotation
-from sosmc.sim.integrators import rk4
+from sosmc.model.integrators import rk4
 
 
 def rk4_step(fun, t, y, h):
-    """One classical RK4 step of y' = fun(t, y) (sosmc.sim.integrators.rk4)."""
+    """One classical RK4 step of y' = fun(t, y) (sosmc.model.integrators.rk4)."""
     t = jnp.asarray(t, dtype=float)
     return rk4(lambda yy, tt: fun(tt, yy), y, h, (t, t + 0.5 * h, t + h))
 

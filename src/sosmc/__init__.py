@@ -6,8 +6,8 @@ model of the CSIR-CMERI AUV-150, a sliding mode controller with smooth switching
 and its energy sub-optimal variant (SOSMC). Everything is JAX in float64.
 
 Layers (each imports only those above it): ``model`` (the Fossen terms, vehicle, plant,
-reference) -> ``control`` (the controller protocol, SMC, SOSMC, the optimum tracker) ->
-``sim`` (integrators, the one closed loop, batches, metrics) -> ``studies`` (reproduce,
+reference, integrators) -> ``control`` (the controller protocol, SMC, SOSMC, the optimum tracker) ->
+``sim`` (the one closed loop, batches, metrics) -> ``studies`` (reproduce,
 Monte Carlo, optimum, frontier, tune); ``io`` reads and writes files; ``cli`` is the leaf.
 """
 

@@ -30,6 +30,7 @@ import jax
 
 from .._jax import jnp
 from ..errors import ConfigError
+from ..model import integrators
 from ..model.plant import nominal_derivative
 from .protocol import Context, Output
 
@@ -167,13 +168,9 @@ def warm_start(F, shift: int, lo=None, hi=None):
     return F if lo is None else jnp.clip(F, lo, hi)
 
 
-def _rk4(fun, x, f, h):
-    """One classical RK4 step with f held (the step of :func:`sosmc.studies.optimal.rk4`)."""
-    k1 = fun(x, f)
-    k2 = fun(x + 0.5 * h * k1, f)
-    k3 = fun(x + 0.5 * h * k2, f)
-    k4 = fun(x + h * k3, f)
-    return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+# one RK4 step with f held, the optimum's (sosmc.studies.optimal.rk4): its stages a scan over one traced copy of the
+# model, which XLA compiles in under half the time of four copies
+_rk4 = integrators.rk4_held
 
 
 def _weights(K: int, h: float):

@@ -28,7 +28,7 @@ from ..model.thrusters import delivered_force, endurance_hours, power, thrust_ra
 from . import conditions as env_
 from .conditions import Conditions
 from .feedforward import NUMERICS, Derivatives, Numerics, derivative_point, store
-from .integrators import ODE5_C, ode5, rk4
+from ..model.integrators import ODE5_C, ode5, rk4
 from .metrics import tracking_errors
 
 THETA_LIMIT_DEG = 89.0

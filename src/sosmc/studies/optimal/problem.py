@@ -17,7 +17,7 @@ import numpy as np
 from ..._jax import jnp
 from ...errors import ConfigError
 from ...model.reference import reference_point
-from ...sim import integrators as integrate
+from ...model import integrators as integrate
 from ...sim.metrics import path_statistics
 
 
@@ -40,10 +40,7 @@ DEFAULT_DT = 0.1  # RK4 step (and, by default, force grid) of the optimum (s)
 
 
 # --------------------------------------------------------------------------- the discrete problem
-def rk4(fun: Callable, x, f, h):
-    """One classical RK4 step of x' = fun(x, f) with f held over the step (zero-order hold)."""
-    z = jnp.zeros(())
-    return integrate.rk4(lambda y, _: fun(y, f), x, h, (z, z, z))
+rk4 = integrate.rk4_held  # one classical RK4 step of x' = fun(x, f) with f held over the step (zero-order hold)
 
 
 def rollout(fun: Callable, x0, F, dt: float, control_every: int):

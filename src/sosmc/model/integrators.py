@@ -29,6 +29,13 @@ def rk4(fun, y, h, stage_args):
     return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
 
 
+def rk4_held(fun, x, f, h):
+    """One RK4 step of x' = fun(x, f) with f held over the step (zero-order hold): the step of the optimum's
+    discrete problem and of the NMPC's horizon."""
+    z = jnp.zeros(())
+    return rk4(lambda y, _: fun(y, f), x, h, (z, z, z))
+
+
 # Dormand-Prince 5(4), the 6 stages and 5th-order weights of Simulink's fixed-step ode5 (docs/numerics.md)
 ODE5_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0)
 ODE5_A = (
