@@ -20,6 +20,7 @@ import numpy as np
 from .._jax import jnp
 from ..control.protocol import Context, Controller, Output
 from ..errors import ConfigError
+from ..model.integrators import ODE5_C, ode5, rk4
 from ..model.ops import dot, matvec
 from ..model.plant import Uncertainty, nominal_derivative, plant_derivative
 from ..model.reference import RefPoint, Reference, reference_point
@@ -28,7 +29,6 @@ from ..model.thrusters import delivered_force, endurance_hours, power, thrust_ra
 from . import conditions as env_
 from .conditions import Conditions
 from .feedforward import NUMERICS, Derivatives, Numerics, derivative_point, store
-from ..model.integrators import ODE5_C, ode5, rk4
 from .metrics import tracking_errors
 
 THETA_LIMIT_DEG = 89.0
