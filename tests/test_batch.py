@@ -141,6 +141,37 @@ def test_tiles_divide_the_chunk():
         assert size % t == 0 and (t == size or TILE // 4 <= t <= TILE)
 
 
+def test_on_an_accelerator_a_chunk_is_one_computation_and_chunks_are_larger(monkeypatch):
+    """With JAX on a GPU a chunk is not split into cache-sized tiles (a GPU needs many runs at once), chunks may
+    hold up to 2^18 runs, and the default budget is a quarter of the device's memory (4 GiB if it reports none)."""
+    from sosmc.sim import batch
+
+    per_run = batch.run_bytes(5, 5, 20_000)
+    assert not batch.accelerated()  # the test machines compute on the CPU
+    assert batch.default_memory_budget() == batch.DEFAULT_MEMORY_BUDGET
+    assert batch.chunk_size_for(1 << 40, per_run) == batch.MAX_CHUNK == 4096
+
+    class Device:
+        def __init__(self, stats):
+            self.stats = stats
+
+        def memory_stats(self):
+            return self.stats
+
+    monkeypatch.setattr(batch.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(batch.jax, "devices", lambda: [Device({"bytes_limit": 80 << 30})])
+    assert batch.accelerated()
+    assert batch.tile_for(4096, batch.accelerated()) == 4096 and batch.tile_for(10**6, True) == 10**6
+    assert batch.default_memory_budget() == 20 << 30
+    assert batch.chunk_size_for(batch.default_memory_budget(), per_run) == batch.MAX_CHUNK_ACCELERATOR == 1 << 18
+    assert batch.chunk_size_for(1 << 30, per_run) == (1 << 30) // per_run  # the budget still bounds a chunk
+    monkeypatch.setattr(batch.jax, "devices", lambda: [Device(None)])
+    assert batch.default_memory_budget() == 4 << 30
+    from sosmc.sim import native
+
+    assert not native.enabled()  # the compiled C loop is for the CPU; on a GPU the JAX loop runs
+
+
 def test_a_tiled_chunk_equals_its_runs_untiled(scn):
     """A chunk of 136 runs is computed as 2 tiles of 68 (lax.map of the vmapped loop): every run's metrics and
     final state equal those of the same runs in chunks of 68, one tile each."""

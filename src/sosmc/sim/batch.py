@@ -9,7 +9,9 @@ stream per run, :func:`with_streams`). Each of the five inputs is either shared 
 carries a leading batch axis on every array leaf (name it in ``batched``).
 
 Large batches run in chunks of one fixed size (the last one padded), so a single
-compiled function serves every chunk; the chunk size follows a memory budget. Two
+compiled function serves every chunk; the chunk size follows a memory budget. On the CPU a chunk
+is computed in tiles of at most 128 runs (cache-sized); on an accelerator (a CUDA jaxlib's GPU),
+where parallelism is the whole point, a chunk is one computation and chunks may be far larger. Two
 output modes: ``"metrics"`` (the running sums of docs/metrics.md accumulated inside the loop, memory
 independent of the run length) and ``"trajectory"`` (every ``record_every``-th step).
 """
@@ -42,8 +44,26 @@ MODES = ("metrics", "trajectory")
 KERNELS = ("auto", "native", "jax")
 NATIVE_MIN_WORK = 1_000_000  # vehicle-steps (runs x steps) from which "auto" builds the compiled loop
 NATIVE_MIN_RUNS = 8          # and runs: fewer leave most of a tile of SIMD lanes idle (slower than JAX)
-DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk
+DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk on the CPU
 MAX_CHUNK = 4096
+MAX_CHUNK_ACCELERATOR = 1 << 18  # runs per chunk on a GPU: enough to fill one, with the progress still shown
+
+
+def accelerated() -> bool:
+    """Whether JAX computes on an accelerator (``jax.default_backend()`` is not the CPU, e.g. a CUDA GPU)."""
+    return jax.default_backend() != "cpu"
+
+
+def default_memory_budget() -> int:
+    """Bytes a chunk may take: 1 GiB on the CPU; a quarter of the device's memory on an accelerator (4 GiB where
+    the device does not report it)."""
+    if not accelerated():
+        return DEFAULT_MEMORY_BUDGET
+    try:
+        limit = int((jax.devices()[0].memory_stats() or {}).get("bytes_limit", 0))
+    except Exception:  # noqa: BLE001 -- a backend without memory statistics
+        limit = 0
+    return limit // 4 if limit > 0 else 4 << 30
 
 
 class BatchResult(NamedTuple):
@@ -159,7 +179,7 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
 
     def tiled(veh, *args):
         size = batch_size([a for a, ax in zip(args, axes) if ax == 0])
-        tile = tile_for(size)
+        tile = tile_for(size, accelerated())
         if tile == size:
             return runs(veh, *args)
         split = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((size // tile, tile) + a.shape[1:]), tree)  # noqa: E731
@@ -173,14 +193,15 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
 TILE = 128
 
 
-def tile_for(size: int) -> int:
+def tile_for(size: int, accelerator: bool = False) -> int:
     """The runs computed together inside a chunk: the largest divisor of ``size`` in [TILE/4, TILE], else ``size``.
 
     The compiled step is a few hundred elementwise loops over the runs of a tile; with at most
     128 runs their intermediates stay in the core's caches (1.2x over one tile of 1024 runs,
-    1.4x over 4096, BENCHMARKS.md); at least 32 keep each loop's overhead small.
+    1.4x over 4096, BENCHMARKS.md); at least 32 keep each loop's overhead small. On an
+    ``accelerator`` the whole chunk is one tile: a GPU needs tens of thousands of runs at once to be busy.
     """
-    if size <= TILE:
+    if accelerator or size <= TILE:
         return size
     for t in range(TILE, TILE // 4 - 1, -1):
         if size % t == 0:
@@ -205,8 +226,11 @@ def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", recor
     return per
 
 
-def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int = MAX_CHUNK) -> int:
-    """The largest chunk (at most ``cap``) whose runs fit in ``budget_bytes``."""
+def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int | None = None) -> int:
+    """The largest chunk (at most ``cap``; default 4096 runs on the CPU, 2^18 on an accelerator) whose runs fit in
+    ``budget_bytes``."""
+    if cap is None:
+        cap = MAX_CHUNK_ACCELERATOR if accelerated() else MAX_CHUNK
     return int(max(1, min(cap, budget_bytes // max(1, per_run_bytes))))
 
 
@@ -225,7 +249,7 @@ def _take(tree, lo: int, hi: int, size: int):
 def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                    batched: Iterable[str] = ("unc",), mode: str = "metrics", record_every: int = 1,
                    control_every: int = 1, chunk_size: int | None = None,
-                   memory_budget: int = DEFAULT_MEMORY_BUDGET, precompute_reference: bool | None = None,
+                   memory_budget: int | None = None, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
                    conditions: Conditions | None = None, kernel: str = "auto",
                    prepare: bool = False, table=None) -> BatchResult | None:
@@ -235,7 +259,8 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     ``x0``, ``cond``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`;
     ``conditions``, see :func:`with_streams`). Runs are
     processed in chunks of ``chunk_size`` (default: as many as fit ``memory_budget`` bytes,
-    at most 4096); every chunk has the same shape, so one compilation serves them all.
+    :func:`default_memory_budget`, at most 4096 on the CPU and 2^18 on an accelerator); every chunk has the same
+    shape, so one compilation serves them all.
     ``on_chunk(done, total)`` is called after each chunk. Diverged runs are flagged in
     ``failed`` and stop only themselves. ``numerics``: ``exact`` or ``authors`` (see
     :func:`~sosmc.sim.loop.closed_loop`). ``prepare``: return None after tracing the loop and starting to compile
@@ -275,7 +300,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     if chunk_size is None:
         per = run_bytes(n, m, n_steps, mode=mode, record_every=record_every, ref_batched="ref" in batched,
                         precompute_reference=precompute_reference)
-        chunk_size = chunk_size_for(memory_budget, per)
+        chunk_size = chunk_size_for(default_memory_budget() if memory_budget is None else memory_budget, per)
     if chunk_size < 1:
         raise ConfigError(f"chunk size must be >= 1 (got {chunk_size})")
     size = min(int(chunk_size), B)
@@ -372,5 +397,5 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
 
 __all__ = [
     "BatchResult", "simulate_batch", "scenario_batch", "stack", "batch_size", "with_gains",
-    "with_reference_params", "with_streams", "run_bytes", "chunk_size_for",
+    "with_reference_params", "with_streams", "run_bytes", "chunk_size_for", "accelerated", "default_memory_budget",
 ]
