@@ -79,3 +79,35 @@ def test_a_second_process_reads_the_compiled_program_back(tmp_path):
     second = _cache_in_a_fresh_process(env, code)
     assert first.split()[1] == "False" and second.split()[1] == "True"
     assert first.split()[0] == second.split()[0]
+
+
+def test_an_accelerator_plugin_that_cannot_start_is_reported_in_one_line():
+    """A CUDA jaxlib on a machine without a usable GPU: JAX logs the plugin's exception with its traceback, then
+    computes on the CPU. Under the command (plugin_errors_in_one_line) that report is one line naming the plugin
+    and the error; other records of the logger pass unchanged."""
+    import io
+    import logging
+
+    logger = logging.getLogger("jax._src.xla_bridge")
+    out = io.StringIO()
+    handler = logging.StreamHandler(out)
+    logger.addHandler(handler)
+    filters = list(logger.filters)
+    try:
+        _jax.plugin_errors_in_one_line()
+        _jax.plugin_errors_in_one_line()  # once is enough: no second filter
+        assert len(logger.filters) == len(filters) + 1
+        try:  # what jax._src.xla_bridge.discover_pjrt_plugins does when a plugin's initialize() raises
+            raise RuntimeError("operation cuInit(0) failed: Unknown CUDA error 303\nmore detail")
+        except RuntimeError:
+            logger.exception("Jax plugin configuration error: Exception when calling %s.initialize()",
+                             "jax_plugins.xla_cuda12")
+        logger.warning("another message %s", "kept")
+    finally:
+        logger.removeHandler(handler)
+        logger.filters[:] = filters
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and "Traceback" not in out.getvalue()
+    assert lines[0].startswith("warning: JAX could not start jax_plugins.xla_cuda12 (RuntimeError: operation "
+                               "cuInit(0) failed: Unknown CUDA error 303)")
+    assert lines[1] == "another message kept"

@@ -107,4 +107,29 @@ def enable_compilation_cache() -> str | None:
     return str(path)
 
 
-__all__ = ["jax", "jnp", "enable_compilation_cache"]
+class _PluginErrorInOneLine:
+    """A logging filter: JAX's report of an accelerator plugin it could not start, in one line, no traceback."""
+
+    def filter(self, record) -> bool:
+        if record.exc_info and str(record.msg).startswith("Jax plugin configuration error"):
+            exc = record.exc_info[1]
+            plugin = record.args[0] if isinstance(record.args, tuple) and record.args else "a plugin"
+            why = (str(exc).strip().splitlines() or [""])[0] if exc is not None else ""
+            record.msg = ("warning: JAX could not start %s (%s: %s); it computes on the backends that started, the CPU at "
+                          "least. A working GPU driver, or JAX without its CUDA plugin, removes this line")
+            record.args = (plugin, type(exc).__name__, why)
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
+def plugin_errors_in_one_line() -> None:
+    """The ``sosmc`` command calls this: a CUDA jaxlib on a machine without a usable GPU makes JAX log a traceback
+    when its backends start (then it goes on, on the CPU); that report becomes one line."""
+    import logging
+
+    logger = logging.getLogger("jax._src.xla_bridge")
+    if not any(isinstance(f, _PluginErrorInOneLine) for f in logger.filters):
+        logger.addFilter(_PluginErrorInOneLine())
+
+
+__all__ = ["jax", "jnp", "enable_compilation_cache", "plugin_errors_in_one_line"]

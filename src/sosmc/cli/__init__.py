@@ -7,7 +7,7 @@ Importing this package imports the command modules, which register their command
 
 import sys
 
-from .._jax import enable_compilation_cache
+from .._jax import enable_compilation_cache, plugin_errors_in_one_line
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
 from . import run, montecarlo, energy, optimal, frontier, tune  # noqa: F401
@@ -19,6 +19,7 @@ __all__ = ["app", "main"]
 def main() -> None:
     """Console-script entry point."""
     enable_compilation_cache()
+    plugin_errors_in_one_line()
     PROCESS["console_script"] = True
     try:
         app()
