@@ -192,6 +192,20 @@ def single_runs(repeats: int) -> dict:
 
 
 # --------------------------------------------------------------------------- batched
+def first_and_repeats(call, repeats: int) -> tuple[float, list[float], object]:
+    """Time ``call()`` once (the first call: compiling, building) and then ``repeats`` times: (first_s, times_s,
+    the last result)."""
+    t0 = time.perf_counter()
+    out = call()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = call()
+        times.append(time.perf_counter() - t0)
+    return first, times, out
+
+
 def batched_worker(B: int, n_steps: int, repeats: int, controller: str, kernel: str = "jax") -> dict:
     """One batch size in this (fresh) process: compile, then the median of ``repeats`` runs. ``kernel``:
     ``jax`` (the XLA loop) or ``native`` (the generated C loop; its first call includes building it, unless
@@ -210,14 +224,7 @@ def batched_worker(B: int, n_steps: int, repeats: int, controller: str, kernel: 
     ctrl = scn.controller(controller)
     args = (scn.vehicle, uncs, scn.reference, ctrl, scn.initial_state())
     kw = dict(dt=scn.dt, n_steps=n_steps, chunk_size=B, mode="metrics", kernel=kernel)
-    t0 = time.perf_counter()
-    simulate_batch(*args, **kw)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        r = simulate_batch(*args, **kw)
-        times.append(time.perf_counter() - t0)
+    first, times, r = first_and_repeats(lambda: simulate_batch(*args, **kw), repeats)
     med = statistics.median(times)
     return {"B": B, "controller": controller, "kernel": kernel, "n_steps": n_steps, "first_call_s": first,
             "run_s_median": med,

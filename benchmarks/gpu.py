@@ -22,10 +22,11 @@ import json
 import os
 import platform
 import statistics
-import time
+import sys
 from pathlib import Path
 
-SCENARIO = "lawnmower_25x15"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench import SCENARIO, first_and_repeats  # noqa: E402
 
 
 def device_info() -> dict:
@@ -65,14 +66,7 @@ def measure(controller: str, B: int, steps: int, repeats: int, chunk: int | None
     jax.block_until_ready(uncs)
     args = (scn.vehicle, uncs, scn.reference, scn.controller(controller), scn.initial_state())
     kw = dict(dt=scn.dt, n_steps=steps, mode="metrics", kernel="jax", chunk_size=chunk)
-    t0 = time.perf_counter()
-    r = simulate_batch(*args, **kw)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        r = simulate_batch(*args, **kw)
-        times.append(time.perf_counter() - t0)
+    first, times, r = first_and_repeats(lambda: simulate_batch(*args, **kw), repeats)
     med = statistics.median(times) if times else first
     return {"controller": controller, "B": B, "n_steps": steps, "chunk": chunk, "first_call_s": first,
             "run_s_median": med, "run_s_all": times, "vehicle_steps_per_s": B * steps / med,
@@ -100,7 +94,7 @@ def main() -> None:
             row = measure(controller, B, a.steps, a.repeats, a.chunk)
             rows.append(row)
             print(f"  {controller} B = {B}: {row['vehicle_steps_per_s']:.3e} vehicle-steps/s "
-                  f"(first call {row['first_call_s']:.1f} s, median {row['run_s_median']:.2f} s)", flush=True)
+                  f"(first call {row['first_call_s']:.1f} s, median {row['run_s_median']:.3g} s)", flush=True)
             if row["first_call_s"] > a.budget_s:
                 break
     info["load_average_at_end"] = os.getloadavg()
@@ -113,7 +107,7 @@ def main() -> None:
     for r in rows:
         mem = f"{r['peak_device_bytes'] / 2**30:.1f} GiB" if r["peak_device_bytes"] else "n/a"
         print(f"| {r['controller']} | {r['B']:,} | {r['vehicle_steps_per_s']:.3e} | {r['first_call_s']:.1f} s | "
-              f"{r['run_s_median']:.2f} s | {mem} |")
+              f"{r['run_s_median']:.3g} s | {mem} |")
 
 
 if __name__ == "__main__":
