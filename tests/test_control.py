@@ -1,6 +1,7 @@
 """SMC (Eq. 4-19) and SOSMC (Eq. 20-26) properties."""
 
 import jax
+import jax.extend.core
 import numpy as np
 import pytest
 
@@ -59,6 +60,29 @@ def test_hamiltonian_gradient_and_costate_are_the_derivatives_of_H():
                                np.asarray(jax.grad(H, argnums=1)(x, f)), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.asarray(costate_rhs(veh, ctrl, x, xd, P)),
                                -np.asarray(jax.grad(H, argnums=0)(x, f)), rtol=1e-10, atol=1e-12)
+
+
+def test_the_costate_differentiates_the_state_taken_apart():
+    """(dF/dx)' P is taken with respect to the state's components, so its program holds no pad (the transpose of
+    slicing an array: a zero-padded array per component, then their sum), which made a batched SOSMC loop in XLA
+    1.3-1.4x slower; it equals the adjoint taken with respect to the array to rounding."""
+    scn = sosmc.load_scenario("lawnmower_25x15")
+    veh = scn.vehicle
+    ctrl = scn.controller("sosmc")
+    x, P, xd = (jnp.asarray(rng.normal(0, 0.5, 10)) for _ in range(3))
+    prims = set()
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            prims.add(eqn.primitive.name)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jax.make_jaxpr(jax.vmap(lambda xx, pp: costate_rhs(veh, ctrl, xx, xd, pp)))(x[None], P[None]).jaxpr)
+    assert "pad" not in prims and "mul" in prims
+    _, vjp = jax.vjp(lambda y: nominal_derivative(veh, y, jnp.zeros(5), smooth=True), x)
+    np.testing.assert_allclose(np.asarray(costate_rhs(veh, ctrl, x, xd, P)),
+                               -np.asarray(ctrl.Q @ (x - xd)) - np.asarray(vjp(P)[0]), rtol=1e-14, atol=1e-13)
 
 
 @pytest.mark.parametrize("costate", ["windowed", "receding", "none"])

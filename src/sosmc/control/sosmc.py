@@ -7,6 +7,7 @@ import dataclasses
 import jax
 
 from .._jax import jnp
+from ..model._components import comps
 from ..model.ops import matvec
 from ..model.plant import nominal_derivative
 from ..model.vehicle import Vehicle
@@ -111,11 +112,14 @@ def hamiltonian_gradient(veh: Vehicle, ctrl: SOSMC, f, P):
 def costate_rhs(veh: Vehicle, ctrl: SOSMC, x, x_d, P):
     """P' = -dH/dx = -Q (x - x_d) - (dF/dx)' P with f held fixed (Eq. 24); (dF/dx)' P by reverse-mode AD.
 
-    F is affine in f with a constant input matrix, so dF/dx does not depend on f.
+    F is affine in f with a constant input matrix, so dF/dx does not depend on f. F is differentiated with
+    respect to the state's components, taken apart before the AD: differentiated with respect to the array,
+    the transpose of every component's slice is an array padded with zeros, and those are summed, which costs
+    a batched XLA loop 28 % of its time (BENCHMARKS.md, eleventh round). The arithmetic is the same.
     """
     f0 = jnp.zeros(veh.B.shape[1])
-    _, vjp = jax.vjp(lambda y: nominal_derivative(veh, y, f0, smooth=True), x)
-    return -matvec(ctrl.Q, x - x_d) - vjp(P)[0]
+    _, vjp = jax.vjp(lambda c: nominal_derivative(veh, c, f0, smooth=True), comps(x))
+    return -matvec(ctrl.Q, x - x_d) - jnp.stack(vjp(P)[0])
 
 
 def sosmc_force(f_smc, grad, delta):

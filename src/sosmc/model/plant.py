@@ -157,7 +157,7 @@ def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f, *, v_c=None, tau=N
 
 def nominal_derivative(veh: Vehicle, x, f, smooth: bool = False, v_c=None):
     """F(x, f): the nominal state equation the controllers assume (Eq. 13, 22), free DOFs only; ``v_c``: in a
-    known NED current."""
+    known NED current. ``x``: the state (2n,), or its 2n components as a list (what the costate differentiates)."""
     nf = veh.n_free
     nu, att = C.full(veh, x[:nf]), C.attitude(C.full(veh, x[nf:]))
     nu_c = None if v_c is None else C.body_current(att, v_c)
