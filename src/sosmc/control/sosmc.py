@@ -115,7 +115,7 @@ def costate_rhs(veh: Vehicle, ctrl: SOSMC, x, x_d, P):
     F is affine in f with a constant input matrix, so dF/dx does not depend on f. F is differentiated with
     respect to the state's components, taken apart before the AD: differentiated with respect to the array,
     the transpose of every component's slice is an array padded with zeros, and those are summed, which costs
-    a batched XLA loop 28 % of its time (BENCHMARKS.md, eleventh round). The arithmetic is the same.
+    a batched XLA loop about a quarter of its time (BENCHMARKS.md, eleventh round). The arithmetic is the same.
     """
     f0 = jnp.zeros(veh.B.shape[1])
     _, vjp = jax.vjp(lambda c: nominal_derivative(veh, c, f0, smooth=True), comps(x))
