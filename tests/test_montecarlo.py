@@ -141,6 +141,33 @@ def test_resume_continues_an_interrupted_study(reference_table, tmp_path):
     pd.testing.assert_frame_equal(table(tmp_path / "r"), table(out), rtol=1e-12, check_exact=False)
 
 
+def test_resume_without_a_chunk_size_continues_in_the_studys_own_chunks(reference_table, tmp_path):
+    """A study started with --chunk-size 2 continues with --resume alone (not the default chunks, which would be
+    'other settings'): the chunks already written are kept and the table is the uninterrupted one."""
+    out, _ = reference_table
+    run_study(spec(), tmp_path / "r", max_chunks=1, figures=False)
+    stamp = chunk_path(tmp_path / "r", 0).stat().st_mtime_ns
+    args = ["montecarlo", SCN, "--runs", "5", "--seed", "3", "--t-final", str(T_FINAL), "--out", str(tmp_path / "r"),
+            "--no-figures", "--resume"]
+    r = CliRunner().invoke(app, [*args, "--chunk-size", "3"])
+    assert r.exit_code == 2 and "other settings (chunk_size)" in r.output, r.output
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert chunk_path(tmp_path / "r", 0).stat().st_mtime_ns == stamp and not chunk_path(tmp_path / "r", 3).exists()
+    pd.testing.assert_frame_equal(table(tmp_path / "r"), table(out), rtol=1e-12, check_exact=False)
+    assert make_spec(SCN, runs=5, resume_from=tmp_path / "nothing_here").chunk_size == 5  # no study there: the default
+
+
+def test_default_chunks_are_larger_on_an_accelerator(monkeypatch):
+    """250 runs per chunk on the CPU; on a GPU 2^16, since a GPU is busy only with tens of thousands of runs."""
+    from sosmc.sim import batch
+
+    assert make_spec(SCN, runs=10**6).chunk_size == 250 and make_spec(SCN, runs=100).chunk_size == 100
+    monkeypatch.setattr(batch, "accelerated", lambda: True)
+    assert make_spec(SCN, runs=10**6).chunk_size == 2**16 and make_spec(SCN, runs=10**4).chunk_size == 10**4
+    assert make_spec(SCN, runs=10**6, chunk_size=500).chunk_size == 500
+
+
 def test_diverged_runs_recorded_never_dropped(tmp_path):
     """Plants with up to 150x the reference Coriolis/drag terms: some runs blow up, all are recorded."""
     s = make_spec(SCN, runs=6, seed=0, chunk_size=6, t_final=3.0, controller="smc", scale=(0.0, 150.0))

@@ -8,7 +8,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from ..studies.montecarlo import DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
+from ..studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
 from ._options import defaults
 from .app import app, console, err_console, user_errors
 
@@ -37,8 +37,8 @@ def montecarlo(
                                 "each, loopback only; ignored with --scheduler; > 1 needs pip install "
                                 "'sosmc[dask]'); without, a compiled loop uses every core"),
     resume: bool = typer.Option(False, "--resume", help="continue the study already in --out"),
-    chunk_size: Optional[int] = typer.Option(None, "--chunk-size",
-                                             help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE})"),
+    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", help=f"runs per chunk (default {DEFAULT_CHUNK_SIZE},"
+                                             f" {ACCELERATOR_CHUNK_SIZE} on a GPU; with --resume, the study's own)"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
     max_hours: float = typer.Option(_R["max_hours"], "--max-hours", help="refuse a study estimated (from its "
                                     "first chunk) to take longer than this many hours; one over "
@@ -51,7 +51,7 @@ def montecarlo(
 
     spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
                      scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt,
-                     numerics=numerics)
+                     numerics=numerics, resume_from=out if resume else None)
     t0 = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),

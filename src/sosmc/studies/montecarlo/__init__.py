@@ -25,13 +25,14 @@ beyond ``max_hours``/``--max-hours``); a lost Dask worker or scheduler stops it 
 
 from .cluster import NO_WORKER_TIMEOUT_S, SCHEDULER_LOST_TIMEOUT_S, SCHEDULER_TIMEOUT_S, run_chunks
 from .draws import draws, run_chunk
-from .spec import CONTROLLERS, DEFAULT_CHUNK_SIZE, MC_UNCERTAINTIES, RUNS_BOUND, SEED_BOUND, StudySpec, make_spec
+from .spec import (ACCELERATOR_CHUNK_SIZE, CONTROLLERS, DEFAULT_CHUNK_SIZE, MC_UNCERTAINTIES, RUNS_BOUND, SEED_BOUND,
+                   STUDY_FILE, StudySpec, default_chunk_size, make_spec, started_chunk_size)
 from .statistics import describe, summarize
-from .study import DEFAULT_MAX_HOURS, STUDY_FILE, WARN_HOURS, chunk_path, run_study
+from .study import DEFAULT_MAX_HOURS, WARN_HOURS, chunk_path, run_study
 
 __all__ = [
-    "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_HOURS", "MC_UNCERTAINTIES", "NO_WORKER_TIMEOUT_S",
+    "ACCELERATOR_CHUNK_SIZE", "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_HOURS", "MC_UNCERTAINTIES", "NO_WORKER_TIMEOUT_S",
     "RUNS_BOUND", "SCHEDULER_LOST_TIMEOUT_S", "SCHEDULER_TIMEOUT_S", "SEED_BOUND", "STUDY_FILE", "StudySpec",
-    "WARN_HOURS", "chunk_path", "describe", "draws", "make_spec", "run_chunk", "run_chunks", "run_study",
-    "summarize",
+    "WARN_HOURS", "chunk_path", "default_chunk_size", "describe", "draws", "make_spec", "run_chunk", "run_chunks",
+    "run_study", "started_chunk_size", "summarize",
 ]

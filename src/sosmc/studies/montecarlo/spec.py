@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 from ...errors import ConfigError
 from ...io.scenarios import SEED_LIMIT, check_seed, load_scenario
@@ -15,7 +17,9 @@ from ..run import AUTHORS_DT
 CONTROLLERS = ("smc", "sosmc")
 MC_UNCERTAINTIES = ("random", "table2")
 
-DEFAULT_CHUNK_SIZE = 250  # runs per chunk (one compiled batch shape), fewer if the study is smaller
+DEFAULT_CHUNK_SIZE = 250  # runs per chunk on the CPU (one compiled batch shape), fewer if the study is smaller
+ACCELERATOR_CHUNK_SIZE = 1 << 16  # runs per chunk on a GPU, which is busy only with tens of thousands of runs at once
+STUDY_FILE = "study.json"  # DIR/chunks/study.json: the spec of the study in DIR
 SEED_BOUND = SEED_LIMIT  # seeds are 0 <= seed < SEED_BOUND (2**63): jax.random.PRNGKey takes an int64
 RUNS_BOUND = 2**32  # runs are 1 <= runs <= RUNS_BOUND: fold_in folds the run index in as 32 bits
 
@@ -69,13 +73,32 @@ class StudySpec:
         return random_bounds(lo, hi, self.table2_scale)
 
 
+def default_chunk_size() -> int:
+    """Runs per chunk when none is asked for: :data:`DEFAULT_CHUNK_SIZE` on the CPU, :data:`ACCELERATOR_CHUNK_SIZE`
+    where JAX computes on an accelerator."""
+    from ...sim import batch  # (the batched engine, imported when a study is made)
+
+    return ACCELERATOR_CHUNK_SIZE if batch.accelerated() else DEFAULT_CHUNK_SIZE
+
+
+def started_chunk_size(out: str | Path) -> int | None:
+    """The chunk size of the study already in the folder ``out``; None if there is none (or its file is unreadable)."""
+    try:
+        size = json.loads((Path(out) / "chunks" / STUDY_FILE).read_text())["spec"]["chunk_size"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return size if type(size) is int and size >= 1 else None
+
+
 def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controller: str = "both",
               costate: str | None = None, uncertainty: str = StudySpec.uncertainty, scale: tuple[float, float] | None = None,
               table2_scale: float | None = None, chunk_size: int | None = None, t_final: float | None = None,
-              dt: float | None = None, numerics: str | None = None) -> StudySpec:
+              dt: float | None = None, numerics: str | None = None, resume_from: str | Path | None = None) -> StudySpec:
     """Validate the study's settings; every error names the option and the fix.
 
-    ``chunk_size`` None: :data:`DEFAULT_CHUNK_SIZE` runs per chunk (or ``runs``, if fewer).
+    ``chunk_size`` None: the chunks of the study already in the folder ``resume_from``, if there is one (a study
+    continues in the chunks it started with, on whatever device); else :func:`default_chunk_size` runs per chunk
+    (or ``runs``, if fewer).
     """
     if runs is None or int(runs) < 1:
         raise ConfigError(f"--runs must be >= 1 (got {runs})")
@@ -110,7 +133,9 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         table2_scale = table2_scale if table2_scale is not None else rnd.number("table2_scale", nonnegative=True)
     random_bounds(*scale, table2_scale)  # validates the bounds
     runs = int(runs)
-    chunk = int(chunk_size) if chunk_size is not None else min(runs, DEFAULT_CHUNK_SIZE)
+    if chunk_size is None and resume_from is not None:
+        chunk_size = started_chunk_size(resume_from)
+    chunk = int(chunk_size) if chunk_size is not None else min(runs, default_chunk_size())
     return StudySpec(
         scenario=scenario, runs=runs, seed=int(seed),
         controllers=CONTROLLERS if controller == "both" else (controller,), costate=costate,

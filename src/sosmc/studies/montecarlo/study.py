@@ -21,10 +21,9 @@ from ...io.tables import write_parquet
 from ..extras import require
 from .cluster import Timing, run_chunks
 from .draws import table_fields
-from .spec import StudySpec
+from .spec import STUDY_FILE, StudySpec
 from .statistics import json_default, summarize
 
-STUDY_FILE = "study.json"
 WARN_HOURS = 1.0  # a study estimated to take longer gets a warning
 DEFAULT_MAX_HOURS = 24.0  # a study estimated to take longer is refused (run_study's max_hours, --max-hours)
 
