@@ -127,12 +127,17 @@ def reproduce(out: str | Path = "results", *, scenarios=PAPER_SCENARIOS, progres
     distinct = {}
     for key, p in plans.items():
         distinct.setdefault(_signature(p), key)
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+    pool = ThreadPoolExecutor(max_workers=max(1, workers))
+    try:
         futures = {pool.submit(plans[key].compile): key for key in distinct.values()}
         for fut in as_completed(futures):
             fut.result()
             done += 1
             tell(done, total, "compiled " + " ".join(futures[fut]))
+    except BaseException:  # a Ctrl-C or a failure: stop now, not after the compiles under way (~20 s)
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     done = len(plans)
     runs: dict = {}
     for key, p in plans.items():
