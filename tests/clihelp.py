@@ -14,9 +14,9 @@ def invoke(*args):
 def assert_clean_error(result, *needles):
     """Exit status 2 and exactly one line ``error: …`` containing each needle, no traceback."""
     assert result.exit_code == 2, result.output
-    text = result.output.strip()
+    text = result.output
     assert "Traceback" not in text
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), text
+    lines = text.rstrip("\n").split("\n")  # an empty line before or after the message counts as a line
+    assert len(lines) == 1 and lines[0].startswith("error: "), repr(text)
     for n in needles:
         assert n in text, text

@@ -6,7 +6,7 @@ import pytest
 import xarray as xr
 
 
-from clihelp import assert_clean_error, invoke
+from clihelp import assert_clean_error, invoke, runner
 
 
 def builtin_text(name):
@@ -160,3 +160,52 @@ def test_reproduce_rejects_a_file_as_output_folder(tmp_path):
     f = tmp_path / "afile"
     f.write_text("x")
     assert_clean_error(invoke("reproduce", "--out", f), "is not a folder")
+
+
+def test_running_out_of_memory_inside_xla_is_one_line():
+    """XLA's RESOURCE_EXHAUSTED (a JaxRuntimeError) or Python's MemoryError in any command: one line naming what
+    to ask less of, status 2 (a study's chunk gave a traceback)."""
+    from sosmc.cli.app import user_errors
+
+    class JaxRuntimeError(RuntimeError):  # the name jax.errors gives it
+        pass
+
+    for exc in (JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 4000000040 bytes."), MemoryError()):
+        @user_errors
+        def command(exc=exc):
+            raise exc
+
+        r = runner.invoke(typer_app(command), [])
+        assert_clean_error(r, "ran out of memory", "--t-final", "--chunk-size")
+
+    @user_errors
+    def other():
+        raise JaxRuntimeError("INTERNAL: something else")
+
+    with pytest.raises(JaxRuntimeError):  # anything else is not disguised
+        other()
+
+
+def typer_app(fn):
+    import typer
+
+    one = typer.Typer()
+    one.command()(fn)
+    return one
+
+
+def test_paths_that_are_not_what_they_should_be_are_named_as_such(tmp_path):
+    """A folder given as the scenario, an --out inside a file: the message says so (it said "does not exist")."""
+    assert_clean_error(invoke("run", tmp_path), "is a folder; give the path of a .toml file")
+    (tmp_path / "afile").write_text("")
+    assert_clean_error(invoke("run", "heading", "--out", tmp_path / "afile" / "x.nc"), "'", "is a file, not a folder")
+    assert_clean_error(invoke("optimal", "heading", "--t-final", "0.1"), "leaves 1 step", "at least 2 steps")
+
+
+def test_a_scenario_file_with_a_byte_order_mark_is_read(tmp_path):
+    """Some Windows editors start a UTF-8 file with a byte-order mark, which TOML's parser calls invalid."""
+    text = (res.files("sosmc") / "scenarios" / "heading.toml").read_text()
+    (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    from sosmc.io.scenarios import load_scenario
+
+    assert load_scenario(str(tmp_path / "bom.toml")).to_dict() == load_scenario("heading").to_dict()

@@ -85,6 +85,27 @@ def test_ctrl_c_while_computing_ends_in_one_line_and_status_2(tmp_path):
     assert interrupted >= 2, "the runs ended before the signal; nothing was tested"
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the thread count from /proc")
+def test_ctrl_c_while_reproduce_compiles_stops_at_once(tmp_path):
+    """``reproduce`` compiles its configurations on several threads; a Ctrl-C then waited for the compiles
+    under way (26 s and 34 s to stop, from signals 10 and 12 s after the start): it stops at once."""
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""), SOSMC_JAX_CACHE="0")
+    p = subprocess.Popen([sys.executable, "-c", "from sosmc.cli import main; main()", "reproduce", "--out",
+                          str(tmp_path / "r")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                         cwd=tmp_path, preexec_fn=_default_sigint)
+    start = time.monotonic()
+    while p.poll() is None and _threads(p.pid) <= 4 and time.monotonic() - start < 120:
+        time.sleep(0.02)  # until JAX has started XLA's CPU client
+    time.sleep(3.0)  # compiling (uncached, the whole set takes about 20 s here)
+    assert p.poll() is None, "reproduce ended before the signal"
+    p.send_signal(signal.SIGINT)
+    sent = time.monotonic()
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 2 and stderr.decode().splitlines()[-1].startswith("error: interrupted"), stderr
+    assert time.monotonic() - sent < 10.0, "the interrupt waited for the compiles under way"
+
+
 GC_INTERRUPT = """
 import gc, sys, time
 from sosmc.cli.app import user_errors
@@ -143,6 +164,40 @@ def test_a_ctrl_c_in_the_exit_of_a_finished_command_is_ignored():
                        env=env, timeout=120, preexec_fn=_default_sigint)
     assert p.returncode == 0, (p.returncode, p.stderr)
     assert "lawnmower_25x15" in p.stdout and p.stderr == "", p.stderr
+
+
+USAGE_ERRORS = """
+import contextlib, io, json, sys
+from sosmc.cli import main
+for argv in json.loads(sys.argv[1]):
+    sys.argv, err, code = ["sosmc", *argv], io.StringIO(), None
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            main()
+        except SystemExit as exc:
+            code = exc.code
+    print(json.dumps([code, err.getvalue()]))
+"""
+
+
+def test_usage_errors_of_the_command_are_one_line_naming_the_help():
+    """Click's usage errors (a bad value, an unknown option or command, a missing argument) were three lines
+    (usage, 'Try ... --help', the error) from the ``sosmc`` command; they are one line and status 2."""
+    import json
+
+    cases = [(["run", "depth", "--record-every", "0"], "'--record-every'", "sosmc run --help"),
+             (["montecarlo", "heading", "--runs", "abc"], "'--runs'", "sosmc montecarlo --help"),
+             (["frontier"], "Missing argument", "sosmc frontier --help"),
+             (["energy", "heading", "--numerics", "authors"], "No such option: --numerics", "sosmc energy --help"),
+             (["foo"], "No such command 'foo'", "sosmc --help")]
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-c", USAGE_ERRORS, json.dumps([c[0] for c in cases])], capture_output=True,
+                       text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    for (argv, needle, hint), line in zip(cases, p.stdout.splitlines(), strict=True):
+        code, err = json.loads(line)
+        assert code == 2, (argv, code, err)
+        assert err.count("\n") == 1 and err.startswith("error: ") and needle in err and hint in err, (argv, err)
 
 
 def builtin_text(name):

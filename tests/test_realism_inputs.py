@@ -159,6 +159,8 @@ def test_the_command_line_realism_options_are_checked(tmp_path):
     # the sensors' period must stay a multiple of a --dt given on the command line
     noisy = _files(tmp_path, tables="[sensors]\ndt = 0.05\n")
     assert_clean_error(invoke("run", noisy, "--dt", "0.02"), "sensors.dt")
+    # --numerics authors (its 0.1 s step) with sensors: the cause is the numerics, not the sensors' period
+    assert_clean_error(invoke("run", noisy, "--numerics", "authors"), "'[sensors]' run with numerics 'exact'")
 
 
 def test_the_unedited_files_are_accepted(tmp_path):

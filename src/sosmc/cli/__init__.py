@@ -17,16 +17,34 @@ __all__ = ["app", "main"]
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    Click runs outside its standalone mode, so that a usage error (an unknown command or option, a value of the
+    wrong type or out of range, a missing argument) is one line naming it and the command's --help, exit status
+    2, like every other error; ``sosmc`` alone still prints the help."""
     enable_compilation_cache()
     plugin_errors_in_one_line()
     PROCESS["console_script"] = True
     try:
-        app()
+        status = app(standalone_mode=False)
     except SosmcError as exc:  # errors raised while typer parses
-        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        err_console.print(f"error: {exc}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:  # a Ctrl-C while typer parses, outside any command
         interrupted()
+    except Exception as exc:
+        kind = {c.__name__ for c in type(exc).__mro__}  # click's classes, or typer's own copy of click's
+        if "Abort" in kind:  # click's form of a Ctrl-C while it parses
+            interrupted()
+        if "NoArgsIsHelpError" in kind:
+            exc.show()
+            sys.exit(exc.exit_code)
+        if "ClickException" not in kind:
+            raise
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see '{ctx.command_path if ctx is not None else 'sosmc'} --help')" if "UsageError" in kind else ""
+        err_console.print(f"error: {exc.format_message()}{hint}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
     finally:
         at_exit_ignore_ctrl_c()
+    sys.exit(status if isinstance(status, int) else 0)

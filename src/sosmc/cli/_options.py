@@ -20,13 +20,15 @@ def csv(values) -> str:
     return ",".join(map(str, values))
 
 
-def parse_floats(text: str, name: str) -> tuple[float, ...]:
+def parse_floats(text: str, name: str, positive: bool = False) -> tuple[float, ...]:
+    """A comma-separated list of finite numbers >= 0 (``positive``: > 0), else a one-line error naming ``name``."""
     try:
         vals = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise SosmcError(f"{name} must be a comma-separated list of numbers (got '{text}')") from None
-    if not vals or any(not np.isfinite(v) or v < 0 for v in vals):
-        raise SosmcError(f"{name} must hold non-negative numbers (got '{text}')")
+    if not vals or any(not np.isfinite(v) or v < 0 or (positive and v == 0) for v in vals):
+        raise SosmcError(f"{name} must be > 0 (got '{text}')" if positive else
+                         f"{name} must hold non-negative numbers (got '{text}')")
     return vals
 
 
@@ -34,4 +36,4 @@ def progress_bar():
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     return Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err_console,
-                    transient=True)
+                    transient=True, disable=not err_console.is_terminal)  # else it leaves an empty line

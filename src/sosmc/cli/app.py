@@ -123,12 +123,26 @@ def user_errors(fn):
             fail(f"cannot write or read{where}: {exc.strerror or exc}; check the path and its permissions")
         except KeyboardInterrupt:
             interrupted()
+        except Exception as exc:
+            if not out_of_memory(exc):
+                raise
+            fail("the computation ran out of memory; ask for less at once: a shorter --t-final or a larger --dt "
+                 "(a study: a smaller --chunk-size)")
         finally:
             PROCESS["depth"] -= 1
             if PROCESS["console_script"] and not PROCESS["depth"]:  # the outermost command is over
                 at_exit_ignore_ctrl_c()
 
     return wrapper
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` says memory ran out: Python's MemoryError, or XLA's RESOURCE_EXHAUSTED / "Out of memory"."""
+    if isinstance(exc, MemoryError):
+        return True
+    text = str(exc)
+    return type(exc).__name__ in ("JaxRuntimeError", "XlaRuntimeError") and (
+        "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower())
 
 
 # console_script: set by sosmc.cli.main (this process is the ``sosmc`` command); depth: commands running
@@ -151,6 +165,8 @@ def check_output_file(path, option: str = "--out") -> None:
     if path.is_dir():
         raise SosmcError(f"{option} '{path}' is a folder; give a file name inside it")
     parent = path.resolve().parent
+    if parent.exists() and not parent.is_dir():
+        raise SosmcError(f"{option} '{path}': '{path.parent}' is a file, not a folder; choose another path")
     if not parent.is_dir():
         raise SosmcError(f"{option} '{path}': the folder '{path.parent}' does not exist; create it first")
     if write_problem(parent):

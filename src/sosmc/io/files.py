@@ -14,6 +14,27 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, lambda p: Path(p).write_text(text))
 
 
+def json_text(obj) -> str:
+    """``obj`` as strict JSON text (indented, a final newline): NumPy scalars as numbers, and NaN or infinite
+    numbers (an n/a) as null, since JSON has no NaN and strict parsers reject Python's bare ``NaN``."""
+    import json
+    import math
+
+    import numpy as np
+
+    def clean(o):
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, (np.generic, float)) and not isinstance(o, (bool, np.bool_)):
+            o = o.item() if isinstance(o, np.generic) else o
+            return None if isinstance(o, float) and not math.isfinite(o) else o
+        return o
+
+    return json.dumps(clean(obj), indent=2, allow_nan=False) + "\n"
+
+
 def atomic_write(path: str | Path, writer) -> None:
     """Write via a temporary file in the same folder and rename, so a reader never sees half a file."""
     path = Path(path)
@@ -26,7 +47,10 @@ def atomic_write(path: str | Path, writer) -> None:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:  # name the file the user asked for, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -19,11 +19,16 @@ from ..errors import ConfigError
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """Parse a TOML file, turning a missing or malformed file into a one-line ConfigError."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} file '{p}' is a folder; give the path of a .toml file")
     if not p.is_file():
         raise ConfigError(f"{what} file '{p}' does not exist; check the path")
     try:
         with p.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read()
+        if raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark (some Windows editors write one)
+            raw = raw[3:]
+        return tomllib.loads(raw.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{what} file '{p}' is not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -50,7 +55,8 @@ class Table:
         self.used.add(key)
         if key not in self.data:
             if default is ...:
-                raise ConfigError(f"missing required field '{self._name(key)}'")
+                raise ConfigError(f"missing required field '{self._name(key)}'; add it to the file "
+                                  "(docs/scenarios.md lists every field of scenario and vehicle files)")
             return default
         return self.data[key]
 

@@ -79,6 +79,8 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if numerics not in NUMERICS:
             raise ConfigError(f"unknown numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
         scn = scn.replace(numerics=numerics)
+    if scn.numerics != "exact" and (scn.actuation != "ideal" or scn.current is not None or scn.sensors is not None):
+        raise ConfigError("thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a held control) only")
     if scn.numerics == "authors":
         if scn.control_dt is not None:
             raise ConfigError("numerics 'authors' evaluates the controller at every stage; remove 'control_dt'")
@@ -141,13 +143,18 @@ def memory_estimate(p: Plan) -> dict:
     rows = 0
     if num.hold:
         rows = (2 if has_rate else 1) * (n_steps + every + look + 1)
-    table = rows * 4 * n * FLOAT * TABLE_MARGIN
+    table = table_bytes(n, rows)
     records = 0.0
     if kw["record"]:
         fields = 2 * n + 2 * n + 4 * m + n + 2 * n + 1  # x, eta_d + nu_d, f f1 f2 f3, sigma, P, effort_cum
         records = (n_steps // every + 1) * fields * FLOAT * RECORD_COPIES
     return dict(table=table, records=records, total=table + records, n_steps=n_steps,
                 n_records=n_steps // every + 1 if kw["record"] else 0)
+
+
+def table_bytes(n_free: int, rows: int) -> float:
+    """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, and XLA's temporaries)."""
+    return rows * 4 * n_free * FLOAT * TABLE_MARGIN
 
 
 def available_memory() -> float | None:
@@ -165,7 +172,7 @@ def available_memory() -> float | None:
         return None
 
 
-def _gb(b: float) -> str:
+def gigabytes(b: float) -> str:
     return f"{b / 1e9:.3g} GB"
 
 
@@ -181,12 +188,12 @@ def check_memory(p: Plan, available: float | None = None) -> dict:
             every = math.ceil(est["records"] / room)
             fix.append(f"--record-every N (N >= {every}, dividing the {est['n_steps']} steps)")
         fix += ["a shorter --t-final", f"a larger --dt (now {scn.dt:g} s)"]
-        parts = f"reference table {_gb(est['table'])}"
+        parts = f"reference table {gigabytes(est['table'])}"
         if est["records"]:
-            parts += f", {est['n_records']} records {_gb(est['records'])}"
+            parts += f", {est['n_records']} records {gigabytes(est['records'])}"
         raise SosmcError(
-            f"this run needs about {_gb(est['total'])} of memory ({est['n_steps']} steps: {parts}) but "
-            f"{_gb(avail)} is "
+            f"this run needs about {gigabytes(est['total'])} of memory ({est['n_steps']} steps: {parts}) but "
+            f"{gigabytes(avail)} is "
             f"available; use {', '.join(fix[:-1])} or {fix[-1]}")
     return est
 
@@ -197,7 +204,7 @@ def _xla_failure(exc: Exception, p: Plan) -> SosmcError:
     first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
     if "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower():
         est = memory_estimate(p)
-        return SosmcError(f"the computation ran out of memory ({est['n_steps']} steps, about {_gb(est['total'])} "
+        return SosmcError(f"the computation ran out of memory ({est['n_steps']} steps, about {gigabytes(est['total'])} "
                           "estimated); use --record-every N, a shorter --t-final or a larger --dt")
     return SosmcError(f"the computation failed inside XLA ({first[:300]}); try a smaller dt or milder gains, "
                       "and report it if it persists")

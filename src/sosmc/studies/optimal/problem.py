@@ -151,7 +151,7 @@ class OptimalResult:
 
 
 def _problem(scn, dt: float, control_dt: float, q_scale: float, u_scale: float, Q=None, U=None):
-    from ...sim.loop import check_multiple
+    from ...sim.loop import check_multiple, check_steps
 
     if not dt > 0 or not control_dt > 0:
         raise ConfigError(f"dt and control_dt must be > 0 (got {dt:g}, {control_dt:g})")
@@ -159,6 +159,7 @@ def _problem(scn, dt: float, control_dt: float, q_scale: float, u_scale: float, 
         raise ConfigError(f"--q and --u must be > 0 (got {q_scale:g}, {u_scale:g})")
     check_multiple(control_dt, dt, "control_dt")
     check_multiple(scn.t_final, control_dt, "t_final")
+    check_steps(scn.t_final, dt)
     ctrl = scn.controller("smc")
     Q0, U0 = scn.cost_weights()
     Q = Q0 if Q is None else jnp.asarray(Q)
