@@ -215,6 +215,24 @@ def test_cli_bad_input_one_line_exit_2(args, needle):
     assert needle in msg and "Traceback" not in msg and len(msg.splitlines()) == 1
 
 
+def test_cli_a_study_of_one_run_prints_its_improvement_without_an_interval(tmp_path):
+    """One run has no confidence interval (it is None in summary.json); the command printed it with a format
+    and ended in a TypeError traceback after writing its files."""
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1", "--t-final", str(T_FINAL), "--out",
+                                 str(tmp_path / "one")])
+    assert r.exit_code == 0, r.output
+    assert "95 % CI n/a (one run)" in r.output and "over 1 run\n" in r.output
+    assert json.loads((tmp_path / "one" / "summary.json").read_text())["statistics"]["effort_improvement_pct"][
+        "ci95"] == [None, None]
+
+
+def test_cli_a_study_too_large_for_the_memory_is_refused_before_any_work(tmp_path):
+    """10^9 steps: the two reference tables alone would take terabytes; refused at once, nothing written."""
+    r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "4", "--t-final", "1e7", "--out", str(tmp_path / "m")])
+    assert r.exit_code == 2 and "of memory" in r.output and "a shorter --t-final" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
+
+
 def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path, monkeypatch):
     monkeypatch.setattr("sosmc.studies.montecarlo.cluster.SCHEDULER_TIMEOUT_S", 2)
     r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])

@@ -74,9 +74,10 @@ def montecarlo(
     st = summary["statistics"]
     if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
         d = st["effort_improvement_pct"]
-        console.print(f"effort improvement: mean {d['mean']:.2f} %, 95 % CI [{d['ci95'][0]:.2f}, "
-                      f"{d['ci95'][1]:.2f}] %, 5-95 % [{d['p5']:.2f}, {d['p95']:.2f}] % over {d['n']} runs",
-                      highlight=False)
+        lo, hi = d["ci95"]
+        ci = "n/a (one run)" if lo is None else f"[{lo:.2f}, {hi:.2f}] %"
+        console.print(f"effort improvement: mean {d['mean']:.2f} %, 95 % CI {ci}, 5-95 % [{d['p5']:.2f}, "
+                      f"{d['p95']:.2f}] % over {d['n']} run{'s' if d['n'] > 1 else ''}", highlight=False)
     console.print(f"diverged: {summary['fraction_diverged']['any'] * 100:.2f} % of {summary['runs']} runs",
                   highlight=False)
     console.print(f"wrote {out / 'runs.parquet'}, {out / 'summary.json'}"

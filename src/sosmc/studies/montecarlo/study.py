@@ -97,6 +97,32 @@ class Chunks:
         return Chunks(self.n, self.done, limit if self.limit is None else min(limit, self.limit))
 
 
+def _check_memory(spec: StudySpec, available: float | None = None) -> None:
+    """Refuse, before any work, a study whose reference tables (one per controller, kept for every chunk) and one
+    chunk's runs need more memory than is available, naming the fix."""
+    from ...io.scenarios import load_scenario
+    from ...sim.batch import run_bytes
+    from ...sim.feedforward import NUMERICS
+    from ...sim.loop import controller_has_rate
+    from ..run import available_memory, gigabytes, table_bytes
+
+    scn = load_scenario(spec.scenario)
+    veh, x0 = scn.vehicle, scn.initial_state()
+    n_steps = int(round((spec.t_final or scn.t_final) / (spec.step or scn.dt)))
+    tables = 0.0
+    if NUMERICS[spec.numerics].hold:
+        for kind in spec.controllers:
+            rows = (2 if controller_has_rate(veh, scn.controller(kind, spec.costate), x0) else 1) * (n_steps + 1)
+            tables += table_bytes(veh.n_free, rows)
+    runs = spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
+    avail = available_memory() if available is None else available
+    if avail is not None and tables + runs > avail:
+        raise ConfigError(f"this study needs about {gigabytes(tables + runs)} of memory ({n_steps} steps: reference "
+                          f"tables {gigabytes(tables)}, a chunk of {spec.chunk_size} runs {gigabytes(runs)}) but "
+                          f"{gigabytes(avail)} is available; use a shorter --t-final, a larger --dt or a smaller "
+                          "--chunk-size")
+
+
 def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None],
                  fields: dict) -> tuple[Chunks, bool]:
     """Check (or write) the study file; return the chunks still to run and whether the study file is new.
@@ -204,6 +230,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         require("distributed", "--scheduler" if scheduler else f"--workers {workers}")
     say = note or _stderr
     out = Path(out)
+    _check_memory(spec)
     made = _check_writable(out)
     fields = table_fields(spec)
     try:
