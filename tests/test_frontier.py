@@ -35,6 +35,33 @@ def test_frontier_rejects_unknown_optimum_method_before_sweeping():
         frontier(load_scenario("heading"), opt_method="newton")
 
 
+def test_a_frontier_study_refuses_before_sweeping(tmp_path, monkeypatch):
+    """A scenario given twice, or delta scales that take delta to 1 (a step reversing the force), are refused
+    before any sweep; so is an --out the command cannot write in (it ran the sweeps first, then failed)."""
+    import sosmc.studies.frontier as fr
+    from sosmc.errors import ConfigError
+
+    from clihelp import assert_clean_error, invoke
+
+    monkeypatch.setattr(fr, "frontier", lambda *a, **k: pytest.fail("a sweep ran"))
+    with pytest.raises(ConfigError, match="'heading' is given 2 times"):
+        fr.frontier_study(["heading", "heading"], tmp_path / "a")
+    with pytest.raises(ConfigError, match="delta must stay below 1"):
+        fr.frontier_study(["heading"], tmp_path / "b", delta_scales=(0.0, 50.0))
+    (tmp_path / "afile").write_text("")
+    assert_clean_error(invoke("frontier", "heading", "--out", tmp_path / "afile" / "sub"), "is a file")
+
+
+def test_a_frontier_summary_is_strict_json_with_null_for_a_gap_that_is_n_a():
+    import json
+
+    from sosmc.io.files import json_text
+
+    text = json_text({"heading": {"gaps": {"smc": np.float64("nan"), "sosmc": 1.25, "pid": float("inf")}}})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c}")) == {
+        "heading": {"gaps": {"smc": None, "sosmc": 1.25, "pid": None}}}
+
+
 def test_efficiency_gap_interpolation():
     r = [10.0, 100.0]
     e = [1000.0, 10.0]

@@ -14,7 +14,7 @@ from ..io.summaries import optimum_lines
 from ..studies.frontier import frontier, frontier_study
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS
 from ._options import csv, defaults, parse_floats, progress_bar
-from .app import app, console, user_errors
+from .app import app, check_output_folder, console, user_errors
 
 _F, _S = defaults(frontier), defaults(frontier_study)
 
@@ -52,23 +52,16 @@ def frontier_command(
     from ..studies.extras import require
 
     require("pyarrow", "sosmc frontier (frontier.parquet)")
-    if out.exists() and not out.is_dir():
-        raise SosmcError(f"--out '{out}' exists and is not a folder")
+    check_output_folder(out)
     if opt_method not in METHODS:
         raise SosmcError(f"unknown --opt-method '{opt_method}'; choose from {', '.join(METHODS)}")
     if opt_maxiter is not None and opt_maxiter < 1:
         raise SosmcError("--opt-maxiter must be >= 1")
     ds = parse_floats(delta_scales, "--delta-scales")
-    ls = parse_floats(lambda_scales, "--lambda-scales")
-    qs = parse_floats(q_scales, "--q-scales")
-    bs = parse_floats(bandwidth_scales, "--bandwidth-scales")
-    ns = parse_floats(nmpc_scales, "--nmpc-scales")
-    if any(v <= 0 for v in ns):
-        raise SosmcError("--nmpc-scales must be > 0 (a scale on the NMPC's state weight Q)")
-    if any(v <= 0 for v in ls + qs):
-        raise SosmcError("--lambda-scales and --q-scales must be > 0")
-    if any(v <= 0 for v in bs):
-        raise SosmcError("--bandwidth-scales must be > 0 (a PID at zero bandwidth has no gains)")
+    ls = parse_floats(lambda_scales, "--lambda-scales", positive=True)
+    qs = parse_floats(q_scales, "--q-scales", positive=True)
+    bs = parse_floats(bandwidth_scales, "--bandwidth-scales", positive=True)
+    ns = parse_floats(nmpc_scales, "--nmpc-scales", positive=True)
     ctl = tuple(c.strip() for c in controllers.split(",") if c.strip())
     cs = tuple(c.strip() for c in costates.split(",") if c.strip())
     for c in cs:

@@ -35,7 +35,6 @@ through :mod:`sosmc.io.frontier`.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -43,7 +42,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ConfigError, SosmcError
-from ..io.files import atomic_write_text
+from ..io.files import atomic_write_text, json_text
 from ..io.frontier import figure, report_markdown, write_table
 from ..io.scenarios import Scenario, load_scenario
 from ..sim.batch import simulate_batch, stack
@@ -162,6 +161,16 @@ def efficiency_gap(effort: float, rms_mm: float, frontier_rms, frontier_effort) 
     return float(effort / e_opt)
 
 
+def check_delta_scales(scn: Scenario, scales) -> None:
+    """Refuse delta scales that take a per-input step delta to 1 or beyond (the step would reverse the force)."""
+    top = float(np.max(np.asarray(scn.controller("sosmc").delta)))
+    bad = [float(s) for s in scales if float(s) * top >= 1.0]
+    if bad:
+        raise ConfigError(f"--delta-scales {max(bad):g} takes the scenario's largest delta ({top:g}) to "
+                          f"{max(bad) * top:g}, but delta must stay below 1 (a larger step reverses the force); "
+                          f"use scales below {1.0 / top:.4g}")
+
+
 def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELTA_SCALES,
              lambda_scales=DEFAULT_LAMBDA_SCALES, costates=DEFAULT_COSTATES, q_scales=DEFAULT_Q_SCALES,
              opt_dt: float = DEFAULT_OPT_DT, opt_method: str = "ddp", opt_maxiter: int | None = None,
@@ -183,6 +192,8 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
         raise ConfigError(f"unknown optimum method '{opt_method}'; choose from {', '.join(METHODS)}")
     say = progress or (lambda msg: None)
     controllers = check_controllers(scn, controllers)
+    if "sosmc" in controllers:
+        check_delta_scales(scn, delta_scales)
     scales_of = dict(bandwidth_scales=bandwidth_scales, nmpc_scales=nmpc_scales)
     t0 = time.perf_counter()
     rows = []
@@ -305,8 +316,14 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out '{out}' exists and is not a folder")
     scns = [load_scenario(s) if isinstance(s, str) else s for s in scenarios]
-    for scn in scns:  # refuse an unknown or unavailable controller before any sweep runs
+    names = [scn.name for scn in scns]
+    for name in names:
+        if names.count(name) > 1:
+            raise ConfigError(f"the scenario '{name}' is given {names.count(name)} times; give each scenario once")
+    for scn in scns:  # refuse an unknown or unavailable controller, or a delta step >= 1, before any sweep runs
         check_controllers(scn, options.get("controllers", DEFAULT_CONTROLLERS))
+        if "sosmc" in options.get("controllers", DEFAULT_CONTROLLERS):
+            check_delta_scales(scn, options.get("delta_scales", DEFAULT_DELTA_SCALES))
     say = progress or (lambda msg: None)
     results, tunes, files = [], {}, []
     for scn in scns:
@@ -330,6 +347,6 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
     if report:
         atomic_write_text(out / "report.md", report_markdown(results, tunes))
         files.append(out / "report.md")
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
+    atomic_write_text(out / "summary.json", json_text(summary))  # a gap that is n/a (NaN) as null
     files.append(out / "summary.json")
     return FrontierStudy(out, results, tunes, summary, files)
