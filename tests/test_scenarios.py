@@ -134,3 +134,21 @@ def test_user_vehicle_file_is_used(tmp_path):
     scn = scenario_from_dict(doc, source=str(tmp_path / "s.toml"), base=tmp_path)
     assert scn.vehicle.name == "heavy"
     assert float(scn.vehicle.M[0, 0]) == pytest.approx(649.0)
+
+
+def test_a_scenario_written_elsewhere_still_finds_its_vehicle_file(tmp_path):
+    """A scenario whose vehicle is a file relative to it (``vehicle = "veh/myauv.toml"``), written into another
+    folder (as ``sosmc tune --out sub/t.toml`` does), names the file relative to its new place, so it loads."""
+    import importlib.resources as res
+
+    (tmp_path / "veh").mkdir()
+    (tmp_path / "veh" / "myauv.toml").write_text((res.files("sosmc") / "presets" / "auv150.toml").read_text())
+    text = (res.files("sosmc") / "scenarios" / "heading.toml").read_text()
+    (tmp_path / "h.toml").write_text(text.replace('vehicle = "auv150"', 'vehicle = "veh/myauv.toml"'))
+    scn = load_scenario(str(tmp_path / "h.toml"))
+    (tmp_path / "sub").mkdir()
+    scn.write(tmp_path / "sub" / "t.toml")
+    assert tomllib.loads((tmp_path / "sub" / "t.toml").read_text())["vehicle"] == "../veh/myauv.toml"
+    again = load_scenario(str(tmp_path / "sub" / "t.toml"))
+    assert again.vehicle_file == scn.vehicle_file == str((tmp_path / "veh" / "myauv.toml").resolve())
+    assert again.to_dict() | {"vehicle": None} == scn.to_dict() | {"vehicle": None}

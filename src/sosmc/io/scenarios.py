@@ -33,7 +33,7 @@ from .files import atomic_write_text
 from .nmpc import nmpc_controller, nmpc_from_table
 from .toml import SEED_LIMIT, Table, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
 from .uncertainty import named_uncertainty
-from .vehicles import read_vehicle
+from .vehicles import preset_names, read_vehicle
 
 PAPER_SCENARIOS = ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20")
 
@@ -107,6 +107,7 @@ class Scenario:
     sensors: SensorSpec | None = None    # [sensors]
     pid: PIDSettings | None = None       # [pid] (None: the default rule)
     nmpc: NMPCSettings | None = None     # [nmpc] (docs/scenarios.md)
+    vehicle_file: str | None = None      # the vehicle file's absolute path, where ``vehicle`` names a file
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -283,7 +284,19 @@ class Scenario:
         return dumps_toml(self.to_dict())
 
     def write(self, path: str | Path) -> None:
-        atomic_write_text(path, self.to_toml())
+        """The scenario as a TOML file at ``path``; a vehicle file is named relative to that file's folder (or
+        absolutely, where no relative path leads there), so that the written scenario finds it from anywhere."""
+        text = self.to_toml()
+        if self.vehicle_file is not None:
+            folder = Path(path).resolve().parent
+            try:
+                where = Path(os.path.relpath(self.vehicle_file, folder)).as_posix()
+            except ValueError:  # another drive
+                where = self.vehicle_file
+            d = self.to_dict()
+            d["vehicle"] = where
+            text = dumps_toml(d)
+        atomic_write_text(path, text)
 
 
 def _diag_or_matrix(A: np.ndarray):
@@ -329,6 +342,8 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     if base is not None and (vehicle_spec.endswith(".toml") or "/" in vehicle_spec):
         veh_path = str((base / vehicle_spec)) if not Path(vehicle_spec).is_absolute() else vehicle_spec
     vehicle, thrusters = read_vehicle(veh_path)
+    preset = vehicle_spec in preset_names() and not (vehicle_spec.endswith(".toml") or "/" in vehicle_spec)
+    vehicle_file = None if preset else str(Path(veh_path).resolve())  # read_vehicle read a file
     t_final = top.number("t_final", positive=True)
     dt = top.number("dt", 0.01, positive=True)
     control_dt = top.raw("control_dt", None)
@@ -385,6 +400,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
         thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, pid=pid, nmpc=nmpc,
+        vehicle_file=vehicle_file,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     if pid is not None:
