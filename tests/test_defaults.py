@@ -6,7 +6,7 @@ import typer
 
 from sosmc.cli import app
 from sosmc.studies import frontier as fr
-from sosmc.studies.montecarlo import DEFAULT_CHUNK_SIZE, StudySpec, make_spec, run_study
+from sosmc.studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, StudySpec, make_spec, run_study
 from sosmc.studies.optimal import DEFAULT_DT, SOLVER_DEFAULTS, ddp_solver, optimal
 from sosmc.studies.run import simulate
 from sosmc.studies.tune import tune
@@ -54,7 +54,8 @@ def test_tune_montecarlo_run_defaults():
     assert option("montecarlo", "uncertainty").default == default(make_spec, "uncertainty") == StudySpec.uncertainty
     assert option("montecarlo", "controller").default == default(make_spec, "controller")
     assert option("montecarlo", "workers").default == default(run_study, "workers")
-    assert f"(default {DEFAULT_CHUNK_SIZE})" in option("montecarlo", "chunk_size").help
+    chunk_help = option("montecarlo", "chunk_size").help
+    assert f"(default {DEFAULT_CHUNK_SIZE}, {ACCELERATOR_CHUNK_SIZE} on a GPU" in chunk_help
     assert StudySpec.chunk_size == DEFAULT_CHUNK_SIZE
     assert make_spec("heading", 3).chunk_size == 3 and make_spec("heading", 1000).chunk_size == DEFAULT_CHUNK_SIZE
     assert option("run", "controller").default == default(simulate, "controller")
