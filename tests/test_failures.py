@@ -189,7 +189,8 @@ def test_usage_errors_of_the_command_are_one_line_naming_the_help():
              (["montecarlo", "heading", "--runs", "abc"], "'--runs'", "sosmc montecarlo --help"),
              (["frontier"], "Missing argument", "sosmc frontier --help"),
              (["energy", "heading", "--numerics", "authors"], "No such option: --numerics", "sosmc energy --help"),
-             (["foo"], "No such command 'foo'", "sosmc --help")]
+             (["foo"], "No such command 'foo'", "sosmc --help"),
+             (["run", "depth", "--dt"], "'--dt' requires an argument", "sosmc run --help")]
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run([sys.executable, "-c", USAGE_ERRORS, json.dumps([c[0] for c in cases])], capture_output=True,
                        text=True, env=env, timeout=120)

@@ -42,7 +42,14 @@ def main() -> None:
         if "ClickException" not in kind:
             raise
         ctx = getattr(exc, "ctx", None)
-        hint = f" (see '{ctx.command_path if ctx is not None else 'sosmc'} --help')" if "UsageError" in kind else ""
+        if ctx is not None:
+            where = ctx.command_path
+        else:  # an option's missing value, found before the command's context exists: the command named
+            words = [a for a in sys.argv[1:] if not a.startswith("-")]
+            import typer.main
+
+            where = f"sosmc {words[0]}" if words and words[0] in typer.main.get_command(app).commands else "sosmc"
+        hint = f" (see '{where} --help')" if "UsageError" in kind else ""
         err_console.print(f"error: {exc.format_message()}{hint}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
     finally:

@@ -84,5 +84,5 @@ def frontier_command(
         for o in res.optima:
             for line in optimum_lines(o):
                 console.print(line, highlight=False)
-    console.print(f"wrote {out / 'frontier.parquet'}, {out}/frontier_*.png"
+    console.print(f"wrote {out / 'frontier.parquet'}, {out / 'summary.json'}, {out}/frontier_*.png"
                   + (f", {out / 'report.md'}" if report else ""))

@@ -117,10 +117,10 @@ def _check_memory(spec: StudySpec, available: float | None = None) -> None:
     runs = spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
     avail = available_memory() if available is None else available
     if avail is not None and tables + runs > avail:
+        fix = "a shorter --t-final or a larger --dt" if tables >= runs else "a smaller --chunk-size"
         raise ConfigError(f"this study needs about {gigabytes(tables + runs)} of memory ({n_steps} steps: reference "
                           f"tables {gigabytes(tables)}, a chunk of {spec.chunk_size} runs {gigabytes(runs)}) but "
-                          f"{gigabytes(avail)} is available; use a shorter --t-final, a larger --dt or a smaller "
-                          "--chunk-size")
+                          f"{gigabytes(avail)} is available; use {fix}")
 
 
 def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None],
