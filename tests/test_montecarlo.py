@@ -233,6 +233,23 @@ def test_cli_a_study_too_large_for_the_memory_is_refused_before_any_work(tmp_pat
     assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
 
 
+def test_the_memory_check_counts_each_local_worker_process_and_names_the_fix():
+    """Each of --workers N processes holds the reference tables and a chunk; a chunk too large asks for a smaller
+    --chunk-size, tables too large for a shorter --t-final or a larger --dt."""
+    from sosmc.studies.montecarlo.study import check_memory, memory_needed
+
+    s = make_spec(SCN, runs=500, t_final=100.0)
+    n, tables, runs = memory_needed(s)
+    assert n == 10_000 and tables > runs > 0  # 250 runs a chunk; the tables: SMC every step, SOSMC every half
+    check_memory(s, 1, available=1.5 * (tables + runs))
+    with pytest.raises(ConfigError, match="in each of 2 worker processes.*a larger --dt or fewer --workers"):
+        check_memory(s, 2, available=1.5 * (tables + runs))
+    big = make_spec(SCN, runs=10**6, chunk_size=10**6, t_final=1.0)
+    n, tables, runs = memory_needed(big)
+    with pytest.raises(ConfigError, match="use a smaller --chunk-size$"):
+        check_memory(big, 1, available=0.5 * (tables + runs))
+
+
 def test_cli_unknown_scenario_and_unreachable_scheduler(tmp_path, monkeypatch):
     monkeypatch.setattr("sosmc.studies.montecarlo.cluster.SCHEDULER_TIMEOUT_S", 2)
     r = CliRunner().invoke(app, ["montecarlo", "nowhere", "--runs", "2"])

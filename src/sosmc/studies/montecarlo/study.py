@@ -97,14 +97,15 @@ class Chunks:
         return Chunks(self.n, self.done, limit if self.limit is None else min(limit, self.limit))
 
 
-def _check_memory(spec: StudySpec, available: float | None = None) -> None:
-    """Refuse, before any work, a study whose reference tables (one per controller, kept for every chunk) and one
-    chunk's runs need more memory than is available, naming the fix."""
+def memory_needed(spec: StudySpec) -> tuple[int, float, float]:
+    """(steps, bytes of the reference tables, bytes of one chunk's runs) a process running the study's chunks
+    holds: a table per controller, kept for every chunk (:func:`sosmc.studies.run.table_bytes`), and the chunk's
+    working set (:func:`sosmc.sim.batch.run_bytes`)."""
     from ...io.scenarios import load_scenario
     from ...sim.batch import run_bytes
     from ...sim.feedforward import NUMERICS
     from ...sim.loop import controller_has_rate
-    from ..run import available_memory, gigabytes, table_bytes
+    from ..run import table_bytes
 
     scn = load_scenario(spec.scenario)
     veh, x0 = scn.vehicle, scn.initial_state()
@@ -114,13 +115,24 @@ def _check_memory(spec: StudySpec, available: float | None = None) -> None:
         for kind in spec.controllers:
             rows = (2 if controller_has_rate(veh, scn.controller(kind, spec.costate), x0) else 1) * (n_steps + 1)
             tables += table_bytes(veh.n_free, rows)
-    runs = spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
+    return n_steps, tables, spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
+
+
+def check_memory(spec: StudySpec, processes: int = 1, available: float | None = None) -> None:
+    """Refuse, before any work, a study whose :func:`memory_needed`, in each of ``processes`` processes on this
+    machine, exceeds the memory ``available`` here (default: what the system reports), naming the fix."""
+    from ..run import available_memory, gigabytes
+
+    n_steps, tables, runs = memory_needed(spec)
     avail = available_memory() if available is None else available
-    if avail is not None and tables + runs > avail:
-        fix = "a shorter --t-final or a larger --dt" if tables >= runs else "a smaller --chunk-size"
-        raise ConfigError(f"this study needs about {gigabytes(tables + runs)} of memory ({n_steps} steps: reference "
-                          f"tables {gigabytes(tables)}, a chunk of {spec.chunk_size} runs {gigabytes(runs)}) but "
-                          f"{gigabytes(avail)} is available; use {fix}")
+    if avail is not None and processes * (tables + runs) > avail:
+        fix = ["a shorter --t-final", "a larger --dt"] if tables >= runs else ["a smaller --chunk-size"]
+        fix += ["fewer --workers"] if processes > 1 else []
+        each = f" in each of {processes} worker processes" if processes > 1 else ""
+        raise ConfigError(f"this study needs about {gigabytes(processes * (tables + runs))} of memory ({n_steps} "
+                          f"steps: reference tables {gigabytes(tables)}, a chunk of {spec.chunk_size} runs "
+                          f"{gigabytes(runs)}{each}) but {gigabytes(avail)} is available; use "
+                          f"{', '.join(fix[:-1]) + ' or ' if len(fix) > 1 else ''}{fix[-1]}")
 
 
 def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None],
@@ -230,7 +242,8 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
         require("distributed", "--scheduler" if scheduler else f"--workers {workers}")
     say = note or _stderr
     out = Path(out)
-    _check_memory(spec)
+    if scheduler is None:  # on a cluster the workers' memory counts, which this machine cannot see
+        check_memory(spec, workers)
     made = _check_writable(out)
     fields = table_fields(spec)
     try:
