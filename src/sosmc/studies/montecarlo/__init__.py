@@ -31,7 +31,8 @@ from .statistics import describe, summarize
 from .study import DEFAULT_MAX_HOURS, WARN_HOURS, chunk_path, run_study
 
 __all__ = [
-    "ACCELERATOR_CHUNK_SIZE", "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_HOURS", "MC_UNCERTAINTIES", "NO_WORKER_TIMEOUT_S",
+    "ACCELERATOR_CHUNK_SIZE", "CONTROLLERS", "DEFAULT_CHUNK_SIZE", "DEFAULT_MAX_HOURS", "MC_UNCERTAINTIES",
+    "NO_WORKER_TIMEOUT_S",
     "RUNS_BOUND", "SCHEDULER_LOST_TIMEOUT_S", "SCHEDULER_TIMEOUT_S", "SEED_BOUND", "STUDY_FILE", "StudySpec",
     "WARN_HOURS", "chunk_path", "default_chunk_size", "describe", "draws", "make_spec", "run_chunk", "run_chunks",
     "run_study", "started_chunk_size", "summarize",
