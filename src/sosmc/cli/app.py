@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .._version import __version__
-from ..errors import SosmcError
+from ..errors import SosmcError, out_of_memory
 from ..io.files import write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
@@ -134,15 +134,6 @@ def user_errors(fn):
                 at_exit_ignore_ctrl_c()
 
     return wrapper
-
-
-def out_of_memory(exc: BaseException) -> bool:
-    """Whether ``exc`` says memory ran out: Python's MemoryError, or XLA's RESOURCE_EXHAUSTED / "Out of memory"."""
-    if isinstance(exc, MemoryError):
-        return True
-    text = str(exc)
-    return type(exc).__name__ in ("JaxRuntimeError", "XlaRuntimeError") and (
-        "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower())
 
 
 # console_script: set by sosmc.cli.main (this process is the ``sosmc`` command); depth: commands running

@@ -24,7 +24,6 @@ run), ``summary.json`` (means and 95 % confidence intervals; the paired SOSMC - 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -36,7 +35,7 @@ from .._jax import jax, jnp
 from .._version import __version__
 from ..errors import ConfigError
 from ..io.conditions import CurrentSpec, SensorSpec
-from ..io.files import atomic_write_text, write_problem
+from ..io.files import atomic_write_text, json_text, write_problem
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seed
@@ -44,7 +43,7 @@ from ..sim.batch import scenario_batch, with_streams
 from ..sim.loop import check_multiple, check_steps, closed_loop
 from ..sim.metrics import ENERGY_METRICS, METRICS
 from .extras import require
-from .montecarlo.statistics import describe, json_default
+from .montecarlo.statistics import describe
 
 CONTROLLERS = ("smc", "sosmc")
 
@@ -415,7 +414,7 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
                                                                  out / "figures")]
         summary["power_figure"] = {"condition": shown, "run": 0}
     summary["wall_time_s"] = time.perf_counter() - start
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False, default=json_default) + "\n")
+    atomic_write_text(out / "summary.json", json_text(summary))
     return summary
 
 

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._jax import jax, jnp
-from ..errors import ConfigError, DivergenceError, SosmcError
+from ..errors import ConfigError, DivergenceError, SosmcError, out_of_memory
 from ..io.conditions import actuation_of
 from ..io.scenarios import check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
@@ -202,7 +202,7 @@ def _xla_failure(exc: Exception, p: Plan) -> SosmcError:
     """A failure inside XLA as one line: out of memory names the fix, anything else its first line."""
     text = str(exc)
     first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
-    if "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower():
+    if out_of_memory(exc):
         est = memory_estimate(p)
         return SosmcError(f"the computation ran out of memory ({est['n_steps']} steps, about {gigabytes(est['total'])} "
                           "estimated); use --record-every N, a shorter --t-final or a larger --dt")

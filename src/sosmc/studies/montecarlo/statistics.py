@@ -45,10 +45,3 @@ def summarize(table, spec: StudySpec) -> dict:
     for k in spec.controllers:
         s["statistics"][k] = {m: describe(table[f"{k}_{m}"]) for m in METRICS}
     return s
-
-
-def json_default(o):
-    """``json.dumps(default=...)`` for numpy scalars."""
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(type(o).__name__)

@@ -15,14 +15,14 @@ from typing import Callable
 
 from ..._version import __version__
 from ...errors import ConfigError
-from ...io.files import atomic_write_text, write_problem
+from ...io.files import atomic_write_text, json_text, write_problem
 from ...io.montecarlo_figures import write_figures
 from ...io.tables import write_parquet
 from ..extras import require
 from .cluster import Timing, run_chunks
 from .draws import table_fields
 from .spec import STUDY_FILE, StudySpec
-from .statistics import json_default, summarize
+from .statistics import summarize
 
 WARN_HOURS = 1.0  # a study estimated to take longer gets a warning
 DEFAULT_MAX_HOURS = 24.0  # a study estimated to take longer is refused (run_study's max_hours, --max-hours)
@@ -290,8 +290,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     summary = summarize(table, spec)
     summary["wall_time_s"] = wall
     summary["runs_per_s"] = ran / wall if ran and wall > 0 else None
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False, default=json_default)
-                      + "\n")
+    atomic_write_text(out / "summary.json", json_text(summary))
     if figures:
         write_figures(table, spec, out / "figures")
     summary["complete"] = True
