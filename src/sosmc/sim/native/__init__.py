@@ -12,6 +12,8 @@ There is one definition of the physics, the JAX model; the C is generated from i
 by hand, and agrees with the JAX loop to rounding (tests/test_native.py). Where the loop uses
 something the generator does not translate, no compiler is found, or ``SOSMC_NATIVE=0`` is set, the
 JAX loop runs (``kernel="jax"`` in ``simulate_batch`` asks for it; ``kernel="native"`` insists).
+The shipped scenarios' Monte Carlo loops were compiled when the package was installed (:mod:`.prebuilt`)
+and need no compiler.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from . import prebuilt
 from .emit import ENTRY, SMALL, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu, required_compiler
 
@@ -73,7 +76,10 @@ def _pool(n: int):
 
 
 def enabled() -> bool:
-    """Whether batched runs try the compiled loop: on the CPU backend, unless ``SOSMC_NATIVE=0``."""
+    """Whether batched runs try the compiled loop: on the CPU backend, unless ``SOSMC_NATIVE=0``; always while
+    :func:`collecting`."""
+    if _COLLECTING:
+        return True
     if os.environ.get("SOSMC_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
         return False
     return jax.default_backend() == "cpu"
@@ -178,10 +184,26 @@ class Kernel:
         self.generate, self.out_dtypes, self.special = generate, list(out_dtypes), tuple(special)
         self._lock = threading.Lock()
         zeros = dict(zeros or {})
+        self.isa = None  # the instruction set of the installed kernel it runs (prebuilt.ISAS), None if compiled here
+        if _COLLECTING:  # prebuilt.generate: the sources only
+            _COLLECTING[-1][1].extend(generate(zeros, lanes) for lanes in _COLLECTING[-1][0])
+            self._variants = {}
+            return
         with _timed():  # JAX reports its own tracing; this is the generator's and the compiler's
             program = generate(zeros)
-            required_compiler()
-        self._variants: dict = {self._key(zeros): (program, _builder().submit(build, program.source, ENTRY))}
+            installed = self._installed(program)
+            if installed is None:
+                required_compiler()
+        self._variants: dict = {self._key(zeros): (program, installed or _builder().submit(build, program.source,
+                                                                                             ENTRY))}
+
+    def _installed(self, program):
+        """The kernel compiled at install time for exactly this program's source, else None (:mod:`.prebuilt`)."""
+        hit = prebuilt.find(program.source)
+        if hit is None:
+            return None
+        fn, self.isa = hit
+        return fn
 
     def _key(self, zeros: dict) -> tuple:
         return tuple((j, np.packbits(zeros[j]).tobytes()) for j in self.special if j in zeros)
@@ -192,7 +214,7 @@ class Kernel:
             if key not in self._variants:
                 with _timed():
                     program = self.generate(zeros)
-                    self._variants[key] = (program, build(program.source, ENTRY))
+                    self._variants[key] = (program, self._installed(program) or build(program.source, ENTRY))
         return self._variant_of(key)
 
     def wait(self) -> str | None:
@@ -293,7 +315,7 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     per_run = [jax.ShapeDtypeStruct(np.shape(x)[1:] if ax == 0 else np.shape(x), jax.numpy.result_type(x))
                for x, ax in zip(leaves, leaf_axes)]
     key = (one, tree, tuple((s.shape, str(s.dtype)) for s in per_run), tuple(leaf_axes))
-    if key in _CACHE:
+    if key in _CACHE and not _COLLECTING:
         hit = _CACHE[key]
         if isinstance(hit, Unavailable):
             raise hit
@@ -307,8 +329,24 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     except Exception as exc:  # noqa: BLE001 -- a generator bug must cost speed, not the run: JAX takes over
         _CACHE[key] = Unavailable(f"the loop could not be translated ({type(exc).__name__}: {exc})")
         raise _CACHE[key] from None
-    _CACHE[key] = fn
+    if not _COLLECTING:
+        _CACHE[key] = fn
     return fn
+
+
+_COLLECTING: list = []  # [(lanes, programs)] while collecting() runs
+
+
+@contextlib.contextmanager
+def collecting(lanes=(4, 8)):
+    """Inside, every loop :func:`loop_function` traces is generated at each of ``lanes`` into the yielded list of
+    :class:`Program` and compiled nowhere (:func:`sosmc.sim.native.prebuilt.generate`); nothing is cached."""
+    programs: list[Program] = []
+    _COLLECTING.append((tuple(lanes), programs))
+    try:
+        yield programs
+    finally:
+        _COLLECTING.pop()
 
 
 def _leaf_axes(veh, args, axes) -> list:
@@ -340,7 +378,7 @@ def _build(one, tree, per_run, leaf_axes, leaves) -> Callable:
         if not isinstance(leaves[src], (jax.core.Tracer, jax.ShapeDtypeStruct)):  # the zeros the first call will see
             zeros[j] = np.asarray(leaves[src]).reshape(-1) == 0.0
 
-    def generate(zeros: dict) -> Program:
+    def generate(zeros: dict, lanes: int = lanes) -> Program:
         return scan_program(scan.params, avals, flags, lanes, zeros=[zeros.get(j) for j in range(len(avals))])
 
     kernel = Kernel(generate, [v.aval.dtype for v in scan.outvars], special, zeros)
