@@ -103,6 +103,37 @@ def test_truncated_chunk_is_recomputed_on_resume(tmp_path):
     pd.testing.assert_frame_equal(pd.read_parquet(part / "runs.parquet"), pd.read_parquet(whole / "runs.parquet"))
 
 
+def test_resume_where_no_study_is_says_it_starts_one(tmp_path):
+    """--resume on an empty --out used to start the study without a word: a mistyped folder looked resumed."""
+    notes = []
+    summary = run_study(spec(runs=2), tmp_path / "new", resume=True, figures=False, note=notes.append)
+    assert summary["complete"] is True
+    assert notes == [f"--resume: '{tmp_path / 'new'}' holds no study yet; starting it"]
+
+
+STUDY_CTRL_C = """
+import sys
+import sosmc.cli.montecarlo as mc
+
+def interrupted(*a, **k):
+    raise KeyboardInterrupt
+
+mc.run_study = interrupted
+from sosmc.cli import main
+sys.argv = ['sosmc', 'montecarlo', 'lawnmower_25x15', '--runs', '4', '--out', sys.argv[1]]
+main()
+"""
+
+
+def test_a_ctrl_c_in_a_study_names_resume_as_the_next_step(tmp_path):
+    r = subprocess.run([sys.executable, "-c", STUDY_CTRL_C, str(tmp_path / "mc")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == ["error: interrupted; outputs already written are complete, nothing was left "
+                                     "half-written; the chunks finished are kept: the same command with --resume "
+                                     "continues the study"], r.stderr
+
+
 def test_chunk_of_an_older_table_layout_is_recomputed_on_resume(tmp_path):
     """A chunk written by an earlier sosmc (its column 'd_mass' still called 'mass') is not mixed into the
     table: it is recomputed with a one-line note, and the table is the uninterrupted study's."""

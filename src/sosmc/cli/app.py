@@ -75,7 +75,8 @@ def interrupted() -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the exit itself
     try:
-        err_console.print(f"error: {INTERRUPTED}", markup=False, highlight=False, soft_wrap=True)
+        then = f"; {PROCESS['on_interrupt']}" if PROCESS.get("on_interrupt") else ""
+        err_console.print(f"error: {INTERRUPTED}{then}", markup=False, highlight=False, soft_wrap=True)
     finally:
         mp = sys.modules.get("multiprocessing")
         if mp is not None:  # what multiprocessing's exit handler would do for its worker processes
@@ -130,14 +131,17 @@ def user_errors(fn):
                  "(a study: a smaller --chunk-size)")
         finally:
             PROCESS["depth"] -= 1
-            if PROCESS["console_script"] and not PROCESS["depth"]:  # the outermost command is over
-                at_exit_ignore_ctrl_c()
+            if not PROCESS["depth"]:  # the outermost command is over
+                PROCESS["on_interrupt"] = None
+                if PROCESS["console_script"]:
+                    at_exit_ignore_ctrl_c()
 
     return wrapper
 
 
-# console_script: set by sosmc.cli.main (this process is the ``sosmc`` command); depth: commands running
-PROCESS = {"console_script": False, "depth": 0}
+# console_script: set by sosmc.cli.main (this process is the ``sosmc`` command); depth: commands running;
+# on_interrupt: what a command's Ctrl-C line adds as the next step (a study: --resume)
+PROCESS = {"console_script": False, "depth": 0, "on_interrupt": None}
 
 
 def at_exit_ignore_ctrl_c() -> None:

@@ -10,7 +10,7 @@ import typer
 
 from ..studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
 from ._options import defaults
-from .app import app, console, err_console, user_errors
+from .app import PROCESS, app, console, err_console, user_errors
 
 _D, _R = defaults(make_spec), defaults(run_study)
 
@@ -47,12 +47,29 @@ def montecarlo(
                                            "Derivative-block feed-forward); default: the scenario's, exact"),
 ) -> None:
     """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
                      scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt,
                      numerics=numerics, resume_from=out if resume else None)
     t0 = time.perf_counter()
+    PROCESS["on_interrupt"] = "the chunks finished are kept: the same command with --resume continues the study"
+    summary = _run(spec, out, t0, resume, scheduler, workers, no_figures, max_hours)
+    st = summary["statistics"]
+    if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
+        d = st["effort_improvement_pct"]
+        lo, hi = d["ci95"]
+        ci = "n/a (one run)" if lo is None else f"[{lo:.2f}, {hi:.2f}] %"
+        console.print(f"effort improvement: mean {d['mean']:.2f} %, 95 % CI {ci}, 5-95 % [{d['p5']:.2f}, "
+                      f"{d['p95']:.2f}] % over {d['n']} run{'s' if d['n'] > 1 else ''}", highlight=False)
+    console.print(f"diverged: {summary['fraction_diverged']['any'] * 100:.2f} % of {summary['runs']} runs",
+                  highlight=False)
+    console.print(f"wrote {out / 'runs.parquet'}, {out / 'summary.json'}"
+                  + ("" if no_figures else f" and {out / 'figures'}/"))
+
+
+def _run(spec, out, t0, resume, scheduler, workers, no_figures, max_hours) -> dict:
+    """The study under a progress bar (on a terminal); its summary."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                   console=err_console, transient=True, disable=not err_console.is_terminal) as bar:
@@ -71,14 +88,4 @@ def montecarlo(
         summary = run_study(spec, out, resume=resume, scheduler=scheduler, workers=workers, progress=progress,
                             figures=not no_figures, max_hours=max_hours,
                             note=lambda m: err_console.print(m, markup=False, highlight=False, soft_wrap=True))
-    st = summary["statistics"]
-    if "effort_improvement_pct" in st and st["effort_improvement_pct"]["n"]:
-        d = st["effort_improvement_pct"]
-        lo, hi = d["ci95"]
-        ci = "n/a (one run)" if lo is None else f"[{lo:.2f}, {hi:.2f}] %"
-        console.print(f"effort improvement: mean {d['mean']:.2f} %, 95 % CI {ci}, 5-95 % [{d['p5']:.2f}, "
-                      f"{d['p95']:.2f}] % over {d['n']} run{'s' if d['n'] > 1 else ''}", highlight=False)
-    console.print(f"diverged: {summary['fraction_diverged']['any'] * 100:.2f} % of {summary['runs']} runs",
-                  highlight=False)
-    console.print(f"wrote {out / 'runs.parquet'}, {out / 'summary.json'}"
-                  + ("" if no_figures else f" and {out / 'figures'}/"))
+    return summary

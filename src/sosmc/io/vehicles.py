@@ -80,7 +80,7 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
         d.append(dd / norm)
         fwd.append(t.number("forward", positive=True))
         rev.append(t.number("reverse", positive=True))
-        tau.append(t.number("time_constant", positive=True))
+        tau.append(t.number("time_constant"))  # >= 1 ms, checked below with the reason
         rl = t.raw("rate_limit", None)
         rate.append(np.inf if rl is None else check_number(rl, f"thrusters[{i}].rate_limit", positive=True))
         diam.append(t.number("diameter", positive=True))
@@ -105,7 +105,7 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
         raise ConfigError(f"the thrusters cannot push in every free DOF ({missing} left without authority); "
                           "add or turn thrusters so that [d; r x d] spans the free DOFs")
     for i, tc in enumerate(tau):
-        if tc < 1e-3:
+        if not tc >= 1e-3:
             raise ConfigError(f"'thrusters[{i}].time_constant' = {tc:g} s is below 1 ms; the lag needs dt well "
                               "below it (use >= 1e-3 s, a few times the run's dt)")
     K = max(len(c[0]) for c in curves)

@@ -156,6 +156,8 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
                               "repeat its options or choose another --out")
         new = False
     else:
+        if resume:
+            note(f"--resume: '{out}' holds no study yet; starting it")
         atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict()}, indent=2) + "\n")
         new = True
     kept = set()
