@@ -1,5 +1,6 @@
 # The kernel library of sosmc (sosmc.sim.native.prebuilt), built by scikit-build-core: the generated C of the
-# shipped scenarios' Monte Carlo loops (src/sosmc/sim/native/prebuilt/*.c, made by `python -m sosmc.sim.native`),
+# shipped scenarios' Monte Carlo loops (src/sosmc/sim/native/prebuilt/*.c, made by
+# `python -m sosmc.studies.montecarlo.kernels`),
 # each compiled once per instruction set it is written for, into one shared library loaded with ctypes.
 # Without a C compiler (or with -Ccmake.define.SOSMC_PREBUILT=OFF) the package installs without it: batched runs
 # then compile their loop on first use, or run in JAX.

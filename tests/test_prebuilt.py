@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -17,16 +18,19 @@ import pytest
 
 from sosmc.sim import native
 from sosmc.sim.native import prebuilt
+from sosmc.studies.montecarlo import kernels
 from sosmc.studies.montecarlo.draws import run_chunk
 from sosmc.studies.montecarlo.spec import StudySpec
 
-MANIFEST = json.loads(prebuilt.MANIFEST.read_text())
+# the sources are the build's input, read from this checkout (an installed package keeps only the manifest)
+SOURCES = Path(__file__).resolve().parents[1] / "src" / "sosmc" / "sim" / "native" / "prebuilt"
+MANIFEST = json.loads((SOURCES / "manifest.json").read_text())
 installed = pytest.mark.skipif(prebuilt.library() is None and native.compiler() is None,
                                reason="installed without a C compiler: no kernel library")
 
 
 def test_each_shipped_source_is_named_by_its_hash_and_listed_with_its_lanes():
-    files = {p.stem: p.read_text() for p in prebuilt.HERE.glob("*.c")}
+    files = {p.stem: p.read_text() for p in SOURCES.glob("*.c")}
     assert files and set(files) == set(MANIFEST["kernels"])
     for digest, source in files.items():
         assert prebuilt.digest(source) == digest
@@ -34,21 +38,23 @@ def test_each_shipped_source_is_named_by_its_hash_and_listed_with_its_lanes():
         assert int(lanes) == MANIFEST["kernels"][digest]["lanes"]
     served = {s for meta in MANIFEST["kernels"].values() for s in meta["scenarios"]}
     assert {"depth", "lawnmower_25x15"} <= served
+    assert json.loads(prebuilt.MANIFEST.read_text()) == MANIFEST  # the installed manifest is this checkout's
 
 
 current = pytest.mark.skipif(jax.__version__ != MANIFEST["jax"],
                              reason=f"the shipped kernels were generated with JAX {MANIFEST['jax']}, not "
                                     f"{jax.__version__}: the jaxpr, and so the C, is JAX's (regenerate them with "
-                                    "`python -m sosmc.sim.native`)")
+                                    "`python -m sosmc.studies.montecarlo.kernels "
+                                    "src/sosmc/sim/native/prebuilt`)")
 
 
 @current
 def test_the_shipped_sources_are_what_the_model_generates_now():
     """One definition of the physics: the shipped C is regenerated from the JAX model, never edited."""
-    now = prebuilt.generate()
+    now = kernels.generate()
     assert set(now) == set(MANIFEST["kernels"])
     for digest, (source, meta) in now.items():
-        assert (prebuilt.HERE / f"{digest}.c").read_text() == source
+        assert (SOURCES / f"{digest}.c").read_text() == source
         assert meta == MANIFEST["kernels"][digest]
 
 

@@ -185,7 +185,7 @@ class Kernel:
         self._lock = threading.Lock()
         zeros = dict(zeros or {})
         self.isa = None  # the instruction set of the installed kernel it runs (prebuilt.ISAS), None if compiled here
-        if _COLLECTING:  # prebuilt.generate: the sources only
+        if _COLLECTING:  # studies.montecarlo.kernels: the sources only
             _COLLECTING[-1][1].extend(generate(zeros, lanes) for lanes in _COLLECTING[-1][0])
             self._variants = {}
             return
@@ -340,7 +340,7 @@ _COLLECTING: list = []  # [(lanes, programs)] while collecting() runs
 @contextlib.contextmanager
 def collecting(lanes=(4, 8)):
     """Inside, every loop :func:`loop_function` traces is generated at each of ``lanes`` into the yielded list of
-    :class:`Program` and compiled nowhere (:func:`sosmc.sim.native.prebuilt.generate`); nothing is cached."""
+    :class:`Program` and compiled nowhere (:func:`sosmc.studies.montecarlo.kernels.generate`); nothing is cached."""
     programs: list[Program] = []
     _COLLECTING.append((tuple(lanes), programs))
     try:

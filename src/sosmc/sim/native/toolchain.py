@@ -3,7 +3,8 @@
 The kernel is specific to one configuration (vehicle's degrees of freedom, controller, step, run
 length), so it is built when first needed, for the CPU it runs on (``-march=native``: AVX-512,
 AVX2 or plain SSE2, whichever the machine has), and kept in ``$SOSMC_CACHE_DIR`` (default
-``~/.cache/sosmc/native``). A machine without a compiler keeps the JAX loop.
+``~/.cache/sosmc/native``). A machine without a compiler keeps the JAX loop, but for the loops compiled when
+the package was installed (:mod:`.prebuilt`).
 """
 
 from __future__ import annotations
