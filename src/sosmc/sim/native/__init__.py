@@ -184,7 +184,7 @@ class Kernel:
         self.generate, self.out_dtypes, self.special = generate, list(out_dtypes), tuple(special)
         self._lock = threading.Lock()
         zeros = dict(zeros or {})
-        self.isa = None  # the instruction set of the installed kernel it runs (prebuilt.ISAS), None if compiled here
+        self.isa = None  # the instruction set (prebuilt.ISAS) of the installed kernel it last found; None: none
         if _COLLECTING:  # studies.montecarlo.kernels: the sources only
             _COLLECTING[-1][1].extend(generate(zeros, lanes) for lanes in _COLLECTING[-1][0])
             self._variants = {}
@@ -194,8 +194,8 @@ class Kernel:
             installed = self._installed(program)
             if installed is None:
                 required_compiler()
-        self._variants: dict = {self._key(zeros): (program, installed or _builder().submit(build, program.source,
-                                                                                             ENTRY))}
+        fn = installed if installed is not None else _builder().submit(build, program.source, ENTRY)
+        self._variants: dict = {self._key(zeros): (program, fn)}
 
     def _installed(self, program):
         """The kernel compiled at install time for exactly this program's source, else None (:mod:`.prebuilt`)."""
@@ -214,7 +214,8 @@ class Kernel:
             if key not in self._variants:
                 with _timed():
                     program = self.generate(zeros)
-                    self._variants[key] = (program, self._installed(program) or build(program.source, ENTRY))
+                    fn = self._installed(program)
+                    self._variants[key] = (program, fn if fn is not None else build(program.source, ENTRY))
         return self._variant_of(key)
 
     def wait(self) -> str | None:
