@@ -355,7 +355,7 @@ def test_a_chunk_counts_its_compile_time_once(monkeypatch):
     spec = StudySpec(scenario="lawnmower_25x15", runs=11, chunk_size=11, t_final=0.7).to_dict()
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
     monkeypatch.setenv("SOSMC_NATIVE", "1")
-    _, wall, compile_s = timed_chunk(spec, 0)
+    _, wall, compile_s, _ = timed_chunk(spec, 0)
     assert 0.0 < compile_s < wall
 
 

@@ -19,6 +19,7 @@ import pytest
 from sosmc.sim import native
 from sosmc.sim.native import prebuilt
 from sosmc.studies.montecarlo import kernels
+from sosmc.studies.montecarlo.cluster import timed_chunk
 from sosmc.studies.montecarlo.draws import run_chunk
 from sosmc.studies.montecarlo.spec import StudySpec
 
@@ -104,9 +105,10 @@ def test_a_shipped_study_runs_the_installed_kernel_without_a_compiler(isa, jax_r
         raise AssertionError("a shipped kernel was compiled at run time")
 
     monkeypatch.setattr(native, "build", no_compiler)
-    got = run_chunk(SPEC, 0)
+    got, _, _, loops = timed_chunk(SPEC, 0)
     kernels = [fn.kernel for fn in native._CACHE.values() if callable(fn)]
     assert len(kernels) == 2 and all(k.isa == isa for k in kernels)
+    assert loops == (f"installed C kernel ({isa})",)  # what the study's estimate line names
     assert list(got.columns) == list(jax_rows.columns)
     for col in jax_rows.columns:
         want, have = jax_rows[col].to_numpy(dtype=float), got[col].to_numpy(dtype=float)
@@ -130,3 +132,29 @@ def test_other_configurations_and_prebuilt_off_compile_at_run_time(monkeypatch):
         run_chunk(spec, 0)
         kernels = [fn.kernel for fn in native._CACHE.values() if callable(fn)]
         assert len(kernels) == 2 and all(k.isa is None for k in kernels)
+
+
+@pytest.mark.parametrize("text", ['{"kernels": null}', '{"kernels": "x"}', '{"kernels": []}', "not json", ""])
+def test_a_damaged_manifest_means_no_installed_kernels(text, monkeypatch, tmp_path):
+    """A damaged manifest once raised inside the kernel lookup, which sent the whole run to JAX without even
+    trying the compiler; it must read as "nothing installed" (the loop is then compiled on first use)."""
+    (tmp_path / "manifest.json").write_text(text)
+    monkeypatch.setattr(prebuilt, "MANIFEST", tmp_path / "manifest.json")
+    prebuilt.shipped.cache_clear()
+    try:
+        assert prebuilt.shipped() == {}
+        assert prebuilt.find((SOURCES / f"{next(iter(MANIFEST['kernels']))}.c").read_text()) is None
+    finally:
+        prebuilt.shipped.cache_clear()
+
+
+def test_an_unknown_prebuilt_setting_is_one_clear_error(monkeypatch):
+    """SOSMC_PREBUILT=avx (a typo) used to mean 'on': a comparison would silently time the wrong kernels."""
+    from sosmc.errors import ConfigError
+
+    monkeypatch.setenv("SOSMC_PREBUILT", "avx")
+    with pytest.raises(ConfigError, match=r"SOSMC_PREBUILT='avx' is not understood; use 1 .* 0 .*avx512, avx2, base"):
+        prebuilt.find("int x;")
+    for ok, want in (("1", "on"), ("", "on"), ("off", "off"), ("AVX2", "avx2"), ("base", "base")):
+        monkeypatch.setenv("SOSMC_PREBUILT", ok)
+        assert prebuilt.setting() == want

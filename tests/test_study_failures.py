@@ -171,6 +171,14 @@ def test_estimate_arithmetic_warns_and_refuses():
         mc_study._estimate(s, timing._replace(workers=1), 99, 130.0, 2.0, notes.append)
 
 
+def test_the_estimate_names_the_loop_that_ran(tmp_path):
+    """A user could not tell whether a study ran installed C kernels, C compiled on the spot or JAX."""
+    notes = []
+    run_study(spec(), tmp_path / "mc", figures=False, note=notes.append)
+    (line,) = [n for n in notes if n.startswith("estimate:")]
+    assert line.endswith(", on 1 worker; loop: JAX)"), line  # the suite runs the JAX loop (tests/conftest.py)
+
+
 def test_billion_runs_refused_after_one_chunk_nothing_kept(tmp_path):
     out = tmp_path / "big"
     r = CliRunner().invoke(app, ["montecarlo", SCN, "--runs", "1000000000", "--t-final", str(T_FINAL),

@@ -18,6 +18,7 @@ independent of the run length) and ``"trajectory"`` (every ``record_every``-th s
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import logging
@@ -306,7 +307,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     size = min(int(chunk_size), B)
     config = (float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
               bool(precompute_reference), numerics)
-    fn = None
+    fn, why = None, None
     worth = B * int(n_steps) >= NATIVE_MIN_WORK and B >= NATIVE_MIN_RUNS  # else it does not repay the compiler
     if kernel == "native" or (kernel == "auto" and worth and not record and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
@@ -315,6 +316,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
         except native.Unavailable as exc:
             if kernel == "native":
                 raise ConfigError(f"the compiled loop cannot run this batch: {exc}; use kernel='jax'") from None
+            why = str(exc)
             log.info("batched runs in JAX: %s", exc)
     if prepare:
         return None
@@ -327,6 +329,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             fn = None
     if fn is None:
         fn = _kernel(batched, *config)
+    LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
     for lo in range(0, B, size):
         hi = min(B, lo + size)
@@ -339,6 +342,27 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     metrics, failed, fail_step, x_final, records = jax.tree_util.tree_map(cat, *pieces) if len(pieces) > 1 else pieces[0]
     return BatchResult(dict(metrics), np.asarray(failed), np.asarray(fail_step), np.asarray(x_final),
                        None if records is None else dict(records))
+
+
+LOOPS: collections.deque = collections.deque(maxlen=64)  # (number, loop_name) of this process's latest batches
+
+
+def loops_since(number: int) -> list[str]:
+    """What ran the batches after batch ``number`` (``LOOPS[-1][0]`` marks the latest; -1 before any)."""
+    return [name for k, name in LOOPS if k > number]
+
+
+def last_batch() -> int:
+    return LOOPS[-1][0] if LOOPS else -1
+
+
+def loop_name(fn, why: str | None = None) -> str:
+    """What ran a batch, for a study's estimate line: the installed kernel (and its instruction set), C compiled
+    here, or JAX (with the reason where the compiled loop was tried)."""
+    kernel = getattr(fn, "kernel", None)
+    if kernel is not None:
+        return f"installed C kernel ({kernel.isa})" if kernel.isa else "C compiled here"
+    return f"JAX ({why})" if why else "JAX"
 
 
 # --------------------------------------------------------------------------- scenario-level helper

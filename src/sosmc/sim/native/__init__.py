@@ -30,6 +30,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from ...errors import SosmcError
 from . import prebuilt
 from .emit import ENTRY, SMALL, Program, Unsupported, scan_program, vary_of
 from .toolchain import BuildError, build, compiler, lanes_for_cpu, required_compiler
@@ -327,6 +328,8 @@ def loop_function(one: Callable, veh, args: list, axes: tuple) -> Callable:
     except (Unsupported, BuildError) as exc:
         _CACHE[key] = Unavailable(str(exc))
         raise _CACHE[key] from None
+    except SosmcError:  # a setting of the user's (SOSMC_PREBUILT) that is wrong: one line, not a silent fallback
+        raise
     except Exception as exc:  # noqa: BLE001 -- a generator bug must cost speed, not the run: JAX takes over
         _CACHE[key] = Unavailable(f"the loop could not be translated ({type(exc).__name__}: {exc})")
         raise _CACHE[key] from None

@@ -23,6 +23,8 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
+from ...errors import ConfigError
+
 HERE = Path(__file__).with_name("prebuilt")
 MANIFEST = HERE / "manifest.json"
 LIBRARY = "_kernels"  # lib_kernels.so / .dylib / .dll beside this module, from the build
@@ -40,17 +42,27 @@ def symbol(full_digest: str, isa: str) -> str:
     return f"sosmc_{full_digest[:16]}_{isa}"
 
 
+OFF, ON = ("0", "false", "no", "off"), ("", "1", "true", "yes", "on")
+
+
+def setting() -> str:
+    """``SOSMC_PREBUILT``, checked: on (the default), off, or the best instruction set to use (for comparisons)."""
+    value = os.environ.get("SOSMC_PREBUILT", "").strip().lower()
+    if value not in OFF + ON + tuple(isa for isa, _, _ in ISAS):
+        raise ConfigError(f"SOSMC_PREBUILT={value!r} is not understood; use 1 (the installed kernels), 0 (none) or "
+                          f"the best instruction set to use: {', '.join(isa for isa, _, _ in ISAS)}")
+    return "off" if value in OFF else "on" if value in ON else value
+
+
 def enabled() -> bool:
-    """Whether installed kernels are used: unless ``SOSMC_PREBUILT`` is 0 (it may also name the best instruction
-    set to use, ``avx2`` or ``base``, for comparisons)."""
-    return os.environ.get("SOSMC_PREBUILT", "1").strip().lower() not in ("0", "false", "no", "off")
+    """Whether installed kernels are used: unless ``SOSMC_PREBUILT`` is 0."""
+    return setting() != "off"
 
 
 def level(lib) -> int:
     """The best instruction set to use: this CPU's, lowered by ``SOSMC_PREBUILT=<isa>``."""
-    have = int(lib.sosmc_cpu_level())
-    asked = os.environ.get("SOSMC_PREBUILT", "").strip().lower()
-    return min([have] + [need for isa, _, need in ISAS if isa == asked])
+    asked = setting()
+    return min([int(lib.sosmc_cpu_level())] + [need for isa, _, need in ISAS if isa == asked])
 
 
 NAMES = (f"lib{LIBRARY}.so", f"lib{LIBRARY}.dylib", f"{LIBRARY}.dll")
@@ -88,10 +100,12 @@ def library() -> ctypes.CDLL | None:
 
 @lru_cache(maxsize=1)
 def shipped() -> dict[str, int]:
-    """{digest: lanes} of the sources the build compiled (the manifest); empty if there is none."""
+    """{digest: lanes} of the sources the build compiled (the manifest); empty if it is missing or damaged (the
+    loops are then compiled on first use, as if nothing were installed)."""
     try:
-        return {k: int(v["lanes"]) for k, v in json.loads(MANIFEST.read_text())["kernels"].items()}
-    except (OSError, ValueError, KeyError, TypeError):
+        kernels = json.loads(MANIFEST.read_text())["kernels"]
+        return {str(k): int(v["lanes"]) for k, v in kernels.items()}
+    except Exception:  # noqa: BLE001 -- any damage means: no installed kernels
         return {}
 
 

@@ -38,11 +38,13 @@ _listening = [False]
 
 class Timing(NamedTuple):
     """How long one chunk took where it ran: ``wall_s`` in all, ``compile_s`` of it compiling, on a cluster of
-    ``workers`` workers at the time (1 in this process)."""
+    ``workers`` workers at the time (1 in this process); ``loops``: what ran its batches
+    (:func:`sosmc.sim.batch.loop_name`)."""
 
     wall_s: float
     compile_s: float
     workers: int
+    loops: tuple = ()
 
 
 def _on_event(name: str, seconds: float, **_kw) -> None:
@@ -51,15 +53,19 @@ def _on_event(name: str, seconds: float, **_kw) -> None:
 
 
 def timed_chunk(spec_dict: dict, chunk: int, study: str | None = None):
-    """``run_chunk`` and (wall time, compile time) of it in this process (runs on any worker)."""
+    """``run_chunk`` and its wall time, compile time and loops (:func:`sosmc.sim.batch.loop_name`) in this process
+    (runs on any worker)."""
     if not _listening[0]:
         import jax
 
         jax.monitoring.register_event_duration_secs_listener(_on_event)
         _listening[0] = True
-    c0, t0 = _compile_s[0], time.perf_counter()
+    from ...sim import batch
+
+    c0, t0, n0 = _compile_s[0], time.perf_counter(), batch.last_batch()
     df = run_chunk(spec_dict, chunk, study)
-    return df, time.perf_counter() - t0, _compile_s[0] - c0
+    loops = tuple(dict.fromkeys(batch.loops_since(n0)))
+    return df, time.perf_counter() - t0, _compile_s[0] - c0, loops
 
 
 _NOISY = ("distributed", "tornado", "asyncio", "bokeh")
@@ -124,8 +130,8 @@ def run_chunks(spec_dict: dict, todo: list[int], finished: Callable, *, schedule
     study = uuid.uuid4().hex  # the chunks of this call share their set-up in each process, and no later study's
     if not scheduler and (workers == 1 or len(todo) <= 1):
         for c in todo:
-            df, wall, comp = timed_chunk(spec_dict, c, study)
-            finished(c, df, Timing(wall, comp, 1))
+            df, wall, comp, loops = timed_chunk(spec_dict, c, study)
+            finished(c, df, Timing(wall, comp, 1, loops))
         return
     if not todo:
         return
@@ -203,8 +209,8 @@ def _watch(client, spec_dict, todo, finished, where, study) -> None:
             for fut in [f for f in pending if f.done()]:
                 c = pending.pop(fut)
                 if fut.status == "finished":
-                    df, wall, comp = fut.result()
-                    finished(c, df, Timing(wall, comp, max(1, n_workers)))
+                    df, wall, comp, loops = fut.result()
+                    finished(c, df, Timing(wall, comp, max(1, n_workers), loops))
                     continue
                 if fut.status == "cancelled" or client.status != "running":
                     raise SosmcError(f"{where} cancelled chunk {c} (the scheduler restarted or was lost); the "

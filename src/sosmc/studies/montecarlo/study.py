@@ -200,6 +200,8 @@ def _estimate(spec: StudySpec, timing: Timing, chunks_left: int, elapsed: float,
     total = elapsed + math.ceil(chunks_left / w) * run_s
     how = (f"{spec.n_chunks} chunks of {spec.chunk_size} runs, {run_s:.3g} s each after {timing.compile_s:.3g} s "
            f"compiling, on {w} worker{'s' if w > 1 else ''}")
+    if timing.loops:
+        how += f"; loop: {' and '.join(timing.loops)}"
     if max_hours is not None and total > max_hours * 3600:
         raise _Refused(f"--runs {spec.runs} would take about {_duration(total)} ({how}), over --max-hours "
                        f"{max_hours:g}; lower --runs, add --workers, or raise --max-hours (nothing was kept)")
