@@ -348,11 +348,12 @@ LOOPS: collections.deque = collections.deque(maxlen=64)  # (number, loop_name) o
 
 
 def loops_since(number: int) -> list[str]:
-    """What ran the batches after batch ``number`` (``LOOPS[-1][0]`` marks the latest; -1 before any)."""
+    """What ran the batches after batch ``number`` (:func:`last_batch`)."""
     return [name for k, name in LOOPS if k > number]
 
 
 def last_batch() -> int:
+    """The number of this process's latest batch (-1 before any): the mark for :func:`loops_since`."""
     return LOOPS[-1][0] if LOOPS else -1
 
 

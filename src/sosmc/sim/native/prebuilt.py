@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
 
 from ...errors import ConfigError
@@ -74,12 +75,10 @@ def _library_path() -> Path | None:
         if Path(__file__).with_name(name).exists():
             return Path(__file__).with_name(name)
     try:
-        from importlib import metadata
-
         for f in metadata.files("sosmc") or ():
             if f.name in NAMES and f.parent.name == "native":
                 return Path(f.locate())
-    except (ImportError, metadata.PackageNotFoundError):
+    except metadata.PackageNotFoundError:  # not installed: a source tree on sys.path
         pass
     return None
 

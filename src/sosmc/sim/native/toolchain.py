@@ -57,7 +57,9 @@ def cpu_signature() -> str:
 def lanes_for_cpu() -> int:
     """Runs per SIMD vector: 8 doubles where the CPU has AVX-512, else 4 (AVX2, or plain code split by GCC); 4 also
     when ``SOSMC_PREBUILT`` asks for the installed avx2 or base kernels (sosmc.sim.native.prebuilt)."""
-    if os.environ.get("SOSMC_PREBUILT", "").strip().lower() in ("avx2", "base"):
+    from .prebuilt import ISAS, setting
+
+    if setting() in [isa for isa, lanes, _ in ISAS if lanes == 4]:
         return 4
     return 8 if " avx512f" in cpu_signature() else 4
 
