@@ -134,6 +134,40 @@ def test_a_ctrl_c_in_a_study_names_resume_as_the_next_step(tmp_path):
                                      "continues the study"], r.stderr
 
 
+CTRL_C_IN_THE_COMPILED_LOOP = """
+import sys
+from pathlib import Path
+MARK = sys.argv[2]
+import sosmc.sim.batch
+import sosmc.sim.native as native
+
+def interrupted(self, *arrays):  # a Ctrl-C landing while the compiled loop runs (inside jax.pure_callback)
+    Path(MARK).write_text("called")
+    raise KeyboardInterrupt
+
+native.Kernel.__call__ = interrupted
+sosmc.sim.batch.NATIVE_MIN_WORK = 0  # the compiled loop even for a short study
+from sosmc.cli import main
+sys.argv = ['sosmc', 'montecarlo', 'depth', '--runs', '8', '--out', sys.argv[1]]
+main()
+"""
+
+
+def test_a_ctrl_c_in_the_compiled_loop_is_one_line(tmp_path):
+    """JAX logged the callback's KeyboardInterrupt with its traceback and handed it on as a ValueError naming
+    it: 85 lines and status 1 for a Ctrl-C during a study's chunk."""
+    mark = tmp_path / "called"
+    env = dict(os.environ, SOSMC_NATIVE="1")
+    r = subprocess.run([sys.executable, "-c", CTRL_C_IN_THE_COMPILED_LOOP, str(tmp_path / "mc"), str(mark)],
+                       capture_output=True, text=True, timeout=300, env=env)
+    if not mark.exists():
+        pytest.skip(f"no compiled loop on this machine: {r.stderr[-200:]}")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.splitlines() == ["error: interrupted; outputs already written are complete, nothing was left "
+                                     "half-written; the chunks finished are kept: the same command with --resume "
+                                     "continues the study"], r.stderr
+
+
 def test_chunk_of_an_older_table_layout_is_recomputed_on_resume(tmp_path):
     """A chunk written by an earlier sosmc (its column 'd_mass' still called 'mass') is not mixed into the
     table: it is recomputed with a one-line note, and the table is the uninterrupted study's."""

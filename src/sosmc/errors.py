@@ -13,6 +13,14 @@ class DivergenceError(SosmcError, RuntimeError):
     """A simulation left the model's validity (non-finite state or |theta| >= 89 deg)."""
 
 
+def interrupted_in_callback(exc: BaseException) -> bool:
+    """Whether ``exc`` is a Ctrl-C that landed inside a Python callback of a jitted computation (the compiled
+    loop, called through ``jax.pure_callback``): JAX hands it on as a JaxRuntimeError or a ValueError whose text
+    is the callback's traceback, ending in KeyboardInterrupt."""
+    text = str(exc)
+    return isinstance(exc, (RuntimeError, ValueError)) and "CpuCallback error" in text and "KeyboardInterrupt" in text
+
+
 def out_of_memory(exc: BaseException) -> bool:
     """Whether ``exc`` says memory ran out: Python's MemoryError, or XLA's RESOURCE_EXHAUSTED / "out of memory"
     (a JaxRuntimeError)."""

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .._version import __version__
-from ..errors import SosmcError, out_of_memory
+from ..errors import SosmcError, interrupted_in_callback, out_of_memory
 from ..io.files import write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
@@ -125,6 +125,8 @@ def user_errors(fn):
         except KeyboardInterrupt:
             interrupted()
         except Exception as exc:
+            if interrupted_in_callback(exc):
+                interrupted()
             if not out_of_memory(exc):
                 raise
             fail("the computation ran out of memory; ask for less at once: a shorter --t-final or a larger --dt "

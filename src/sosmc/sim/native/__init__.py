@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import logging
 import math
 import os
 import threading
@@ -39,6 +40,18 @@ __all__ = ["Unavailable", "enabled", "threads", "loop_function", "ready", "Unsup
            "compiler", "BUILD_EVENT"]
 
 BUILD_EVENT = "/sosmc/native/build_duration"  # a jax.monitoring duration: generating and compiling a kernel
+
+
+class _NoCtrlCTraceback(logging.Filter):
+    """JAX logs any exception a callback raises with its traceback before handing it on; a Ctrl-C landing in the
+    compiled loop is no error, and the command reports it in one line (sosmc.errors.interrupted_in_callback)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        kind = record.exc_info[0] if record.exc_info else None
+        return not (kind is not None and issubclass(kind, KeyboardInterrupt))
+
+
+logging.getLogger("jax._src.callback").addFilter(_NoCtrlCTraceback())
 
 
 class Unavailable(Exception):
