@@ -118,6 +118,35 @@ def test_every_variable_is_compressed(runs, ctrl):
             assert v.encoding.get("zlib") and v.encoding.get("complevel") == 4, name
 
 
+def test_scenario_toml_reloads_the_run_made(tmp_path, monkeypatch):
+    """scenario_toml kept the scenario's own costate under --costate, and named its vehicle file relative to a
+    folder the reader does not know; the vehicle's text was nowhere in the file."""
+    from pathlib import Path
+
+    import sosmc.io.scenarios as scenarios
+
+    made = tmp_path / "made"
+    made.mkdir()
+    vehicle = (Path(scenarios.__file__).parent.parent / "presets" / "auv150.toml").read_text()
+    vehicle = vehicle.replace("mass = 490.0", "mass = 495.0")
+    assert "mass = 495.0" in vehicle
+    (made / "heavy.toml").write_text(vehicle)
+    (made / "scn.toml").write_text(load_scenario("heading").to_toml(vehicle="heavy.toml"))
+    monkeypatch.chdir(made)
+    r = CliRunner().invoke(app, ["run", "scn.toml", "--costate", "receding", "--t-final", "1", "--out", "run.nc"])
+    assert r.exit_code == 0, r.output
+    with xr.open_dataset(made / "run.nc", decode_times=False) as ds:
+        attrs = dict(ds.attrs)
+    assert attrs["vehicle_toml"] == vehicle
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "again.toml").write_text(attrs["scenario_toml"])
+    monkeypatch.chdir(elsewhere)
+    again = sosmc.simulate(load_scenario("again.toml"), "sosmc", t_final=1.0, record=False)
+    assert again.costate == "receding" and float(again.scenario.vehicle.mass) == pytest.approx(495.0)
+    assert again.metrics["effort"] == pytest.approx(attrs["metric_effort"], rel=1e-12)
+
+
 REALISM = """
 [current]
 velocity = [0.2, 0.1, 0.0]

@@ -24,6 +24,7 @@ decodes the times to dates from the placeholder).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import re
@@ -220,14 +221,24 @@ def run_dataset(run) -> xr.Dataset:
         "S1": json.dumps(np.asarray(g.S1).tolist()), "S2": json.dumps(np.asarray(g.S2).tolist()),
         "Q": json.dumps(np.asarray(g.Q).tolist()), "U": json.dumps(np.asarray(g.U).tolist()),
         "window": g.window, "horizon": g.horizon, "prediction_dt": g.prediction_dt, "surface": g.surface,
-        "scenario_toml": scn.to_toml(),
+        "scenario_toml": _scenario_toml(scn, run),
     })
+    if scn.vehicle_text is not None:
+        attrs["vehicle_toml"] = scn.vehicle_text
     attrs.update(_realism_attrs(scn, rec))
     for k, (unit, _) in {**METRICS, **ENERGY_METRICS}.items():
         if k in run.metrics:
             attrs[f"metric_{k}"] = run.metrics[k]
             attrs[f"metric_{k}_units"] = udunits(unit)
     return xr.Dataset(data_vars, coords={"time": _time(t)}, attrs=attrs)
+
+
+def _scenario_toml(scn, run) -> str:
+    """The scenario as run: the costate the run used, and a vehicle file named by its absolute path (its text
+    is the attribute ``vehicle_toml``)."""
+    if run.costate is not None and run.costate != scn.gains.costate:
+        scn = scn.replace(gains=dataclasses.replace(scn.gains, costate=run.costate))
+    return scn.to_toml(vehicle=scn.vehicle_file)
 
 
 THRUST_COMMENT = {

@@ -108,6 +108,7 @@ class Scenario:
     pid: PIDSettings | None = None       # [pid] (None: the default rule)
     nmpc: NMPCSettings | None = None     # [nmpc] (docs/scenarios.md)
     vehicle_file: str | None = None      # the vehicle file's absolute path, where ``vehicle`` names a file
+    vehicle_text: str | None = None      # and its text, as read (a run's netCDF keeps it: vehicle_toml)
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -280,23 +281,24 @@ class Scenario:
             d["paper"] = dict(self.paper)
         return d
 
-    def to_toml(self) -> str:
-        return dumps_toml(self.to_dict())
+    def to_toml(self, vehicle: str | None = None) -> str:
+        """The scenario as TOML text; ``vehicle`` replaces the ``vehicle`` entry (a path to the vehicle file)."""
+        d = self.to_dict()
+        if vehicle is not None:
+            d["vehicle"] = vehicle
+        return dumps_toml(d)
 
     def write(self, path: str | Path) -> None:
         """The scenario as a TOML file at ``path``; a vehicle file is named relative to that file's folder (or
         absolutely, where no relative path leads there), so that the written scenario finds it from anywhere."""
-        text = self.to_toml()
+        where = None
         if self.vehicle_file is not None:
             folder = Path(path).resolve().parent
             try:
                 where = Path(os.path.relpath(self.vehicle_file, folder)).as_posix()
             except ValueError:  # another drive
                 where = self.vehicle_file
-            d = self.to_dict()
-            d["vehicle"] = where
-            text = dumps_toml(d)
-        atomic_write_text(path, text)
+        atomic_write_text(path, self.to_toml(vehicle=where))
 
 
 def _diag_or_matrix(A: np.ndarray):
@@ -344,6 +346,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     vehicle, thrusters = read_vehicle(veh_path)
     preset = vehicle_spec in preset_names() and not (vehicle_spec.endswith(".toml") or "/" in vehicle_spec)
     vehicle_file = None if preset else str(Path(veh_path).resolve())  # read_vehicle read a file
+    vehicle_text = None if preset else Path(veh_path).read_text(encoding="utf-8-sig")
     t_final = top.number("t_final", positive=True)
     dt = top.number("dt", 0.01, positive=True)
     control_dt = top.raw("control_dt", None)
@@ -400,7 +403,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         gains=gains, t_final=t_final, dt=dt, uncertainty=unc_kind, seed=seed, amplitude=amplitude, nu0=nu0,
         position0=position0, attitude0_deg=attitude0, control_dt=control_dt, numerics=numerics, paper=pt, source=source,
         thrusters=thrusters, actuation=actuation, current=current, sensors=sensors, pid=pid, nmpc=nmpc,
-        vehicle_file=vehicle_file,
+        vehicle_file=vehicle_file, vehicle_text=vehicle_text,
     )
     scn.controller("sosmc")  # fails early on a singular surface
     if pid is not None:
