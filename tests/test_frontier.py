@@ -50,6 +50,11 @@ def test_a_frontier_study_refuses_before_sweeping(tmp_path, monkeypatch):
         fr.frontier_study(["heading"], tmp_path / "b", delta_scales=(0.0, 50.0))
     (tmp_path / "afile").write_text("")
     assert_clean_error(invoke("frontier", "heading", "--out", tmp_path / "afile" / "sub"), "is a file")
+    # thrusters, a current or sensors: the optimum compared with is the ideal loop's (the sweeps ignored them)
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(load_scenario("heading").to_toml() + "\n[current]\nvelocity = [0.2, 0.1, 0.0]\n")
+    with pytest.raises(ConfigError, match=r"has \[current\], but the frontier compares with the optimum"):
+        fr.frontier_study([str(noisy)], tmp_path / "c")
 
 
 def test_a_frontier_summary_is_strict_json_with_null_for_a_gap_that_is_n_a():
@@ -93,3 +98,18 @@ def test_frontier_outputs(tmp_path):
     assert len(back) == len(res.table)
     meta = field_metadata(tmp_path / "t.parquet")  # every column of a real frontier described
     assert set(meta) == set(back.columns) and all(m["description"] and "units" in m for m in meta.values())
+
+
+def test_the_command_names_the_files_it_wrote(tmp_path, monkeypatch):
+    """It printed 'wrote DIR/frontier_*.png', a pattern, and left out the tuned scenario files."""
+    import sosmc.cli.frontier as cli_frontier
+    from sosmc.studies.frontier import FrontierStudy
+
+    from clihelp import invoke
+
+    files = [tmp_path / "frontier_heading.png", tmp_path / "heading_tuned.toml", tmp_path / "frontier.parquet",
+             tmp_path / "report.md", tmp_path / "summary.json"]
+    monkeypatch.setattr(cli_frontier, "frontier_study", lambda *a, **k: FrontierStudy(tmp_path, [], {}, {}, files))
+    r = invoke("frontier", "heading", "--out", tmp_path)
+    assert r.exit_code == 0, r.output
+    assert r.output.strip().splitlines()[-1] == "wrote " + ", ".join(str(f) for f in files)

@@ -39,6 +39,42 @@ def reference_table(tmp_path_factory):
     return out, summary
 
 
+REALISM = """
+[current]
+velocity = [0.2, 0.1, 0.0]
+speed_sigma = 0.05
+direction_sigma_deg = 5.0
+seed = 3
+
+[sensors]
+dt = 0.05
+velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
+pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
+seed = 4
+"""
+
+
+def test_a_study_runs_the_scenarios_current_and_sensors(reference_table, tmp_path):
+    """The scenario's [current] and [sensors] were ignored: the study's table was the ideal loop's to the bit."""
+    from sosmc.studies.montecarlo.draws import stream_keys
+
+    path = tmp_path / "noisy.toml"
+    path.write_text(load_scenario(SCN).to_toml() + REALISM)
+    noisy = make_spec(str(path), 5, seed=3, chunk_size=2, t_final=T_FINAL)
+    summary = run_study(noisy, tmp_path / "mc", figures=False, note=lambda _m: None)
+    t, ideal = table(tmp_path / "mc"), table(reference_table[0])
+    pd.testing.assert_series_equal(t["payload_u"], ideal["payload_u"])  # the same plants ...
+    for kind in ("smc", "sosmc"):  # ... in a current, with noisy feedback
+        assert (np.abs(t[f"{kind}_effort"] - ideal[f"{kind}_effort"]) > 1e-3 * ideal[f"{kind}_effort"]).all()
+    assert summary["realism"]["current"] and summary["realism"]["sensors"] and "streams" in summary["realism"]
+    # each run its own streams, whatever the chunking
+    keys = np.asarray(stream_keys(noisy, 0, 5))
+    assert len({tuple(k) for k in keys}) == 5
+    np.testing.assert_array_equal(np.asarray(stream_keys(noisy, 3, 2)), keys[3:])
+    with pytest.raises(ConfigError, match="numerics 'exact'"):
+        make_spec(str(path), 5, numerics="authors")
+
+
 def test_outputs_and_statistics(reference_table):
     out, summary = reference_table
     t = table(out)
@@ -205,7 +241,8 @@ def test_describe():
     (["--runs", "2", "--uncertainty", "reference"], "--uncertainty"),
     (["--runs", "2", "--chunk-size", "0"], "--chunk-size"),
     (["--runs", "2", "--t-final", "-1"], "--t-final"),
-    (["--runs", "2", "--scale", "2", "1"], "scale"),
+    (["--runs", "2", "--scale", "2", "1"], "--scale LO HI must satisfy"),
+    (["--runs", "2", "--table2-scale", "-1"], "--table2-scale must be >= 0"),
     (["--runs", "2", "--costate", "sideways"], "costate"),
 ])
 def test_cli_bad_input_one_line_exit_2(args, needle):

@@ -44,10 +44,49 @@ def test_robust_bounds_hold_on_every_plant():
     assert sosmc.simulate(tr.scenario, "sosmc", record=False).metrics["path_error_avg_mm"] <= E
 
 
+REALISM = """
+[current]
+velocity = [0.2, 0.1, 0.0]
+speed_sigma = 0.05
+seed = 3
+
+[sensors]
+dt = 0.05
+velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
+pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
+seed = 4
+"""
+
+
+def test_the_search_runs_the_scenarios_current_and_sensors(tmp_path):
+    """The search simulated the ideal loop while its check ran the scenario's current and sensors, so a delta
+    that met the bound in the search failed the check: the search's metrics are the single run's."""
+    from sosmc.studies.tune import evaluate
+
+    path = tmp_path / "noisy.toml"
+    path.write_text(load_scenario("heading").replace(t_final=4.0).to_toml() + REALISM)
+    scn = load_scenario(str(path))
+    delta = np.asarray(scn.controller("sosmc").delta)
+    searched = evaluate(scn, np.stack([delta]), [scn.plant_uncertainty()], dt=scn.dt)
+    fresh = sosmc.simulate(scn, "sosmc", record=False).metrics
+    ideal = sosmc.simulate(scn.replace(current=None, sensors=None), "sosmc", record=False).metrics
+    for key in ("effort", "path_error_avg_mm", "yaw_error_max_deg"):
+        assert searched[key][0, 0] == pytest.approx(fresh[key], rel=1e-9), key
+    assert abs(fresh["effort"] - ideal["effort"]) > 1e-3 * ideal["effort"]  # the current and noise do count
+
+
 def test_impossible_bound_is_reported():
     scn = _short()
     with pytest.raises(SosmcError, match="no delta"):
         tune(scn, path_error_mm=1e-3, dt=0.05, population=6, generations=1)
+
+
+def test_a_step_that_does_not_divide_the_run_names_the_option(tmp_path):
+    """The search's step is --dt; the message named the scenario's dt, which the user had not changed."""
+    from clihelp import assert_clean_error, invoke
+
+    assert_clean_error(invoke("tune", "heading", "--path-error-mm", "40", "--dt", "0.07", "--out",
+                              tmp_path / "t.toml"), "whole multiple of --dt = 0.07")
 
 
 def test_cli_tune_bad_input_exit_2(tmp_path):

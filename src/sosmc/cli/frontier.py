@@ -84,5 +84,4 @@ def frontier_command(
         for o in res.optima:
             for line in optimum_lines(o):
                 console.print(line, highlight=False)
-    console.print(f"wrote {out / 'frontier.parquet'}, {out / 'summary.json'}, {out}/frontier_*.png"
-                  + (f", {out / 'report.md'}" if report else ""))
+    console.print(f"wrote {', '.join(str(f) for f in study.files)}", highlight=False, soft_wrap=True)

@@ -74,7 +74,7 @@ def errors_from_records(veh, x, eta_d, dt: float) -> dict:
 
 def sweep(scn: Scenario, controllers, *, dt: float, unc=None, control_every: int = 1) -> list[dict]:
     """Run a list of prepared Controllers (same kind and costate) as one vmapped closed loop; metrics per run."""
-    check_multiple(scn.t_final, dt, "t_final")
+    check_multiple(scn.t_final, dt, "t_final", step_name="--dt")
     veh = scn.vehicle
     unc = scn.plant_uncertainty() if unc is None else unc
     out = simulate_batch(veh, unc, scn.reference, stack(controllers), scn.initial_state(), dt=dt,
@@ -121,6 +121,18 @@ def nmpc_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
     check_multiple(interval, dt, "the NMPC's control interval", step_name="--dt")
     return sweep(scn, [base.replace(Q=base.Q * float(s)) for s in scales], dt=dt, unc=unc,
                  control_every=int(round(interval / dt)))
+
+
+def check_ideal_loop(scn: Scenario) -> None:
+    """Refuse a scenario with thrusters, a current or sensors: the frontier is measured against the optimum of
+    the paper's ideal loop (exact state, still water, f applied as B f), which has none of them."""
+    extra = [name for name, there in (("actuation = \"thrusters\"", scn.actuation != "ideal"),
+                                      ("[current]", scn.current is not None),
+                                      ("[sensors]", scn.sensors is not None)) if there]
+    if extra:
+        raise ConfigError(f"scenario '{scn.name}' has {', '.join(extra)}, but the frontier compares with the "
+                          "optimum of the ideal loop, which has none; remove them for the frontier (sosmc energy "
+                          "and sosmc montecarlo run them)")
 
 
 def check_controllers(scn: Scenario, controllers) -> tuple[str, ...]:
@@ -321,6 +333,7 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
         if names.count(name) > 1:
             raise ConfigError(f"the scenario '{name}' is given {names.count(name)} times; give each scenario once")
     for scn in scns:  # refuse an unknown or unavailable controller, or a delta step >= 1, before any sweep runs
+        check_ideal_loop(scn)
         check_controllers(scn, options.get("controllers", DEFAULT_CONTROLLERS))
         if "sosmc" in options.get("controllers", DEFAULT_CONTROLLERS):
             check_delta_scales(scn, options.get("delta_scales", DEFAULT_DELTA_SCALES))

@@ -78,13 +78,18 @@ def _plants(scn: Scenario, robust: int):
 
 def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str | None = None) -> dict:
     """In-loop metrics (arrays of shape (n_candidates, n_plants)) of SOSMC with each delta on each plant."""
-    check_multiple(scn.t_final, dt, "t_final")
+    check_multiple(scn.t_final, dt, "t_final", step_name="--dt")
     base = scn.controller("sosmc", costate)
     C, P = len(deltas), len(uncs)
     ctrls = [base.replace(delta=jnp.asarray(d)) for d in deltas for _ in range(P)]
     plants = [u for _ in range(C) for u in uncs]
+    control_every = 1
+    if scn.control_dt is not None:  # as the fresh simulation holds the force
+        check_multiple(scn.control_dt, dt, "control_dt", step_name="--dt")
+        control_every = int(round(scn.control_dt / dt))
     out = simulate_batch(scn.vehicle, stack(plants), scn.reference, stack(ctrls), scn.initial_state(), dt=dt,
-                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl", "unc"))
+                         n_steps=int(round(scn.t_final / dt)), batched=("ctrl", "unc"), control_every=control_every,
+                         conditions=scn.replace(dt=dt).conditions())  # the scenario's thrusters, current, sensors
     m = {k: np.asarray(out.metrics[k]).reshape(C, P) for k in
          ("effort", "path_error_avg_mm", "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg")}
     failed = np.asarray(out.failed).reshape(C, P)

@@ -1,7 +1,10 @@
 """The random plants of a study and the table of one chunk of runs.
 
 Run ``i`` of a study with seed ``s`` uses the plant ``draw_random(fold_in(PRNGKey(s), i))``, so a
-run's plant depends only on (seed, i), whatever the chunking, the scheduler or an interruption.
+run's plant depends only on (seed, i), whatever the chunking, the scheduler or an interruption. A
+scenario's realism settings (thrusters, ``[current]``, ``[sensors]``; docs/realism.md) apply to every
+run; a current or sensor noise is drawn for run i from ``fold_in(fold_in(PRNGKey(s), i), 1)``
+(:func:`~sosmc.sim.batch.with_streams`), the same for SMC and SOSMC.
 """
 
 from __future__ import annotations
@@ -151,7 +154,7 @@ def _setup(spec_json: str):
     n_steps = int(round((spec.t_final or scn.t_final) / dt))
     x0 = scn.initial_state()
     bounds = spec.bounds()
-    common = _batch_options(spec, scn, dt, n_steps)
+    common = _batch_options(spec, scn, dt, n_steps, 0)
     made = {kind: scn.controller(kind, spec.costate) for kind in spec.controllers}
     tabulate = lambda ctrl: reference_table(scn.vehicle, scn.reference, ctrl, x0, dt=dt, n_steps=n_steps,  # noqa: E731
                                             record=False, numerics=spec.numerics)
@@ -163,11 +166,29 @@ def _setup(spec_json: str):
     return spec, scn, bounds, x0, ctrls, dt, n_steps
 
 
-def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int) -> dict:
-    """The :func:`~sosmc.sim.batch.simulate_batch` options of a study's chunks."""
+def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int, start: int) -> dict:
+    """The :func:`~sosmc.sim.batch.simulate_batch` options of the chunk whose first run is ``start``: the
+    scenario's realism conditions, with each run's own current and noise streams where it has them."""
+    from ...sim.batch import with_streams
+
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
-    return dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
-                numerics=spec.numerics)
+    options = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
+                   numerics=spec.numerics)
+    cond = scn.replace(dt=dt).conditions()
+    if cond is not None and (cond.current is not None or cond.sensors is not None):
+        cond = with_streams(cond, stream_keys(spec, start, spec.chunk_size))
+        options["batched"] = ("unc", "cond")
+    return dict(options, conditions=cond)
+
+
+def stream_keys(spec: StudySpec, start: int, count: int):
+    """The keys of runs start .. start+count-1's current and noise streams, fold_in(fold_in(PRNGKey(seed), i), 1)."""
+    return _streams(jax.random.PRNGKey(spec.seed), np.arange(start, start + count, dtype=np.int64))
+
+
+@jax.jit
+def _streams(base, idx):
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 1))(idx)
 
 
 @functools.lru_cache(maxsize=2)
@@ -194,7 +215,7 @@ def run_chunk(spec_dict: dict, chunk: int, study: str | None = None):
     for col, field, j in _param_columns(spec, bounds):
         rows[col] = np.asarray(getattr(unc, field)).reshape(spec.chunk_size, -1)[: hi - lo, j]
     veh = scn.vehicle
-    common = _batch_options(spec, scn, dt, n_steps)
+    common = _batch_options(spec, scn, dt, n_steps, lo)
     for kind in spec.controllers:
         ctrl, table = ctrls[kind]
         res = simulate_batch(veh, unc, scn.reference, ctrl, x0, table=table, **common)

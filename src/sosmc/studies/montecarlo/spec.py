@@ -123,7 +123,17 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
     if numerics == "authors" and scn.control_dt is not None:
         raise ConfigError("numerics 'authors' evaluates the controller at every stage; the scenario's control_dt "
                           "cannot apply")
-    check_multiple(t_final or scn.t_final, dt or (AUTHORS_DT if numerics == "authors" else scn.dt), "t_final")
+    step = dt or (AUTHORS_DT if numerics == "authors" else scn.dt)
+    check_multiple(t_final or scn.t_final, step, "t_final")
+    if scn.actuation != "ideal" or scn.current is not None or scn.sensors is not None:
+        if numerics != "exact":
+            raise ConfigError("the scenario's thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a "
+                              "held control) only; leave out --numerics authors")
+        scn.replace(dt=step).conditions()  # validates them at the study's step (the thrusters' lag)
+    if scale is not None and not 0.0 <= float(scale[0]) <= float(scale[1]):
+        raise ConfigError(f"--scale LO HI must satisfy 0 <= LO <= HI (got {float(scale[0]):g} {float(scale[1]):g})")
+    if table2_scale is not None and not table2_scale >= 0:
+        raise ConfigError(f"--table2-scale must be >= 0 (got {table2_scale:g})")
     if scale is None or table2_scale is None:
         from ...io.toml import Table
         from ...io.uncertainty import _preset_sets

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from ..._version import __version__
+from ...io.scenarios import load_scenario
 from ...sim.metrics import METRICS
 from .spec import StudySpec
 
@@ -35,8 +36,12 @@ def describe(values) -> dict:
 def summarize(table, spec: StudySpec) -> dict:
     """summary.json: statistics of the improvement (Eq. 27) and every metric per controller, over the runs
     that did not diverge, and the fraction of runs that diverged."""
-    s: dict = {"sosmc_version": __version__, "settings": spec.to_dict(), "runs": int(len(table)),
-               "fraction_diverged": {}, "statistics": {}}
+    scn = load_scenario(spec.scenario)
+    realism = {"actuation": scn.actuation, "current": scn.current is not None, "sensors": scn.sensors is not None}
+    if scn.current is not None or scn.sensors is not None:
+        realism["streams"] = "run i's current and sensor noise from fold_in(fold_in(PRNGKey(seed), i), 1)"
+    s: dict = {"sosmc_version": __version__, "settings": spec.to_dict(), "realism": realism,
+               "runs": int(len(table)), "fraction_diverged": {}, "statistics": {}}
     for k in spec.controllers:
         s["fraction_diverged"][k] = float(table[f"{k}_diverged"].mean())
     s["fraction_diverged"]["any"] = float(table["diverged"].mean())
