@@ -7,6 +7,7 @@ import pytest
 
 import sosmc
 from sosmc.sim.metrics import effort_improvement
+from sosmc.errors import ConfigError
 from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
 from sosmc.io.results import inputs, pose, velocity
 import tomllib
@@ -152,3 +153,20 @@ def test_a_scenario_written_elsewhere_still_finds_its_vehicle_file(tmp_path):
     again = load_scenario(str(tmp_path / "sub" / "t.toml"))
     assert again.vehicle_file == scn.vehicle_file == str((tmp_path / "veh" / "myauv.toml").resolve())
     assert again.to_dict() | {"vehicle": None} == scn.to_dict() | {"vehicle": None}
+
+
+def test_a_misspelt_required_table_is_named_as_the_likely_typo(tmp_path):
+    """'[referenc]' gave only "missing required field 'reference'": the misspelt table was not mentioned."""
+    path = tmp_path / "typo.toml"
+    path.write_text(load_scenario("depth").to_toml().replace("[reference]", "[referenc]"))
+    with pytest.raises(ConfigError, match=r"missing required field 'reference' \('referenc' is not a field: a "
+                                          r"misspelling\?\)"):
+        load_scenario(str(path))
+
+
+def test_a_written_scenario_keeps_its_angles_as_given():
+    """tune wrote 'yaw_deg = 29.999999999999996' for the heading step's 30 deg (the degree-radian round trip)."""
+    for name, key, given in (("heading", "yaw_deg", 30.0), ("depth", "pitch_deg", 20.0)):
+        scn = load_scenario(name)
+        assert tomllib.loads(scn.to_toml())["reference"][key] == given
+        assert scenario_from_dict(tomllib.loads(scn.to_toml()), name).reference.params[2] == scn.reference.params[2]

@@ -61,6 +61,12 @@ def run(
     if numerics is not None and numerics not in NUMERICS:
         raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
     scn = load_scenario(scenario)
+    if costate is not None and controller != "sosmc":
+        raise SosmcError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
+    kind = uncertainty or scn.uncertainty
+    if seed is not None and kind != "random":
+        raise SosmcError(f"--seed draws the 'random' uncertainty, but this run's is '{kind}'; add --uncertainty "
+                         "random or leave --seed out")
     if out is not None:
         if out.suffix not in (".nc", ".nc4", ".netcdf"):
             raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")

@@ -8,7 +8,7 @@ and ``comment`` beside the run's settings. Variables (a run; ``<i>`` is an input
 - ``u v w p q r``: body velocity (m s-1, rad s-1); ``x y z phi theta psi``: NED position (m) and Euler
   angles (rad); ``u_d`` ... ``psi_d``: the reference. A locked DOF holds 0.
 - ``path_error`` (mm), ``x_error y_error z_error`` (mm), ``yaw_error`` (degree, wrapped to +-180).
-- ``f_<i>``, ``f1_<i>``, ``f2_<i>``, ``f3_<i>``: applied input and the three SMC parts (N for an input
+- ``f_<i>``, ``f1_<i>``, ``f2_<i>``, ``f3_<i>``: the controller's input and its three SMC parts (N for an input
   acting on a translational DOF, else N m); ``sigma_<dof>`` sliding variable; ``costate_<state>``
   (SOSMC); ``payload`` (kg).
 - With thrusters, a current or sensors (docs/realism.md), when the run has them: ``thrust_<t>`` (N) and
@@ -72,7 +72,7 @@ POSE = (
 _INPUT_LONG = {"X": "surge force", "Y": "sway force", "Z": "heave force", "K": "roll moment", "M": "pitch moment",
                "N": "yaw moment"}
 _PARTS = {
-    "f": "applied input {i} (held over each control step)",
+    "f": "controller's input {i} (held over each control step; with thrusters, the command they are allocated)",
     "f1": "SMC feed-forward part of input {i} (Eq. 17)",
     "f2": "SMC stabilising part of input {i} (Eq. 18)",
     "f3": "SMC switching part of input {i} (Eq. 19)",

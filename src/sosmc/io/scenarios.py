@@ -551,12 +551,21 @@ def reference_from_table(t: Table) -> Reference:
     return ref
 
 
+def _degrees(rad: float) -> float:
+    """``rad`` in degrees, with the fewest digits that read back as ``rad`` (30, not 29.999999999999996)."""
+    for digits in range(12, 18):
+        deg = float(f"{np.degrees(rad):.{digits}g}")
+        if float(np.radians(deg)) == rad:
+            return deg
+    return float(np.degrees(rad))
+
+
 def reference_to_dict(ref: Reference) -> dict:
     """The inverse of reference_from_table (for writing scenario files)."""
     p = [float(v) for v in np.asarray(ref.params)]
     if ref.kind == "depth":
-        return {"kind": "depth", "surge_speed": p[0], "heave_speed": p[1], "pitch_deg": float(np.degrees(p[2]))}
+        return {"kind": "depth", "surge_speed": p[0], "heave_speed": p[1], "pitch_deg": _degrees(p[2])}
     if ref.kind == "heading":
-        return {"kind": "heading", "x_speed": p[0], "y_speed": p[1], "yaw_deg": float(np.degrees(p[2]))}
+        return {"kind": "heading", "x_speed": p[0], "y_speed": p[1], "yaw_deg": _degrees(p[2])}
     return {"kind": "lawnmower", "width": p[0], "spacing": p[1], "depth": p[2], "yaw": ref.yaw,
             "terms": int(ref.yaw_coeffs.shape[0])}

@@ -6,6 +6,7 @@ editing a file learns what to fix in one line.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from pathlib import Path
@@ -55,7 +56,9 @@ class Table:
         self.used.add(key)
         if key not in self.data:
             if default is ...:
-                raise ConfigError(f"missing required field '{self._name(key)}'; add it to the file "
+                near = difflib.get_close_matches(key, [k for k in self.data if k not in self.used], n=1, cutoff=0.7)
+                hint = f" ('{self._name(near[0])}' is not a field: a misspelling?)" if near else ""
+                raise ConfigError(f"missing required field '{self._name(key)}'{hint}; add it to the file "
                                   "(docs/scenarios.md lists every field of scenario and vehicle files)")
             return default
         return self.data[key]

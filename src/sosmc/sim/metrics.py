@@ -23,7 +23,7 @@ METRICS = {
     "x_error_avg_mm": ("mm", "time-average |x - x_d| (Fig. 4(b))"),
     "yaw_error_max_deg": ("deg", "maximum yaw error |psi - psi_d| (wrapped)"),
     "yaw_error_avg_deg": ("deg", "time-average yaw error"),
-    "mechanical_work_J": ("J", "mechanical work: integral of |f' B' nu| dt"),
+    "mechanical_work_J": ("J", "mechanical work: integral of |tau' nu| dt, tau the force on the vehicle (B f; with thrusters, what they deliver)"),
 }
 # with a thruster layout (docs/realism.md): the electrical side, in the loop's metrics only then
 ENERGY_METRICS = {
