@@ -91,6 +91,7 @@ def test_frontier_outputs(tmp_path):
     assert (opt.grad_norm_v < 1e-6 * opt.grad_norm_v0).all()
     # more weight on the state gives a more accurate optimum
     assert opt.sort_values("scale").path_error_rms_mm.is_monotonic_decreasing
+    assert [o.q_scale for o in res.optima] == [1.0, 1e4]  # reported from the smallest Q up (solved downward)
     figure(res, tmp_path / "f.png")
     write_table([res], tmp_path / "t.parquet")
     assert (tmp_path / "f.png").stat().st_size > 1000

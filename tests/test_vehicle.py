@@ -147,3 +147,19 @@ def test_elementary_rotations_point_the_body_axes_as_ned_expects():
     # a pure yaw rate at level attitude turns psi only; a pure pitch rate at 90 deg roll turns psi, not theta
     np.testing.assert_allclose(np.asarray(euler_rate_transform(0.0, 0.0)) @ [0, 0, 0.3], [0, 0, 0.3], atol=1e-15)
     np.testing.assert_allclose(np.asarray(euler_rate_transform(q, 0.0)) @ [0, 0.3, 0], [0, 0, 0.3], atol=1e-15)
+
+
+def test_an_error_in_a_vehicle_file_names_the_file(tmp_path):
+    """"'rigid_body.mass' must be > 0" did not say which file: the scenario's or its vehicle's."""
+    from pathlib import Path
+
+    import sosmc.io.vehicles as vehicles
+    from sosmc.errors import ConfigError
+    from sosmc.io.scenarios import load_scenario
+
+    text = (Path(vehicles.__file__).parent.parent / "presets" / "auv150.toml").read_text()
+    assert "mass = 490.0" in text
+    (tmp_path / "light.toml").write_text(text.replace("mass = 490.0", "mass = -1.0"))
+    (tmp_path / "scn.toml").write_text(load_scenario("heading").to_toml(vehicle="light.toml"))
+    with pytest.raises(ConfigError, match=r"^vehicle file '.*light\.toml': 'rigid_body\.mass' must be > 0"):
+        load_scenario(str(tmp_path / "scn.toml"))

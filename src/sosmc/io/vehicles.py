@@ -34,7 +34,11 @@ def read_vehicle(name_or_path: str | Path) -> tuple[Vehicle, Thrusters | None]:
     """A vehicle preset by name or a vehicle TOML file: the validated Vehicle and its thruster layout (or None)."""
     s = str(name_or_path)
     if s.endswith(".toml") or "/" in s or (s not in preset_names() and Path(s).is_file()):
-        return vehicle_and_thrusters(read_toml(s, "vehicle"), source=s)
+        data = read_toml(s, "vehicle")
+        try:
+            return vehicle_and_thrusters(data, source=s)
+        except ConfigError as exc:  # the scenario's own fields are named alike: say which file is wrong
+            raise ConfigError(f"vehicle file '{s}': {exc}") from None
     if s not in preset_names():
         raise ConfigError(
             f"unknown vehicle '{s}'; use one of {', '.join(preset_names())} or a path to a vehicle .toml file"

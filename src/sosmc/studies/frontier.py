@@ -154,7 +154,7 @@ SCALED_FAMILIES = {"pid": (pid_sweep, "bandwidth_scales"), "nmpc": (nmpc_sweep, 
 class FrontierResult:
     scenario: str
     table: "object"             # pandas DataFrame, columns COLUMNS (+ optimiser columns)
-    optima: list                # OptimalResult per Q scale
+    optima: list                # OptimalResult per Q scale, smallest first
     gaps: dict                  # family -> efficiency gap at its operating point (scale 1: paper's delta, lambda;
                                 # the PID's default bandwidth)
     wall_s: float
@@ -286,6 +286,7 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
             at = table[(table.family == ref[0]) & np.isclose(table.scale, 1.0)].path_error_rms_mm.iloc[0]
             near = rows.iloc[int(np.argmin(np.abs(np.log(rows.path_error_rms_mm / at))))]
             gaps[fam] = float(near.efficiency_gap)
+    optima.sort(key=lambda o: o.q_scale)  # solved from the largest Q down; reported from the smallest up
     return FrontierResult(scn.name, table, optima, gaps, time.perf_counter() - t0)
 
 
