@@ -192,3 +192,18 @@ def test_conditions_are_the_documented_ones():
         assert (c.current is not None) == cur and (c.sensors is not None) == sen
     assert condition_of(scn, "current").current.known is False
     assert condition_of(scn, "noise").sensors.every == 10  # 10 Hz at the scenario's 0.01 s step
+
+
+def test_a_study_without_figures_removes_an_earlier_studys_figures(tmp_path):
+    """Run again with --no-figures into the same folder, the tables were new but the figures beside them were the
+    earlier study's."""
+    from sosmc.io.energy_figures import FIGURES
+
+    out = tmp_path / "e"
+    (out / "figures").mkdir(parents=True)
+    for name in FIGURES:
+        (out / "figures" / name).write_bytes(b"an earlier study's figure")
+    (out / "figures" / "mine.png").write_bytes(b"the user's own file")
+    run_energy(make_spec(SCN, conditions="ideal", runs=1, t_final=T_FINAL, controller="smc"), out, figures=False)
+    assert (out / "energy.parquet").exists()
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["mine.png"]

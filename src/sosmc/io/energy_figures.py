@@ -73,12 +73,14 @@ def thruster_power(records: dict, record_dt: float, names, condition: str, scena
                  f"{scenario}, SMC and SOSMC on the same current and noise draw (sampled every {record_dt:g} s).")
 
 
+FIGURES = ("energy_bars.png", "thruster_power.png")
+
+
 def write_figures(summary: dict, records: dict, record_dt: float, condition: str, names, folder: Path) -> list[Path]:
-    """energy_bars.png and thruster_power.png in ``folder``."""
+    """energy_bars.png and thruster_power.png (:data:`FIGURES`) in ``folder``."""
     folder = Path(folder)
-    return [energy_bars(summary, folder / "energy_bars.png"),
-            thruster_power(records, record_dt, names, condition, summary["scenario"]["name"],
-                           folder / "thruster_power.png")]
+    return [energy_bars(summary, folder / FIGURES[0]),
+            thruster_power(records, record_dt, names, condition, summary["scenario"]["name"], folder / FIGURES[1])]
 
 
-__all__ = ["energy_bars", "thruster_power", "write_figures"]
+__all__ = ["FIGURES", "energy_bars", "thruster_power", "write_figures"]

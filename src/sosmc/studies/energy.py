@@ -413,6 +413,11 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
         summary["figures"] = [str(p.name) for p in write_figures(summary, records, every_s, shown, scn.thrusters.names,
                                                                  out / "figures")]
         summary["power_figure"] = {"condition": shown, "run": 0}
+    else:  # an earlier study's figures in this folder would no longer describe its tables
+        from ..io.energy_figures import FIGURES
+
+        for name in FIGURES:
+            (out / "figures" / name).unlink(missing_ok=True)
     summary["wall_time_s"] = time.perf_counter() - start
     atomic_write_text(out / "summary.json", json_text(summary))
     return summary
