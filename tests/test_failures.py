@@ -336,3 +336,26 @@ def test_ctrl_c_during_an_atomic_write_waits_for_the_writer_then_leaves_nothing(
         sig.signal(sig.SIGINT, previous)
     assert finished == [True]  # the writer was not cut short
     assert sorted(q.name for q in tmp_path.iterdir()) == []  # no output, no temporary file
+
+
+def test_a_ctrl_c_is_told_from_an_error_inside_a_jax_callback():
+    """JAX hands a callback's exception on as an error whose text is its traceback: a KeyboardInterrupt there is
+    the user's Ctrl-C, any other exception (even one whose message names KeyboardInterrupt) is an error."""
+    import jax
+    import jax.numpy as jnp
+
+    from sosmc.errors import interrupted_in_callback
+
+    def raised(exc):
+        def cb(x):
+            raise exc
+        f = jax.jit(lambda x: jax.pure_callback(cb, jax.ShapeDtypeStruct((2,), jnp.float64), x))
+        try:
+            f(jnp.ones(2)).block_until_ready()
+        except Exception as caught:  # noqa: BLE001 -- whatever JAX hands on
+            return caught
+        raise AssertionError("the callback's exception was not handed on")
+
+    assert interrupted_in_callback(raised(KeyboardInterrupt()))
+    assert not interrupted_in_callback(raised(ValueError("not a KeyboardInterrupt")))
+    assert not interrupted_in_callback(RuntimeError("KeyboardInterrupt"))

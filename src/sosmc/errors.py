@@ -17,8 +17,9 @@ def interrupted_in_callback(exc: BaseException) -> bool:
     """Whether ``exc`` is a Ctrl-C that landed inside a Python callback of a jitted computation (the compiled
     loop, called through ``jax.pure_callback``): JAX hands it on as a JaxRuntimeError or a ValueError whose text
     is the callback's traceback, ending in KeyboardInterrupt."""
-    text = str(exc)
-    return isinstance(exc, (RuntimeError, ValueError)) and "CpuCallback error" in text and "KeyboardInterrupt" in text
+    lines = [line for line in str(exc).splitlines() if line.strip()]
+    return (isinstance(exc, (RuntimeError, ValueError)) and bool(lines) and "CpuCallback error" in lines[0]
+            and lines[-1].startswith("KeyboardInterrupt"))
 
 
 def out_of_memory(exc: BaseException) -> bool:

@@ -16,7 +16,7 @@ import time
 import uuid
 from typing import Callable, NamedTuple
 
-from ...errors import SosmcError
+from ...errors import SosmcError, interrupted_in_callback
 from ..extras import require
 from .draws import run_chunk
 
@@ -218,6 +218,8 @@ def _watch(client, spec_dict, todo, finished, where, study) -> None:
                 exc = fut.exception()
                 if isinstance(exc, SosmcError):
                     raise exc
+                if isinstance(exc, KeyboardInterrupt) or interrupted_in_callback(exc):  # a Ctrl-C reached the worker
+                    raise KeyboardInterrupt
                 if type(exc).__name__ == "KilledWorker":
                     raise SosmcError(f"chunk {c} lost its Dask worker several times (the worker died: out of "
                                      "memory or killed); the finished chunks are saved: rerun with --resume, "
