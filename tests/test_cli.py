@@ -50,6 +50,8 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
         (["run", "heading", "--costate", "forward"], "unknown costate mode 'forward'"),
         (["run", "heading", "-c", "smc", "--costate", "receding"], "--costate applies to SOSMC only"),
         (["run", "heading", "--seed", "5"], "--seed draws the 'random' uncertainty, but this run's is 'reference'"),
+        (["run", "heading", "-c", "lqr", "--costate", "windowed"], "unknown controller 'lqr'"),
+        (["run", "heading", "--uncertainty", "huge", "--seed", "1"], "unknown uncertainty 'huge'"),
         (["run", "heading", "--uncertainty", "huge"], "unknown uncertainty 'huge'"),
         (["run", "heading", "--dt", "0"], "--dt must be a finite number > 0"),
         (["run", "heading", "--dt", "-0.01"], "--dt must be a finite number > 0"),

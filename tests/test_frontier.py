@@ -55,6 +55,13 @@ def test_a_frontier_study_refuses_before_sweeping(tmp_path, monkeypatch):
     noisy.write_text(load_scenario("heading").to_toml() + "\n[current]\nvelocity = [0.2, 0.1, 0.0]\n")
     with pytest.raises(ConfigError, match=r"has \[current\], but the frontier compares with the optimum"):
         fr.frontier_study([str(noisy)], tmp_path / "c")
+    monkeypatch.undo()
+    with pytest.raises(ConfigError, match=r"has \[current\], but the frontier compares with the optimum"):
+        fr.frontier(load_scenario(str(noisy)))
+    from sosmc.studies.optimal import optimal
+
+    with pytest.raises(ConfigError, match=r"has \[current\], but the optimum is the ideal loop's"):
+        optimal(load_scenario(str(noisy)))
 
 
 def test_a_frontier_summary_is_strict_json_with_null_for_a_gap_that_is_n_a():

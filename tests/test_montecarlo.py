@@ -67,12 +67,25 @@ def test_a_study_runs_the_scenarios_current_and_sensors(reference_table, tmp_pat
     for kind in ("smc", "sosmc"):  # ... in a current, with noisy feedback
         assert (np.abs(t[f"{kind}_effort"] - ideal[f"{kind}_effort"]) > 1e-3 * ideal[f"{kind}_effort"]).all()
     assert summary["realism"]["current"] and summary["realism"]["sensors"] and "streams" in summary["realism"]
-    # each run its own streams, whatever the chunking
+    # each run its own streams, none of them a key of its plant's draws, whatever the chunking
     keys = np.asarray(stream_keys(noisy, 0, 5))
     assert len({tuple(k) for k in keys}) == 5
-    np.testing.assert_array_equal(np.asarray(stream_keys(noisy, 3, 2)), keys[3:])
+    for i in range(5):
+        plant_keys = np.asarray(jax.random.split(jax.random.fold_in(jax.random.PRNGKey(3), i), 8))
+        assert not any((np.asarray(jax.random.fold_in(keys[i], j)) == pk).all() for j in (1, 2) for pk in plant_keys)
+    whole = make_spec(str(path), 5, seed=3, chunk_size=5, t_final=T_FINAL)
+    run_study(whole, tmp_path / "whole", figures=False, note=lambda _m: None)
+    pd.testing.assert_frame_equal(table(tmp_path / "whole"), t)
     with pytest.raises(ConfigError, match="numerics 'exact'"):
         make_spec(str(path), 5, numerics="authors")
+    # a study started before the realism applied ran the ideal loop: resuming it under them is refused
+    run_study(noisy, tmp_path / "old", figures=False, max_chunks=1, note=lambda _m: None)
+    study = tmp_path / "old" / "chunks" / "study.json"
+    old = json.loads(study.read_text())
+    del old["realism"]
+    study.write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match="started under other realism settings"):
+        run_study(noisy, tmp_path / "old", resume=True, figures=False, note=lambda _m: None)
 
 
 def test_outputs_and_statistics(reference_table):

@@ -75,6 +75,17 @@ def test_the_search_runs_the_scenarios_current_and_sensors(tmp_path):
     assert abs(fresh["effort"] - ideal["effort"]) > 1e-3 * ideal["effort"]  # the current and noise do count
 
 
+def test_sensors_that_do_not_fit_the_search_step_name_it(tmp_path):
+    from sosmc.errors import ConfigError
+    from sosmc.studies.tune import evaluate
+
+    path = tmp_path / "fast_sensors.toml"
+    path.write_text(load_scenario("heading").to_toml() + REALISM.replace("dt = 0.05", "dt = 0.02"))
+    scn = load_scenario(str(path))
+    with pytest.raises(ConfigError, match=r"^at the search's step --dt = 0.05: .*choose a --dt that fits"):
+        evaluate(scn, np.stack([np.asarray(scn.controller("sosmc").delta)]), [scn.plant_uncertainty()], dt=0.05)
+
+
 def test_impossible_bound_is_reported():
     scn = _short()
     with pytest.raises(SosmcError, match="no delta"):

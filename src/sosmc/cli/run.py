@@ -61,12 +61,6 @@ def run(
     if numerics is not None and numerics not in NUMERICS:
         raise SosmcError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
     scn = load_scenario(scenario)
-    if costate is not None and controller != "sosmc":
-        raise SosmcError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
-    kind = uncertainty or scn.uncertainty
-    if seed is not None and kind != "random":
-        raise SosmcError(f"--seed draws the 'random' uncertainty, but this run's is '{kind}'; add --uncertainty "
-                         "random or leave --seed out")
     if out is not None:
         if out.suffix not in (".nc", ".nc4", ".netcdf"):
             raise SosmcError(f"--out '{out}' should end in .nc (netCDF)")
@@ -77,6 +71,11 @@ def run(
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
              record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation)
+    if costate is not None and controller != "sosmc":  # after plan: an unknown name is named first
+        raise SosmcError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
+    if seed is not None and p.scenario.uncertainty != "random":
+        raise SosmcError(f"--seed draws the 'random' uncertainty, but this run's is '{p.scenario.uncertainty}'; add "
+                         "--uncertainty random or leave --seed out")
     timing = None
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         if controller == "nmpc":  # the per-solve time, the run timed apart from its compilation

@@ -108,7 +108,7 @@ class Scenario:
     pid: PIDSettings | None = None       # [pid] (None: the default rule)
     nmpc: NMPCSettings | None = None     # [nmpc] (docs/scenarios.md)
     vehicle_file: str | None = None      # the vehicle file's absolute path, where ``vehicle`` names a file
-    vehicle_text: str | None = None      # and its text, as read (a run's netCDF keeps it: vehicle_toml)
+    vehicle_text: str | None = dataclasses.field(default=None, repr=False, compare=False)  # and its text, as read
 
     def replace(self, **changes) -> "Scenario":
         return dataclasses.replace(self, **changes)
@@ -127,6 +127,12 @@ class Scenario:
             eta = np.array([*self.position0, *np.radians(self.attitude0_deg)])
         nu = np.asarray(self.nu0)
         return jnp.concatenate([veh.reduce(jnp.asarray(nu)), veh.reduce(jnp.asarray(eta))])
+
+    def realism(self) -> list[str]:
+        """The realism settings the scenario has, as written in its file (none: the paper's ideal loop)."""
+        return [name for name, there in (('actuation = "thrusters"', self.actuation != "ideal"),
+                                         ("[current]", self.current is not None),
+                                         ("[sensors]", self.sensors is not None)) if there]
 
     def conditions(self, **options):
         """The run's :class:`~sosmc.sim.conditions.Conditions` (None: the paper's ideal loop); options as for

@@ -126,12 +126,9 @@ def nmpc_sweep(scn: Scenario, scales, dt: float, unc=None) -> list[dict]:
 def check_ideal_loop(scn: Scenario) -> None:
     """Refuse a scenario with thrusters, a current or sensors: the frontier is measured against the optimum of
     the paper's ideal loop (exact state, still water, f applied as B f), which has none of them."""
-    extra = [name for name, there in (("actuation = \"thrusters\"", scn.actuation != "ideal"),
-                                      ("[current]", scn.current is not None),
-                                      ("[sensors]", scn.sensors is not None)) if there]
-    if extra:
-        raise ConfigError(f"scenario '{scn.name}' has {', '.join(extra)}, but the frontier compares with the "
-                          "optimum of the ideal loop, which has none; remove them for the frontier (sosmc energy "
+    if scn.realism():
+        raise ConfigError(f"scenario '{scn.name}' has {', '.join(scn.realism())}, but the frontier compares with "
+                          "the optimum of the ideal loop, which has none; remove them for the frontier (sosmc energy "
                           "and sosmc montecarlo run them)")
 
 
@@ -203,6 +200,7 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     if opt_method not in METHODS:
         raise ConfigError(f"unknown optimum method '{opt_method}'; choose from {', '.join(METHODS)}")
     say = progress or (lambda msg: None)
+    check_ideal_loop(scn)
     controllers = check_controllers(scn, controllers)
     if "sosmc" in controllers:
         check_delta_scales(scn, delta_scales)

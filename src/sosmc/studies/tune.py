@@ -87,9 +87,14 @@ def evaluate(scn: Scenario, deltas: np.ndarray, uncs, *, dt: float, costate: str
     if scn.control_dt is not None:  # as the fresh simulation holds the force
         check_multiple(scn.control_dt, dt, "control_dt", step_name="--dt")
         control_every = int(round(scn.control_dt / dt))
+    try:  # the scenario's thrusters, current and sensors, as the fresh simulation runs them
+        conditions = scn.replace(dt=dt).conditions()
+    except ConfigError as exc:  # e.g. the sensors' period is no multiple of the search's step
+        raise ConfigError(f"at the search's step --dt = {dt:g}: {exc}; choose a --dt that fits (the scenario's "
+                          f"own dt = {scn.dt:g} does)") from None
     out = simulate_batch(scn.vehicle, stack(plants), scn.reference, stack(ctrls), scn.initial_state(), dt=dt,
                          n_steps=int(round(scn.t_final / dt)), batched=("ctrl", "unc"), control_every=control_every,
-                         conditions=scn.replace(dt=dt).conditions())  # the scenario's thrusters, current, sensors
+                         conditions=conditions)
     m = {k: np.asarray(out.metrics[k]).reshape(C, P) for k in
          ("effort", "path_error_avg_mm", "path_error_max_mm", "yaw_error_avg_deg", "yaw_error_max_deg")}
     failed = np.asarray(out.failed).reshape(C, P)

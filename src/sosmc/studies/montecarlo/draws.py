@@ -3,8 +3,10 @@
 Run ``i`` of a study with seed ``s`` uses the plant ``draw_random(fold_in(PRNGKey(s), i))``, so a
 run's plant depends only on (seed, i), whatever the chunking, the scheduler or an interruption. A
 scenario's realism settings (thrusters, ``[current]``, ``[sensors]``; docs/realism.md) apply to every
-run; a current or sensor noise is drawn for run i from ``fold_in(fold_in(PRNGKey(s), i), 1)``
-(:func:`~sosmc.sim.batch.with_streams`), the same for SMC and SOSMC.
+run. Run i's current and sensor noise come from its stream key ``S_i = fold_in(fold_in(PRNGKey(s), i),
+STREAMS)`` (the current from ``fold_in(S_i, 1)``, the noise from ``fold_in(S_i, 2)``:
+:func:`~sosmc.sim.batch.with_streams`), the same for SMC and SOSMC; the scenario's own ``seed`` of
+``[current]`` and ``[sensors]`` is not used.
 """
 
 from __future__ import annotations
@@ -181,14 +183,19 @@ def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int, start: int) ->
     return dict(options, conditions=cond)
 
 
+# Folded into run i's key for its streams. draw_random splits run i's key into one key per drawn field, and with
+# JAX's partitionable threefry split(k, n)[j] is fold_in(k, j): a small tag would reuse a plant field's key.
+STREAMS = 0x7FFFFFFF
+
+
 def stream_keys(spec: StudySpec, start: int, count: int):
-    """The keys of runs start .. start+count-1's current and noise streams, fold_in(fold_in(PRNGKey(seed), i), 1)."""
+    """The stream keys of runs start .. start+count-1, fold_in(fold_in(PRNGKey(seed), i), STREAMS)."""
     return _streams(jax.random.PRNGKey(spec.seed), np.arange(start, start + count, dtype=np.int64))
 
 
 @jax.jit
 def _streams(base, idx):
-    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 1))(idx)
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), STREAMS))(idx)
 
 
 @functools.lru_cache(maxsize=2)

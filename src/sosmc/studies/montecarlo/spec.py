@@ -64,6 +64,11 @@ class StudySpec:
         d["scale"] = tuple(d["scale"])
         return StudySpec(**d)
 
+    def realism(self) -> dict:
+        """The realism settings its scenario applies to every run (``study.json`` and ``summary.json``)."""
+        scn = load_scenario(self.scenario)
+        return {"actuation": scn.actuation, "current": scn.current is not None, "sensors": scn.sensors is not None}
+
     @property
     def n_chunks(self) -> int:
         return math.ceil(self.runs / self.chunk_size)
@@ -124,12 +129,18 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         raise ConfigError("numerics 'authors' evaluates the controller at every stage; the scenario's control_dt "
                           "cannot apply")
     step = dt or (AUTHORS_DT if numerics == "authors" else scn.dt)
-    check_multiple(t_final or scn.t_final, step, "t_final")
-    if scn.actuation != "ideal" or scn.current is not None or scn.sensors is not None:
+    step_name = "--dt" if dt else "dt"
+    check_multiple(t_final or scn.t_final, step, "--t-final" if t_final else "t_final", step_name=step_name)
+    if scn.control_dt is not None:
+        check_multiple(scn.control_dt, step, "control_dt", step_name=step_name)
+    if scn.realism():
         if numerics != "exact":
-            raise ConfigError("the scenario's thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a "
-                              "held control) only; leave out --numerics authors")
-        scn.replace(dt=step).conditions()  # validates them at the study's step (the thrusters' lag)
+            raise ConfigError(f"the scenario's {', '.join(scn.realism())} run with numerics 'exact' (a held "
+                              "control) only; leave out --numerics authors")
+        try:  # validates them at the study's step (the thrusters' lag, the sensors' period)
+            scn.replace(dt=step).conditions()
+        except ConfigError as exc:
+            raise ConfigError(f"at the study's step {step_name} = {step:g}: {exc}") from None
     if scale is not None and not 0.0 <= float(scale[0]) <= float(scale[1]):
         raise ConfigError(f"--scale LO HI must satisfy 0 <= LO <= HI (got {float(scale[0]):g} {float(scale[1]):g})")
     if table2_scale is not None and not table2_scale >= 0:

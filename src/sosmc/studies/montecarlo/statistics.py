@@ -7,8 +7,8 @@ import math
 import numpy as np
 
 from ..._version import __version__
-from ...io.scenarios import load_scenario
 from ...sim.metrics import METRICS
+from .draws import STREAMS
 from .spec import StudySpec
 
 
@@ -36,10 +36,10 @@ def describe(values) -> dict:
 def summarize(table, spec: StudySpec) -> dict:
     """summary.json: statistics of the improvement (Eq. 27) and every metric per controller, over the runs
     that did not diverge, and the fraction of runs that diverged."""
-    scn = load_scenario(spec.scenario)
-    realism = {"actuation": scn.actuation, "current": scn.current is not None, "sensors": scn.sensors is not None}
-    if scn.current is not None or scn.sensors is not None:
-        realism["streams"] = "run i's current and sensor noise from fold_in(fold_in(PRNGKey(seed), i), 1)"
+    realism = spec.realism()
+    if realism["current"] or realism["sensors"]:
+        realism["streams"] = ("run i's current from fold_in(S_i, 1), its sensor noise from fold_in(S_i, 2), S_i = "
+                              f"fold_in(fold_in(PRNGKey(seed), i), {STREAMS}); the scenario's own seeds are not used")
     s: dict = {"sosmc_version": __version__, "settings": spec.to_dict(), "realism": realism,
                "runs": int(len(table)), "fraction_diverged": {}, "statistics": {}}
     for k in spec.controllers:

@@ -135,6 +135,14 @@ def check_memory(spec: StudySpec, processes: int = 1, available: float | None = 
                           f"{', '.join(fix[:-1]) + ' or ' if len(fix) > 1 else ''}{fix[-1]}")
 
 
+IDEAL_LOOP = {"actuation": "ideal", "current": False, "sensors": False}  # the paper's loop
+
+
+def _realism_text(r: dict) -> str:
+    parts = [f"actuation {r.get('actuation')}"] + [k for k in ("current", "sensors") if r.get(k)]
+    return ", ".join(parts)
+
+
 def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str], None],
                  fields: dict) -> tuple[Chunks, bool]:
     """Check (or write) the study file; return the chunks still to run and whether the study file is new.
@@ -143,6 +151,7 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
     deterministic in the seed, so the recomputed one is what the damaged one held.
     """
     study = out / "chunks" / STUDY_FILE
+    realism = spec.realism()
     if study.exists():
         try:
             old = json.loads(study.read_text())
@@ -154,11 +163,16 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
             diff = sorted(k for k in spec.to_dict() if old.get("spec", {}).get(k) != spec.to_dict()[k])
             raise ConfigError(f"--resume: the study in '{out}' was started with other settings ({', '.join(diff)}); "
                               "repeat its options or choose another --out")
+        if old.get("realism", IDEAL_LOOP) != realism:  # a study from before they applied ran the ideal loop
+            raise ConfigError(f"--resume: the study in '{out}' was started under other realism settings "
+                              f"({_realism_text(old.get('realism', IDEAL_LOOP))}; the scenario now has "
+                              f"{_realism_text(realism)}); choose another --out")
         new = False
     else:
         if resume:
             note(f"--resume: '{out}' holds no study yet; starting it")
-        atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict()}, indent=2) + "\n")
+        atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict(), "realism": realism},
+                                            indent=2) + "\n")
         new = True
     kept = set()
     if resume:

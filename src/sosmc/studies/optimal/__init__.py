@@ -105,6 +105,9 @@ def optimal(scn, *, q_scale: float = 1.0, u_scale: float = 1.0, Q=None, U=None, 
     """
     if method not in METHODS:
         raise ConfigError(f"unknown method '{method}'; choose from {', '.join(METHODS)}")
+    if scn.realism():
+        raise ConfigError(f"scenario '{scn.name}' has {', '.join(scn.realism())}, but the optimum is the ideal "
+                          "loop's (nominal model, exact state, still water, f applied as B f); remove them for it")
     control_dt = dt if control_dt is None else control_dt
     settings = SOLVER_DEFAULTS[method]
     maxiter = settings.maxiter if maxiter is None else int(maxiter)
