@@ -316,6 +316,8 @@ def test_local_cluster_listens_on_loopback_only(distributed):
             for addr, w in info["workers"].items():
                 assert addr.startswith("tcp://127.0.0.1:") and w["nanny"].startswith("tcp://127.0.0.1:")
             pids = [os.getpid()] + list(client.run(os.getpid).values())
+            # a Ctrl-C reaches the process group: the workers leave it to the command (each printed a traceback)
+            assert set(client.run(lambda: signal.getsignal(signal.SIGINT)).values()) == {signal.SIG_IGN}
         for pid in pids:  # the sockets bound by this process (scheduler, nannies) and the worker processes
             ips = _listening(pid)
             assert ips and all(ip == "127.0.0.1" for ip in ips), (pid, ips)

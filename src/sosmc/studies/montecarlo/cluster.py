@@ -101,7 +101,7 @@ def local_cluster(n_workers: int):
     return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host=LOOPBACK,
                         dashboard_address=None, worker_dashboard_address=None, silence_logs=logging.CRITICAL,
                         scheduler_kwargs={"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"},
-                        env=_worker_env())
+                        env=_worker_env(), preload=["sosmc.studies.montecarlo.worker"])
 
 
 def _worker_env() -> dict:
