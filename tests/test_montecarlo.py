@@ -18,6 +18,8 @@ from sosmc.model.plant import draw_random
 from sosmc.sim.loop import closed_loop
 from sosmc.studies.montecarlo import chunk_path, describe, make_spec, run_study
 
+from realism_tables import REALISM
+
 T_FINAL = 0.5
 SCN = "lawnmower_25x15"
 
@@ -39,19 +41,6 @@ def reference_table(tmp_path_factory):
     return out, summary
 
 
-REALISM = """
-[current]
-velocity = [0.2, 0.1, 0.0]
-speed_sigma = 0.05
-direction_sigma_deg = 5.0
-seed = 3
-
-[sensors]
-dt = 0.05
-velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
-pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
-seed = 4
-"""
 
 
 def test_a_study_runs_the_scenarios_current_and_sensors(reference_table, tmp_path):

@@ -20,6 +20,8 @@ from sosmc.studies.frontier import COLUMNS
 from sosmc.studies.montecarlo import chunk_path, draws, make_spec, run_study
 from sosmc.studies.optimal.problem import OptimalResult, SolverReport
 
+from realism_tables import REALISM
+
 cf_units = pytest.importorskip("cf_units")
 
 CASES = {"smc": "depth", "sosmc": "heading"}  # both controllers, two sets of free DOFs
@@ -147,19 +149,6 @@ def test_scenario_toml_reloads_the_run_made(tmp_path, monkeypatch):
     assert again.metrics["effort"] == pytest.approx(attrs["metric_effort"], rel=1e-12)
 
 
-REALISM = """
-[current]
-velocity = [0.2, 0.1, 0.0]
-speed_sigma = 0.05
-direction_sigma_deg = 5.0
-seed = 3
-
-[sensors]
-dt = 0.05
-velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
-pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
-seed = 4
-"""
 
 
 def test_realism_records_are_written_cf_compliant(tmp_path):

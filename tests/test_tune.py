@@ -10,6 +10,8 @@ from sosmc.errors import SosmcError
 from sosmc.io.scenarios import load_scenario
 from sosmc.studies.tune import tune
 
+from realism_tables import REALISM
+
 
 def _short():
     return load_scenario("heading").replace(t_final=10.0)
@@ -44,18 +46,6 @@ def test_robust_bounds_hold_on_every_plant():
     assert sosmc.simulate(tr.scenario, "sosmc", record=False).metrics["path_error_avg_mm"] <= E
 
 
-REALISM = """
-[current]
-velocity = [0.2, 0.1, 0.0]
-speed_sigma = 0.05
-seed = 3
-
-[sensors]
-dt = 0.05
-velocity_sigma = [0.01, 0.01, 0.01, 0.1, 0.1, 0.1]
-pose_sigma = [0.1, 0.1, 0.05, 0.2, 0.2, 0.5]
-seed = 4
-"""
 
 
 def test_the_search_runs_the_scenarios_current_and_sensors(tmp_path):
