@@ -213,3 +213,15 @@ def test_a_scenario_file_with_a_byte_order_mark_is_read(tmp_path):
     from sosmc.io.scenarios import load_scenario
 
     assert load_scenario(str(tmp_path / "bom.toml")).to_dict() == load_scenario("heading").to_dict()
+
+
+def test_the_python_api_refuses_options_that_do_not_apply():
+    """The command line refused --costate without SOSMC and --seed without the random uncertainty, while
+    sosmc.simulate with the same arguments ignored them."""
+    import sosmc
+    from sosmc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--costate applies to SOSMC only"):
+        sosmc.simulate("heading", "smc", costate="receding", record=False)
+    with pytest.raises(ConfigError, match="--seed draws the 'random' uncertainty"):
+        sosmc.simulate("heading", "sosmc", seed=5, record=False)

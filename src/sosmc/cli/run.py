@@ -71,11 +71,6 @@ def run(
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
              record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation)
-    if costate is not None and controller != "sosmc":  # after plan: an unknown name is named first
-        raise SosmcError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
-    if seed is not None and p.scenario.uncertainty != "random":
-        raise SosmcError(f"--seed draws the 'random' uncertainty, but this run's is '{p.scenario.uncertainty}'; add "
-                         "--uncertainty random or leave --seed out")
     timing = None
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         if controller == "nmpc":  # the per-solve time, the run timed apart from its compilation

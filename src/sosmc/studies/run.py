@@ -103,6 +103,8 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if actuation is not None:  # before the controller: the NMPC takes its force box from the thrusters
         scn = scn.replace(actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
     ctrl = scn.controller(controller, costate)
+    if costate is not None and controller != "sosmc":  # after the controller: an unknown name is named first
+        raise ConfigError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
     control_every = 1
     control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
     if control_dt is not None:  # the scenario's, else the controller's own (NMPC: its step)
@@ -114,6 +116,9 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
+    if seed is not None and scn.uncertainty != "random":  # after the uncertainty's name is checked
+        raise ConfigError(f"--seed draws the 'random' uncertainty, but this run's is '{scn.uncertainty}'; add "
+                          "--uncertainty random or leave --seed out")
     conditions = scn.conditions()
     if conditions is not None and scn.numerics != "exact":
         raise ConfigError("thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a held control) only")
