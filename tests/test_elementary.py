@@ -88,3 +88,29 @@ def test_a_batched_closed_loop_calls_no_library_function():
     hlo = fn.lower(scn.vehicle, uncs, scn.reference, scn.controller("smc"), scn.initial_state(), None, None).as_text()
     for op in ("sine", "cosine", "tanh", "atan2", "tan"):
         assert f"stablehlo.{op} " not in hlo and f"= {op}(" not in hlo, op
+
+
+def test_erfinv_within_five_ulp_of_scipy_into_the_far_tails():
+    """Central, tails and the last doubles below 1 (|x| = 1 - k 2^-53), where 1 - x^2 keeps its digits only as
+    (1 - |x|)(1 + |x|); SciPy's own erfinv is within 2 ulp of the true value there."""
+    from scipy.special import erfinv
+
+    k = np.arange(1, 200, dtype=float)
+    x = np.concatenate([RNG.uniform(-1, 1, 100_000), 1 - 10 ** RNG.uniform(-16, -0.5, 50_000), 10 ** RNG.uniform(-300, 0, 2000),
+                        1 - k * 2.0**-53, -(1 - k * 2.0**-53), [0.998, 0.9981, -0.99999988]])
+    got, want = np.asarray(jax.jit(E.erfinv)(x)), erfinv(x)
+    assert ulps(got, want).max() <= 5.0
+    special = np.asarray(E.erfinv(np.array([1.0, -1.0, 1.5, -2.0, np.nan, 0.0])))
+    np.testing.assert_array_equal(special[:2], [np.inf, -np.inf])
+    assert np.isnan(special[2:5]).all() and special[5] == 0.0
+
+
+def test_normal_draws_are_jax_randoms_to_rounding():
+    """The same bits and the same uniform as jax.random.normal, through erfinv: equal to rounding, except where
+    XLA's erf_inv is inexact (beyond about 3 standard deviations, up to 1e-12 of the draw)."""
+    key = jax.random.PRNGKey(11)
+    got, want = np.asarray(E.normal(key, (200_000,))), np.asarray(jax.random.normal(key, (200_000,)))
+    rel = np.abs(got - want) / np.abs(want)
+    assert rel.max() <= 1e-12
+    assert rel[np.abs(want) < 3.0].max() <= 1e-14
+    assert abs(got.mean()) < 0.01 and abs(got.std() - 1.0) < 0.01

@@ -141,6 +141,43 @@ def test_integers_bools_and_bit_patterns():
     assert len(set(steps[steps > 1])) >= 2  # runs raised the flag at different steps
 
 
+def test_random_keys_bits_and_normal_draws_are_jaxs():
+    """Threefry keys folded with the step, uint32 and uint64 bits (equal to the bit) and the package's normal
+    draws (sensor noise, a wandering current) from them, per-run keys."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(9))
+
+    def step(c, k):
+        key, bits, wide, x = c
+        kk = jax.random.fold_in(key, k)
+        b64 = jax.random.bits(kk, (2,), jnp.uint64)
+        return (kk, bits ^ jax.random.bits(kk, (3,), jnp.uint32), wide ^ b64 ^ (b64 << 3),
+                x + elementary.normal(kk, (4,)).sum())
+
+    init = (keys, jnp.zeros((9, 3), jnp.uint32), jnp.zeros((9, 2), jnp.uint64), jnp.zeros(9))
+    got, want = both(step, init, n=20)
+    for g, w in zip(got[:3], want[:3]):
+        assert np.asarray(g).dtype == np.asarray(w).dtype
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert_close(got[3], want[3], tol=1e-14)
+
+
+def test_lookups_at_indices_of_each_runs_own_state():
+    """A table interpolated at a run's own value (a thruster's power curve: searchsorted in IEEE total order,
+    uint32 halving, slices at per-run starts) and rows taken by a per-run index, clamped as XLA clamps them."""
+    xp = jnp.array([-3.0, -1.0, -0.0, 0.5, 2.0, 4.0])
+    fp = jnp.array([9.0, 1.0, 0.0, 0.25, 4.0, 16.0])
+    rows = jnp.arange(12.0).reshape(4, 3)
+
+    def step(c, k):
+        x, acc = c
+        i = jnp.round(x * 2.0).astype(jnp.int64)
+        picked = jnp.take(rows, i, axis=0, mode="clip") + jax.lax.dynamic_slice(rows[:, 0], (i,), (2,)).sum()
+        return (x * 1.07 - 0.05, acc + jnp.interp(x, xp, fp) + picked.sum())
+
+    x0 = jnp.linspace(-4.0, 5.0, 11)
+    assert_close(*both(step, (x0, jnp.zeros(11)), n=12))
+
+
 def test_the_package_elementary_functions_over_wide_ranges():
     x = jnp.concatenate([jnp.linspace(-40.0, 40.0, 61), jnp.array([1e5, -3e5, 22.5, -0.6, 0.62])])
 
@@ -294,16 +331,38 @@ def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypat
     assert len(calls) == 1
 
 
-def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch):
+@pytest.mark.parametrize("realism", [False, True])
+def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch, tmp_path, realism):
+    """Also with a wandering current, noisy sensors and the thrusters' energy metered: their draws (threefry,
+    normal deviates) and lookups (the allocation over the active thrusters, the power curves) run in the C loop."""
     import sosmc.sim.batch as batch
     from sosmc.studies.montecarlo.draws import run_chunk
     from sosmc.studies.montecarlo.spec import StudySpec
 
-    spec = StudySpec(scenario="lawnmower_25x15", runs=11, chunk_size=11, t_final=1.0).to_dict()
+    from realism_tables import REALISM
+
+    scenario = "lawnmower_25x15"
+    if realism:
+        scenario = str(tmp_path / "noisy.toml")
+        (tmp_path / "noisy.toml").write_text(sosmc.load_scenario("lawnmower_25x15").to_toml() + REALISM)
+    spec = StudySpec(scenario=scenario, runs=11, chunk_size=11, t_final=1.0).to_dict()
     monkeypatch.setattr(batch, "NATIVE_MIN_WORK", 1)
     monkeypatch.setattr(batch, "NATIVE_MIN_RUNS", 1)
+    built, real = [], native.loop_function
+
+    def spy(*a, **k):
+        try:
+            fn = real(*a, **k)
+        except native.Unavailable as exc:  # the JAX loop would run instead, and the rows would be equal trivially
+            built.append(str(exc))
+            raise
+        built.append(fn)
+        return fn
+
+    monkeypatch.setattr(native, "loop_function", spy)
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     got = run_chunk(spec, 0)
+    assert built and all(callable(b) for b in built), built
     monkeypatch.setenv("SOSMC_NATIVE", "0")
     want = run_chunk(spec, 0)
     assert list(got.columns) == list(want.columns)

@@ -20,8 +20,8 @@ from sosmc.io.vehicles import read_vehicle, vehicle_and_thrusters
 from sosmc.model import _components as C
 from sosmc.model.current import Current, gauss_markov_start, gauss_markov_step
 from sosmc.model.plant import plant_derivative
-from sosmc.model.thrusters import (Thrusters, allocate, configuration_matrix, momentum_power_coeff, power,
-                                   prepare_thrusters, thrust_rate)
+from sosmc.model.thrusters import (TABLED, Thrusters, _subset_pinv, _weighted_pinv, allocate, configuration_matrix,
+                                   momentum_power_coeff, power, prepare_thrusters, thrust_rate)
 from sosmc.sim.conditions import Conditions
 from sosmc.sim.loop import closed_loop
 from sosmc.studies.run import plan
@@ -125,6 +125,24 @@ def test_redistribution_delivers_what_one_saturated_thruster_leaves(auv):
     assert miss < 1e-9 * np.linalg.norm(tau)  # feasible: the redistribution delivers all of it
     assert u[port] == pytest.approx(thr.forward[port])
     assert not bool(allocate(thr, jnp.asarray(tau))[1])  # delivered: not counted as saturated
+
+
+def test_the_tabulated_allocations_over_every_subset_are_the_decomposed_ones(auv):
+    """alloc_sets[m] is the weighted pseudo-inverse over the thrusters of subset m (bit i: thruster i), rank-deficient
+    subsets (one or two thrusters) included; a layout of more than TABLED thrusters decomposes in the loop."""
+    thr = auv[1]
+    Tr, p = jnp.asarray(_tr(thr)), thr.count
+    for m in range(2**p):
+        active = jnp.asarray([(m >> i) & 1 == 1 for i in range(p)])
+        want = np.asarray(_weighted_pinv(Tr, thr.weight, active))
+        np.testing.assert_allclose(np.asarray(_subset_pinv(thr, Tr, active)), want, rtol=0, atol=1e-12 * np.abs(want).max())
+        assert not np.asarray(thr.alloc_sets[m])[~np.asarray(active)].any()  # inactive thrusters get no share
+    np.testing.assert_allclose(np.asarray(thr.alloc_sets[-1]), np.asarray(thr.alloc), rtol=1e-14, atol=0)
+    big = _random_layout(np.random.default_rng(4), p=TABLED + 1)
+    assert big.alloc_sets is None
+    tau = _inside(big, np.random.default_rng(5), scale=3.0)  # beyond the limits: redistributed, decomposing
+    u = np.asarray(allocate(big, jnp.asarray(tau))[0])
+    assert (u <= np.asarray(big.forward) + 1e-9).all() and (u >= -np.asarray(big.reverse) - 1e-9).all()
 
 
 @pytest.fixture(scope="module")

@@ -60,7 +60,7 @@ def _tau_sigma(cur: Current):
 def gauss_markov_start(cur: Current):
     """The deviations (dV, dbeta) at t = 0, drawn from the stationary law N(0, sigma^2)."""
     _, sigma = _tau_sigma(cur)
-    return sigma * jax.random.normal(jax.random.fold_in(cur.key, 0), (2,))
+    return sigma * elementary.normal(jax.random.fold_in(cur.key, 0), (2,))
 
 
 def gauss_markov_step(cur: Current, dev, h, k):
@@ -68,7 +68,7 @@ def gauss_markov_step(cur: Current, dev, h, k):
     tau, sigma = _tau_sigma(cur)
     key = jax.random.fold_in(jax.random.fold_in(cur.key, 1), k)
     a = jnp.exp(-h / tau)
-    return a * dev + sigma * jnp.sqrt(1.0 - a * a) * jax.random.normal(key, (2,))
+    return a * dev + sigma * jnp.sqrt(1.0 - a * a) * elementary.normal(key, (2,))
 
 
 def current_ned(cur: Current, dev):

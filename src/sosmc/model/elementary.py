@@ -1,4 +1,4 @@
-"""sin, cos, tan and tanh in float64 as range reduction plus polynomials, for the compiled loop.
+"""sin, cos, tan, tanh and erfinv in float64 as range reduction plus polynomials, for the compiled loop.
 
 Why: XLA on the CPU evaluates ``jnp.sin``, ``jnp.cos`` and ``jnp.tanh`` in float64 as calls into
 a scalar library, one element at a time, so a batched closed loop that calls them cannot be
@@ -18,6 +18,9 @@ results agree with the library functions to rounding.
   1 - 2/(e^{2|x|} + 1) with exp by fdlibm's reduction e^y = 2^k e^r and e^r as one quotient, so
   that either branch is a single division (a vector division costs many multiplications);
   +-1 beyond |x| = 22.
+- erfinv: x P(w) in w = -log((1 - |x|)(1 + |x|)) for |x| < 0.998, else +-Q(sqrt w), P and Q Chebyshev
+  series of this project's own fit (tools/fit_erfinv.py); :func:`normal` draws through it, so the noise and
+  the current of the realism layer translate to C too.
 - Derivatives are the analytic ones (``custom_jvp``: sin' = cos, cos' = -sin, tanh' = 1 - tanh^2),
   so automatic differentiation (the costate, DDP, gradients of a study) sees the same functions.
 """
@@ -49,6 +52,29 @@ _LN2_LO = 1.90821492927058770002e-10
 _INV_LN2 = 1.44269504088896338700e+00
 _E = (1.66666666666666019037e-01, -2.77777777770155933842e-03, 6.61375632143793436117e-05,
       -1.65339022054652515390e-06, 4.13813679705723846039e-08)
+
+# erfinv: Chebyshev coefficients (c0 halved) of erfinv(x)/x in w = -log(1 - x^2) on [0, 6.25], and of erfinv(x)
+# in s = sqrt(w) on [2.5, 4] and [4, 6.125] (this project's own fit, computed at 50 digits with mpmath:
+# tools/fit_erfinv.py); truncated where the next coefficient is below 3e-18 of the function
+_ERFINV_W = (1.6304220989459326, 0.7315674456742257, -0.021235032142504585, -0.0065808875424494635,
+    0.0019488711426908524, -0.00014158343386374536, -4.9292864636180004e-05, 1.4752887929042498e-05,
+    -6.111918603258194e-07, -5.106997335480761e-07, 1.159027723297735e-07, 1.4907998843194937e-09,
+    -5.244776785530681e-09, 8.51790549109762e-10, 7.917020592973908e-11, -5.0994281737154326e-11,
+    5.436227530231317e-12, 1.292282189751795e-12, -4.656064719044143e-13, 2.4256976317675218e-14,
+    1.6403697972051414e-14, -3.94956069090147e-15, -3.9036001761416307e-17, 1.83129083527959e-16,
+    -3.03580260263594e-17, -2.8782301773959922e-18, 1.8669320251663633e-18)
+_ERFINV_S1 = (3.085256800364512, 0.7533235235903275, 0.001445376099078788, -0.00027356554676226467,
+    3.435667118034053e-05, -2.994454178621892e-06, 4.689744071095691e-08, 4.749091968944691e-08,
+    -1.0923562236171123e-08, 1.1751702622810708e-09, 1.7763003973837264e-11, -3.0715179911528854e-11,
+    5.322832515351095e-12, -2.6340110640861986e-13, -7.354037722962299e-14, 1.8800827059018274e-14,
+    -1.6682789659089529e-15, -1.1549842774231176e-16, 5.583279849615506e-17, -7.407841088150162e-18,
+    1.3919531963515415e-19)
+_ERFINV_S2 = (4.912984929321924, 1.0732301709483127, -5.2521889109071964e-05, -6.709890385301853e-05,
+    1.2336532861581132e-05, -1.6809767707912068e-06, 2.0293731425636012e-07, -2.2822955904444047e-08,
+    2.430963011874896e-09, -2.4383308191622184e-10, 2.1891088407503604e-11, -1.374940087691927e-12,
+    -7.071423733425023e-14, 5.371638062013104e-14, -1.4437176138903124e-14, 2.9009557452366773e-15,
+    -4.612490730191648e-16, 5.3231059254604786e-17, -2.4100302120131255e-18, -7.43750841160728e-19,
+    2.5242949728929467e-19, -4.447014197039538e-20)
 
 #: |x| below which sin and cos reduce their argument exactly (|n| < 2^20 quarter turns)
 EXACT_REDUCTION = 2.0**20 * 1.5707963267948966
@@ -183,4 +209,45 @@ def wrapped_abs(a):
     return jnp.abs(a - _TWO_PI * jnp.round(a * (1.0 / _TWO_PI)))
 
 
-__all__ = ["sincos", "sin", "cos", "tan", "tanh", "wrapped_abs", "EXACT_REDUCTION"]
+def _chebyshev(x, lo, hi, coeffs):
+    """sum_k c_k T_k(t), t = x mapped from [lo, hi] to [-1, 1] (Clenshaw's recurrence; c_0 already halved)."""
+    t = _mul(_sub(x, 0.5 * (hi + lo)), 2.0 / (hi - lo))
+    t2 = _add(t, t)
+    b1, b2 = coeffs[-1], 0.0
+    for c in reversed(coeffs[1:-1]):
+        b1, b2 = _sub(_add(c, _mul(t2, b1)), b2), b1
+    return _sub(_add(coeffs[0], _mul(t, b1)), b2)
+
+
+def erfinv(x):
+    """The inverse error function in float64, polynomial (vectorises); within 5 ulp of SciPy's on (-1, 1).
+
+    w = -log((1 - |x|)(1 + |x|)), exact enough up to |x| = 1 - 2^-53 (XLA's ``erf_inv`` takes log1p(-x^2), and
+    is up to 1e-10 off beyond |x| = 0.998); then erfinv(x) = x P(w) for w < 6.25 (|x| < 0.998), else
+    +-Q(sqrt w), P and Q Chebyshev series (``_ERFINV_*``). +-inf at +-1, NaN outside [-1, 1].
+    """
+    x = jnp.asarray(x, dtype=float)
+    a = lax.abs(x)
+    w = _neg(lax.log(_mul(_sub(1.0, a), _add(1.0, a))))
+    s = lax.sqrt(w)
+    central = _mul(x, _chebyshev(w, 0.0, 6.25, _ERFINV_W))
+    tail = _select(lax.lt(s, 4.0), _chebyshev(s, 2.5, 4.0, _ERFINV_S1), _chebyshev(s, 4.0, 6.125, _ERFINV_S2))
+    tail = _select(lax.eq(a, 1.0), jnp.inf, tail)
+    return _select(lax.lt(w, 6.25), central, _select(lax.lt(x, 0.0), _neg(tail), tail))
+
+
+_SQRT2 = 1.4142135623730951
+
+
+def normal(key, shape=()):
+    """Standard normal draws: ``jax.random.normal``'s uniform on (-1, 1) from the same bits, through :func:`erfinv`.
+
+    The same numbers as ``jax.random.normal(key, shape)`` to rounding: within 1e-14 of their size inside three
+    standard deviations, 1e-12 beyond, where XLA's ``erf_inv`` is the inexact one. Its operations are ones the
+    generated C loop translates (sosmc.sim.native), so a loop with noise or a wandering current runs there too.
+    """
+    u = jax.random.uniform(key, shape, jnp.float64, minval=jnp.nextafter(-1.0, 0.0), maxval=1.0)
+    return _mul(_SQRT2, erfinv(u))
+
+
+__all__ = ["sincos", "sin", "cos", "tan", "tanh", "wrapped_abs", "erfinv", "normal", "EXACT_REDUCTION"]

@@ -33,7 +33,9 @@ class Thrusters:
     ``curve_power`` (p x K): a tabulated thrust (N, increasing) -> electrical power (W) curve used
     where ``tabulated`` (p, bool); ``hotel`` (W) the load of everything but the thrusters;
     ``capacity`` (Wh) the battery. Static: ``names``, ``free`` (the vehicle's free DOFs).
-    ``alloc`` (p x n) the weighted pseudo-inverse on the free DOFs, filled in by :func:`prepare_thrusters`.
+    ``alloc`` (p x n) the weighted pseudo-inverse on the free DOFs, filled in by :func:`prepare_thrusters`;
+    ``alloc_sets`` (2^p x p x n, for p <= ``TABLED``) the same over every subset of the thrusters (subset m: those
+    i with bit i of m set), which the redistribution of :func:`allocate` looks up instead of decomposing in the loop.
     """
 
     T: jax.Array
@@ -49,6 +51,7 @@ class Thrusters:
     hotel: jax.Array
     capacity: jax.Array
     alloc: jax.Array | None = None
+    alloc_sets: jax.Array | None = None
     names: tuple[str, ...] = dataclasses.field(default=(), metadata=dict(static=True))
     free: tuple[int, ...] = dataclasses.field(default=(0, 1, 2, 3, 4, 5), metadata=dict(static=True))
 
@@ -63,7 +66,7 @@ class Thrusters:
 jax.tree_util.register_dataclass(
     Thrusters,
     data_fields=["T", "forward", "reverse", "time_constant", "rate_limit", "weight", "power_coeff", "curve_thrust",
-                 "curve_power", "tabulated", "hotel", "capacity", "alloc"],
+                 "curve_power", "tabulated", "hotel", "capacity", "alloc", "alloc_sets"],
     meta_fields=["names", "free"],
 )
 
@@ -92,13 +95,33 @@ def _weighted_pinv(Tr, weight, active):
     return (winv[:, None] * Tr.T) @ (vecs * inv_vals) @ vecs.T
 
 
+#: the most thrusters whose allocations over every subset are tabulated (256 subsets); more decompose in the loop
+TABLED = 8
+
+
 def prepare_thrusters(thr: Thrusters) -> Thrusters:
-    """Fill in the least-norm allocation matrix W^-1 T_r' (T_r W^-1 T_r')^-1 on the free DOFs (once, outside the loop)."""
+    """Fill in the least-norm allocation matrix W^-1 T_r' (T_r W^-1 T_r')^-1 on the free DOFs, and the same over
+    every subset of active thrusters (``alloc_sets``), once, outside the loop."""
     Tr = thr.T[list(thr.free), :]
-    return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)))
+    p = thr.weight.shape[-1]
+    sets = None
+    if p <= TABLED:
+        active = (np.arange(2**p)[:, None] >> np.arange(p)) & 1 == 1
+        sets = _prepared_sets(Tr, thr.weight, jnp.asarray(active))
+    return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)), alloc_sets=sets)
 
 
 _prepared_pinv = jax.jit(_weighted_pinv)  # one compiled program at load time, not a dispatch per operation
+_prepared_sets = jax.jit(jax.vmap(_weighted_pinv, in_axes=(None, None, 0)))
+
+
+def _subset_pinv(thr: Thrusters, Tr, active):
+    """The weighted pseudo-inverse over the ``active`` thrusters: looked up in ``alloc_sets`` where tabulated (an
+    eigen-decomposition per step and pass was most of a loop's time, and the compiled C loop has none)."""
+    if thr.alloc_sets is None:
+        return _weighted_pinv(Tr, thr.weight, active)
+    index = jnp.sum(jnp.where(active, np.left_shift(1, np.arange(active.shape[-1])), 0))
+    return jnp.take(thr.alloc_sets, index, axis=0, mode="clip")
 
 
 def allocate(thr: Thrusters, tau_r):
@@ -119,7 +142,7 @@ def allocate(thr: Thrusters, tau_r):
     for _ in range(thr.count - 1):
         u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
         rest = tau_r - Tr @ u_fixed
-        share = _weighted_pinv(Tr, thr.weight, ~fixed) @ rest
+        share = _subset_pinv(thr, Tr, ~fixed) @ rest
         u = jnp.where(fixed, u_fixed, share)
         fixed = fixed | (u > hi) | (u < lo)
     u = jnp.clip(u, lo, hi)
@@ -143,7 +166,8 @@ def power(thr: Thrusters, u):
     mag = jnp.abs(u)
     # |u|^(3/2) as |u| sqrt(|u|), the root taken of 1 at u = 0 so that the gradient there is 0, not nan
     theory = thr.power_coeff * mag * jnp.sqrt(jnp.where(mag > 0, mag, 1.0))
-    table = jax.vmap(jnp.interp)(u, thr.curve_thrust, thr.curve_power)
+    # thruster by thruster (not vmap): each lookup is then a plain gather, which the compiled C loop translates
+    table = jnp.stack([jnp.interp(u[i], thr.curve_thrust[i], thr.curve_power[i]) for i in range(u.shape[0])])
     return jnp.where(thr.tabulated, table, theory)
 
 

@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 import jax
 
 from .._jax import jnp
+from ..model import elementary
 from ..model.current import Current, current_ned, gauss_markov_start, gauss_markov_step
 from ..model.thrusters import Thrusters, allocate
 
@@ -90,7 +91,7 @@ def measure(cond: Conditions, env: EnvState, x, k):
         return x, env.meas
     sen = cond.sensors
     key = jax.random.fold_in(sen.key, k)
-    fresh = x + sen.sigma * jax.random.normal(key, x.shape)
+    fresh = x + sen.sigma * elementary.normal(key, x.shape)
     meas = fresh if sen.every == 1 else jnp.where(k % sen.every == 0, fresh, env.meas)
     return meas, meas
 

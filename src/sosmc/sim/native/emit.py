@@ -32,15 +32,21 @@ class Unsupported(Exception):
 
 
 def kind_of(aval) -> str:
-    """'f' (float64), 'i' (int32/int64) or 'b' (bool) for an abstract value; anything else is unsupported."""
+    """'f' (float64), 'i' (int32/int64), 'u' (uint32), 'U' (uint64) or 'b' (bool) for an abstract value; anything
+    else (a PRNG key array, float32) is unsupported. Unsigned values live in 64-bit integers: a uint32 as its value
+    in [0, 2^32), kept there by masking after every operation that could leave it; a uint64 as its bits."""
     dt = np.dtype(aval.dtype)
     if dt == np.float64:
         return "f"
     if dt in (np.int64, np.int32):
         return "i"
+    if dt == np.uint32:
+        return "u"
+    if dt == np.uint64:
+        return "U"
     if dt == np.bool_:
         return "b"
-    raise Unsupported(f"dtype {dt} (the generator handles float64, int32/int64 and bool)")
+    raise Unsupported(f"dtype {dt} (the generator handles float64, int32/int64, uint32/uint64 and bool)")
 
 
 def ctype(kind: str, vary: bool) -> str:
@@ -53,6 +59,10 @@ def literal(value, kind: str) -> str:
         return "1" if bool(value) else "0"
     if kind == "i":
         return f"{int(value)}LL"
+    if kind in "uU":  # the bits, as a signed 64-bit literal
+        v = int(value) % 2**64
+        v = v - 2**64 if v >= 2**63 else v
+        return "(-9223372036854775807LL - 1)" if v == -2**63 else (f"({v}LL)" if v < 0 else f"{v}LL")
     v = float(value)
     if math.isnan(v):
         return "NAN"
@@ -176,11 +186,24 @@ BINARY_F = {"pow": "pow", "atan2": "atan2", "nextafter": "nextafter", "rem": "fm
 INFIX = {"add": "+", "add_any": "+", "sub": "-", "mul": "*", "div": "/", "and": "&", "or": "|", "xor": "^",
          "eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">=", "shift_left": "<<",
          "shift_right_arithmetic": ">>"}
+TOTAL_ORDER = {"lt_to": "<", "le_to": "<=", "eq_to": "=="}
 FOLD = {  # integer and bool operations evaluated at generation time when their inputs are known
     "add": np.add, "sub": np.subtract, "mul": np.multiply, "and": np.bitwise_and, "or": np.bitwise_or,
     "eq": np.equal, "ne": np.not_equal, "lt": np.less, "le": np.less_equal, "gt": np.greater, "ge": np.greater_equal,
-    "max": np.maximum, "min": np.minimum, "neg": np.negative,
+    "max": np.maximum, "min": np.minimum, "neg": np.negative, "xor": np.bitwise_xor,
+    "shift_left": lambda a, b: _shift(np.left_shift, a, b), "shift_right_logical": lambda a, b: _shift(np.right_shift, a, b),
 }
+
+
+def _shift(op, a, b):
+    """XLA's shifts: by the type's width or more gives 0 (NumPy's and C's are undefined there)."""
+    a, b = np.asarray(a), np.asarray(b)
+    width = 8 * a.dtype.itemsize
+    safe = np.where((b >= 0) & (b < width), b, 0).astype(a.dtype)
+    return np.where((b >= 0) & (b < width), op(a, safe), 0).astype(a.dtype)
+
+
+M32 = "0xffffffffLL"
 
 
 class Emitter:
@@ -203,6 +226,11 @@ class Emitter:
     # ---- one operation on scalars (C expressions of the given kinds), returning an expression
     def scalar_op(self, prim: str, args: list[str], kinds: list[str], vary: bool, out_kind: str, params: dict) -> str:
         k0 = kinds[0] if kinds else out_kind
+        if k0 in "uU" and prim != "convert_element_type" and prim != "bitcast_convert_type" and prim != "select_n":
+            return self.unsigned_op(prim, args, k0, vary)
+        if prim in TOTAL_ORDER:  # float64 in IEEE total order (-NaN < -inf < -0 < +0 < inf < NaN): as ordered ints
+            a, b = (f"{'v' if vary else 's'}_tokey({x})" for x in args) if k0 == "f" else args
+            return f"({a} {TOTAL_ORDER[prim]} {b})"
         if prim in INFIX:
             if prim in ("shift_left", "shift_right_arithmetic") and out_kind != "i":
                 raise Unsupported(prim)
@@ -242,12 +270,37 @@ class Emitter:
         if prim == "convert_element_type":
             return self.convert(args[0], k0, out_kind, vary)
         if prim == "bitcast_convert_type":
-            if {k0, out_kind} != {"f", "i"}:
-                raise Unsupported("bitcast_convert_type other than float64 <-> int64")
+            if {k0, out_kind} not in ({"f", "i"}, {"f", "U"}):
+                raise Unsupported("bitcast_convert_type other than float64 <-> int64/uint64")
             if vary:
-                return f"((vi){args[0]})" if out_kind == "i" else f"((vd){args[0]})"
-            return f"d2i({args[0]})" if out_kind == "i" else f"i2d({args[0]})"
+                return f"((vi){args[0]})" if out_kind != "f" else f"((vd){args[0]})"
+            return f"d2i({args[0]})" if out_kind != "f" else f"i2d({args[0]})"
         raise Unsupported(f"primitive '{prim}'")
+
+    def unsigned_op(self, prim: str, args: list[str], kind: str, vary: bool) -> str:
+        """An operation on uint32 ('u', kept in [0, 2^32) by a mask) or uint64 ('U') values held in 64-bit ints; the
+        arithmetic runs on unsigned types, where C defines wrap-around. Shift amounts are known (:meth:`shift`)."""
+        mask = (lambda e: f"({e} & {M32})") if kind == "u" else (lambda e: e)
+        uns = (lambda e: f"((vu)({e}))") if vary else (lambda e: f"((unsigned long long)({e}))")
+        sig = (lambda e: f"((vi)({e}))") if vary else (lambda e: f"((long long)({e}))")
+        if prim in ("and", "or", "xor"):
+            return f"({args[0]} {INFIX[prim]} {args[1]})"
+        if prim in ("add", "sub", "mul"):
+            return mask(sig(f"{uns(args[0])} {INFIX[prim]} {uns(args[1])}"))
+        if prim in ("div", "rem"):  # C's unsigned quotient and remainder are XLA's (a zero divisor aside)
+            return sig(f"{uns(args[0])} {'/' if prim == 'div' else '%'} {uns(args[1])}")
+        if prim == "not":
+            return mask(f"(~{args[0]})")
+        if prim == "neg":
+            return mask(sig(f"-{uns(args[0])}"))
+        if prim in ("shift_left", "shift_right_logical"):
+            op = "<<" if prim == "shift_left" else ">>"
+            return mask(sig(f"{uns(args[0])} {op} {args[1]}"))
+        if kind == "u" and prim in ("eq", "ne", "lt", "le", "gt", "ge"):  # values in [0, 2^32): signed order is theirs
+            return f"({args[0]} {INFIX[prim]} {args[1]})"
+        if kind == "u" and prim in ("max", "min"):
+            return f"v_{prim}i({args[0]}, {args[1]})" if vary else f"s_{prim}i({args[0]}, {args[1]})"
+        raise Unsupported(f"primitive '{prim}' on {'uint32' if kind == 'u' else 'uint64'}")
 
     def integer_pow(self, x: str, y: int, kind: str, vary: bool) -> str:
         """x**y by binary powering, as JAX lowers ``integer_pow``."""
@@ -268,6 +321,8 @@ class Emitter:
     def convert(self, x: str, src: str, dst: str, vary: bool) -> str:
         if src == dst:
             return x
+        if "u" in (src, dst) or "U" in (src, dst):
+            return self.convert_unsigned(x, src, dst, vary)
         if vary:
             if dst == "b":
                 return f"({x} != {'0.0' if src == 'f' else '0'})"
@@ -277,6 +332,26 @@ class Emitter:
         if dst == "b":
             return f"((long long)({x} != 0))"
         return f"((double)({x}))" if dst == "f" else f"((long long)({x}))"
+
+    def convert_unsigned(self, x: str, src: str, dst: str, vary: bool) -> str:
+        """Conversions to and from the unsigned kinds: modulo 2^32 into uint32, bits kept between 64-bit ints."""
+        if src == "b":
+            x, src = self.convert(x, "b", "i", vary), "i"
+        if dst == "b":
+            return self.convert(x, "i", "b", vary)
+        if dst == "u":
+            if src == "f":
+                raise Unsupported("convert_element_type from float64 to uint32")
+            return x if src == "u" else f"({x} & {M32})"
+        if dst == "U":
+            if src == "f":
+                raise Unsupported("convert_element_type from float64 to uint64")
+            return x
+        if dst == "f" and src == "u":  # in [0, 2^32): the signed conversion is exact
+            return self.convert(x, "i", "f", vary)
+        if dst == "i":
+            return x
+        raise Unsupported(f"convert_element_type from uint64 to float64")
 
     def select(self, pred: str, pred_kind: str, pred_vary: bool, cases: list[str], case_kind: str) -> str:
         """select_n(pred, *cases): cases[pred] (a bool pred picks cases[1] when true)."""
@@ -315,7 +390,8 @@ SUBJAXPR = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_
             "checkpoint": "jaxpr", "remat": "jaxpr"}
 ELEMENTWISE = (set(INFIX) | set(UNARY_F) | set(BINARY_F)
                | {"neg", "not", "integer_pow", "square", "round", "convert_element_type", "bitcast_convert_type",
-                  "clamp"})
+                  "clamp", "shift_right_logical"} | set(TOTAL_ORDER))
+RANDOM = ("random_fold_in", "random_bits", "random_split")  # on a key: its implementation's own jaxpr is translated
 REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduce_and": "and", "reduce_or": "or",
           "reduce_prod": "mul"}
 UNROLL = 8  # inner scans up to this length are unrolled (the RK4 stages); longer ones become C loops
@@ -394,6 +470,10 @@ class Translator:
             return self.cond(ins, params, avals)
         if p in ("copy", "copy_p", "optimization_barrier"):
             return list(ins)
+        if p in ("random_wrap", "random_unwrap"):  # a key is its raw data here (uint32 words)
+            return list(ins)
+        if p in RANDOM:
+            return self.random(e, ins)
         if p == "select_n":
             return [self.select_n(ins, avals[0])]
         if p in ELEMENTWISE:
@@ -406,13 +486,55 @@ class Translator:
         out = method(ins, params, avals)
         return out if isinstance(out, list) else [out]
 
+    def random(self, e, ins: list[Val]) -> list[Val]:
+        """``random_fold_in``, ``random_bits`` or ``random_split`` on one key: the jaxpr of the key's implementation
+        (threefry2x32: :meth:`op_threefry2x32`) applied to its raw data."""
+        import jax
+
+        impl = getattr(e.invars[0].aval.dtype, "_impl", None)
+        if impl is None or e.invars[0].aval.shape != () or ins[0].shape != tuple(impl.key_shape):
+            raise Unsupported(f"'{e.primitive.name}' on anything but one key")
+        data = [jax.ShapeDtypeStruct(tuple(impl.key_shape), np.uint32)]
+        p = e.params
+        if e.primitive.name == "random_fold_in":
+            fn, data = impl.fold_in, data + [jax.ShapeDtypeStruct((), np.uint32)]
+        elif e.primitive.name == "random_bits":
+            fn = lambda k: impl.random_bits(k, p["bit_width"], tuple(p["shape"]))  # noqa: E731
+        else:
+            fn = lambda k: impl.split(k, tuple(p["shape"]))  # noqa: E731
+        return self.closed(jax.make_jaxpr(fn)(*data), ins)
+
+    def op_threefry2x32(self, ins, params, avals):
+        """The Threefry-2x32 block cipher (20 rounds; Salmon et al. 2011, as JAX's ``threefry2x32``): keys k0, k1 and
+        counts x0, x1, broadcast elementwise, to two words (``tf2x32`` of the prelude)."""
+        shape = tuple(avals[0].shape)
+        vary = any(v.vary for v in ins)
+        els = [np.broadcast_to(as_vary(v, vary), shape) for v in ins]
+        outs = [np.empty(shape, dtype=object), np.empty(shape, dtype=object)]
+        for idx in np.ndindex(*shape):
+            y0, y1 = self.em.fresh("y"), self.em.fresh("y")
+            self.em.lines.append(f"{ctype('u', vary)} {y0}, {y1}; tf2x32{'v' if vary else 's'}("
+                                 + ", ".join(el[idx] for el in els) + f", &{y0}, &{y1});")
+            outs[0][idx], outs[1][idx] = y0, y1
+        return [Val(shape, "u", vary, o) for o in outs]
+
+    def op_iota_2x32_shape(self, ins, params, avals):
+        """The high and low words of each element's row-major index (threefry's counters)."""
+        shape = tuple(params["shape"])
+        n = np.arange(int(np.prod(shape, dtype=np.int64)), dtype=np.uint64).reshape(shape)
+        return [const_val((n >> np.uint64(32)).astype(np.uint32)), const_val((n & np.uint64(0xFFFFFFFF)).astype(np.uint32))]
+
     # ---- elementwise
     def elementwise(self, p: str, ins: list[Val], aval, params) -> Val:
         out_kind, shape = kind_of(aval), tuple(aval.shape)
         kinds = [v.kind for v in ins]
         if p == "convert_element_type" and out_kind == ins[0].kind:
             return ins[0]
-        if all(v.known is not None for v in ins) and out_kind in "ib" and all(k in "ib" for k in kinds):
+        if p.startswith("shift_") and out_kind in "uU":  # C's shifts by the width or more are undefined
+            amount = ins[1].known
+            if amount is None or (amount < 0).any() or (amount >= 64).any():
+                raise Unsupported(f"{p} of an unsigned value by an amount not in [0, 64) when the code is written")
+        if all(v.known is not None for v in ins) and out_kind in "ibuU" and all(k in "ibuU" for k in kinds):
             if p in FOLD:
                 return const_val(FOLD[p](*[v.known for v in ins]).astype(aval.dtype))
             if p == "convert_element_type":
@@ -572,6 +694,8 @@ class Translator:
 
     def op_dynamic_slice(self, ins, params, avals):
         v, starts, sizes = ins[0], ins[1:], params["slice_sizes"]
+        if any(s.vary for s in starts):
+            return self._slice_per_run(v, starts, sizes)
         st = [self._index(s, d - n) for s, d, n in zip(starts, v.shape, sizes)]
         if all(isinstance(x, int) for x in st):
             sl = tuple(slice(a, a + n) for a, n in zip(st, sizes))
@@ -586,6 +710,58 @@ class Translator:
             c = sum(i * s for i, s in zip(idx, strides))
             out[idx] = self.em.tmp(v.kind, v.vary, self._read(v, base, mem, f"{off} + {c}"))
         return Val(tuple(sizes), v.kind, v.vary, out)
+
+    def _per_run_base(self, v: Val) -> tuple[str, str]:
+        """Where per-lane loads (``GATHER*``) read v: its name and how it is laid out (M, L or U)."""
+        if v.el is None:
+            return v.mem, ("L" if v.local else "M") if v.vary else "U"
+        return self._base(v)[0], "L" if v.vary else "U"
+
+    def _slice_per_run(self, v: Val, starts: list[Val], sizes) -> Val:
+        """A dynamic slice at start indices that differ between runs, each clamped into range as XLA clamps them."""
+        strides = _strides(v.shape)
+        terms = []
+        for s, d, n, st in zip(starts, v.shape, sizes, strides):
+            e = as_vary(s, True).reshape(())[()]
+            terms.append(f"v_mini(v_maxi((vi)({e}), BI(0LL)), BI({d - n}LL)) * {st}LL")
+        off = self.em.tmp("i", True, " + ".join(terms) if terms else "BI(0LL)")
+        base, how = self._per_run_base(v)
+        suffix = "D" if v.kind == "f" else "I"
+        out = np.empty(tuple(sizes), dtype=object)
+        for idx in np.ndindex(*sizes):
+            c = sum(i * st for i, st in zip(idx, strides))
+            out[idx] = self.em.tmp(v.kind, True, f"GATHER{how}{suffix}({base}, {off} + {c}LL)")
+        return Val(tuple(sizes), v.kind, True, out)
+
+    def _gather_per_run(self, v: Val, ix: Val, params, avals) -> Val:
+        """A gather whose indices differ between runs (a table looked up by a run's own state): each lane loads its
+        own element (``GATHER*`` of the prelude), the start indices clamped into range as XLA clamps them."""
+        dn, sizes = params["dimension_numbers"], params["slice_sizes"]
+        if "FILL" in str(params.get("mode", "")):
+            raise Unsupported("a gather with per-run indices that fills out-of-bounds ones (use mode='clip')")
+        out_shape = tuple(avals[0].shape)
+        offset_dims, collapsed, smap = tuple(dn.offset_dims), tuple(dn.collapsed_slice_dims), tuple(dn.start_index_map)
+        batch_dims = [d for d in range(len(out_shape)) if d not in offset_dims]
+        kept = [d for d in range(len(v.shape)) if d not in collapsed]
+        strides = _strides(v.shape)
+        ixel = as_vary(ix, True)
+        starts_cache = {}
+
+        def start_offset(g):  # sum over the indexed dims of clamp(index) * stride, a varying int
+            if g not in starts_cache:
+                terms = [f"v_mini(v_maxi((vi)({ixel[g + (k,)]}), BI(0LL)), BI({v.shape[d] - sizes[d]}LL)) * {strides[d]}LL"
+                         for k, d in enumerate(smap)]
+                starts_cache[g] = self.em.tmp("i", True, " + ".join(terms) if terms else "BI(0LL)")
+            return starts_cache[g]
+
+        base, how = self._per_run_base(v)
+        suffix = "D" if v.kind == "f" else "I"
+        out = np.empty(out_shape, dtype=object)
+        for o in np.ndindex(*out_shape):
+            static = sum(o[offset_dims[j]] * strides[d] for j, d in enumerate(kept))
+            off = start_offset(tuple(o[d] for d in batch_dims))
+            out[o] = self.em.tmp(v.kind, True, f"GATHER{how}{suffix}({base}, {off} + {static}LL)")
+        return Val(out_shape, v.kind, True, out)
 
     def _gather_static(self, v: Val, ranges, aval) -> Val:
         grid = np.ix_(*ranges)
@@ -615,8 +791,10 @@ class Translator:
     def op_gather(self, ins, params, avals):
         v, ix = ins
         dn, sizes = params["dimension_numbers"], params["slice_sizes"]
-        if getattr(dn, "operand_batching_dims", ()) or ix.vary:
-            raise Unsupported("a gather with batching dimensions or per-run indices")
+        if getattr(dn, "operand_batching_dims", ()):
+            raise Unsupported("a gather with batching dimensions")
+        if ix.vary:
+            return self._gather_per_run(v, ix, params, avals)
         mode = str(params.get("mode", ""))
         out_shape = tuple(avals[0].shape)
         offset_dims, collapsed, smap = tuple(dn.offset_dims), tuple(dn.collapsed_slice_dims), tuple(dn.start_index_map)
@@ -846,7 +1024,8 @@ class _Aval:
 
     def __init__(self, shape, dtype, kind=None):
         self.shape = tuple(shape)
-        self.dtype = dtype if dtype is not None else {"f": np.float64, "i": np.int64, "b": np.bool_}[kind]
+        self.dtype = dtype if dtype is not None else {"f": np.float64, "i": np.int64, "b": np.bool_, "u": np.uint32,
+                                                      "U": np.uint64}[kind]
 
 
 # --------------------------------------------------------------------------- the kernel
@@ -857,6 +1036,7 @@ PRELUDE = r"""/* generated by sosmc.sim.native from the jaxpr of the closed loop
 #define LANES {lanes}
 typedef double vd __attribute__((vector_size(8 * LANES)));
 typedef long long vi __attribute__((vector_size(8 * LANES)));
+typedef unsigned long long vu __attribute__((vector_size(8 * LANES)));
 static inline vd BD(double x) {{ return (vd){{{bd}}}; }}
 static inline vi BI(long long x) {{ return (vi){{{bd}}}; }}
 static inline vd LDV(const double *p) {{ vd r; memcpy(&r, p, sizeof r); return r; }}
@@ -896,6 +1076,28 @@ LANEWISE1(log1p) LANEWISE1(expm1) LANEWISE1(tanh) LANEWISE1(sin) LANEWISE1(cos) 
 LANEWISE1(asin) LANEWISE1(acos) LANEWISE1(sinh) LANEWISE1(cosh) LANEWISE1(cbrt) LANEWISE1(exp2) LANEWISE1(erf)
 LANEWISE1(sgn) LANEWISE1(rsqrt) LANEWISE1(logistic)
 LANEWISE2(pow) LANEWISE2(atan2) LANEWISE2(nextafter) LANEWISE2(fmod)
+static inline long long s_tokey(double x) {{ long long i = d2i(x); return i ^ ((i >> 63) & 0x7fffffffffffffffLL); }}
+static inline vi v_tokey(vd x) {{ vi i = (vi)x; return i ^ ((i >> 63) & BI(0x7fffffffffffffffLL)); }}
+/* per-lane loads at per-lane element offsets: from a strided varying buffer (M), a local array of vectors (L),
+   or a shared array (U) */
+#define GATHER_FN(N, VT, T, EXPR) static inline VT N(const T *p, vi off) {{ VT r; \
+    for (int l = 0; l < LANES; l++) r[l] = EXPR; return r; }}
+GATHER_FN(GATHERMD, vd, double, p[off[l] * LANES + l]) GATHER_FN(GATHERMI, vi, long long, p[off[l] * LANES + l])
+GATHER_FN(GATHERLD, vd, vd, p[off[l]][l]) GATHER_FN(GATHERLI, vi, vi, p[off[l]][l])
+GATHER_FN(GATHERUD, vd, double, p[off[l]]) GATHER_FN(GATHERUI, vi, long long, p[off[l]])
+/* Threefry-2x32, 20 rounds (Salmon et al. 2011; JAX's threefry2x32): uint32 words held in 64-bit ints */
+#define TF_ROUND(r) x0 = (x0 + x1) & 0xffffffffLL; x1 = ((x1 << (r)) | (x1 >> (32 - (r)))) & 0xffffffffLL; x1 ^= x0;
+#define TF_GROUP(a, b, c, d, ka, kb, i) TF_ROUND(a) TF_ROUND(b) TF_ROUND(c) TF_ROUND(d) \
+    x0 = (x0 + ka) & 0xffffffffLL; x1 = (x1 + kb + (i)) & 0xffffffffLL;
+#define TF_BODY TF_T k2 = k0 ^ k1 ^ 0x1BD11BDALL; x0 = (x0 + k0) & 0xffffffffLL; x1 = (x1 + k1) & 0xffffffffLL; \
+    TF_GROUP(13, 15, 26, 6, k1, k2, 1) TF_GROUP(17, 29, 16, 24, k2, k0, 2) TF_GROUP(13, 15, 26, 6, k0, k1, 3) \
+    TF_GROUP(17, 29, 16, 24, k1, k2, 4) TF_GROUP(13, 15, 26, 6, k2, k0, 5) *y0 = x0; *y1 = x1;
+#define TF_T vi
+static inline void tf2x32v(vi k0, vi k1, vi x0, vi x1, vi *y0, vi *y1) {{ TF_BODY }}
+#undef TF_T
+#define TF_T long long
+static inline void tf2x32s(long long k0, long long k1, long long x0, long long x1, long long *y0, long long *y1) {{ TF_BODY }}
+#undef TF_T
 """
 
 ENTRY = "sosmc_kernel"
