@@ -114,3 +114,9 @@ def test_normal_draws_are_jax_randoms_to_rounding():
     assert rel.max() <= 1e-12
     assert rel[np.abs(want) < 3.0].max() <= 1e-14
     assert abs(got.mean()) < 0.01 and abs(got.std() - 1.0) < 0.01
+
+
+def test_erfinvs_log_within_one_ulp_of_numpy():
+    """The logarithm erfinv takes, from the bits of its argument (no library call), over every binade."""
+    x = np.concatenate([10 ** RNG.uniform(-307, 308, 100_000), RNG.uniform(0.5, 2.0, 100_000), [1.0, 2.0, 0.5, 2.0**-1022]])
+    assert ulps(jax.jit(E._log)(x), np.log(x)).max() <= 1.0

@@ -49,7 +49,7 @@ def test_ctrl_c_while_computing_ends_in_one_line_and_status_2(tmp_path):
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = tmp_path / "X.nc"
     interrupted = 0
-    for delay in (1.0, 4.0, 7.0, 10.0):  # after XLA starts: compiling, then running (about 5 to 20 s here)
+    for delay in (0.5, 1.0, 2.0, 4.0, 7.0, 10.0):  # after XLA starts: compiling, then running (3 to 20 s)
         p = subprocess.Popen([sys.executable, "-c", "from sosmc.cli import main; main()", "run", "depth",
                               "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                              cwd=tmp_path, preexec_fn=_default_sigint)

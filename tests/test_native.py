@@ -93,13 +93,21 @@ def test_scatter_sets_adds_and_drops_out_of_bounds_updates():
 
 
 def test_cond_switch_and_select_on_shared_and_per_run_predicates():
+    """A shared predicate (the step number) becomes C if-blocks, only the branch taken running; a per-run one
+    runs every branch and selects. A switch clamps its index, as lax.switch does."""
     def step(c, k):
         a = jax.lax.cond(k % 3 == 0, lambda: c * 0.9, lambda: c + 0.01)  # the same branch for every run
         b = jax.lax.cond(c[0] > 0.3, lambda: a * 0.5, lambda: a - 0.02)  # a branch per run: both, then select
         s = jax.lax.switch(k % 4, [lambda: b, lambda: -b, lambda: 2 * b, lambda: b * b])
+        s = jax.lax.switch(k - 12, [lambda: s, lambda: s * 0.99, lambda: s + 0.003])  # clamped: <= 0, 1, >= 2
         return jnp.where(s > 0.4, s * 0.7, jnp.sin(s)) * 0.9
 
-    assert_close(*both(step, X))
+    got, want = both(step, X)
+    assert_close(got, want)
+    fn = native.loop_function(lambda veh, c0: jax.lax.scan(lambda c, k: (step(c, k), None), c0, jnp.arange(30))[0],
+                              None, [X], (0,))
+    source = next(iter(fn.kernel._variants.values()))[0].source
+    assert source.count("else {") == 3 and source.count("else if") == 3  # one block per branch of the shared three
 
 
 def test_nan_and_infinity_propagate_as_in_xla():

@@ -30,6 +30,8 @@ from __future__ import annotations
 import jax
 from jax import lax
 
+import numpy as np
+
 from .._jax import jnp
 
 # pi/2 in three 33-bit pieces and a tail (fdlibm's pio2_1, pio2_2, pio2_3, pio2_3t)
@@ -53,6 +55,9 @@ _INV_LN2 = 1.44269504088896338700e+00
 _E = (1.66666666666666019037e-01, -2.77777777770155933842e-03, 6.61375632143793436117e-05,
       -1.65339022054652515390e-06, 4.13813679705723846039e-08)
 
+# log (fdlibm's e_log): log(1 + f) = f - f^2/2 + s (f^2/2 + R(z)), s = f / (2 + f), z = s^2, R's minimax Lg1..Lg7
+_LG = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01, 2.222219843214978396e-01,
+       1.818357216161805012e-01, 1.531383769920937332e-01, 1.479819860511658591e-01)
 # erfinv: Chebyshev coefficients (c0 halved) of erfinv(x)/x in w = -log(1 - x^2) on [0, 6.25], and of erfinv(x)
 # in s = sqrt(w) on [2.5, 4] and [4, 6.125] (this project's own fit, computed at 50 digits with mpmath:
 # tools/fit_erfinv.py); truncated where the next coefficient is below 3e-18 of the function
@@ -219,21 +224,40 @@ def _chebyshev(x, lo, hi, coeffs):
     return _sub(_add(coeffs[0], _mul(t, b1)), b2)
 
 
+def _log(x):
+    """log(x) for positive normal doubles (fdlibm's method, within 1 ulp): x = 2^k (1 + f) with 1 + f in
+    [sqrt(2)/2, sqrt(2)), taken apart with integer operations on x's bits (no library call: it vectorises)."""
+    i = _add(lax.bitcast_convert_type(x, jnp.int64), np.int64((0x3FF00000 - 0x3FE6A09E) << 32))
+    k = lax.convert_element_type(_sub(lax.shift_right_arithmetic(i, np.int64(52)), np.int64(0x3FF)), jnp.float64)
+    m = lax.bitcast_convert_type(_add(lax.bitwise_and(i, np.int64(0x000FFFFFFFFFFFFF)), np.int64(0x3FE6A09E << 32)),
+                                 jnp.float64)
+    f = _sub(m, 1.0)
+    hfsq = _mul(0.5, _mul(f, f))
+    s = _div(f, _add(2.0, f))
+    z = _mul(s, s)
+    w = _mul(z, z)
+    t1 = _mul(w, _add(_LG[1], _mul(w, _add(_LG[3], _mul(w, _LG[5])))))
+    t2 = _mul(z, _add(_LG[0], _mul(w, _add(_LG[2], _mul(w, _add(_LG[4], _mul(w, _LG[6])))))))
+    r = _add(t2, t1)
+    return _add(_add(_sub(_add(_mul(s, _add(hfsq, r)), _mul(k, _LN2_LO)), hfsq), f), _mul(k, _LN2_HI))
+
+
 def erfinv(x):
     """The inverse error function in float64, polynomial (vectorises); within 5 ulp of SciPy's on (-1, 1).
 
-    w = -log((1 - |x|)(1 + |x|)), exact enough up to |x| = 1 - 2^-53 (XLA's ``erf_inv`` takes log1p(-x^2), and
+    w = -log((1 - |x|)(1 + |x|)) (log by :func:`_log`), exact enough up to |x| = 1 - 2^-53 (XLA's ``erf_inv`` takes log1p(-x^2), and
     is up to 1e-10 off beyond |x| = 0.998); then erfinv(x) = x P(w) for w < 6.25 (|x| < 0.998), else
     +-Q(sqrt w), P and Q Chebyshev series (``_ERFINV_*``). +-inf at +-1, NaN outside [-1, 1].
     """
     x = jnp.asarray(x, dtype=float)
     a = lax.abs(x)
-    w = _neg(lax.log(_mul(_sub(1.0, a), _add(1.0, a))))
+    w = _neg(_log(_mul(_sub(1.0, a), _add(1.0, a))))  # (1 - a)(1 + a) >= 2^-52 for |x| < 1: a normal double
     s = lax.sqrt(w)
     central = _mul(x, _chebyshev(w, 0.0, 6.25, _ERFINV_W))
     tail = _select(lax.lt(s, 4.0), _chebyshev(s, 2.5, 4.0, _ERFINV_S1), _chebyshev(s, 4.0, 6.125, _ERFINV_S2))
-    tail = _select(lax.eq(a, 1.0), jnp.inf, tail)
-    return _select(lax.lt(w, 6.25), central, _select(lax.lt(x, 0.0), _neg(tail), tail))
+    y = _select(lax.lt(w, 6.25), central, _select(lax.lt(x, 0.0), _neg(tail), tail))
+    y = _select(lax.eq(a, 1.0), _mul(x, jnp.inf), y)
+    return _select(lax.le(a, 1.0), y, jnp.nan)  # |x| > 1 or NaN
 
 
 _SQRT2 = 1.4142135623730951

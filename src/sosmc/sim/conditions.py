@@ -90,9 +90,12 @@ def measure(cond: Conditions, env: EnvState, x, k):
     if cond.sensors is None:
         return x, env.meas
     sen = cond.sensors
-    key = jax.random.fold_in(sen.key, k)
-    fresh = x + sen.sigma * elementary.normal(key, x.shape)
-    meas = fresh if sen.every == 1 else jnp.where(k % sen.every == 0, fresh, env.meas)
+
+    def fresh():
+        return x + sen.sigma * elementary.normal(jax.random.fold_in(sen.key, k), x.shape)
+
+    # a cond on the step number, which every run of a batch shares: the noise is drawn at the sampling steps only
+    meas = fresh() if sen.every == 1 else jax.lax.cond(k % sen.every == 0, fresh, lambda: env.meas)
     return meas, meas
 
 

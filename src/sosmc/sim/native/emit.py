@@ -7,7 +7,8 @@ assignment form. Values that differ between runs ("varying": the state, a drawn 
 GCC vectors of ``LANES`` doubles, one lane per run; values shared by the runs of a batch ("uniform":
 the step index, the tabulated reference, the vehicle) are plain scalars. Reshapes, slices,
 transposes and broadcasts emit no code: they only rearrange the element lists. Inner scans (the RK4
-stages), ``jit`` and ``custom_jvp`` calls are inlined, ``cond`` evaluates its branches and selects.
+stages), ``jit`` and ``custom_jvp`` calls are inlined; a ``cond`` on an index the runs share (the step
+number) becomes C ``if`` blocks, one on a per-run index evaluates its branches and selects.
 
 The floating-point operations are the jaxpr's own, one for one and in its order, less those with a
 zero known when the code is written (:func:`fold_zero`); sums over an axis (``reduce_sum``,
@@ -941,12 +942,46 @@ class Translator:
         branches = params["branches"]
         if index.known is not None:
             return self.closed(branches[int(np.clip(int(index.known), 0, len(branches) - 1))], ops)
+        if not index.vary and all(0 < int(np.prod(a.shape, dtype=np.int64)) <= SMALL for a in avals):
+            return self.branch(index, ops, branches, avals)
         outs = [self.closed(b, ops) for b in branches]
         idx = index
         if index.kind == "i" and len(branches) > 1:  # lax.switch clamps its index
             idx = self.elementwise("clamp", [const_val(np.int64(0)), index, const_val(np.int64(len(branches) - 1))],
                                    _Aval((), np.int64), {})
         return [self.select_n([idx] + [o[j] for o in outs], avals[j]) for j in range(len(avals))]
+
+    def branch(self, index: Val, ops, branches, avals) -> list[Val]:
+        """A cond on an index the runs share (a step number): C ``if`` blocks, so only the branch taken runs (a
+        sensor sampled every few steps draws its noise at those steps only). Each branch's statements are
+        collected apart, then placed in their block, assigning the outputs declared before it."""
+        saved, bodies = self.em.lines, []
+        try:
+            for b in branches:
+                self.em.lines = []
+                bodies.append((self.em.lines, self.closed(b, ops)))
+        finally:
+            self.em.lines = saved
+        kinds = [kind_of(a) for a in avals]
+        vary = [any(outs[j].vary for _, outs in bodies) for j in range(len(avals))]
+        names = []
+        for j, a in enumerate(avals):
+            el = np.array([self.em.fresh("c") for _ in range(int(np.prod(a.shape, dtype=np.int64)))], dtype=object)
+            self.em.lines.append(f"{ctype(kinds[j], vary[j])} {', '.join(el)};")
+            names.append(el.reshape(tuple(a.shape)))
+        e = index.elements().reshape(())[()]
+        last = len(branches) - 1
+        for i, (lines, outs) in enumerate(bodies):  # lax.switch clamps its index: the first and last take the rest
+            if last == 0 or i == last:
+                self.em.lines.append("{" if last == 0 else "else {")
+            else:
+                self.em.lines.append(f"{'if' if i == 0 else 'else if'} (({e}) {'<=' if i == 0 else '=='} {i}) {{")
+            self.em.lines.extend(lines)
+            for j, o in enumerate(outs):
+                for name, val in zip(names[j].ravel(), np.broadcast_to(as_vary(o, vary[j]), names[j].shape).ravel()):
+                    self.em.lines.append(f"{name} = {val};")
+            self.em.lines.append("}")
+        return [Val(tuple(a.shape), kinds[j], vary[j], names[j]) for j, a in enumerate(avals)]
 
     def scan(self, ins, params, force_loop: bool = False) -> list[Val]:
         nc, nk, length = params["num_consts"], params["num_carry"], int(params["length"])
