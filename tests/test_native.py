@@ -94,7 +94,7 @@ def test_scatter_sets_adds_and_drops_out_of_bounds_updates():
 
 def test_cond_switch_and_select_on_shared_and_per_run_predicates():
     """A shared predicate (the step number) becomes C if-blocks, only the branch taken running; a per-run one
-    runs every branch and selects. A switch clamps its index, as lax.switch does."""
+    runs each branch that some run of the tile takes, and selects where they differ. A switch clamps its index, as lax.switch does."""
     def step(c, k):
         a = jax.lax.cond(k % 3 == 0, lambda: c * 0.9, lambda: c + 0.01)  # the same branch for every run
         b = jax.lax.cond(c[0] > 0.3, lambda: a * 0.5, lambda: a - 0.02)  # a branch per run: both, then select
@@ -107,7 +107,8 @@ def test_cond_switch_and_select_on_shared_and_per_run_predicates():
     fn = native.loop_function(lambda veh, c0: jax.lax.scan(lambda c, k: (step(c, k), None), c0, jnp.arange(30))[0],
                               None, [X], (0,))
     source = next(iter(fn.kernel._variants.values()))[0].source
-    assert source.count("else {") == 3 and source.count("else if") == 3  # one block per branch of the shared three
+    assert source.count("else {") == 3  # the last branch of each shared cond and switch
+    assert source.count("v_any_eq(") == 3  # the per-run cond: each branch if some run takes it (and the prelude's)
 
 
 def test_nan_and_infinity_propagate_as_in_xla():

@@ -32,7 +32,8 @@ class Thrusters:
     1 / (eta sqrt(2 rho A)) of momentum theory, P = power_coeff |u|^(3/2); ``curve_thrust``,
     ``curve_power`` (p x K): a tabulated thrust (N, increasing) -> electrical power (W) curve used
     where ``tabulated`` (p, bool); ``hotel`` (W) the load of everything but the thrusters;
-    ``capacity`` (Wh) the battery. Static: ``names``, ``free`` (the vehicle's free DOFs).
+    ``capacity`` (Wh) the battery. Static: ``names``, ``free`` (the vehicle's free DOFs), ``curves`` (whether any
+    thruster has a tabulated curve: :func:`prepare_thrusters` finds out; without, :func:`power` looks none up).
     ``alloc`` (p x n) the weighted pseudo-inverse on the free DOFs, filled in by :func:`prepare_thrusters`;
     ``alloc_sets`` (2^p x p x n, for p <= ``TABLED``) the same over every subset of the thrusters (subset m: those
     i with bit i of m set), which the redistribution of :func:`allocate` looks up instead of decomposing in the loop.
@@ -54,6 +55,7 @@ class Thrusters:
     alloc_sets: jax.Array | None = None
     names: tuple[str, ...] = dataclasses.field(default=(), metadata=dict(static=True))
     free: tuple[int, ...] = dataclasses.field(default=(0, 1, 2, 3, 4, 5), metadata=dict(static=True))
+    curves: bool = dataclasses.field(default=True, metadata=dict(static=True))
 
     @property
     def count(self) -> int:
@@ -67,7 +69,7 @@ jax.tree_util.register_dataclass(
     Thrusters,
     data_fields=["T", "forward", "reverse", "time_constant", "rate_limit", "weight", "power_coeff", "curve_thrust",
                  "curve_power", "tabulated", "hotel", "capacity", "alloc", "alloc_sets"],
-    meta_fields=["names", "free"],
+    meta_fields=["names", "free", "curves"],
 )
 
 
@@ -108,7 +110,8 @@ def prepare_thrusters(thr: Thrusters) -> Thrusters:
     if p <= TABLED:
         active = (np.arange(2**p)[:, None] >> np.arange(p)) & 1 == 1
         sets = _prepared_sets(Tr, thr.weight, jnp.asarray(active))
-    return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)), alloc_sets=sets)
+    return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)), alloc_sets=sets,
+                       curves=bool(np.any(np.asarray(thr.tabulated))))
 
 
 _prepared_pinv = jax.jit(_weighted_pinv)  # one compiled program at load time, not a dispatch per operation
@@ -138,13 +141,27 @@ def allocate(thr: Thrusters, tau_r):
     u = thr.alloc @ tau_r
     lo, hi = -thr.reverse, thr.forward
     over = (u > hi) | (u < lo)
-    fixed = over
-    for _ in range(thr.count - 1):
+
+    def one_pass(state):
+        u, fixed, _ = state
         u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
         rest = tau_r - Tr @ u_fixed
         share = _subset_pinv(thr, Tr, ~fixed) @ rest
         u = jnp.where(fixed, u_fixed, share)
-        fixed = fixed | (u > hi) | (u < lo)
+        now = fixed | (u > hi) | (u < lo)
+        return u, now, jnp.any(now != fixed)
+
+    def redistribute(u):
+        state = one_pass((u, over, True))
+        for _ in range(thr.count - 2):
+            state = jax.lax.cond(state[2], one_pass, lambda s: s, state)
+        return state[0]
+
+    # A pass that fixes no new thruster leaves the next one nothing to change (it would compute the same u again),
+    # and with no command beyond its limits the passes would allocate tau_r over all thrusters again: u itself.
+    # So those are skipped. Under vmap each cond is a select of both; the compiled loop skips where all of a tile's
+    # runs agree.
+    u = jax.lax.cond(jnp.any(over), redistribute, lambda u: u, u)
     u = jnp.clip(u, lo, hi)
     miss = tau_r - Tr @ u
     scale = jnp.sum(jnp.abs(Tr), axis=1) * jnp.maximum(thr.forward.max(), thr.reverse.max())
@@ -166,6 +183,8 @@ def power(thr: Thrusters, u):
     mag = jnp.abs(u)
     # |u|^(3/2) as |u| sqrt(|u|), the root taken of 1 at u = 0 so that the gradient there is 0, not nan
     theory = thr.power_coeff * mag * jnp.sqrt(jnp.where(mag > 0, mag, 1.0))
+    if not thr.curves:
+        return theory
     # thruster by thruster (not vmap): each lookup is then a plain gather, which the compiled C loop translates
     table = jnp.stack([jnp.interp(u[i], thr.curve_thrust[i], thr.curve_power[i]) for i in range(u.shape[0])])
     return jnp.where(thr.tabulated, table, theory)

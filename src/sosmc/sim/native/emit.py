@@ -942,8 +942,15 @@ class Translator:
         branches = params["branches"]
         if index.known is not None:
             return self.closed(branches[int(np.clip(int(index.known), 0, len(branches) - 1))], ops)
-        if not index.vary and all(0 < int(np.prod(a.shape, dtype=np.int64)) <= SMALL for a in avals):
+        small = all(0 < int(np.prod(a.shape, dtype=np.int64)) <= SMALL for a in avals)
+        if not index.vary and small:
             return self.branch(index, ops, branches, avals)
+        if len(branches) == 2 and small:
+            return self.branch_per_run(index, ops, branches, avals)
+        return self.evaluate_all(index, ops, branches, avals)
+
+    def evaluate_all(self, index: Val, ops, branches, avals) -> list[Val]:
+        """Every branch, then each output selected by the index."""
         outs = [self.closed(b, ops) for b in branches]
         idx = index
         if index.kind == "i" and len(branches) > 1:  # lax.switch clamps its index
@@ -951,24 +958,64 @@ class Translator:
                                    _Aval((), np.int64), {})
         return [self.select_n([idx] + [o[j] for o in outs], avals[j]) for j in range(len(avals))]
 
-    def branch(self, index: Val, ops, branches, avals) -> list[Val]:
-        """A cond on an index the runs share (a step number): C ``if`` blocks, so only the branch taken runs (a
-        sensor sampled every few steps draws its noise at those steps only). Each branch's statements are
-        collected apart, then placed in their block, assigning the outputs declared before it."""
-        saved, bodies = self.em.lines, []
+    def _collect(self, fn):
+        """The statements ``fn()`` emits, collected apart (returned with its result), not placed yet."""
+        saved = self.em.lines
+        self.em.lines = []
         try:
-            for b in branches:
-                self.em.lines = []
-                bodies.append((self.em.lines, self.closed(b, ops)))
+            return self.em.lines, fn()
         finally:
             self.em.lines = saved
+
+    def _declare(self, avals, vary) -> tuple[list[str], list[np.ndarray]]:
         kinds = [kind_of(a) for a in avals]
-        vary = [any(outs[j].vary for _, outs in bodies) for j in range(len(avals))]
         names = []
         for j, a in enumerate(avals):
             el = np.array([self.em.fresh("c") for _ in range(int(np.prod(a.shape, dtype=np.int64)))], dtype=object)
             self.em.lines.append(f"{ctype(kinds[j], vary[j])} {', '.join(el)};")
             names.append(el.reshape(tuple(a.shape)))
+        return kinds, names
+
+    def _assign(self, names, outs, vary) -> None:
+        for j, o in enumerate(outs):
+            for name, val in zip(names[j].ravel(), np.broadcast_to(as_vary(o, vary[j]), names[j].shape).ravel()):
+                self.em.lines.append(f"{name} = {val};")
+
+    def branch_per_run(self, index: Val, ops, branches, avals) -> list[Val]:
+        """A two-way cond on a per-run predicate (a run that saturates its thrusters): each branch runs only if some
+        run of the tile takes it (C ``if`` blocks), and each output is that branch's, or a select where they differ."""
+        vary = [True] * len(avals)
+        x = as_vary(index, True).reshape(())[()]
+        x = f"(-({x}))" if index.kind == "b" else f"(vi)({x})"  # a lane mask -1/0 as 1/0
+        e = self.em.tmp("i", True, f"v_mini(v_maxi({x}, BI(0LL)), BI(1LL))")  # lax.switch clamps its index
+        taken = [self.em.tmp("i", False, f"v_any_eq({e}, {i}LL)") for i in range(2)]
+        kinds, results = None, []
+        for i, b in enumerate(branches):
+            lines, outs = self._collect(lambda b=b: self.closed(b, ops))
+            kinds, names = self._declare(avals, vary)
+            self.em.lines.append(f"if ({taken[i]}) {{")
+            self.em.lines.extend(lines)
+            self._assign(names, outs, vary)
+            self.em.lines.append("}")
+            results.append(names)
+        mask = self.em.tmp("i", True, f"({e} != 0)")
+        out = []
+        for j, a in enumerate(avals):
+            blend = "vseld" if kinds[j] == "f" else "vseli"
+            el = np.empty(tuple(a.shape), dtype=object)
+            for idx in np.ndindex(*a.shape):
+                o0, o1 = results[0][j][idx], results[1][j][idx]  # only the branch taken is read
+                el[idx] = self.em.tmp(kinds[j], True, f"(!{taken[1]} ? {o0} : !{taken[0]} ? {o1} : {blend}({mask}, {o1}, {o0}))")
+            out.append(Val(tuple(a.shape), kinds[j], True, el))
+        return out
+
+    def branch(self, index: Val, ops, branches, avals) -> list[Val]:
+        """A cond on an index the runs share (a step number): C ``if`` blocks, so only the branch taken runs (a
+        sensor sampled every few steps draws its noise at those steps only). Each branch's statements are
+        collected apart, then placed in their block, assigning the outputs declared before it."""
+        bodies = [self._collect(lambda b=b: self.closed(b, ops)) for b in branches]
+        vary = [any(outs[j].vary for _, outs in bodies) for j in range(len(avals))]
+        kinds, names = self._declare(avals, vary)
         e = index.elements().reshape(())[()]
         last = len(branches) - 1
         for i, (lines, outs) in enumerate(bodies):  # lax.switch clamps its index: the first and last take the rest
@@ -977,9 +1024,7 @@ class Translator:
             else:
                 self.em.lines.append(f"{'if' if i == 0 else 'else if'} (({e}) {'<=' if i == 0 else '=='} {i}) {{")
             self.em.lines.extend(lines)
-            for j, o in enumerate(outs):
-                for name, val in zip(names[j].ravel(), np.broadcast_to(as_vary(o, vary[j]), names[j].shape).ravel()):
-                    self.em.lines.append(f"{name} = {val};")
+            self._assign(names, outs, vary)
             self.em.lines.append("}")
         return [Val(tuple(a.shape), kinds[j], vary[j], names[j]) for j, a in enumerate(avals)]
 
@@ -1127,6 +1172,9 @@ static inline vi v_tokey(vd x) {{ vi i = (vi)x; return i ^ ((i >> 63) & BI(0x7ff
 GATHER_FN(GATHERMD, vd, double, p[off[l] * LANES + l]) GATHER_FN(GATHERMI, vi, long long, p[off[l] * LANES + l])
 GATHER_FN(GATHERLD, vd, vd, p[off[l]][l]) GATHER_FN(GATHERLI, vi, vi, p[off[l]][l])
 GATHER_FN(GATHERUD, vd, double, p[off[l]]) GATHER_FN(GATHERUI, vi, long long, p[off[l]])
+"""),
+    ("v_any_eq(", r"""static inline long long v_any_eq(vi a, long long v) {{ for (int l = 0; l < LANES; l++) if (a[l] == v) return 1;
+    return 0; }}
 """),
     ("tf2x32", r"""/* Threefry-2x32, 20 rounds (Salmon et al. 2011; JAX's threefry2x32): uint32 words held in 64-bit ints */
 #define TF_ROUND(r) x0 = (x0 + x1) & 0xffffffffLL; x1 = ((x1 << (r)) | (x1 >> (32 - (r)))) & 0xffffffffLL; x1 ^= x0;
