@@ -145,6 +145,31 @@ def test_the_tabulated_allocations_over_every_subset_are_the_decomposed_ones(auv
     assert (u <= np.asarray(big.forward) + 1e-9).all() and (u >= -np.asarray(big.reverse) - 1e-9).all()
 
 
+def test_skipping_the_passes_that_fix_no_new_thruster_changes_no_command(auv):
+    """allocate() runs a redistribution pass only while the last one fixed a new thruster at its limit (and none
+    when no command is beyond one); every pass it skips would have left the commands as they were."""
+    thr = auv[1]
+    Tr = jnp.asarray(_tr(thr))
+    lo, hi = -thr.reverse, thr.forward
+
+    def every_pass(tau_r):
+        u = thr.alloc @ tau_r
+        fixed = (u > hi) | (u < lo)
+        for _ in range(thr.count - 1):
+            u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
+            u = jnp.where(fixed, u_fixed, _weighted_pinv(Tr, thr.weight, ~fixed) @ (tau_r - Tr @ u_fixed))
+            fixed = fixed | (u > hi) | (u < lo)
+        return jnp.clip(u, lo, hi)
+
+    rng = np.random.default_rng(8)
+    taus = np.concatenate([[_inside(thr, rng, scale) for _ in range(40)] for scale in (0.5, 1.5, 3.0, 10.0)])
+    got = np.asarray(jax.vmap(lambda t: allocate(thr, t)[0])(jnp.asarray(taus)))
+    want = np.asarray(jax.vmap(every_pass)(jnp.asarray(taus)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * float(np.abs(want).max()))
+    at_limit = (want >= np.asarray(hi) - 1e-9) | (want <= np.asarray(lo) + 1e-9)
+    assert 0.5 < at_limit.any(axis=1).mean() < 1.0  # most demands saturate some thruster, some none
+
+
 @pytest.fixture(scope="module")
 def thruster_run():
     """Depth under SMC with thrusters, the first 2 s (the start-up saturates)."""
