@@ -9,7 +9,8 @@ process compiles every kernel with the package's flags and calls them directly (
 
 Prints one row per kernel: C statements, divisions, min and median time, median / the first kernel's median,
 and the effort summed over the runs (equal across checkouts to rounding, or the comparison is void).
-Writes ``benchmarks/ab_kernels.json``.
+Writes ``benchmarks/ab_kernels.json``. Run it with a Python that has the dependencies but not sosmc installed: an
+installed sosmc (an editable one above all) is imported instead of each checkout's, and the script refuses.
 """
 
 from __future__ import annotations
@@ -37,6 +38,14 @@ def main() -> None:
     from costate_cost import load_kernel  # this checkout's, beside this script
 
     trees = dict(c.split("=", 1) for c in a.checkouts)
+    for name, root in trees.items():  # an installed sosmc (an editable install above all) shadows PYTHONPATH
+        src = Path(root).resolve() / "src"
+        found = subprocess.run([sys.executable, "-c", "import sosmc; print(sosmc.__file__)"], check=True, text=True,
+                               capture_output=True, env={**os.environ, "PYTHONPATH": str(src)}).stdout.strip()
+        if not Path(found).resolve().is_relative_to(src):
+            sys.exit(f"error: with PYTHONPATH={src} this Python imports sosmc from {found}, so '{name}' would time "
+                     "another checkout's code; run this script with a Python that has the dependencies but not sosmc "
+                     "installed (a venv whose .pth names this one's site-packages will do)")
     runs, steps = 256, 1000
     kernels = {}
     with tempfile.TemporaryDirectory() as tmp:

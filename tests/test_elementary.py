@@ -107,11 +107,11 @@ def test_erfinv_within_five_ulp_of_scipy_into_the_far_tails():
 
 def test_normal_draws_are_jax_randoms_to_rounding():
     """The same bits and the same uniform as jax.random.normal, through erfinv: equal to rounding, except where
-    XLA's erf_inv is inexact (beyond about 3 standard deviations, up to 1e-12 of the draw)."""
+    XLA's erf_inv is inexact (beyond about 3 standard deviations, up to 1e-10 of the draw, 5 and more)."""
     key = jax.random.PRNGKey(11)
-    got, want = np.asarray(E.normal(key, (200_000,))), np.asarray(jax.random.normal(key, (200_000,)))
+    got, want = np.asarray(E.normal(key, (2_000_000,))), np.asarray(jax.random.normal(key, (2_000_000,)))
     rel = np.abs(got - want) / np.abs(want)
-    assert rel.max() <= 1e-12
+    assert rel.max() <= 2e-10 and np.abs(want).max() > 4.5
     assert rel[np.abs(want) < 3.0].max() <= 1e-14
     assert abs(got.mean()) < 0.01 and abs(got.std() - 1.0) < 0.01
 
@@ -120,3 +120,9 @@ def test_erfinvs_log_within_one_ulp_of_numpy():
     """The logarithm erfinv takes, from the bits of its argument (no library call), over every binade."""
     x = np.concatenate([10 ** RNG.uniform(-307, 308, 100_000), RNG.uniform(0.5, 2.0, 100_000), [1.0, 2.0, 0.5, 2.0**-1022]])
     assert ulps(jax.jit(E._log)(x), np.log(x)).max() <= 1.0
+
+
+def test_erfinvs_derivative_is_the_analytic_one():
+    x = np.array([-0.999, -0.5, 0.0, 0.3, 0.99])
+    got = np.asarray(jax.vmap(jax.grad(E.erfinv))(x))
+    np.testing.assert_allclose(got, np.sqrt(np.pi) / 2 * np.exp(np.asarray(E.erfinv(x)) ** 2), rtol=1e-14)

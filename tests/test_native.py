@@ -187,6 +187,34 @@ def test_lookups_at_indices_of_each_runs_own_state():
     assert_close(*both(step, (x0, jnp.zeros(11)), n=12))
 
 
+def test_conversions_shifts_and_bool_tables_as_xla_has_them():
+    """Float to int saturates (NaN to 0), uint32 to int32 wraps, a logical right shift of a negative int shifts
+    its bits, and a shared bool table read at per-run indices gives the runs' own truth values."""
+    flags = jnp.array([True, False, False, True, False])
+    big = jnp.array([1e300, -1e300, jnp.nan, 3.7, -2.5, 2.0**63, 4e9])
+
+    def step(c, k):
+        x, acc = c
+        i = jnp.clip(jnp.round(x * 4.0).astype(jnp.int64), 0, 4)
+        pick = jnp.take(flags, i, mode="clip")
+        ints = (big * (1.0 + 0.0 * x)).astype(jnp.int64).astype(float) * 2.0**-40 + (big * x).astype(jnp.int32)
+        wrapped = (jnp.uint32(3_000_000_000) + k.astype(jnp.uint32)).astype(jnp.int32)
+        logical = jax.lax.shift_right_logical(jnp.int64(-8), jnp.int64(1)).astype(float) * 2.0**-50
+        return (x * 0.93 + 0.02, acc + jnp.where(pick, 1.0, -0.5) + 1e-6 * (ints.sum() + wrapped + logical))
+
+    x0 = jnp.linspace(0.05, 0.95, 6)
+    got, want = both(step, (x0, jnp.zeros(6)), n=15)
+    assert_close(got, want)
+
+
+def test_an_unsigned_division_by_a_value_that_may_be_zero_is_refused():
+    def step(c, k):
+        return c + (jnp.uint32(7) // (k % 3).astype(jnp.uint32)).astype(jnp.float64)
+
+    with pytest.raises(native.Unavailable, match="may be 0"):
+        both(step, X)
+
+
 def test_the_package_elementary_functions_over_wide_ranges():
     x = jnp.concatenate([jnp.linspace(-40.0, 40.0, 61), jnp.array([1e5, -3e5, 22.5, -0.6, 0.62])])
 
@@ -371,7 +399,7 @@ def test_a_monte_carlo_chunk_has_the_same_rows_either_way(monkeypatch, tmp_path,
     monkeypatch.setattr(native, "loop_function", spy)
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     got = run_chunk(spec, 0)
-    assert built and all(callable(b) for b in built), built
+    assert built and all(callable(b) and native.ready(b) is None for b in built), built  # translated and compiled
     monkeypatch.setenv("SOSMC_NATIVE", "0")
     want = run_chunk(spec, 0)
     assert list(got.columns) == list(want.columns)

@@ -189,8 +189,10 @@ def tanh(x):
     r = _sub(_sub(y, _mul(k, _LN2_HI)), _mul(k, _LN2_LO))  # exact head for the small k here
     t = _mul(r, r)
     s = _mul(t, _horner(t, _E))
-    two_k = lax.bitcast_convert_type(lax.shift_left(_add(lax.convert_element_type(k, jnp.int64), 1023), 52),
-                                     jnp.float64)
+    # 2^k from k's bits: k + 2^52 + 1023 (exact, 0 <= k <= 64) holds 1023 + k in its low mantissa bits, which
+    # shifted into the exponent field are 2^k (no float-to-int conversion, which the compiled loop saturates)
+    biased = lax.bitcast_convert_type(_add(k, 4503599627371519.0), jnp.int64)
+    two_k = lax.bitcast_convert_type(lax.shift_left(lax.bitwise_and(biased, np.int64(0x7FF)), np.int64(52)), jnp.float64)
     den_r = _add(_sub(2.0, r), s)
     small = lax.lt(a, 0.625)
     q = _div(_select(small, _horner(z, _TANH_P[::-1]), _mul(2.0, den_r)),
@@ -242,6 +244,7 @@ def _log(x):
     return _add(_add(_sub(_add(_mul(s, _add(hfsq, r)), _mul(k, _LN2_LO)), hfsq), f), _mul(k, _LN2_HI))
 
 
+@jax.custom_jvp
 def erfinv(x):
     """The inverse error function in float64, polynomial (vectorises); within 5 ulp of SciPy's on (-1, 1).
 
@@ -260,6 +263,13 @@ def erfinv(x):
     return _select(lax.le(a, 1.0), y, jnp.nan)  # |x| > 1 or NaN
 
 
+@erfinv.defjvp
+def _erfinv_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = erfinv(x)
+    return y, _mul(_mul(0.886226925452758, jnp.exp(_mul(y, y))), dx)  # d erfinv / dx = sqrt(pi)/2 exp(y^2)
+
+
 _SQRT2 = 1.4142135623730951
 
 
@@ -267,7 +277,7 @@ def normal(key, shape=()):
     """Standard normal draws: ``jax.random.normal``'s uniform on (-1, 1) from the same bits, through :func:`erfinv`.
 
     The same numbers as ``jax.random.normal(key, shape)`` to rounding: within 1e-14 of their size inside three
-    standard deviations, 1e-12 beyond, where XLA's ``erf_inv`` is the inexact one. Its operations are ones the
+    standard deviations, 1e-10 beyond, where XLA's ``erf_inv`` is the inexact one. Its operations are ones the
     generated C loop translates (sosmc.sim.native), so a loop with noise or a wandering current runs there too.
     """
     u = jax.random.uniform(key, shape, jnp.float64, minval=jnp.nextafter(-1.0, 0.0), maxval=1.0)

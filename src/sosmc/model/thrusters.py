@@ -62,7 +62,11 @@ class Thrusters:
         return len(self.names)
 
     def replace(self, **changes) -> "Thrusters":
-        return dataclasses.replace(self, **changes)
+        """A copy with fields changed; a prepared layout whose allocation they change is prepared again."""
+        new = dataclasses.replace(self, **changes)
+        if self.alloc is not None and "alloc" not in changes and {"T", "weight", "tabulated"} & set(changes):
+            new = prepare_thrusters(new)
+        return new
 
 
 jax.tree_util.register_dataclass(
@@ -110,8 +114,12 @@ def prepare_thrusters(thr: Thrusters) -> Thrusters:
     if p <= TABLED:
         active = (np.arange(2**p)[:, None] >> np.arange(p)) & 1 == 1
         sets = _prepared_sets(Tr, thr.weight, jnp.asarray(active))
+    try:
+        curves = bool(np.any(np.asarray(thr.tabulated)))
+    except jax.errors.TracerArrayConversionError:  # prepared inside a trace: look the curves up
+        curves = True
     return thr.replace(alloc=_prepared_pinv(Tr, thr.weight, jnp.ones(thr.weight.shape, bool)), alloc_sets=sets,
-                       curves=bool(np.any(np.asarray(thr.tabulated))))
+                       curves=curves)
 
 
 _prepared_pinv = jax.jit(_weighted_pinv)  # one compiled program at load time, not a dispatch per operation

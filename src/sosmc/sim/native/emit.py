@@ -197,11 +197,13 @@ FOLD = {  # integer and bool operations evaluated at generation time when their 
 
 
 def _shift(op, a, b):
-    """XLA's shifts: by the type's width or more gives 0 (NumPy's and C's are undefined there)."""
+    """XLA's shifts: by the type's width or more gives 0 (NumPy's and C's are undefined there); a logical right
+    shift of a signed value shifts its bits as unsigned."""
     a, b = np.asarray(a), np.asarray(b)
     width = 8 * a.dtype.itemsize
-    safe = np.where((b >= 0) & (b < width), b, 0).astype(a.dtype)
-    return np.where((b >= 0) & (b < width), op(a, safe), 0).astype(a.dtype)
+    bits = a.view(np.dtype(f"u{a.dtype.itemsize}")) if op is np.right_shift and a.dtype.kind == "i" else a
+    safe = np.where((b >= 0) & (b < width), b, 0).astype(bits.dtype)
+    return np.where((b >= 0) & (b < width), op(bits, safe), 0).astype(bits.dtype).view(a.dtype)
 
 
 M32 = "0xffffffffLL"
@@ -269,7 +271,7 @@ class Emitter:
             pre = "v_" if vary else "s_"
             return f"{pre}min{sfx}({pre}max{sfx}({args[1]}, {args[0]}), {args[2]})"
         if prim == "convert_element_type":
-            return self.convert(args[0], k0, out_kind, vary)
+            return self.convert(args[0], k0, out_kind, vary, 8 * np.dtype(params.get("new_dtype", np.int64)).itemsize)
         if prim == "bitcast_convert_type":
             if {k0, out_kind} not in ({"f", "i"}, {"f", "U"}):
                 raise Unsupported("bitcast_convert_type other than float64 <-> int64/uint64")
@@ -319,11 +321,14 @@ class Emitter:
                 base = self.tmp(kind, vary, f"({base} * {base})")
         return f"(1.0 / {acc})" if recip else acc
 
-    def convert(self, x: str, src: str, dst: str, vary: bool) -> str:
+    def convert(self, x: str, src: str, dst: str, vary: bool, bits: int = 64) -> str:
+        """``bits``: the width of an integer target (a float converts to it saturating, NaN to 0, as XLA's does)."""
         if src == dst:
             return x
         if "u" in (src, dst) or "U" in (src, dst):
-            return self.convert_unsigned(x, src, dst, vary)
+            return self.convert_unsigned(x, src, dst, vary, bits)
+        if src == "f" and dst == "i":
+            return f"{'v' if vary else 's'}_f2i{32 if bits <= 32 else 64}({x})"
         if vary:
             if dst == "b":
                 return f"({x} != {'0.0' if src == 'f' else '0'})"
@@ -334,8 +339,9 @@ class Emitter:
             return f"((long long)({x} != 0))"
         return f"((double)({x}))" if dst == "f" else f"((long long)({x}))"
 
-    def convert_unsigned(self, x: str, src: str, dst: str, vary: bool) -> str:
-        """Conversions to and from the unsigned kinds: modulo 2^32 into uint32, bits kept between 64-bit ints."""
+    def convert_unsigned(self, x: str, src: str, dst: str, vary: bool, bits: int = 64) -> str:
+        """Conversions to and from the unsigned kinds: modulo 2^32 into uint32 and int32 (sign-extended), bits kept
+        between 64-bit ints."""
         if src == "b":
             x, src = self.convert(x, "b", "i", vary), "i"
         if dst == "b":
@@ -351,8 +357,8 @@ class Emitter:
         if dst == "f" and src == "u":  # in [0, 2^32): the signed conversion is exact
             return self.convert(x, "i", "f", vary)
         if dst == "i":
-            return x
-        raise Unsupported(f"convert_element_type from uint64 to float64")
+            return f"(((({x}) & {M32}) ^ 0x80000000LL) - 0x80000000LL)" if bits <= 32 else x
+        raise Unsupported("convert_element_type from uint64 to float64")
 
     def select(self, pred: str, pred_kind: str, pred_vary: bool, cases: list[str], case_kind: str) -> str:
         """select_n(pred, *cases): cases[pred] (a bool pred picks cases[1] when true)."""
@@ -411,6 +417,11 @@ def vary_of(jaxpr, flags) -> list[bool]:
         for o in e.outvars:
             env[o] = f
     return [False if _is_literal(v) else env.get(v, False) for v in jaxpr.outvars]
+
+
+def _mask_if_bool(v, how: str, expr: str) -> str:
+    """A shared bool is 0/1, a per-run one a lane mask -1/0: lanes loaded from a shared bool table become masks."""
+    return f"(-({expr}))" if v.kind == "b" and how == "U" else expr
 
 
 def _strides(shape) -> list[int]:
@@ -531,6 +542,8 @@ class Translator:
         kinds = [v.kind for v in ins]
         if p == "convert_element_type" and out_kind == ins[0].kind:
             return ins[0]
+        if p in ("div", "rem") and out_kind in "uU" and (ins[1].known is None or (ins[1].known == 0).any()):
+            raise Unsupported(f"{p} of unsigned values by a divisor that may be 0 (C traps where XLA gives a value)")
         if p.startswith("shift_") and out_kind in "uU":  # C's shifts by the width or more are undefined
             amount = ins[1].known
             if amount is None or (amount < 0).any() or (amount >= 64).any():
@@ -731,7 +744,7 @@ class Translator:
         out = np.empty(tuple(sizes), dtype=object)
         for idx in np.ndindex(*sizes):
             c = sum(i * st for i, st in zip(idx, strides))
-            out[idx] = self.em.tmp(v.kind, True, f"GATHER{how}{suffix}({base}, {off} + {c}LL)")
+            out[idx] = self.em.tmp(v.kind, True, _mask_if_bool(v, how, f"GATHER{how}{suffix}({base}, {off} + {c}LL)"))
         return Val(tuple(sizes), v.kind, True, out)
 
     def _gather_per_run(self, v: Val, ix: Val, params, avals) -> Val:
@@ -761,7 +774,7 @@ class Translator:
         for o in np.ndindex(*out_shape):
             static = sum(o[offset_dims[j]] * strides[d] for j, d in enumerate(kept))
             off = start_offset(tuple(o[d] for d in batch_dims))
-            out[o] = self.em.tmp(v.kind, True, f"GATHER{how}{suffix}({base}, {off} + {static}LL)")
+            out[o] = self.em.tmp(v.kind, True, _mask_if_bool(v, how, f"GATHER{how}{suffix}({base}, {off} + {static}LL)"))
         return Val(out_shape, v.kind, True, out)
 
     def _gather_static(self, v: Val, ranges, aval) -> Val:
@@ -937,7 +950,9 @@ class Translator:
 
     # ---- control flow
     def cond(self, ins, params, avals) -> list[Val]:
-        """lax.cond / switch: a known index picks its branch; otherwise every branch runs and the outputs are selected."""
+        """lax.cond / switch: a known index picks its branch; a shared one runs only its branch (:meth:`branch`); a
+        per-run one of two branches runs each that some run of the tile takes (:meth:`branch_per_run`); otherwise
+        every branch runs and the outputs are selected."""
         index, ops = ins[0], ins[1:]
         branches = params["branches"]
         if index.known is not None:
@@ -1172,6 +1187,17 @@ static inline vi v_tokey(vd x) {{ vi i = (vi)x; return i ^ ((i >> 63) & BI(0x7ff
 GATHER_FN(GATHERMD, vd, double, p[off[l] * LANES + l]) GATHER_FN(GATHERMI, vi, long long, p[off[l] * LANES + l])
 GATHER_FN(GATHERLD, vd, vd, p[off[l]][l]) GATHER_FN(GATHERLI, vi, vi, p[off[l]][l])
 GATHER_FN(GATHERUD, vd, double, p[off[l]]) GATHER_FN(GATHERUI, vi, long long, p[off[l]])
+"""),
+    ("_f2i", r"""/* float to integer as XLA converts: saturating at the target's range, NaN to 0 */
+static inline long long s_f2i64(double x) {{ return x != x ? 0 : x >= 9223372036854775808.0 ? 0x7fffffffffffffffLL
+    : x <= -9223372036854775808.0 ? (-0x7fffffffffffffffLL - 1) : (long long)x; }}
+static inline vi v_f2i64(vd x) {{ vd c = v_mind(v_maxd(x, BD(-9223372036854775808.0)), BD(9223372036854774784.0));
+    vi r = __builtin_convertvector(vseld(x == x, c, BD(0.0)), vi);
+    return vseli(x >= BD(9223372036854775808.0), BI(0x7fffffffffffffffLL), r); }}
+static inline long long s_f2i32(double x) {{ return x != x ? 0 : x >= 2147483647.0 ? 2147483647LL
+    : x <= -2147483648.0 ? -2147483648LL : (long long)x; }}
+static inline vi v_f2i32(vd x) {{ vd c = v_mind(v_maxd(x, BD(-2147483648.0)), BD(2147483647.0));
+    return __builtin_convertvector(vseld(x == x, c, BD(0.0)), vi); }}
 """),
     ("v_any_eq(", r"""static inline long long v_any_eq(vi a, long long v) {{ for (int l = 0; l < LANES; l++) if (a[l] == v) return 1;
     return 0; }}
