@@ -167,8 +167,8 @@ def allocate(thr: Thrusters, tau_r):
 
     # A pass that fixes no new thruster leaves the next one nothing to change (it would compute the same u again),
     # and with no command beyond its limits the passes would allocate tau_r over all thrusters again: u itself.
-    # So those are skipped. Under vmap each cond is a select of both; the compiled loop skips where all of a tile's
-    # runs agree.
+    # So those are skipped. Under vmap each cond is a select of both; the compiled loop runs a pass only where some
+    # run of the tile needs it.
     u = jax.lax.cond(jnp.any(over), redistribute, lambda u: u, u)
     u = jnp.clip(u, lo, hi)
     miss = tau_r - Tr @ u

@@ -398,7 +398,7 @@ SUBJAXPR = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_
 ELEMENTWISE = (set(INFIX) | set(UNARY_F) | set(BINARY_F)
                | {"neg", "not", "integer_pow", "square", "round", "convert_element_type", "bitcast_convert_type",
                   "clamp", "shift_right_logical"} | set(TOTAL_ORDER))
-RANDOM = ("random_fold_in", "random_bits", "random_split")  # on a key: its implementation's own jaxpr is translated
+RANDOM = ("random_fold_in", "random_bits")  # on one key: its implementation's own jaxpr is translated
 REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduce_and": "and", "reduce_or": "or",
           "reduce_prod": "mul"}
 UNROLL = 8  # inner scans up to this length are unrolled (the RK4 stages); longer ones become C loops
@@ -499,8 +499,8 @@ class Translator:
         return out if isinstance(out, list) else [out]
 
     def random(self, e, ins: list[Val]) -> list[Val]:
-        """``random_fold_in``, ``random_bits`` or ``random_split`` on one key: the jaxpr of the key's implementation
-        (threefry2x32: :meth:`op_threefry2x32`) applied to its raw data."""
+        """``random_fold_in`` or ``random_bits`` on one key: the jaxpr of the key's implementation (threefry2x32:
+        :meth:`op_threefry2x32`) applied to its raw data. Arrays of keys (``random_split``) are not translated."""
         import jax
 
         impl = getattr(e.invars[0].aval.dtype, "_impl", None)
@@ -510,10 +510,8 @@ class Translator:
         p = e.params
         if e.primitive.name == "random_fold_in":
             fn, data = impl.fold_in, data + [jax.ShapeDtypeStruct((), np.uint32)]
-        elif e.primitive.name == "random_bits":
-            fn = lambda k: impl.random_bits(k, p["bit_width"], tuple(p["shape"]))  # noqa: E731
         else:
-            fn = lambda k: impl.split(k, tuple(p["shape"]))  # noqa: E731
+            fn = lambda k: impl.random_bits(k, p["bit_width"], tuple(p["shape"]))  # noqa: E731
         return self.closed(jax.make_jaxpr(fn)(*data), ins)
 
     def op_threefry2x32(self, ins, params, avals):
