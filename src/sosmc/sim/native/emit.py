@@ -729,20 +729,26 @@ class Translator:
             return v.mem, ("L" if v.local else "M") if v.vary else "U"
         return self._base(v)[0], "L" if v.vary else "U"
 
+    def _offset_per_run(self, starts) -> str:
+        """sum of clamp(index, 0, hi) * stride over (index, hi, stride): a varying int, XLA's clamping of starts."""
+        terms = [f"v_mini(v_maxi((vi)({e}), BI(0LL)), BI({hi}LL)) * {st}LL" for e, hi, st in starts]
+        return self.em.tmp("i", True, " + ".join(terms) if terms else "BI(0LL)")
+
+    def _load_per_run(self, v: Val, where: tuple[str, str], off: str, static: int) -> str:
+        """Element ``off + static`` of v, a varying value: each lane its own (``GATHER*`` of the prelude)."""
+        base, how = where
+        expr = f"GATHER{how}{'D' if v.kind == 'f' else 'I'}({base}, {off} + {static}LL)"
+        return self.em.tmp(v.kind, True, _mask_if_bool(v, how, expr))
+
     def _slice_per_run(self, v: Val, starts: list[Val], sizes) -> Val:
         """A dynamic slice at start indices that differ between runs, each clamped into range as XLA clamps them."""
         strides = _strides(v.shape)
-        terms = []
-        for s, d, n, st in zip(starts, v.shape, sizes, strides):
-            e = as_vary(s, True).reshape(())[()]
-            terms.append(f"v_mini(v_maxi((vi)({e}), BI(0LL)), BI({d - n}LL)) * {st}LL")
-        off = self.em.tmp("i", True, " + ".join(terms) if terms else "BI(0LL)")
-        base, how = self._per_run_base(v)
-        suffix = "D" if v.kind == "f" else "I"
+        off = self._offset_per_run([(as_vary(s, True).reshape(())[()], d - n, st)
+                                    for s, d, n, st in zip(starts, v.shape, sizes, strides)])
+        where = self._per_run_base(v)
         out = np.empty(tuple(sizes), dtype=object)
         for idx in np.ndindex(*sizes):
-            c = sum(i * st for i, st in zip(idx, strides))
-            out[idx] = self.em.tmp(v.kind, True, _mask_if_bool(v, how, f"GATHER{how}{suffix}({base}, {off} + {c}LL)"))
+            out[idx] = self._load_per_run(v, where, off, sum(i * st for i, st in zip(idx, strides)))
         return Val(tuple(sizes), v.kind, True, out)
 
     def _gather_per_run(self, v: Val, ix: Val, params, avals) -> Val:
@@ -759,20 +765,17 @@ class Translator:
         ixel = as_vary(ix, True)
         starts_cache = {}
 
-        def start_offset(g):  # sum over the indexed dims of clamp(index) * stride, a varying int
+        def start_offset(g):  # one per gathered row
             if g not in starts_cache:
-                terms = [f"v_mini(v_maxi((vi)({ixel[g + (k,)]}), BI(0LL)), BI({v.shape[d] - sizes[d]}LL)) * {strides[d]}LL"
-                         for k, d in enumerate(smap)]
-                starts_cache[g] = self.em.tmp("i", True, " + ".join(terms) if terms else "BI(0LL)")
+                starts_cache[g] = self._offset_per_run([(ixel[g + (k,)], v.shape[d] - sizes[d], strides[d])
+                                                        for k, d in enumerate(smap)])
             return starts_cache[g]
 
-        base, how = self._per_run_base(v)
-        suffix = "D" if v.kind == "f" else "I"
+        where = self._per_run_base(v)
         out = np.empty(out_shape, dtype=object)
         for o in np.ndindex(*out_shape):
             static = sum(o[offset_dims[j]] * strides[d] for j, d in enumerate(kept))
-            off = start_offset(tuple(o[d] for d in batch_dims))
-            out[o] = self.em.tmp(v.kind, True, _mask_if_bool(v, how, f"GATHER{how}{suffix}({base}, {off} + {static}LL)"))
+            out[o] = self._load_per_run(v, where, start_offset(tuple(o[d] for d in batch_dims)), static)
         return Val(out_shape, v.kind, True, out)
 
     def _gather_static(self, v: Val, ranges, aval) -> Val:
