@@ -42,6 +42,26 @@ def test_tanh_within_two_ulp_of_numpy(bound):
     assert ulps(jax.jit(E.tanh)(x), np.tanh(x)).max() <= 2.0
 
 
+def test_tanh_takes_its_near_zero_branch_only_where_it_serves_every_argument_and_the_bits_are_the_same():
+    """tanh branches on |x| < 0.625 for all its arguments at once: the near-zero rational alone, else the form that
+    serves every x. Both give the bits of the latter, scalar or array, one argument or several, batched or not;
+    under vmap, where runs would take different branches, no cond is left (XLA would compute both)."""
+    near, far = RNG.uniform(-0.6249, 0.6249, 200), np.concatenate([RNG.uniform(-30, 30, 200), [0.625, -0.625]])
+    for x in (near, far, np.concatenate([near, far])):
+        want = np.asarray(jax.jit(E.rare_tanh_anywhere)(x))
+        np.testing.assert_array_equal(jax.jit(E.tanh)(x), want)
+        np.testing.assert_array_equal(jax.jit(jax.vmap(E.tanh))(x), want)
+        np.testing.assert_array_equal([float(E.tanh(v)) for v in x[:20]], want[:20])
+    a, b = jax.jit(E.tanh_each)(near[:5], far[:3])
+    np.testing.assert_array_equal(a, E.rare_tanh_anywhere(near[:5]))
+    np.testing.assert_array_equal(b, E.rare_tanh_anywhere(far[:3]))
+    assert "cond[" in str(jax.make_jaxpr(E.tanh)(0.1)) and "cond[" in str(jax.make_jaxpr(E.tanh_each)(0.1, 0.2))
+    assert "cond[" not in str(jax.make_jaxpr(jax.vmap(E.tanh))(near))
+    assert "cond[" not in str(jax.make_jaxpr(jax.vmap(jax.grad(E.tanh)))(near))
+    g = jax.grad(lambda u, v: sum(E.tanh_each(u, v)), argnums=(0, 1))(0.3, 2.0)
+    np.testing.assert_allclose(g, [1 - np.tanh(0.3) ** 2, 1 - np.tanh(2.0) ** 2], rtol=0, atol=1e-15)
+
+
 def test_tan_within_three_ulp_of_numpy():
     x = sample(1.5)
     assert ulps(jax.jit(E.tan)(x), np.tan(x)).max() <= 3.0

@@ -111,6 +111,15 @@ def tanh(a):
     return math.tanh(a) if isinstance(a, float) else E.tanh(a)
 
 
+def tanh_all(values: list) -> list:
+    """tanh of each component, the traced ones in one call (elementary.tanh_each: one branch for them all)."""
+    traced = [i for i, v in enumerate(values) if not isinstance(v, float)]
+    out = [math.tanh(v) if isinstance(v, float) else None for v in values]
+    for i, t in zip(traced, E.tanh_each(*(values[i] for i in traced)) if traced else ()):
+        out[i] = t
+    return out
+
+
 def dot(row, vec):
     """sum_j row_j vec_j."""
     return add(*(mul(r, v) for r, v in zip(row, vec)))
@@ -256,7 +265,7 @@ def coriolis_force(M: list, nu: list) -> list:
 
 def damping_force(D_L: list, d_quad: list, nu: list, smooth: bool = False) -> list:
     """D(nu) nu = D_L nu + d_i |nu_i| nu_i; ``smooth``: the paper's D_mod, |nu_i| -> nu_i tanh nu_i."""
-    mag = [mul(v, tanh(v)) if smooth else absolute(v) for v in nu]
+    mag = [mul(v, t) for v, t in zip(nu, tanh_all(nu))] if smooth else [absolute(v) for v in nu]
     return [add(dot(D_L[i], nu), mul(d_quad[i], mag[i], nu[i])) for i in range(6)]
 
 

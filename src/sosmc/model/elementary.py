@@ -27,8 +27,11 @@ results agree with the library functions to rounding.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 from jax import lax
+from jax.custom_batching import custom_vmap
 
 import numpy as np
 
@@ -173,15 +176,61 @@ def tan(x):
     return _div(s, c)
 
 
-@jax.custom_jvp
 def tanh(x):
-    """tanh(x) in float64, polynomial and rational with one division (vectorises); within 2 ulp.
+    """tanh(x) in float64, polynomial and rational with one division (vectorises); within 2 ulp."""
+    return tanh_each(jnp.asarray(x, dtype=float))[0]
 
-    |x| < 0.625: x + x z P(z)/Q(z). Else 1 - 2/(e^y + 1) with y = 2|x| = k ln2 + r (fdlibm's
-    reduction) and e^r = (2 + r + s)/(2 - r + s), s = r^2 R(r^2) (fdlibm's minimax), i.e.
+
+@jax.custom_jvp
+def tanh_each(*xs):
+    """(tanh(x) for x in xs), as :func:`tanh`, with one branch for them all.
+
+    Where every element of every x has |x| < 0.625 (a vehicle's velocities, a sliding surface near zero) only
+    the near-zero rational runs, else :func:`rare_tanh_anywhere`: a branch in a single run (XLA's, and the
+    compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
+    sosmc.sim.native.emit.rare). Under ``vmap`` every run would need its own branch, so a batch computes
+    :func:`rare_tanh_anywhere` alone. The values are the same to the bit either way.
+    """
+    return _tanh_branches(*xs)
+
+
+@custom_vmap
+def _tanh_branches(*xs):
+    near = functools.reduce(lax.bitwise_and, [jnp.all(lax.lt(lax.abs(x), 0.625)) for x in xs])
+    return lax.cond(near, _tanh_near_zero_each, rare_tanh_each, xs)
+
+
+@_tanh_branches.def_vmap
+def _tanh_batched(axis_size, in_batched, *xs):
+    """A batched cond computes both branches and selects: compute the one that serves every x instead."""
+    return rare_tanh_each(xs), tuple(in_batched)
+
+
+@tanh_each.defjvp
+def _tanh_jvp(primals, tangents):
+    ts = tanh_each(*primals)
+    return ts, tuple(_mul(_sub(1.0, _mul(t, t)), dx) for t, dx in zip(ts, tangents))
+
+
+def _tanh_near_zero_each(xs):
+    return tuple(_tanh_near_zero(x) for x in xs)
+
+
+def rare_tanh_each(xs):
+    return tuple(rare_tanh_anywhere(x) for x in xs)
+
+
+def _tanh_near_zero(x):
+    """x + x z P(z)/Q(z), z = x^2: tanh for |x| < 0.625 (Cephes)."""
+    z = _mul(x, x)
+    return _add(x, _mul(_mul(x, z), _div(_horner(z, _TANH_P[::-1]), _horner(z, _TANH_Q[::-1] + (1.0,)))))
+
+
+def rare_tanh_anywhere(x):
+    """tanh(x) for every x: the near-zero rational for |x| < 0.625, else 1 - 2/(e^y + 1) with y = 2|x| = k ln2 + r
+    (fdlibm's reduction) and e^r = (2 + r + s)/(2 - r + s), s = r^2 R(r^2) (fdlibm's minimax), i.e.
     1 - 2 D / (2^k N + D). Both branches are a quotient, so one division serves either.
     """
-    x = jnp.asarray(x, dtype=float)
     a = lax.abs(x)
     z = _mul(x, x)
     y = _mul(2.0, lax.min(a, 22.0))  # beyond 22, 1 - tanh < 2^-62: the quotient rounds 1 - q to 1
@@ -199,13 +248,6 @@ def tanh(x):
              _select(small, _horner(z, _TANH_Q[::-1] + (1.0,)), _add(_mul(two_k, _add(_add(2.0, r), s)), den_r)))
     large = _sub(1.0, q)
     return _select(small, _add(x, _mul(_mul(x, z), q)), _select(lax.lt(x, 0.0), _neg(large), large))
-
-
-@tanh.defjvp
-def _tanh_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    t = tanh(x)
-    return t, _mul(_sub(1.0, _mul(t, t)), dx)
 
 
 _TWO_PI = 6.283185307179586
@@ -284,4 +326,4 @@ def normal(key, shape=()):
     return _mul(_SQRT2, erfinv(u))
 
 
-__all__ = ["sincos", "sin", "cos", "tan", "tanh", "wrapped_abs", "erfinv", "normal", "EXACT_REDUCTION"]
+__all__ = ["sincos", "sin", "cos", "tan", "tanh", "tanh_each", "wrapped_abs", "erfinv", "normal", "EXACT_REDUCTION"]

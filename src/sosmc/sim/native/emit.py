@@ -394,7 +394,7 @@ class Program:
 # --------------------------------------------------------------------------- walking a jaxpr
 SUBJAXPR = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
             "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
-            "checkpoint": "jaxpr", "remat": "jaxpr"}
+            "checkpoint": "jaxpr", "remat": "jaxpr", "custom_vmap_call": "call"}
 ELEMENTWISE = (set(INFIX) | set(UNARY_F) | set(BINARY_F)
                | {"neg", "not", "integer_pow", "square", "round", "convert_element_type", "bitcast_convert_type",
                   "clamp", "shift_right_logical"} | set(TOTAL_ORDER))
@@ -403,6 +403,13 @@ REDUCE = {"reduce_sum": "add", "reduce_max": "max", "reduce_min": "min", "reduce
           "reduce_prod": "mul"}
 UNROLL = 8  # inner scans up to this length are unrolled (the RK4 stages); longer ones become C loops
 MAX_LINES = 400_000
+
+
+def rare(branch) -> bool:
+    """Whether a cond's branch (a closed jaxpr) was traced from a function named ``rare_*``: the model's hint that
+    runs seldom take it (elementary.rare_tanh_anywhere). A hint only: the C is correct either way."""
+    info = getattr(branch.jaxpr, "debug_info", None)
+    return (getattr(info, "func_name", None) or "").lstrip("_").startswith("rare_")
 
 
 def _is_literal(v) -> bool:
@@ -999,12 +1006,17 @@ class Translator:
 
     def branch_per_run(self, index: Val, ops, branches, avals) -> list[Val]:
         """A two-way cond on a per-run predicate (a run that saturates its thrusters): each branch runs only if some
-        run of the tile takes it (C ``if`` blocks), and each output is that branch's, or a select where they differ."""
+        run of the tile takes it (C ``if`` blocks), and each output is that branch's, or a select where they differ.
+        A branch whose function is named ``rare_*`` (:func:`rare`) is told to the compiler to be seldom taken
+        (``__builtin_expect``). Unmarked, such a block slows the common path even where no tile takes it: the
+        compiler lays out code and registers for both (the SOSMC loop took 1.35 x as long, BENCHMARKS.md,
+        sixteenth round)."""
         vary = [True] * len(avals)
         x = as_vary(index, True).reshape(())[()]
         x = f"(-({x}))" if index.kind == "b" else f"(vi)({x})"  # a lane mask -1/0 as 1/0
         e = self.em.tmp("i", True, f"v_mini(v_maxi({x}, BI(0LL)), BI(1LL))")  # lax.switch clamps its index
-        taken = [self.em.tmp("i", False, f"v_any_eq({e}, {i}LL)") for i in range(2)]
+        taken = [self.em.tmp("i", False, f"__builtin_expect(v_any_eq({e}, {i}LL), 0)" if rare(b) else f"v_any_eq({e}, {i}LL)")
+                 for i, b in enumerate(branches)]
         kinds, results = None, []
         for i, b in enumerate(branches):
             lines, outs = self._collect(lambda b=b: self.closed(b, ops))
@@ -1200,8 +1212,10 @@ static inline long long s_f2i32(double x) {{ return x != x ? 0 : x >= 2147483647
 static inline vi v_f2i32(vd x) {{ vd c = v_mind(v_maxd(x, BD(-2147483648.0)), BD(2147483647.0));
     return __builtin_convertvector(vseld(x == x, c, BD(0.0)), vi); }}
 """),
-    ("v_any_eq(", r"""static inline long long v_any_eq(vi a, long long v) {{ for (int l = 0; l < LANES; l++) if (a[l] == v) return 1;
-    return 0; }}
+    ("v_any_eq(", r"""/* whether some lane equals v: a compare and an OR over the lanes, without a branch per lane */
+static inline long long v_any_eq(vi a, long long v) {{ vi m = (a == BI(v)); long long r = 0;
+    for (int l = 0; l < LANES; l++) r |= m[l];
+    return r != 0; }}
 """),
     ("tf2x32", r"""/* Threefry-2x32, 20 rounds (Salmon et al. 2011; JAX's threefry2x32): uint32 words held in 64-bit ints */
 #define TF_ROUND(r) x0 = (x0 + x1) & 0xffffffffLL; x1 = ((x1 << (r)) | (x1 >> (32 - (r)))) & 0xffffffffLL; x1 ^= x0;
