@@ -227,7 +227,7 @@ def test_the_package_elementary_functions_over_wide_ranges():
 
 def test_tanh_runs_its_far_branch_only_in_tiles_that_need_it_marked_rare_to_the_compiler():
     """elementary.tanh branches per tile of runs: tiles whose runs are all near zero, all far, and mixed give the
-    JAX loop's bits, and the far branch (``rare_*``) is the one the C tells the compiler to expect seldom."""
+    JAX loop's values, and the far branch (``rare_*``) is the one the C tells the compiler to expect seldom."""
     near, far = jnp.linspace(-0.6, 0.6, 8), jnp.linspace(0.7, 9.0, 8)
     x = jnp.concatenate([near, far, jnp.where(jnp.arange(8) % 2 == 0, near, -far)]).reshape(-1, 1)
 
@@ -236,7 +236,7 @@ def test_tanh_runs_its_far_branch_only_in_tiles_that_need_it_marked_rare_to_the_
         return jnp.stack([elementary.tanh(c[0]) + 0.1 * a + 0.01 * b])
 
     got, want = both(step, x, n=4)
-    np.testing.assert_array_equal(got, want)
+    assert_close(got, want, tol=1e-15)  # the near-zero form is 4e-9 to 5e-3 off at these far x
     fn = native.loop_function(lambda veh, c0: jax.lax.scan(lambda c, k: (step(c, k), None), c0, jnp.arange(4))[0],
                               None, [x], (0,))
     source = next(iter(fn.kernel._variants.values()))[0].source

@@ -189,7 +189,8 @@ def tanh_each(*xs):
     the near-zero rational runs, else :func:`rare_tanh_anywhere`: a branch in a single run (XLA's, and the
     compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
     sosmc.sim.native.emit.rare). Under ``vmap`` every run would need its own branch, so a batch computes
-    :func:`rare_tanh_anywhere` alone. The values are the same to the bit either way.
+    :func:`rare_tanh_anywhere` alone. JAX gives the same bits either way (the compiled loop rounds as its
+    compiler contracts multiply-adds, as everywhere in it).
     """
     return _tanh_branches(*xs)
 
@@ -293,14 +294,37 @@ def erfinv(x):
     w = -log((1 - |x|)(1 + |x|)) (log by :func:`_log`), exact enough up to |x| = 1 - 2^-53 (XLA's ``erf_inv`` takes log1p(-x^2), and
     is up to 1e-10 off beyond |x| = 0.998); then erfinv(x) = x P(w) for w < 6.25 (|x| < 0.998), else
     +-Q(sqrt w), P and Q Chebyshev series (``_ERFINV_*``). +-inf at +-1, NaN outside [-1, 1].
+
+    Where every x has w < 6.25 (a draw has that 99.8 % of the time) only x P(w) runs, else
+    :func:`rare_erfinv_anywhere`: branched and batched as :func:`tanh_each` is.
     """
     x = jnp.asarray(x, dtype=float)
     a = lax.abs(x)
     w = _neg(_log(_mul(_sub(1.0, a), _add(1.0, a))))  # (1 - a)(1 + a) >= 2^-52 for |x| < 1: a normal double
+    return _erfinv_branches(x, w)
+
+
+@custom_vmap
+def _erfinv_branches(x, w):
+    return lax.cond(jnp.all(lax.lt(w, 6.25)), _erfinv_central, rare_erfinv_anywhere, x, w)
+
+
+@_erfinv_branches.def_vmap
+def _erfinv_batched(axis_size, in_batched, x, w):
+    """A batched cond computes both branches and selects: compute the one that serves every x instead."""
+    return rare_erfinv_anywhere(x, w), in_batched[0] or in_batched[1]
+
+
+def _erfinv_central(x, w):
+    return _mul(x, _chebyshev(w, 0.0, 6.25, _ERFINV_W))
+
+
+def rare_erfinv_anywhere(x, w):
+    """erfinv(x) for every x, given w = -log(1 - x^2): x P(w), the tails +-Q(sqrt w), +-inf at +-1, NaN beyond."""
+    a = lax.abs(x)
     s = lax.sqrt(w)
-    central = _mul(x, _chebyshev(w, 0.0, 6.25, _ERFINV_W))
     tail = _select(lax.lt(s, 4.0), _chebyshev(s, 2.5, 4.0, _ERFINV_S1), _chebyshev(s, 4.0, 6.125, _ERFINV_S2))
-    y = _select(lax.lt(w, 6.25), central, _select(lax.lt(x, 0.0), _neg(tail), tail))
+    y = _select(lax.lt(w, 6.25), _erfinv_central(x, w), _select(lax.lt(x, 0.0), _neg(tail), tail))
     y = _select(lax.eq(a, 1.0), _mul(x, jnp.inf), y)
     return _select(lax.le(a, 1.0), y, jnp.nan)  # |x| > 1 or NaN
 
