@@ -60,6 +60,11 @@ def test_tanh_takes_its_near_zero_branch_only_where_it_serves_every_argument_and
     assert "cond[" not in str(jax.make_jaxpr(jax.vmap(jax.grad(E.tanh)))(near))
     g = jax.grad(lambda u, v: sum(E.tanh_each(u, v)), argnums=(0, 1))(0.3, 2.0)
     np.testing.assert_allclose(g, [1 - np.tanh(0.3) ** 2, 1 - np.tanh(2.0) ** 2], rtol=0, atol=1e-15)
+    # as tanh, in float64 whatever the arguments' type, and no arguments give no values
+    for t in E.tanh_each(np.float32(0.3), 2, [0.1, 3.0]):
+        assert t.dtype == np.float64
+    np.testing.assert_array_equal(E.tanh_each(np.float32(0.3))[0], jax.jit(E.tanh)(np.float64(np.float32(0.3))))
+    assert E.tanh_each() == ()
 
 
 def test_tan_within_three_ulp_of_numpy():

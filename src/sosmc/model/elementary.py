@@ -178,20 +178,25 @@ def tan(x):
 
 def tanh(x):
     """tanh(x) in float64, polynomial and rational with one division (vectorises); within 2 ulp."""
-    return tanh_each(jnp.asarray(x, dtype=float))[0]
+    return _tanh_each(jnp.asarray(x, dtype=float))[0]
 
 
-@jax.custom_jvp
 def tanh_each(*xs):
-    """(tanh(x) for x in xs), as :func:`tanh`, with one branch for them all.
+    """(tanh(x) for x in xs), each as :func:`tanh`, with one branch for them all.
 
     Where every element of every x has |x| < 0.625 (a vehicle's velocities, a sliding surface near zero) only
     the near-zero rational runs, else :func:`rare_tanh_anywhere`: a branch in a single run (XLA's, and the
     compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
     sosmc.sim.native.emit.rare). Under ``vmap`` every run would need its own branch, so a batch computes
-    :func:`rare_tanh_anywhere` alone. JAX gives the same bits either way (the compiled loop rounds as its
-    compiler contracts multiply-adds, as everywhere in it).
+    :func:`rare_tanh_anywhere` alone. Compiled by XLA, either gives the same bits (called eagerly, the cond runs
+    compiled too, so eager values are the jitted ones; the compiled loop rounds as its compiler contracts
+    multiply-adds, as everywhere in it).
     """
+    return _tanh_each(*(jnp.asarray(x, dtype=float) for x in xs)) if xs else ()
+
+
+@jax.custom_jvp
+def _tanh_each(*xs):
     return _tanh_branches(*xs)
 
 
@@ -207,9 +212,9 @@ def _tanh_batched(axis_size, in_batched, *xs):
     return rare_tanh_each(xs), tuple(in_batched)
 
 
-@tanh_each.defjvp
+@_tanh_each.defjvp
 def _tanh_jvp(primals, tangents):
-    ts = tanh_each(*primals)
+    ts = _tanh_each(*primals)
     return ts, tuple(_mul(_sub(1.0, _mul(t, t)), dx) for t, dx in zip(ts, tangents))
 
 

@@ -407,7 +407,7 @@ MAX_LINES = 400_000
 
 def rare(branch) -> bool:
     """Whether a cond's branch (a closed jaxpr) was traced from a function named ``rare_*``: the model's hint that
-    runs seldom take it (elementary.rare_tanh_anywhere). A hint only: the C is correct either way."""
+    runs seldom take it (elementary.rare_tanh_each). A hint only: the C is correct either way."""
     info = getattr(branch.jaxpr, "debug_info", None)
     return (getattr(info, "func_name", None) or "").lstrip("_").startswith("rare_")
 
