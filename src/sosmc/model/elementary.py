@@ -17,7 +17,7 @@ results agree with the library functions to rounding.
 - tanh: x + x z P(z)/Q(z) (z = x^2, Cephes' rational form) for |x| < 0.625, else
   1 - 2/(e^{2|x|} + 1) with exp by fdlibm's reduction e^y = 2^k e^r and e^r as one quotient, so
   that either branch is a single division (a vector division costs many multiplications);
-  +-1 beyond |x| = 22.
+  +-1 beyond |x| = 22. Where all its arguments are below 0.625 the rational runs alone (:func:`tanh_each`).
 - erfinv: x P(w) in w = -log((1 - |x|)(1 + |x|)) for |x| < 0.998, else +-Q(sqrt w), P and Q Chebyshev
   series of this project's own fit (tools/fit_erfinv.py); :func:`normal` draws through it, so the noise and
   the current of the realism layer translate to C too.

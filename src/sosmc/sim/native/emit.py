@@ -1015,8 +1015,8 @@ class Translator:
         x = as_vary(index, True).reshape(())[()]
         x = f"(-({x}))" if index.kind == "b" else f"(vi)({x})"  # a lane mask -1/0 as 1/0
         e = self.em.tmp("i", True, f"v_mini(v_maxi({x}, BI(0LL)), BI(1LL))")  # lax.switch clamps its index
-        taken = [self.em.tmp("i", False, f"__builtin_expect(v_any_eq({e}, {i}LL), 0)" if rare(b) else f"v_any_eq({e}, {i}LL)")
-                 for i, b in enumerate(branches)]
+        tests = [f"v_any_eq({e}, {i}LL)" for i in range(2)]  # some run of the tile takes branch i
+        taken = [self.em.tmp("i", False, f"__builtin_expect({t}, 0)" if rare(b) else t) for t, b in zip(tests, branches)]
         kinds, results = None, []
         for i, b in enumerate(branches):
             lines, outs = self._collect(lambda b=b: self.closed(b, ops))
