@@ -58,6 +58,11 @@ def test_tanh_takes_its_near_zero_branch_only_where_it_serves_every_argument_and
     assert "cond[" in str(jax.make_jaxpr(E.tanh)(0.1)) and "cond[" in str(jax.make_jaxpr(E.tanh_each)(0.1, 0.2))
     assert "cond[" not in str(jax.make_jaxpr(jax.vmap(E.tanh))(near))
     assert "cond[" not in str(jax.make_jaxpr(jax.vmap(jax.grad(E.tanh)))(near))
+    with pytest.MonkeyPatch.context() as mp:  # on an accelerator: no branch in a single run either
+        mp.setattr(jax, "default_backend", lambda: "gpu")
+        x = near[:33].reshape(11, 3)  # a shape traced nowhere else: JAX reuses a trace of the same shape
+        assert "cond[" not in str(jax.make_jaxpr(E.tanh)(x)) + str(jax.make_jaxpr(E.erfinv)(x))
+        np.testing.assert_array_equal(jax.jit(E.tanh)(x), jax.jit(E.rare_tanh_anywhere)(x))
     g = jax.grad(lambda u, v: sum(E.tanh_each(u, v)), argnums=(0, 1))(0.3, 2.0)
     np.testing.assert_allclose(g, [1 - np.tanh(0.3) ** 2, 1 - np.tanh(2.0) ** 2], rtol=0, atol=1e-15)
     # as tanh, in float64 whatever the arguments' type, and no arguments give no values

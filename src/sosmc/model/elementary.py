@@ -188,7 +188,7 @@ def tanh_each(*xs):
     the near-zero rational runs, else :func:`rare_tanh_anywhere`: a branch in a single run (XLA's, and the
     compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
     sosmc.sim.native.emit.rare). Under ``vmap`` every run would need its own branch, so a batch computes
-    :func:`rare_tanh_anywhere` alone. Compiled by XLA, either gives the same bits (called eagerly, the cond runs
+    :func:`rare_tanh_anywhere` alone, as does everything on an accelerator (:func:`_branch_pays`). Compiled by XLA, either gives the same bits (called eagerly, the cond runs
     compiled too, so eager values are the jitted ones; the compiled loop rounds as its compiler contracts
     multiply-adds, as everywhere in it).
     """
@@ -200,8 +200,16 @@ def _tanh_each(*xs):
     return _tanh_branches(*xs)
 
 
+def _branch_pays() -> bool:
+    """Whether a branch inside a loop pays: on the CPU it does; on an accelerator XLA may bring the predicate back to
+    the host at every step, so there (not measured yet: no GPU was lent) the form that serves every x runs."""
+    return jax.default_backend() == "cpu"
+
+
 @custom_vmap
 def _tanh_branches(*xs):
+    if not _branch_pays():
+        return rare_tanh_each(xs)
     near = functools.reduce(lax.bitwise_and, [jnp.all(lax.lt(lax.abs(x), 0.625)) for x in xs])
     return lax.cond(near, _tanh_near_zero_each, rare_tanh_each, xs)
 
@@ -311,6 +319,8 @@ def erfinv(x):
 
 @custom_vmap
 def _erfinv_branches(x, w):
+    if not _branch_pays():
+        return rare_erfinv_anywhere(x, w)
     return lax.cond(jnp.all(lax.lt(w, 6.25)), _erfinv_central, rare_erfinv_anywhere, x, w)
 
 
