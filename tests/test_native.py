@@ -100,6 +100,8 @@ def test_cond_switch_and_select_on_shared_and_per_run_predicates():
         b = jax.lax.cond(c[0] > 0.3, lambda: a * 0.5, lambda: a - 0.02)  # a branch per run: both, then select
         s = jax.lax.switch(k % 4, [lambda: b, lambda: -b, lambda: 2 * b, lambda: b * b])
         s = jax.lax.switch(k - 12, [lambda: s, lambda: s * 0.99, lambda: s + 0.003])  # clamped: <= 0, 1, >= 2
+        i = (c[1] * 10.0).astype(jnp.int32) - 4  # per run, from -3 to 5: a two-way switch clamps it
+        s = jax.lax.switch(i, [lambda: s * 0.98, lambda: s + 0.002])
         return jnp.where(s > 0.4, s * 0.7, jnp.sin(s)) * 0.9
 
     got, want = both(step, X)
@@ -108,7 +110,8 @@ def test_cond_switch_and_select_on_shared_and_per_run_predicates():
                               None, [X], (0,))
     source = next(iter(fn.kernel._variants.values()))[0].source
     assert source.count("else {") == 3  # the last branch of each shared cond and switch
-    assert source.count("v_any_eq(") == 3  # the per-run cond: each branch if some run takes it (and the prelude's)
+    assert source.count("v_any_eq(") == 5  # the per-run cond and switch: each branch if some run takes it (+ prelude)
+    assert source.count("v_mini(v_maxi(") == 2  # lax.switch clamps its index, and so does its C; a cond (a bool) none
 
 
 def test_nan_and_infinity_propagate_as_in_xla():

@@ -444,6 +444,7 @@ class Translator:
 
     def __init__(self, em: Emitter):
         self.em = em
+        self.zero_one: set[str] = set()  # per-run int temporaries known to hold 0 or 1 (bools converted)
 
     # ---- jaxprs
     def run(self, jaxpr, consts: list[Val], args: list[Val]) -> list[Val]:
@@ -571,6 +572,8 @@ class Translator:
                 out[idx] = folded
                 continue
             out[idx] = self.em.tmp(out_kind, vary, self.em.scalar_op(p, args, kinds, vary, out_kind, params))
+        if p == "convert_element_type" and kinds[0] == "b" and vary:  # lax.cond's index: its predicate as 0/1
+            self.zero_one.update(out.ravel())
         return Val(shape, out_kind, vary, out)
 
     def select_n(self, ins: list[Val], aval) -> Val:
@@ -1013,8 +1016,12 @@ class Translator:
         sixteenth round)."""
         vary = [True] * len(avals)
         x = as_vary(index, True).reshape(())[()]
-        x = f"(-({x}))" if index.kind == "b" else f"(vi)({x})"  # a lane mask -1/0 as 1/0
-        e = self.em.tmp("i", True, f"v_mini(v_maxi({x}, BI(0LL)), BI(1LL))")  # lax.switch clamps its index
+        if index.kind == "b":  # a lane mask -1/0 as 1/0
+            e = self.em.tmp("i", True, f"(-({x}))")
+        elif x in self.zero_one:  # already 0 or 1 (lax.cond's predicate): the clamp would change nothing
+            e = x
+        else:  # lax.switch clamps its index
+            e = self.em.tmp("i", True, f"v_mini(v_maxi((vi)({x}), BI(0LL)), BI(1LL))")
         tests = [f"v_any_eq({e}, {i}LL)" for i in range(2)]  # some run of the tile takes branch i
         taken = [self.em.tmp("i", False, f"__builtin_expect({t}, 0)" if rare(b) else t) for t, b in zip(tests, branches)]
         kinds, results = None, []
