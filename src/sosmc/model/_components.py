@@ -113,11 +113,8 @@ def tanh(a):
 
 def tanh_all(values: list) -> list:
     """tanh of each component, the traced ones in one call (elementary.tanh_each: one branch for them all)."""
-    traced = [i for i, v in enumerate(values) if not isinstance(v, float)]
-    out = [math.tanh(v) if isinstance(v, float) else None for v in values]
-    for i, t in zip(traced, E.tanh_each(*(values[i] for i in traced)) if traced else ()):
-        out[i] = t
-    return out
+    traced = iter(E.tanh_each(*(v for v in values if not isinstance(v, float))))
+    return [math.tanh(v) if isinstance(v, float) else next(traced) for v in values]
 
 
 def dot(row, vec):
