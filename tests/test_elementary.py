@@ -45,7 +45,7 @@ def test_tanh_within_two_ulp_of_numpy(bound):
 def test_tanh_takes_its_near_zero_branch_only_where_it_serves_every_argument_and_the_bits_are_the_same():
     """tanh branches on |x| < 0.625 for all its arguments at once: the near-zero rational alone, else the form that
     serves every x. Both give the bits of the latter, scalar or array, one argument or several, batched or not;
-    under vmap, where runs would take different branches, no cond is left (XLA would compute both)."""
+    under vmap the batch branches as one (a cond on a per-run predicate would compute both branches)."""
     near, far = RNG.uniform(-0.6249, 0.6249, 200), np.concatenate([RNG.uniform(-30, 30, 200), [0.625, -0.625]])
     for x in (near, far, np.concatenate([near, far])):
         want = np.asarray(jax.jit(E.rare_tanh_anywhere)(x))
@@ -56,12 +56,13 @@ def test_tanh_takes_its_near_zero_branch_only_where_it_serves_every_argument_and
     np.testing.assert_array_equal(a, jax.jit(E.rare_tanh_anywhere)(near[:5]))
     np.testing.assert_array_equal(b, jax.jit(E.rare_tanh_anywhere)(far[:3]))
     assert "cond[" in str(jax.make_jaxpr(E.tanh)(0.1)) and "cond[" in str(jax.make_jaxpr(E.tanh_each)(0.1, 0.2))
-    assert "cond[" not in str(jax.make_jaxpr(jax.vmap(E.tanh))(near))
-    assert "cond[" not in str(jax.make_jaxpr(jax.vmap(jax.grad(E.tanh)))(near))
-    with pytest.MonkeyPatch.context() as mp:  # on an accelerator: no branch in a single run either
+    for fn in (E.tanh, jax.grad(E.tanh)):  # batched: a cond on the whole batch (a per-run one would be a select)
+        assert "cond[" in str(jax.make_jaxpr(jax.vmap(fn))(near))
+    with pytest.MonkeyPatch.context() as mp:  # on an accelerator: no branch, batched or not
         mp.setattr(jax, "default_backend", lambda: "gpu")
         x = near[:33].reshape(11, 3)  # a shape traced nowhere else: JAX reuses a trace of the same shape
         assert "cond[" not in str(jax.make_jaxpr(E.tanh)(x)) + str(jax.make_jaxpr(E.erfinv)(x))
+        assert "cond[" not in str(jax.make_jaxpr(jax.vmap(E.tanh))(x))
         np.testing.assert_array_equal(jax.jit(E.tanh)(x), jax.jit(E.rare_tanh_anywhere)(x))
     g = jax.grad(lambda u, v: sum(E.tanh_each(u, v)), argnums=(0, 1))(0.3, 2.0)
     np.testing.assert_allclose(g, [1 - np.tanh(0.3) ** 2, 1 - np.tanh(2.0) ** 2], rtol=0, atol=1e-15)

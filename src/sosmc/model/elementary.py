@@ -187,10 +187,11 @@ def tanh_each(*xs):
     Where every element of every x has |x| < 0.625 (a vehicle's velocities, a sliding surface near zero) only
     the near-zero rational runs, else :func:`rare_tanh_anywhere`: a branch in a single run (XLA's, and the
     compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
-    sosmc.sim.native.emit.rare). Under ``vmap`` every run would need its own branch, so a batch computes
-    :func:`rare_tanh_anywhere` alone, as does everything on an accelerator (:func:`_branch_pays`). Compiled by XLA, either gives the same bits (called eagerly, the cond runs
-    compiled too, so eager values are the jitted ones; the compiled loop rounds as its compiler contracts
-    multiply-adds, as everywhere in it).
+    sosmc.sim.native.emit.rare). Under ``vmap`` the batch branches as one, on every element of every run (its
+    runs could need different branches, and a cond on a per-run predicate would compute both). On an accelerator
+    nothing branches: :func:`rare_tanh_anywhere` runs (:func:`_branch_pays`). Compiled by XLA, either gives the
+    same bits (called eagerly, the cond runs compiled too, so eager values are the jitted ones; the compiled loop
+    rounds as its compiler contracts multiply-adds, as everywhere in it).
     """
     return _tanh_each(*(jnp.asarray(x, dtype=float) for x in xs)) if xs else ()
 
@@ -208,16 +209,21 @@ def _branch_pays() -> bool:
 
 @custom_vmap
 def _tanh_branches(*xs):
-    if not _branch_pays():
-        return rare_tanh_each(xs)
-    near = functools.reduce(lax.bitwise_and, [jnp.all(lax.lt(lax.abs(x), 0.625)) for x in xs])
-    return lax.cond(near, _tanh_near_zero_each, rare_tanh_each, xs)
+    return _tanh_one_branch(xs)
 
 
 @_tanh_branches.def_vmap
 def _tanh_batched(axis_size, in_batched, *xs):
-    """A batched cond computes both branches and selects: compute the one that serves every x instead."""
-    return rare_tanh_each(xs), tuple(in_batched)
+    """A cond on a per-run predicate would compute both branches and select: branch once for the whole batch."""
+    return _tanh_one_branch(xs), tuple(in_batched)
+
+
+def _tanh_one_branch(xs):
+    """The near-zero rational alone where every element of every x is below 0.625, else the form for any x."""
+    if not _branch_pays():
+        return rare_tanh_each(xs)
+    near = functools.reduce(lax.bitwise_and, [jnp.all(lax.lt(lax.abs(x), 0.625)) for x in xs])
+    return lax.cond(near, _tanh_near_zero_each, rare_tanh_each, xs)
 
 
 @_tanh_each.defjvp
