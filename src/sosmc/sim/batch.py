@@ -34,7 +34,7 @@ from ..errors import ConfigError
 from ..model.plant import Uncertainty, with_common_pattern
 from ..model.reference import Reference
 from ..model.vehicle import Vehicle
-from . import native
+from . import native, zeros
 from .conditions import Conditions
 from .loop import closed_loop
 
@@ -176,9 +176,10 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
     caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS) + (None,)  # the table is shared
     one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics)
-    runs = jax.vmap(one, in_axes=(None,) + axes)
+    x0 = INPUTS.index("x0")
 
-    def tiled(veh, *args):
+    def tiled(masks, veh, *args):
+        runs = jax.vmap(zeros.folded(one, masks), in_axes=(None,) + axes)
         size = batch_size([a for a, ax in zip(args, axes) if ax == 0])
         tile = tile_for(size, accelerated())
         if tile == size:
@@ -188,7 +189,20 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
         out = jax.lax.map(lambda t: runs(veh, *(p if ax == 0 else a for p, a, ax in zip(t, args, axes))), tiles)
         return jax.tree_util.tree_map(lambda a: a.reshape((size,) + a.shape[2:]), out)
 
-    return jax.jit(tiled)
+    jitted = jax.jit(tiled, static_argnums=0)
+
+    def masks(veh, args):
+        """The exact zeros of the batch's shared inputs (sosmc.sim.zeros; x0's are not read)."""
+        read = [True] * len(jax.tree_util.tree_leaves(veh))
+        for i, (a, ax) in enumerate(zip(args, axes)):
+            read += [ax is None and i != x0] * len(jax.tree_util.tree_leaves(a))
+        return zeros.zero_masks(jax.tree_util.tree_leaves((veh, *args)), read)
+
+    def run(veh, *args):
+        return jitted(masks(veh, args), veh, *args)
+
+    run.lower = lambda veh, *args: jitted.lower(masks(veh, args), veh, *args)
+    return run
 
 
 TILE = 128

@@ -30,6 +30,7 @@ from . import conditions as env_
 from .conditions import Conditions
 from .feedforward import NUMERICS, Derivatives, Numerics, derivative_point, store
 from .metrics import tracking_errors
+from .zeros import Specialised
 
 THETA_LIMIT_DEG = 89.0
 
@@ -222,8 +223,8 @@ def numerics_of(numerics) -> Numerics:
     return NUMERICS[numerics]
 
 
-@partial(jax.jit, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference", "record",
-                                   "numerics", "effort_cut"))
+@partial(Specialised, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference",
+                                       "record", "numerics", "effort_cut"), skip=(4,))
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
                 record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,

@@ -1,0 +1,299 @@
+"""The JAX loop without the arithmetic that the exact zeros of its shared inputs annihilate.
+
+A vehicle's added-mass and damping matrices, the input matrix and the cost weights Q and U are mostly
+zeros (the AUV-150's 6 x 6 x 6 Coriolis table has 192 of its 216 entries zero, a diagonal Q 90 of 100).
+The component form of the model (:mod:`sosmc.model._components`) skips a product only where a factor is
+a zero known while tracing, and these matrices arrive as arguments, so XLA would multiply and add
+their zeros at every stage of every step. :func:`evaluate` evaluates the traced program (its jaxpr)
+again with the exact zeros of such inputs known: a product with a known zero is a known zero, a sum
+drops it, and whatever fed only such products is never computed. The compiled C loop does the same
+when it writes its code (:mod:`sosmc.sim.native`); this is its counterpart for XLA.
+
+The zeros are read from the values a call is given (:func:`zero_masks`), so a vehicle or gains with
+other zeros get their own program; values that differ between the runs of a batch, and large arrays (a
+tabulated reference), are left as they are. The one departure from the arithmetic as written: a known
+zero times an infinity or a NaN is zero. A run that diverges still has a non-finite state and fails
+at the same step.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+
+import jax
+import numpy as np
+from jax import lax
+
+log = logging.getLogger(__name__)
+PROGRAMS = 64  # specialised programs kept per function
+SMALL = 256  # shared float64 inputs of at most this many elements have their zeros read (as the compiled loop's)
+_F64 = np.dtype("float64")
+
+
+# --------------------------------------------------------------------------- which zeros a call has
+def zero_masks(leaves, read=None) -> tuple:
+    """For each leaf: None, or (shape, packed mask of its exact zeros) for a float64 leaf of at most SMALL
+    elements that has a zero; ``read[i]`` False: leaf i's zeros are not read (a leaf that differs between the
+    runs of a batch)."""
+    out = []
+    for i, leaf in enumerate(leaves):
+        if (read is not None and not read[i]) or isinstance(leaf, jax.core.Tracer):
+            out.append(None)
+            continue
+        a = np.asarray(leaf)
+        if a.dtype != _F64 or not 0 < a.size <= SMALL:
+            out.append(None)
+            continue
+        m = a == 0.0
+        out.append((a.shape, np.packbits(m.reshape(-1)).tobytes()) if m.any() else None)
+    return tuple(out)
+
+
+def _unpack(key):
+    if key is None:
+        return None
+    shape, bits = key
+    size = int(np.prod(shape, dtype=np.int64))
+    return np.unpackbits(np.frombuffer(bits, np.uint8))[:size].astype(bool).reshape(shape)
+
+
+def folded(fn, masks: tuple):
+    """``fn`` (of pytrees of arrays) with the zeros ``masks`` known (:func:`zero_masks` of the leaves of its
+    ``(args, kwargs)``): traced afresh at each call, inside the caller's jit and vmap, and evaluated by
+    :func:`evaluate`."""
+    unpacked = [_unpack(k) for k in masks]
+
+    def run(*args, **kwargs):
+        leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
+        if len(leaves) != len(unpacked):
+            raise ValueError(f"{len(leaves)} arguments for {len(unpacked)} masks")
+
+        def flat(*ls):
+            a, kw = jax.tree_util.tree_unflatten(tree, ls)
+            return fn(*a, **kw)
+
+        closed, shape = jax.make_jaxpr(flat, return_shape=True)(*leaves)  # fn's own errors are raised here
+        try:
+            outs = evaluate(closed, leaves, unpacked)
+        except Exception as exc:  # noqa: BLE001 -- a bug here must cost speed, not the run: the plain program runs
+            log.warning("the loop runs without its known zeros left out (%s: %s)", type(exc).__name__, exc)
+            return fn(*args, **kwargs)
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shape), outs)
+
+    return run
+
+
+class Specialised:
+    """A jitted function whose calls with concrete arguments run a program specialised on their zeros.
+
+    ``fn(*args, **kwargs)`` as ``jax.jit(fn, static_argnames=...)``; ``skip``: positions of arguments whose
+    zeros are not read (an initial state, zero at the start only). Called with traced arguments (inside
+    another jit, vmap or grad), it is the plain jitted ``fn``.
+    """
+
+    def __init__(self, fn, static_argnames=(), skip=()):
+        self.fn, self.static, self.skip = fn, tuple(static_argnames), frozenset(skip)
+        self.plain = jax.jit(fn, static_argnames=self.static)
+        functools.update_wrapper(self, fn)
+        self._programs: dict = {}
+
+    def _program(self, args, kwargs):
+        static = tuple(sorted((k, kwargs.pop(k)) for k in list(kwargs) if k in self.static))
+        leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return None, kwargs
+        read = [i not in self.skip for i, a in enumerate(args) for _ in jax.tree_util.tree_leaves(a)]
+        masks = zero_masks(leaves, read + [True] * (len(leaves) - len(read)))
+        key = (tree, static, masks)
+        if key not in self._programs:
+            if len(self._programs) >= PROGRAMS:
+                self._programs.pop(next(iter(self._programs)))  # the oldest: a sweep over zero patterns stays bounded
+            self._programs[key] = jax.jit(folded(functools.partial(self.fn, **dict(static)), masks))
+        return self._programs[key], kwargs
+
+    def __call__(self, *args, **kwargs):
+        program, dynamic = self._program(args, dict(kwargs))
+        return self.plain(*args, **kwargs) if program is None else program(*args, **dynamic)
+
+    def lower(self, *args, **kwargs):
+        """As ``jax.jit(fn).lower``: the compiled result is called with the arguments that are not static."""
+        program, dynamic = self._program(args, dict(kwargs))
+        return self.plain.lower(*args, **kwargs) if program is None else program.lower(*args, **dynamic)
+
+
+# --------------------------------------------------------------------------- evaluating a jaxpr with known zeros
+# A value is (x, m): x the JAX value, or None where it is all zeros and was not computed; m None (no zero known)
+# or a bool array of x's shape, True where the entry is an exact zero.
+
+def evaluate(closed, args, masks):
+    """The outputs of the ClosedJaxpr ``closed`` at ``args``, ``masks[i]`` (None or a bool array) the known exact
+    zeros of ``args[i]`` (the jaxpr's constants' are read too)."""
+    outs = _eval(closed.jaxpr, _consts(closed), list(zip(args, masks)))
+    return [_value(x, v.aval) for (x, _), v in zip(outs, closed.jaxpr.outvars)]
+
+
+def _consts(closed):
+    return [(c, _mask_of(c)) for c in closed.consts]
+
+
+def _mask_of(value):
+    if isinstance(value, jax.core.Tracer):
+        return None
+    a = np.asarray(value)
+    return a == 0.0 if a.dtype == _F64 else None
+
+
+def _known(m) -> bool:
+    return m is not None and bool(m.any())
+
+
+def _all(m) -> bool:
+    return m is not None and bool(m.all())
+
+
+def _value(x, aval):
+    return lax.full(aval.shape, 0.0, aval.dtype) if x is None else x
+
+
+def _eval(jaxpr, consts, args):
+    env = {}
+
+    def read(v):
+        if type(v).__name__ == "Literal":
+            return v.val, _mask_of(v.val)
+        return env[v]
+
+    env.update(zip(jaxpr.constvars, consts))
+    env.update(zip(jaxpr.invars, args))
+    for eqn in jaxpr.eqns:
+        outs = _rule(eqn, [read(v) for v in eqn.invars])
+        for v, o in zip(eqn.outvars, outs):
+            if type(v).__name__ != "DropVar":
+                env[v] = o
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _bind(eqn, ins):
+    bound = eqn.primitive.get_bind_params(eqn.params)  # (subfuns, params) before JAX 0.7, params after
+    subfuns, params = bound if isinstance(bound, tuple) else ((), bound)
+    with eqn.ctx.manager:
+        outs = eqn.primitive.bind(*subfuns, *[_value(x, v.aval) for (x, _), v in zip(ins, eqn.invars)], **params)
+    return list(outs) if eqn.primitive.multiple_results else [outs]
+
+
+def _computed(eqn, ins, mask=None):
+    return [(o, mask) for o in _bind(eqn, ins)]
+
+
+def _dense(m, aval):
+    return np.zeros(aval.shape, bool) if m is None else np.broadcast_to(m, aval.shape)
+
+
+# the zeros of a rearranged array: the same rearrangement of its mask
+_MOVES = {
+    "slice": lambda m, p: m[tuple(slice(a, b, s) for a, b, s in zip(p["start_indices"], p["limit_indices"],
+                                                                     p["strides"] or (1,) * m.ndim))],
+    "squeeze": lambda m, p: np.squeeze(m, tuple(p["dimensions"])),
+    "reshape": lambda m, p: np.reshape(m, p["new_sizes"]),
+    "broadcast_in_dim": lambda m, p: np.broadcast_to(
+        np.reshape(m, [m.shape[p["broadcast_dimensions"].index(d)] if d in p["broadcast_dimensions"] else 1
+                       for d in range(len(p["shape"]))]), p["shape"]),
+    "transpose": lambda m, p: np.transpose(m, p["permutation"]),
+    "convert_element_type": lambda m, p: m,
+    "copy": lambda m, p: m,
+    "copy_p": lambda m, p: m,
+    "neg": lambda m, p: m,
+    "abs": lambda m, p: m,
+    "sqrt": lambda m, p: m,
+    "integer_pow": lambda m, p: m if p["y"] > 0 else np.zeros_like(m),
+}
+_CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
+          "custom_jvp_call": "call_jaxpr"}  # inlined (differentiation is done: the jaxpr is what runs)
+
+
+def _rule(eqn, ins):
+    name = eqn.primitive.name
+    masks = [m for _, m in ins]
+    if not any(_known(m) for m in masks):
+        return _computed(eqn, ins)
+    if name in _CALLS:
+        sub = eqn.params[_CALLS[name]]
+        return _eval(sub.jaxpr, _consts(sub), ins)
+    if name == "scan":
+        return _scan(eqn, ins)
+    if name == "cond":
+        return _cond(eqn, ins)
+    if eqn.primitive.multiple_results:
+        if name == "unstack" and eqn.invars[0].aval.dtype == _F64:
+            m, axis = _dense(masks[0], eqn.invars[0].aval), eqn.params["axis"]
+            parts = [np.take(m, i, axis=axis) for i in range(m.shape[axis])]
+            outs = [None] * len(parts) if ins[0][0] is None else _bind(eqn, ins)
+            return [(None if p.all() else o, p) for o, p in zip(outs, parts)]
+        return _computed(eqn, ins)
+    out = eqn.outvars[0].aval
+    if out.dtype != _F64:
+        return _computed(eqn, ins)
+    zero = [(None, np.ones(out.shape, bool))]
+    kept = lambda i: (ins[i] if eqn.invars[i].aval.shape == out.shape and eqn.invars[i].aval.dtype == _F64  # noqa: E731
+                      else None)
+    if name == "mul":
+        m = _dense(masks[0], out) | _dense(masks[1], out)
+    elif name in ("add", "add_any", "sub"):
+        if _all(masks[1]) and kept(0) is not None:
+            return [kept(0)]
+        if _all(masks[0]) and kept(1) is not None:
+            x, m = kept(1)
+            return [(x if name != "sub" else lax.neg(x), m)]
+        m = _dense(masks[0], out) & _dense(masks[1], out)
+    elif name == "div":
+        m = _dense(masks[0], out)
+    elif name in ("dot_general", "reduce_sum"):
+        return zero if any(_all(m) for m in masks) else _computed(eqn, ins)
+    elif name in _MOVES and eqn.invars[0].aval.dtype == _F64:
+        m = np.array(_MOVES[name](_dense(masks[0], eqn.invars[0].aval), eqn.params), dtype=bool)
+    elif name == "select_n":
+        m = np.logical_and.reduce([_dense(c, out) for c in masks[1:]])
+    elif name in ("concatenate", "stack"):
+        parts = [_dense(c, v.aval) for c, v in zip(masks, eqn.invars)]
+        m = (np.concatenate(parts, eqn.params["dimension"]) if name == "concatenate"
+             else np.stack(parts, eqn.params["axis"]))
+    else:
+        return _computed(eqn, ins)
+    return zero if m.all() else _computed(eqn, ins, m)
+
+
+def _scan(eqn, ins):
+    """A scan whose constants have known zeros: its body evaluated with them (the carry's are not tracked)."""
+    p = eqn.params
+    nc, nk = p["num_consts"], p["num_carry"]
+    consts, carry0, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
+    if not any(_known(m) for _, m in consts):
+        return _computed(eqn, ins)
+    body = p["jaxpr"]
+    values = lambda pairs, vs: [_value(x, v.aval) for (x, _), v in zip(pairs, vs)]  # noqa: E731
+
+    def step(carry, x):
+        outs = _eval(body.jaxpr, _consts(body), consts + [(c, None) for c in carry] + [(a, None) for a in x])
+        outs = values(outs, body.jaxpr.outvars)
+        return outs[:nk], outs[nk:]
+
+    carry, ys = lax.scan(step, values(carry0, eqn.invars[nc:nc + nk]), values(xs, eqn.invars[nc + nk:]),
+                         length=p["length"], reverse=p["reverse"], unroll=p.get("unroll", 1))
+    return [(c, None) for c in carry] + [(y, None) for y in ys]
+
+
+def _cond(eqn, ins):
+    """A cond whose operands have known zeros: each branch evaluated with them."""
+    index, ops = ins[0], ins[1:]
+    if not any(_known(m) for _, m in ops):
+        return _computed(eqn, ins)
+
+    def branch(b):
+        def fn(*vals):
+            outs = _eval(b.jaxpr, _consts(b), [(v, m) for v, (_, m) in zip(vals, ops)])
+            return [_value(x, v.aval) for (x, _), v in zip(outs, b.jaxpr.outvars)]
+        return fn
+
+    vals = [_value(x, v.aval) for (x, _), v in zip(ops, eqn.invars[1:])]
+    return [(o, None) for o in lax.switch(index[0], [branch(b) for b in eqn.params["branches"]], *vals)]
