@@ -98,14 +98,25 @@ class Specialised:
         functools.update_wrapper(self, fn)
         self._programs: dict = {}
 
-    def _program(self, args, kwargs):
+    def key(self, *args, **kwargs):
+        """What decides a call's compiled program: the static arguments, the structure and shapes of the others,
+        and their zeros (None for traced arguments)."""
         static = tuple(sorted((k, kwargs.pop(k)) for k in list(kwargs) if k in self.static))
         leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return None, kwargs
+            return None
         read = [i not in self.skip for i, a in enumerate(args) for _ in jax.tree_util.tree_leaves(a)]
         masks = zero_masks(leaves, read + [True] * (len(leaves) - len(read)))
-        key = (tree, static, masks)
+        return tree, static, masks, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
+
+    def _program(self, args, kwargs):
+        key = self.key(*args, **kwargs)
+        for k in self.static:
+            kwargs.pop(k, None)
+        if key is None:
+            return None, kwargs
+        tree, static, masks, _ = key
+        key = key[:3]  # jit tells shapes apart itself
         if key not in self._programs:
             if len(self._programs) >= PROGRAMS:
                 self._programs.pop(next(iter(self._programs)))  # the oldest: a sweep over zero patterns stays bounded

@@ -9,10 +9,10 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
-import jax
 import numpy as np
 
 from .._version import __version__
+from ..sim.loop import closed_loop
 from ..sim.metrics import METRICS, effort_improvement
 from ..io.scenarios import PAPER_SCENARIOS, load_scenario
 from ..errors import ConfigError
@@ -77,9 +77,8 @@ def force_series(run) -> dict:
 
 
 def _signature(p: Plan):
-    """What decides a compilation: the static settings and the pytree structure and shapes of the inputs."""
-    leaves, tree = jax.tree_util.tree_flatten(p.args)
-    return tree, tuple(np.shape(x) for x in leaves), tuple(sorted(p.kwargs.items()))
+    """What decides a compilation: the static settings, the structure and shapes of the inputs and their zeros."""
+    return closed_loop.key(*p.args, **p.kwargs)
 
 
 def _jobs(scn, coarse_dt: float, authors: bool = True) -> dict:
