@@ -124,3 +124,36 @@ def test_a_failure_of_the_evaluation_costs_speed_not_the_run(monkeypatch, caplog
         got = jax.jit(folded(matvec, A, v))(A, v)
     np.testing.assert_array_equal(got, jax.jit(matvec)(A, v))
     assert "without its known zeros left out (KeyError" in caplog.text
+
+
+def test_a_fortran_order_reshape_moves_the_zeros_with_the_values():
+    A, b = np.array([[1.0, 0.0, 2.0], [0.0, 3.0, 0.0]]), 1.0
+    f = lambda A, b: jax.numpy.stack([v + b for v in jax.numpy.ravel(A, order="F")])  # noqa: E731  (each a slice)
+    np.testing.assert_array_equal(jax.jit(folded(f, A, b))(A, b), jax.jit(f)(A, b))
+
+
+def test_a_heading_from_atan2_does_not_flip_with_the_sign_of_a_zero():
+    """A lawn-mower of zero width has vy = -0.0 or +0.0 from products with the known zero W; atan2(vy, vx < 0) is
+    -pi or +pi on that sign, and gets the plain program's operands, so the heading is the plain one."""
+    from sosmc.model.reference import eta_d
+
+    ref = load_scenario("lawnmower_25x15").reference
+    ref = ref.replace(params=jax.numpy.asarray([0.0, 0.0, 50.0]), yaw="tangent")
+    f = jax.vmap(lambda ref, t: eta_d(ref, t)[5], in_axes=(None, 0))
+    t = np.linspace(0.0, 200.0, 401)
+    psi = jax.jit(folded(f, ref, t))(ref, t)
+    np.testing.assert_array_equal(psi, jax.jit(f)(ref, t))
+    assert np.any(psi == -np.pi) and np.any(psi == np.pi)  # both signs occur: the check has teeth
+
+
+def test_static_arguments_of_other_types_get_other_programs_and_a_failed_trace_is_not_kept():
+    g = zeros.Specialised(lambda x, *, n: x[: int(n)] * 1.0 if isinstance(n, bool) else x * n,
+                          static_argnames=("n",))
+    x = np.array([1.0, 0.0, 2.0])
+    np.testing.assert_array_equal(g(x, n=2), x * 2)
+    np.testing.assert_array_equal(g(x, n=2.0), x * 2.0)
+    np.testing.assert_array_equal(g(x, n=True), x[:1])
+    h = zeros.Specialised(lambda x, *, k: x[k], static_argnames=("k",))
+    with pytest.raises(TypeError):
+        h(x, k=1.5)
+    assert not h._programs and float(h(x, k=2)) == 2.0

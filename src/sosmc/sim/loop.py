@@ -224,7 +224,7 @@ def numerics_of(numerics) -> Numerics:
 
 
 @partial(Specialised, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference",
-                                       "record", "numerics", "effort_cut"), skip=(4,))
+                                       "record", "numerics", "effort_cut"), skip=(4, "x0"))
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
                 record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,

@@ -11,15 +11,18 @@ when it writes its code (:mod:`sosmc.sim.native`); this is its counterpart for X
 
 The zeros are read from the values a call is given (:func:`zero_masks`), so a vehicle or gains with
 other zeros get their own program; values that differ between the runs of a batch, and large arrays (a
-tabulated reference), are left as they are. The one departure from the arithmetic as written: a known
-zero times an infinity or a NaN is zero. A run that diverges still has a non-finite state and fails
-at the same step.
+tabulated reference), are left as they are. The departures from the arithmetic as written are the
+compiled loop's (docs/numerics.md): a known zero times an infinity or a NaN is zero, and an exactly zero
+result may be +0 where the plain program has -0, except in the operands of ``atan2`` (a heading's branch
+cut), which are the plain program's. The evaluation is for running the program, not for differentiating
+it (``custom_jvp`` rules are inlined); :class:`Specialised` differentiates the plain one.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+import threading
 
 import jax
 import numpy as np
@@ -41,12 +44,12 @@ def zero_masks(leaves, read=None) -> tuple:
         if (read is not None and not read[i]) or isinstance(leaf, jax.core.Tracer):
             out.append(None)
             continue
-        a = np.asarray(leaf)
-        if a.dtype != _F64 or not 0 < a.size <= SMALL:
+        dtype = leaf.dtype if hasattr(leaf, "dtype") else np.asarray(leaf).dtype  # a device array: read if small
+        if np.dtype(dtype) != _F64 or not 0 < np.size(leaf) <= SMALL:
             out.append(None)
             continue
-        m = a == 0.0
-        out.append((a.shape, np.packbits(m.reshape(-1)).tobytes()) if m.any() else None)
+        m = np.asarray(leaf) == 0.0
+        out.append((m.shape, np.packbits(m.reshape(-1)).tobytes()) if m.any() else None)
     return tuple(out)
 
 
@@ -87,9 +90,9 @@ def folded(fn, masks: tuple):
 class Specialised:
     """A jitted function whose calls with concrete arguments run a program specialised on their zeros.
 
-    ``fn(*args, **kwargs)`` as ``jax.jit(fn, static_argnames=...)``; ``skip``: positions of arguments whose
-    zeros are not read (an initial state, zero at the start only). Called with traced arguments (inside
-    another jit, vmap or grad), it is the plain jitted ``fn``.
+    ``fn(*args, **kwargs)`` as ``jax.jit(fn, static_argnames=...)``; ``skip``: positions and names of arguments
+    whose zeros are not read (an initial state, zero at the start only). Called with traced arguments (inside
+    another jit, vmap or grad), it is the plain jitted ``fn`` (``plain``). Up to PROGRAMS programs are kept.
     """
 
     def __init__(self, fn, static_argnames=(), skip=()):
@@ -97,40 +100,62 @@ class Specialised:
         self.plain = jax.jit(fn, static_argnames=self.static)
         functools.update_wrapper(self, fn)
         self._programs: dict = {}
+        self._lock = threading.Lock()
 
     def key(self, *args, **kwargs):
-        """What decides a call's compiled program: the static arguments, the structure and shapes of the others,
-        and their zeros (None for traced arguments)."""
-        static = tuple(sorted((k, kwargs.pop(k)) for k in list(kwargs) if k in self.static))
-        leaves, tree = jax.tree_util.tree_flatten((args, kwargs))
+        """What decides a call's compiled program: the static arguments (with their types, as jit tells 1 from 1.0),
+        the structure, shapes and dtypes of the others and their zeros; None for traced arguments."""
+        static = tuple(sorted((k, type(v), v) for k, v in kwargs.items() if k in self.static))
+        dynamic = {k: v for k, v in kwargs.items() if k not in self.static}
+        leaves, tree = jax.tree_util.tree_flatten((args, dynamic))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
             return None
         read = [i not in self.skip for i, a in enumerate(args) for _ in jax.tree_util.tree_leaves(a)]
-        masks = zero_masks(leaves, read + [True] * (len(leaves) - len(read)))
+        read += [k not in self.skip for k in sorted(dynamic) for _ in jax.tree_util.tree_leaves(dynamic[k])]
+        masks = zero_masks(leaves, read)
         return tree, static, masks, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
 
     def _program(self, args, kwargs):
         key = self.key(*args, **kwargs)
-        for k in self.static:
-            kwargs.pop(k, None)
+        dynamic = {k: v for k, v in kwargs.items() if k not in self.static}
         if key is None:
-            return None, kwargs
+            return None, dynamic, None
         tree, static, masks, _ = key
         key = key[:3]  # jit tells shapes apart itself
-        if key not in self._programs:
-            if len(self._programs) >= PROGRAMS:
-                self._programs.pop(next(iter(self._programs)))  # the oldest: a sweep over zero patterns stays bounded
-            self._programs[key] = jax.jit(folded(functools.partial(self.fn, **dict(static)), masks))
-        return self._programs[key], kwargs
+        with self._lock:  # threads asking for one program share it (reproduce compiles on two)
+            if key not in self._programs:
+                if len(self._programs) >= PROGRAMS:
+                    self._programs.pop(next(iter(self._programs)))  # the oldest: a sweep of zero patterns stays bounded
+                fn = functools.partial(self.fn, **{k: v for k, _, v in static})
+                self._programs[key] = jax.jit(folded(fn, masks))
+            return self._programs[key], dynamic, key
+
+    def _forget(self, key):
+        with self._lock:  # a program whose trace failed is not kept: the next call traces again
+            self._programs.pop(key, None)
 
     def __call__(self, *args, **kwargs):
-        program, dynamic = self._program(args, dict(kwargs))
-        return self.plain(*args, **kwargs) if program is None else program(*args, **dynamic)
+        program, dynamic, key = self._program(args, kwargs)
+        if program is None:
+            return self.plain(*args, **kwargs)
+        try:
+            return program(*args, **dynamic)
+        except Exception:
+            self._forget(key)
+            raise
 
     def lower(self, *args, **kwargs):
-        """As ``jax.jit(fn).lower``: the compiled result is called with the arguments that are not static."""
-        program, dynamic = self._program(args, dict(kwargs))
-        return self.plain.lower(*args, **kwargs) if program is None else program.lower(*args, **dynamic)
+        """As ``jax.jit(fn).lower``; the compiled result is called with the arguments that are not static, and is
+        the program for these arguments' zeros: call it with arguments that have the same zeros (or call this
+        object, which picks the program for each call's zeros)."""
+        program, dynamic, key = self._program(args, kwargs)
+        if program is None:
+            return self.plain.lower(*args, **kwargs)
+        try:
+            return program.lower(*args, **dynamic)
+        except Exception:
+            self._forget(key)
+            raise
 
 
 # --------------------------------------------------------------------------- evaluating a jaxpr with known zeros
@@ -168,37 +193,82 @@ def _value(x, aval):
 
 
 def _eval(jaxpr, consts, args):
-    env = {}
+    """Evaluate one scope (a jaxpr), its values (x, m); the operands of a primitive that tells +0 from -0 (atan2's
+    branch cut) are the plain program's, recomputed from the scope's inputs where a known zero changed them."""
+    env, producer, altered, exact = {}, {}, set(), {}
+    lit = lambda v: type(v).__name__ == "Literal"  # noqa: E731
 
     def read(v):
-        if type(v).__name__ == "Literal":
-            return v.val, _mask_of(v.val)
-        return env[v]
+        return (v.val, _mask_of(v.val)) if lit(v) else env[v]
+
+    def value(v):
+        if lit(v):
+            return v.val
+        return exact[v] if v in exact else _value(env[v][0], v.aval)
+
+    def plain(v):
+        """v's value in the plain program: its producers evaluated again without known zeros (memoised)."""
+        if lit(v):
+            return v.val
+        todo = [v]
+        while todo:
+            u = todo[-1]
+            if u in exact or u not in altered or u not in producer:
+                todo.pop()
+                continue
+            eqn = producer[u]
+            missing = [w for w in eqn.invars if not lit(w) and w in altered and w in producer and w not in exact]
+            if missing:
+                todo.extend(missing)
+                continue
+            todo.pop()
+            for w, o in zip(eqn.outvars, _bind_values(eqn, [value(w) for w in eqn.invars])):
+                exact[w] = o
+        return value(v)
 
     env.update(zip(jaxpr.constvars, consts))
     env.update(zip(jaxpr.invars, args))
+    altered.update(v for v, (x, _) in zip(jaxpr.constvars + jaxpr.invars, consts + args) if x is None)
     for eqn in jaxpr.eqns:
-        outs = _rule(eqn, [read(v) for v in eqn.invars])
+        ins = [read(v) for v in eqn.invars]
+        changed = any(not lit(v) and v in altered for v in eqn.invars)
+        if changed and eqn.primitive.name in _SIGNED:
+            outs, same = [(o, None) for o in _bind_values(eqn, [plain(v) for v in eqn.invars])], True
+        else:
+            outs, same = _rule(eqn, ins)
         for v, o in zip(eqn.outvars, outs):
             if type(v).__name__ != "DropVar":
                 env[v] = o
+                producer[v] = eqn
+                if changed or not same:
+                    altered.add(v)
     return [read(v) for v in jaxpr.outvars]
 
 
-def _bind(eqn, ins):
+def _bind_values(eqn, values):
     bound = eqn.primitive.get_bind_params(eqn.params)  # (subfuns, params) before JAX 0.7, params after
     subfuns, params = bound if isinstance(bound, tuple) else ((), bound)
     with eqn.ctx.manager:
-        outs = eqn.primitive.bind(*subfuns, *[_value(x, v.aval) for (x, _), v in zip(ins, eqn.invars)], **params)
+        outs = eqn.primitive.bind(*subfuns, *values, **params)
     return list(outs) if eqn.primitive.multiple_results else [outs]
 
 
+def _bind(eqn, ins):
+    return _bind_values(eqn, [_value(x, v.aval) for (x, _), v in zip(ins, eqn.invars)])
+
+
 def _computed(eqn, ins, mask=None):
-    return [(o, mask) for o in _bind(eqn, ins)]
+    return [(o, mask) for o in _bind(eqn, ins)], True
 
 
 def _dense(m, aval):
     return np.zeros(aval.shape, bool) if m is None else np.broadcast_to(m, aval.shape)
+
+
+def _reshape(m, p):
+    if p.get("dimensions") is not None:  # the operand's axes permuted first (a Fortran-order reshape)
+        m = np.transpose(m, p["dimensions"])
+    return np.reshape(m, p["new_sizes"])
 
 
 # the zeros of a rearranged array: the same rearrangement of its mask
@@ -206,7 +276,7 @@ _MOVES = {
     "slice": lambda m, p: m[tuple(slice(a, b, s) for a, b, s in zip(p["start_indices"], p["limit_indices"],
                                                                      p["strides"] or (1,) * m.ndim))],
     "squeeze": lambda m, p: np.squeeze(m, tuple(p["dimensions"])),
-    "reshape": lambda m, p: np.reshape(m, p["new_sizes"]),
+    "reshape": _reshape,
     "broadcast_in_dim": lambda m, p: np.broadcast_to(
         np.reshape(m, [m.shape[p["broadcast_dimensions"].index(d)] if d in p["broadcast_dimensions"] else 1
                        for d in range(len(p["shape"]))]), p["shape"]),
@@ -221,41 +291,46 @@ _MOVES = {
 }
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
           "custom_jvp_call": "call_jaxpr"}  # inlined (differentiation is done: the jaxpr is what runs)
+# primitives whose result tells +0 from -0 in an operand: they get the plain program's operands
+_SIGNED = {"atan2", "sign", "copysign", "nextafter"}
 
 
 def _rule(eqn, ins):
+    """(outputs, whether they are the plain program's values given these inputs) of one equation."""
     name = eqn.primitive.name
     masks = [m for _, m in ins]
     if not any(_known(m) for m in masks):
         return _computed(eqn, ins)
     if name in _CALLS:
         sub = eqn.params[_CALLS[name]]
-        return _eval(sub.jaxpr, _consts(sub), ins)
+        return _eval(sub.jaxpr, _consts(sub), ins), False
     if name == "scan":
-        return _scan(eqn, ins)
+        return _scan(eqn, ins), False
     if name == "cond":
-        return _cond(eqn, ins)
+        return _cond(eqn, ins), False
     if eqn.primitive.multiple_results:
         if name == "unstack" and eqn.invars[0].aval.dtype == _F64:
             m, axis = _dense(masks[0], eqn.invars[0].aval), eqn.params["axis"]
             parts = [np.take(m, i, axis=axis) for i in range(m.shape[axis])]
             outs = [None] * len(parts) if ins[0][0] is None else _bind(eqn, ins)
-            return [(None if p.all() else o, p) for o, p in zip(outs, parts)]
+            return [(None if p.all() else o, p) for o, p in zip(outs, parts)], False
         return _computed(eqn, ins)
     out = eqn.outvars[0].aval
     if out.dtype != _F64:
         return _computed(eqn, ins)
-    zero = [(None, np.ones(out.shape, bool))]
+    zero = [(None, np.ones(out.shape, bool))], False
     kept = lambda i: (ins[i] if eqn.invars[i].aval.shape == out.shape and eqn.invars[i].aval.dtype == _F64  # noqa: E731
                       else None)
     if name == "mul":
         m = _dense(masks[0], out) | _dense(masks[1], out)
     elif name in ("add", "add_any", "sub"):
+        if _all(masks[0]) and _all(masks[1]):
+            return zero
         if _all(masks[1]) and kept(0) is not None:
-            return [kept(0)]
+            return [kept(0)], False
         if _all(masks[0]) and kept(1) is not None:
             x, m = kept(1)
-            return [(x if name != "sub" else lax.neg(x), m)]
+            return [(x if name != "sub" else lax.neg(x), m)], False
         m = _dense(masks[0], out) & _dense(masks[1], out)
     elif name == "div":
         m = _dense(masks[0], out)
@@ -280,7 +355,7 @@ def _scan(eqn, ins):
     nc, nk = p["num_consts"], p["num_carry"]
     consts, carry0, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
     if not any(_known(m) for _, m in consts):
-        return _computed(eqn, ins)
+        return _computed(eqn, ins)[0]
     body = p["jaxpr"]
     values = lambda pairs, vs: [_value(x, v.aval) for (x, _), v in zip(pairs, vs)]  # noqa: E731
 
@@ -298,7 +373,7 @@ def _cond(eqn, ins):
     """A cond whose operands have known zeros: each branch evaluated with them."""
     index, ops = ins[0], ins[1:]
     if not any(_known(m) for _, m in ops):
-        return _computed(eqn, ins)
+        return _computed(eqn, ins)[0]
 
     def branch(b):
         def fn(*vals):

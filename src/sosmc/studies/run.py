@@ -64,7 +64,8 @@ class Plan(NamedTuple):
     kwargs: dict
 
     def compile(self):
-        """Compile ahead of time; this fills the jit cache, so :func:`execute` then only runs."""
+        """Compile ahead of time (the program for this plan's zeros, sosmc.sim.zeros); this fills the jit cache, so
+        :func:`execute` then only runs."""
         return closed_loop.lower(*self.args, **self.kwargs).compile()
 
 
