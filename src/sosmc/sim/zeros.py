@@ -232,8 +232,8 @@ def _eval(jaxpr, consts, args):
     for eqn in jaxpr.eqns:
         ins = [read(v) for v in eqn.invars]
         changed = any(not lit(v) and v in altered for v in eqn.invars)
-        if changed and eqn.primitive.name in _SIGNED:
-            outs, same = [(o, None) for o in _bind_values(eqn, [plain(v) for v in eqn.invars])], True
+        if changed and eqn.primitive.name in _SIGNED:  # the plain program's operands, so its very values
+            outs, same, changed = [(o, None) for o in _bind_values(eqn, [plain(v) for v in eqn.invars])], True, False
         else:
             outs, same = _rule(eqn, ins)
         for v, o in zip(eqn.outvars, outs):
