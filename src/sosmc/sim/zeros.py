@@ -165,8 +165,7 @@ class Specialised:
 def evaluate(closed, args, masks):
     """The outputs of the ClosedJaxpr ``closed`` at ``args``, ``masks[i]`` (None or a bool array) the known exact
     zeros of ``args[i]`` (the jaxpr's constants' are read too)."""
-    outs = _eval(closed.jaxpr, _consts(closed), list(zip(args, masks)))
-    return [_value(x, v.aval) for (x, _), v in zip(outs, closed.jaxpr.outvars)]
+    return _values(_eval(closed.jaxpr, _consts(closed), list(zip(args, masks))), closed.jaxpr.outvars)
 
 
 def _consts(closed):
@@ -190,6 +189,11 @@ def _all(m) -> bool:
 
 def _value(x, aval):
     return lax.full(aval.shape, 0.0, aval.dtype) if x is None else x
+
+
+def _values(pairs, variables):
+    """The arrays of the values (x, m) of these variables, known zeros made arrays of zeros."""
+    return [_value(x, v.aval) for (x, _), v in zip(pairs, variables)]
 
 
 def _eval(jaxpr, consts, args):
@@ -254,7 +258,7 @@ def _bind_values(eqn, values):
 
 
 def _bind(eqn, ins):
-    return _bind_values(eqn, [_value(x, v.aval) for (x, _), v in zip(ins, eqn.invars)])
+    return _bind_values(eqn, _values(ins, eqn.invars))
 
 
 def _computed(eqn, ins, mask=None):
@@ -357,29 +361,25 @@ def _scan(eqn, ins):
     if not any(_known(m) for _, m in consts):
         return _computed(eqn, ins)[0]
     body = p["jaxpr"]
-    values = lambda pairs, vs: [_value(x, v.aval) for (x, _), v in zip(pairs, vs)]  # noqa: E731
 
     def step(carry, x):
         outs = _eval(body.jaxpr, _consts(body), consts + [(c, None) for c in carry] + [(a, None) for a in x])
-        outs = values(outs, body.jaxpr.outvars)
+        outs = _values(outs, body.jaxpr.outvars)
         return outs[:nk], outs[nk:]
 
-    carry, ys = lax.scan(step, values(carry0, eqn.invars[nc:nc + nk]), values(xs, eqn.invars[nc + nk:]),
+    carry, ys = lax.scan(step, _values(carry0, eqn.invars[nc:nc + nk]), _values(xs, eqn.invars[nc + nk:]),
                          length=p["length"], reverse=p["reverse"], unroll=p.get("unroll", 1))
     return [(c, None) for c in carry] + [(y, None) for y in ys]
 
 
 def _cond(eqn, ins):
-    """A cond whose operands have known zeros: each branch evaluated with them."""
+    """A cond whose operands have known zeros (its index, an integer, has none): each branch evaluated with them."""
     index, ops = ins[0], ins[1:]
-    if not any(_known(m) for _, m in ops):
-        return _computed(eqn, ins)[0]
 
     def branch(b):
         def fn(*vals):
-            outs = _eval(b.jaxpr, _consts(b), [(v, m) for v, (_, m) in zip(vals, ops)])
-            return [_value(x, v.aval) for (x, _), v in zip(outs, b.jaxpr.outvars)]
+            return _values(_eval(b.jaxpr, _consts(b), [(v, m) for v, (_, m) in zip(vals, ops)]), b.jaxpr.outvars)
         return fn
 
-    vals = [_value(x, v.aval) for (x, _), v in zip(ops, eqn.invars[1:])]
+    vals = _values(ops, eqn.invars[1:])
     return [(o, None) for o in lax.switch(index[0], [branch(b) for b in eqn.params["branches"]], *vals)]
