@@ -119,17 +119,22 @@ def test_plant_batches_with_vmap(auv150):
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(plant_derivative(auv150, one, 1.0, x, f)), rtol=1e-14)
 
 
-def test_yaw_series_and_its_derivatives_are_exact_sums():
-    a = jnp.asarray(lawnmower_yaw_coefficients(100))
-    n = np.arange(1, 101)
+@pytest.mark.parametrize("terms", [100, 7, 33])
+def test_yaw_series_and_its_derivatives_are_exact_sums(terms):
+    """At single instants and over a whole time grid at once (as a reference table is made), for numbers of terms
+    that are and are not multiples of the recurrence's unrolling."""
+    a = jnp.asarray(lawnmower_yaw_coefficients(terms))
+    n = np.arange(1, terms + 1)
     t = np.linspace(0, 200, 101)
     psi = lambda s: trig_series(a, s / 20.0)  # noqa: E731
     d1, d2 = jax.grad(psi), jax.grad(jax.grad(psi))
-    for tt in t:
-        w = n * tt / 20.0
-        assert float(psi(tt)) == pytest.approx(np.sum(np.asarray(a) * np.sin(w)), abs=1e-13)
-        assert float(d1(tt)) == pytest.approx(np.sum(np.asarray(a) * n / 20 * np.cos(w)), abs=1e-13)
-        assert float(d2(tt)) == pytest.approx(-np.sum(np.asarray(a) * (n / 20) ** 2 * np.sin(w)), abs=1e-13)
+    w = np.outer(t, n) / 20.0
+    exact = (np.sin(w) @ np.asarray(a), np.cos(w) @ (np.asarray(a) * n / 20),
+             -np.sin(w) @ (np.asarray(a) * (n / 20) ** 2))
+    for fn, want in zip((psi, d1, d2), exact):
+        np.testing.assert_allclose(np.asarray(jax.vmap(fn)(jnp.asarray(t))), want, rtol=0, atol=1e-13)
+        for tt, v in zip(t[::10], want[::10]):
+            assert float(fn(tt)) == pytest.approx(v, abs=1e-13)
 
 
 def test_plants_with_different_coriolis_patterns_stack_into_one_batch(auv150):

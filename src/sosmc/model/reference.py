@@ -85,6 +85,11 @@ def trig_series(a, theta, phase: int = 0):
     return (sin_sum, cos_sum, -sin_sum, -cos_sum)[phase % 4]
 
 
+#: recurrence steps per iteration of Clenshaw's loop: over a time grid each iteration is one pass through memory,
+#: so a table of 20 001 instants is 2 x faster to tabulate in 20-step passes (the same arithmetic, the same bits)
+CLENSHAW_UNROLL = 20
+
+
 @jax.jit
 def _clenshaw(a, theta):
     """(sum a_n sin(n theta), sum a_n cos(n theta)) by b_k = a_k + 2 cos(theta) b_{k+1} - b_{k+2}."""
@@ -95,7 +100,7 @@ def _clenshaw(a, theta):
         return (a_k + 2.0 * c * b1 - b2, b1), None
 
     z = jnp.zeros_like(theta)
-    (b1, b2), _ = jax.lax.scan(step, (z, z), a, reverse=True)
+    (b1, b2), _ = jax.lax.scan(step, (z, z), a, reverse=True, unroll=CLENSHAW_UNROLL)
     return b1 * elementary.sin(theta), b1 * c - b2
 
 
