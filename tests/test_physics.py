@@ -197,6 +197,30 @@ def test_rk4_one_step_of_linear_ode_is_the_fourth_order_taylor_polynomial():
     assert float(y1[1]) == pytest.approx(2.0 * (1 + s + s**2 / 2 + s**3 / 6 + s**4 / 24), rel=1e-14)
 
 
+@pytest.mark.parametrize("batched", [False, True])
+def test_rk4_carrying_the_components_apart_is_the_same_step_to_the_bit(batched):
+    """``components=True`` (the vmapped loop's layout) changes where the stages keep the state, not the arithmetic:
+    the same step, bit for bit, on a pytree of a vector, a matrix, a scalar and an empty leaf, single or vmapped."""
+    A = jnp.asarray([[-0.3, 1.2, 0.1], [-0.8, -0.1, 0.4], [0.2, 0.0, -1.3]])
+
+    def fun(y, t):
+        v, M, s, e = y
+        return jnp.sin(A @ v) * (1.0 + t), -M * s + t, jnp.tanh(v @ v), e
+
+    y0 = (jnp.array([0.4, -1.1, 0.7]), jnp.arange(6.0).reshape(3, 2) / 7.0, jnp.asarray(2.0), ())
+    stage_t = (jnp.asarray(0.3), jnp.asarray(0.3 + 0.185), jnp.asarray(0.67))
+    steps = [jax.jit(lambda y, c=c: rk4(fun, y, 0.37, stage_t, components=c)) for c in (False, True)]
+    if batched:
+        ys = jax.tree_util.tree_map(lambda a: jnp.stack([a, 1.5 * a - 0.2, -a]), y0)
+        steps = [jax.jit(jax.vmap(s)) for s in steps]
+        y0 = ys
+    plain, apart = (s(y0) for s in steps)
+    assert jax.tree_util.tree_structure(apart) == jax.tree_util.tree_structure(plain)
+    for a, b in zip(jax.tree_util.tree_leaves(apart), jax.tree_util.tree_leaves(plain)):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 # --------------------------------------------------------------------------- the closed loop: ZOH, records, stop
 SHORT = "lawnmower_25x15"
 

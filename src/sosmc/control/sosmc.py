@@ -7,6 +7,7 @@ import dataclasses
 import jax
 
 from .._jax import jnp
+from ..model import _components as C
 from ..model._components import comps
 from ..model.ops import matvec
 from ..model.plant import nominal_derivative
@@ -118,8 +119,10 @@ def costate_rhs(veh: Vehicle, ctrl: SOSMC, x, x_d, P):
     a batched XLA loop about a quarter of its time (BENCHMARKS.md, eleventh round). The arithmetic is the same.
     """
     f0 = jnp.zeros(veh.B.shape[1])
-    _, vjp = jax.vjp(lambda c: nominal_derivative(veh, c, f0, smooth=True), comps(x))
-    return -matvec(ctrl.Q, x - x_d) - jnp.stack(vjp(P)[0])
+    xs = comps(x)
+    _, vjp = jax.vjp(lambda c: nominal_derivative(veh, c, f0, smooth=True), xs)
+    Qe = C.mv(ctrl.Q, C.vsub(xs, comps(x_d)))
+    return C.stack([C.sub(C.neg(q), a) for q, a in zip(Qe, vjp(P)[0])], x[0])
 
 
 def sosmc_force(f_smc, grad, delta):

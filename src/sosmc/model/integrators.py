@@ -7,26 +7,60 @@ import jax
 from .._jax import jnp
 
 
-def rk4(fun, y, h, stage_args):
+def rk4(fun, y, h, stage_args, components: bool = False):
     """One RK4 step of y' = fun(y, arg) on a pytree state; ``stage_args`` are the arguments at t, t + h/2, t + h.
 
     The four stages run as a ``lax.scan`` over one traced copy of ``fun``: a quarter of the
     code to compile, the same arithmetic in the same order as y + h/6 (k1 + 2 k2 + 2 k3 + k4).
+    ``components``: the stages carry each array's components (along its first axis) as arrays of their own, and
+    ``fun`` sees the arrays stacked again. The arithmetic is the same; under ``vmap`` each component is then one
+    array of runs, where a stacked state would be transposed at every stage (BENCHMARKS.md, nineteenth round).
     """
     a0, am, a1 = stage_args
     tm = jax.tree_util.tree_map
+    pack, unpack = (split_components, join_components) if components else (_same, _same)
     args = tm(lambda p, q, r: jnp.stack([p, q, q, r]), a0, am, a1)
-    coef = jnp.array([[0.0, 1.0], [0.5 * h, 2.0], [0.5 * h, 2.0], [h, 1.0]])  # (step from y, weight)
+    # (weight, the next stage's step from y)
+    coef = jnp.array([[1.0, 0.5 * h], [2.0, 0.5 * h], [2.0, h], [1.0, 0.0]])
+    y_p = pack(y)
 
     def stage(carry, inp):
-        k_prev, acc = carry
-        (c, w), arg = inp
-        k = fun(tm(lambda a, b: a + c * b, y, k_prev), arg)
-        return (k, tm(lambda s, b: s + w * b, acc, k)), None
+        z, acc = carry
+        (w, c), arg = inp
+        k = pack(fun(unpack(z), arg))
+        return (tm(lambda a, b: a + c * b, y_p, k), tm(lambda s, b: s + w * b, acc, k)), None
 
-    zeros = tm(jnp.zeros_like, y)
-    (_, acc), _ = jax.lax.scan(stage, (zeros, zeros), ((coef[:, 0], coef[:, 1]), args))
-    return tm(lambda a, s: a + (h / 6.0) * s, y, acc)
+    zeros = tm(jnp.zeros_like, y_p)
+    z0 = tm(lambda a, b: a + 0.0 * b, y_p, zeros)  # the first stage's point, y + 0 k, as the other stages'
+    (_, acc), _ = jax.lax.scan(stage, (z0, zeros), ((coef[:, 0], coef[:, 1]), args))
+    return unpack(tm(lambda a, s: a + (h / 6.0) * s, y_p, acc))
+
+
+class _Components(tuple):
+    """An array's components along its first axis, kept apart (a pytree node: its components are the leaves)."""
+
+
+jax.tree_util.register_pytree_node(_Components, lambda c: (tuple(c), None), lambda _, parts: _Components(parts))
+
+
+def _same(tree):
+    return tree
+
+
+def split_components(tree):
+    """Every array of ``tree`` with a first axis as its components along it (:func:`join_components` undoes it)."""
+
+    def split(a):
+        a = jnp.asarray(a)
+        return _Components(a[i] for i in range(a.shape[0])) if a.ndim and a.shape[0] else a
+
+    return jax.tree_util.tree_map(split, tree)
+
+
+def join_components(tree):
+    """The arrays of :func:`split_components` stacked again."""
+    return jax.tree_util.tree_map(lambda c: jnp.stack(c) if isinstance(c, _Components) else c, tree,
+                                  is_leaf=lambda c: isinstance(c, _Components))
 
 
 def rk4_held(fun, x, f, h):

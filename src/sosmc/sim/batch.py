@@ -156,14 +156,15 @@ def with_reference_params(ref: Reference, params) -> Reference:
 # --------------------------------------------------------------------------- compiled kernels
 @functools.lru_cache(maxsize=64)
 def _one(dt: float, n_steps: int, record: bool, record_every: int, control_every: int, precompute_reference: bool,
-         numerics="exact") -> Callable:
+         numerics="exact", stage_components: bool = False) -> Callable:
     """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond, table)`` (one function per
     configuration, so the compiled kernels built from it are cached by it); ``table``: the shared reference
-    table, or None (tabulated in the loop)."""
+    table, or None (tabulated in the loop); ``stage_components``: :func:`~sosmc.sim.loop.closed_loop`'s, set for
+    the vmapped JAX loop (the compiled loop reads the plain program)."""
     def one(veh, unc, ref, ctrl, x0, cond, table):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
-                          numerics=numerics, conditions=cond, table=table)
+                          numerics=numerics, conditions=cond, table=table, stage_components=stage_components)
         return out.metrics, out.failed, out.fail_step, out.x_final, out.records
 
     return one
@@ -175,7 +176,7 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
     """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
     caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS) + (None,)  # the table is shared
-    one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics)
+    one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics, True)
     x0 = INPUTS.index("x0")
 
     def tiled(masks, veh, *args):

@@ -98,19 +98,20 @@ def _rate_probe(veh: Vehicle, ctrl: Controller, x):
     return ctrl.rate(veh, x, ctrl.init(veh, x), x)
 
 
-def zoh_step(rhs, ctrl: Controller, veh: Vehicle, x, state, f, t, h, x_d=None):
+def zoh_step(rhs, ctrl: Controller, veh: Vehicle, x, state, f, t, h, x_d=None, components: bool = False):
     """One RK4 step of the plant x' = rhs(t, x, f) with f held, and of the controller's state beside it.
 
-    ``x_d``: the reference x_d at t, t + h/2, t + h, needed when the controller has a rate.
+    ``x_d``: the reference x_d at t, t + h/2, t + h, needed when the controller has a rate; ``components``: as
+    :func:`~sosmc.model.integrators.rk4`'s.
     """
     if x_d is None:
-        return rk4(lambda y, tt: rhs(tt, y, f), x, h, (t, t + 0.5 * h, t + h)), state
+        return rk4(lambda y, tt: rhs(tt, y, f), x, h, (t, t + 0.5 * h, t + h), components), state
 
     def aug(z, args):
         (xx, ss), (tt, xdd) = z, args
         return rhs(tt, xx, f), ctrl.rate(veh, xx, ss, xdd)
 
-    return rk4(aug, (x, state), h, tuple(zip((t, t + 0.5 * h, t + h), x_d)))
+    return rk4(aug, (x, state), h, tuple(zip((t, t + 0.5 * h, t + h), x_d)), components)
 
 
 def predict(veh: Vehicle, ctrl: Controller, x, steps: int, h: float, ahead):
@@ -224,11 +225,12 @@ def numerics_of(numerics) -> Numerics:
 
 
 @partial(Specialised, static_argnames=("dt", "n_steps", "record_every", "control_every", "precompute_reference",
-                                       "record", "numerics", "effort_cut"), skip=(4, "x0"))
+                                       "record", "numerics", "effort_cut", "stage_components"), skip=(4, "x0"))
 def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
                 record_every: int = 1, control_every: int = 1, precompute_reference: bool = True,
                 record: bool = True, numerics: str | Numerics = "exact", effort_cut: float = 1.0,
-                conditions: Conditions | None = None, table: ReferenceTable | None = None) -> Outcome:
+                conditions: Conditions | None = None, table: ReferenceTable | None = None,
+                stage_components: bool = False) -> Outcome:
     """Simulate one closed loop for ``n_steps`` fixed steps of ``dt`` from ``x0`` (free-DOF state).
 
     ``ctrl``: any controller of the protocol, prepared (:func:`sosmc.control.prepare`).
@@ -241,7 +243,9 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
     accumulated in the loop (``effort_late``: the effort of the samples with t >= ``effort_cut``).
     ``conditions``: thrusters, current and sensors (:mod:`sosmc.sim.conditions`, docs/realism.md; held
     control only); ``None`` is the paper's ideal loop, unchanged. ``table``: the reference tabulated once for
-    many loops (:func:`reference_table`); None tabulates it here.
+    many loops (:func:`reference_table`); None tabulates it here. ``stage_components``: the RK4 stages carry the
+    state component by component (:func:`~sosmc.model.integrators.rk4`), the same arithmetic: faster under
+    ``vmap`` (:mod:`sosmc.sim.batch` sets it), slower in a single run.
     """
     num = numerics_of(numerics)
     if num.integrator not in ("rk4", "ode5"):
@@ -329,7 +333,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
 
         x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else ((), (), ())
         z0 = (x, s, env.thrust, jnp.asarray(0.0) if lagged else ())
-        x_next, s_next, u_next, energy = rk4(rates, z0, h, tuple(zip((t, t + 0.5 * h, t + h), x_d)))
+        x_next, s_next, u_next, energy = rk4(rates, z0, h, tuple(zip((t, t + 0.5 * h, t + h), x_d)),
+                                             stage_components)
         if lagged:
             u_next = jnp.clip(u_next, -thr.reverse, thr.forward)  # RK4 may overshoot a limit by rounding
         elif thr is not None:
@@ -345,7 +350,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         rp, t = ctx.rp, ctx.t
         u, s = control_instant(veh, ctrl, ctx, x, s, carry.u, k, control_every)
         x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else None
-        x_next, s_next = zoh_step(rhs, ctrl, veh, x, s, u.f, t, h, x_d)
+        x_next, s_next = zoh_step(rhs, ctrl, veh, x, s, u.f, t, h, x_d, stage_components)
         return rp, u, x_next, s_next, carry.blocks
 
     def every_stage(carry: Carry, k):
@@ -374,7 +379,8 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         if num.integrator == "ode5":
             x_next, s_next = ode5(stage, (x, s), h, ODE5_C)
         else:
-            x_next, s_next = rk4(stage, (x, s), h, (jnp.asarray(0.0), jnp.asarray(0.5), jnp.asarray(1.0)))
+            x_next, s_next = rk4(stage, (x, s), h, (jnp.asarray(0.0), jnp.asarray(0.5), jnp.asarray(1.0)),
+                                 stage_components)
         return rp, u, x_next, s_next, blocks
 
     def step(carry: Carry, k):
