@@ -34,12 +34,15 @@ def assert_close(batched_value, single_value, what):
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * max(1.0, float(np.max(np.abs(b)))), err_msg=what)
 
 
+@pytest.mark.parametrize("chunk", [2, 8])
 @pytest.mark.parametrize("kind,costate", [("smc", None), ("sosmc", "windowed"), ("sosmc", "none")])
-def test_batched_plants_equal_unbatched(scn, plants, kind, costate):
+def test_batched_plants_equal_unbatched(scn, plants, kind, costate, chunk):
+    """Chunks of 2 runs carry the RK4 stages' state stacked, a chunk of 8 (5 runs and 3 of padding) component by
+    component (COMPONENT_TILE): each run equals its single run either way."""
     ctrl = scn.controller(kind, costate)
     veh, ref, x0 = scn.vehicle, scn.reference, scn.initial_state()
     res = simulate_batch(veh, stack(plants), ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, mode="trajectory",
-                         record_every=10, chunk_size=2)
+                         record_every=10, chunk_size=chunk, kernel="jax")
     assert res.records["x"].shape == (5, N_STEPS // 10 + 1, 10)
     for i, unc in enumerate(plants):
         one = closed_loop(veh, unc, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, record_every=10)

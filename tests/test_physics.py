@@ -198,9 +198,10 @@ def test_rk4_one_step_of_linear_ode_is_the_fourth_order_taylor_polynomial():
 
 
 @pytest.mark.parametrize("batched", [False, True])
-def test_rk4_carrying_the_components_apart_is_the_same_step_to_the_bit(batched):
+def test_rk4_carrying_the_components_apart_is_the_same_step(batched):
     """``components=True`` (the vmapped loop's layout) changes where the stages keep the state, not the arithmetic:
-    the same step, bit for bit, on a pytree of a vector, a matrix, a scalar and an empty leaf, single or vmapped."""
+    the same step on a pytree of a vector, a matrix, a scalar and an empty leaf, single or vmapped. To rounding
+    (4 ulp): the two are two XLA programs, which may contract a * b + c into one multiply-add in different places."""
     A = jnp.asarray([[-0.3, 1.2, 0.1], [-0.8, -0.1, 0.4], [0.2, 0.0, -1.3]])
 
     def fun(y, t):
@@ -218,7 +219,7 @@ def test_rk4_carrying_the_components_apart_is_the_same_step_to_the_bit(batched):
     assert jax.tree_util.tree_structure(apart) == jax.tree_util.tree_structure(plain)
     for a, b in zip(jax.tree_util.tree_leaves(apart), jax.tree_util.tree_leaves(plain)):
         assert a.shape == b.shape
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_max_ulp(np.asarray(a), np.asarray(b), maxulp=4)
 
 
 # --------------------------------------------------------------------------- the closed loop: ZOH, records, stop

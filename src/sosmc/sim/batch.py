@@ -11,7 +11,8 @@ carries a leading batch axis on every array leaf (name it in ``batched``).
 Large batches run in chunks of one fixed size (the last one padded), so a single
 compiled function serves every chunk; the chunk size follows a memory budget. On the CPU a chunk
 is computed in tiles of at most 128 runs (cache-sized); on an accelerator (a CUDA jaxlib's GPU),
-where parallelism is the whole point, a chunk is one computation and chunks may be far larger. Two
+where parallelism is the whole point, a chunk is one computation and chunks may be far larger. In a tile of
+8 runs or more the RK4 stages carry each state component as one array of runs (no transposes). Two
 output modes: ``"metrics"`` (the running sums of docs/metrics.md accumulated inside the loop, memory
 independent of the run length) and ``"trajectory"`` (every ``record_every``-th step).
 """
@@ -160,7 +161,7 @@ def _one(dt: float, n_steps: int, record: bool, record_every: int, control_every
     """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond, table)`` (one function per
     configuration, so the compiled kernels built from it are cached by it); ``table``: the shared reference
     table, or None (tabulated in the loop); ``stage_components``: :func:`~sosmc.sim.loop.closed_loop`'s, set for
-    the vmapped JAX loop (the compiled loop reads the plain program)."""
+    the vmapped JAX loop's tiles of COMPONENT_TILE runs or more (the compiled loop reads the plain program)."""
     def one(veh, unc, ref, ctrl, x0, cond, table):
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
@@ -176,13 +177,14 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
     """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
     caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS) + (None,)  # the table is shared
-    one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics, True)
+    ones = [_one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics, c)
+            for c in (False, True)]
     x0 = INPUTS.index("x0")
 
     def tiled(masks, veh, *args):
-        runs = jax.vmap(zeros.folded(one, masks), in_axes=(None,) + axes)
         size = batch_size([a for a, ax in zip(args, axes) if ax == 0])
         tile = tile_for(size, accelerated())
+        runs = jax.vmap(zeros.folded(ones[tile >= COMPONENT_TILE], masks), in_axes=(None,) + axes)
         if tile == size:
             return runs(veh, *args)
         split = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((size // tile, tile) + a.shape[1:]), tree)  # noqa: E731
@@ -207,6 +209,8 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
 
 
 TILE = 128
+COMPONENT_TILE = 8  # runs in a tile from which its RK4 stages carry the state component by component (fewer: as fast
+                    # or faster with it stacked; BENCHMARKS.md, nineteenth round)
 
 
 def tile_for(size: int, accelerator: bool = False) -> int:
