@@ -11,14 +11,16 @@ def rk4(fun, y, h, stage_args, components: bool = False):
     """One RK4 step of y' = fun(y, arg) on a pytree state; ``stage_args`` are the arguments at t, t + h/2, t + h.
 
     The four stages run as a ``lax.scan`` over one traced copy of ``fun``: a quarter of the
-    code to compile, the same arithmetic in the same order as y + h/6 (k1 + 2 k2 + 2 k3 + k4).
+    code to compile, the same arithmetic in the same order as y + h/6 (k1 + 2 k2 + 2 k3 + k4). The scan
+    carries the next stage's point y + c k (made once, where XLA would otherwise compute it in every fusion
+    that reads it) and the weighted sum of the slopes.
     ``components``: the stages carry each array's components (along its first axis) as arrays of their own, and
     ``fun`` sees the arrays stacked again. The arithmetic is the same; under ``vmap`` each component is then one
     array of runs, where a stacked state would be transposed at every stage (BENCHMARKS.md, nineteenth round).
     """
     a0, am, a1 = stage_args
     tm = jax.tree_util.tree_map
-    pack, unpack = (split_components, join_components) if components else (_same, _same)
+    pack, unpack = (_split_components, _join_components) if components else (_same, _same)
     args = tm(lambda p, q, r: jnp.stack([p, q, q, r]), a0, am, a1)
     # (weight, the next stage's step from y)
     coef = jnp.array([[1.0, 0.5 * h], [2.0, 0.5 * h], [2.0, h], [1.0, 0.0]])
@@ -47,8 +49,8 @@ def _same(tree):
     return tree
 
 
-def split_components(tree):
-    """Every array of ``tree`` with a first axis as its components along it (:func:`join_components` undoes it)."""
+def _split_components(tree):
+    """Every array of ``tree`` with a first axis as its components along it (:func:`_join_components` undoes it)."""
 
     def split(a):
         a = jnp.asarray(a)
@@ -57,8 +59,8 @@ def split_components(tree):
     return jax.tree_util.tree_map(split, tree)
 
 
-def join_components(tree):
-    """The arrays of :func:`split_components` stacked again."""
+def _join_components(tree):
+    """The arrays of :func:`_split_components` stacked again."""
     return jax.tree_util.tree_map(lambda c: jnp.stack(c) if isinstance(c, _Components) else c, tree,
                                   is_leaf=lambda c: isinstance(c, _Components))
 
