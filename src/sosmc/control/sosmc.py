@@ -117,6 +117,7 @@ def costate_rhs(veh: Vehicle, ctrl: SOSMC, x, x_d, P):
     respect to the state's components, taken apart before the AD: differentiated with respect to the array,
     the transpose of every component's slice is an array padded with zeros, and those are summed, which costs
     a batched XLA loop about a quarter of its time (BENCHMARKS.md, eleventh round). The arithmetic is the same.
+    The rate is formed component by component and stacked once.
     """
     f0 = jnp.zeros(veh.B.shape[1])
     xs = comps(x)

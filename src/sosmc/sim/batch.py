@@ -177,14 +177,14 @@ def _kernel(batched: frozenset, dt: float, n_steps: int, record: bool, record_ev
     """One jitted ``vmap`` of the closed loop per configuration, run tile by tile (:func:`tile_for`); JAX
     caches it per input shape."""
     axes = tuple(0 if name in batched else None for name in INPUTS) + (None,)  # the table is shared
-    ones = [_one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics, c)
-            for c in (False, True)]
     x0 = INPUTS.index("x0")
 
     def tiled(masks, veh, *args):
         size = batch_size([a for a, ax in zip(args, axes) if ax == 0])
         tile = tile_for(size, accelerated())
-        runs = jax.vmap(zeros.folded(ones[tile >= COMPONENT_TILE], masks), in_axes=(None,) + axes)
+        one = _one(dt, n_steps, record, record_every, control_every, precompute_reference, numerics,
+                   tile >= COMPONENT_TILE)
+        runs = jax.vmap(zeros.folded(one, masks), in_axes=(None,) + axes)
         if tile == size:
             return runs(veh, *args)
         split = lambda tree: jax.tree_util.tree_map(lambda a: a.reshape((size // tile, tile) + a.shape[1:]), tree)  # noqa: E731
