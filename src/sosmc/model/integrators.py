@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 
 from .._jax import jnp
+from ._components import comps
 
 
 def rk4(fun, y, h, stage_args, components: bool = False):
@@ -54,7 +55,7 @@ def _split_components(tree):
 
     def split(a):
         a = jnp.asarray(a)
-        return _Components(a[i] for i in range(a.shape[0])) if a.ndim and a.shape[0] else a
+        return _Components(comps(a)) if a.ndim and a.shape[0] else a
 
     return jax.tree_util.tree_map(split, tree)
 
