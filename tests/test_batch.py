@@ -197,6 +197,7 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
     Not to the bit: the two batches are two XLA programs (one tabulates inside its loop's program), and XLA
     fuses each program's arithmetic on its own, contracting a * b + c into one fused multiply-add where a
     fusion holds both. One effort in five once differed in its last bit (2.3e-16)."""
+    from sosmc.model.reference import reference_point
     from sosmc.sim.loop import reference_table
 
     ctrl = scn.controller(kind)
@@ -204,8 +205,19 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
     record = mode == "trajectory"
     kw = dict(dt=scn.dt, n_steps=N_STEPS, mode=mode, record_every=10, chunk_size=2)
     table = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS, record_every=10, record=record)
-    rows = 2 * (N_STEPS + 10 * record) + 1 if kind == "sosmc" else N_STEPS + 1  # SOSMC's costate: half steps
+    rows = N_STEPS + 10 * record + 1
     assert table.rows == rows and table.points.eta.shape[0] == rows
+    if kind == "sosmc":  # SOSMC's costate: x_d at the half steps too, as the reference gives it there
+        t_mid = (np.arange(rows - 1) + 0.5) * scn.dt
+        want = np.stack([np.asarray(reference_point(veh, ref, t).x) for t in t_mid[::37]])
+        np.testing.assert_allclose(table.mid[::37], want, rtol=1e-14, atol=1e-14)
+        smc_table = reference_table(veh, ref, scn.controller("smc"), x0, dt=scn.dt, n_steps=N_STEPS, record_every=10,
+                                    record=record)
+        assert smc_table.mid is None
+        with pytest.raises(ConfigError, match="this loop reads .* apart and x_d at the half steps"):
+            simulate_batch(veh, stack(plants), ref, ctrl, x0, table=smc_table, **kw)
+    else:
+        assert table.mid is None
     own = simulate_batch(veh, stack(plants), ref, ctrl, x0, **kw)
     shared = simulate_batch(veh, stack(plants), ref, ctrl, x0, table=table, **kw)
     rounding = lambda a, b, what: np.testing.assert_allclose(  # noqa: E731
@@ -214,11 +226,11 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
         rounding(shared.metrics[k], own.metrics[k], k)
     rounding(shared.x_final, own.x_final, "x_final")
     short = reference_table(veh, ref, ctrl, x0, dt=scn.dt, n_steps=N_STEPS - 10, record_every=10, record=record)
-    with pytest.raises(ConfigError, match="reference table has .* rows .* apart; this loop reads"):
+    with pytest.raises(ConfigError, match="reference table has .* rows .* apart.*; this loop reads"):
         simulate_batch(veh, stack(plants), ref, ctrl, x0, table=short, **kw)
     other_dt = reference_table(veh, ref, ctrl, x0, dt=2 * scn.dt, n_steps=N_STEPS, record_every=10, record=record)
     assert other_dt.rows == rows  # as many rows, at other times: refused too
-    with pytest.raises(ConfigError, match="reference table has .* rows .* apart; this loop reads"):
+    with pytest.raises(ConfigError, match="reference table has .* rows .* apart.*; this loop reads"):
         simulate_batch(veh, stack(plants), ref, ctrl, x0, table=other_dt, **kw)
     with pytest.raises(ConfigError, match="needs the reference, controller and x0 shared"):
         simulate_batch(veh, stack(plants), ref, ctrl, jax.numpy.stack([x0] * 5), batched=("unc", "x0"), table=table,

@@ -277,9 +277,9 @@ def test_the_memory_check_counts_each_local_worker_process_and_names_the_fix():
     --chunk-size, tables too large for a shorter --t-final or a larger --dt."""
     from sosmc.studies.montecarlo.study import check_memory, memory_needed
 
-    s = make_spec(SCN, runs=500, t_final=100.0)
+    s = make_spec(SCN, runs=500, t_final=200.0)
     n, tables, runs = memory_needed(s)
-    assert n == 10_000 and tables > runs > 0  # 250 runs a chunk; the tables: SMC every step, SOSMC every half
+    assert n == 20_000 and tables > runs > 0  # 250 runs a chunk; the tables: every step, and SOSMC's x_d between
     check_memory(s, 1, available=1.5 * (tables + runs))
     with pytest.raises(ConfigError, match="in each of 2 worker processes.*a larger --dt or fewer --workers"):
         check_memory(s, 2, available=1.5 * (tables + runs))

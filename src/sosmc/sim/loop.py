@@ -155,39 +155,47 @@ def lookahead_grid(ctrl: Controller, dt: float) -> tuple[int, float, int]:
     return look_steps, look_h, int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
 
 
-def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float]:
-    """(rows, spacing) of the reference table of a held-control loop that reads ``steps`` steps of ``h`` past t = 0:
-    every step, or every half step where the controller's state is integrated by RK4 beside the plant."""
-    return (2 * steps + 1, 0.5 * h) if has_rate else (steps + 1, h)
+def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float, bool]:
+    """(rows, spacing, midpoints) of the reference table of a held-control loop that reads ``steps`` steps of ``h``
+    past t = 0: the reference at every step and, where the controller's state is integrated by RK4 beside the plant,
+    x_d at the half steps between them too."""
+    return steps + 1, h, has_rate
 
 
 @jax.tree_util.register_pytree_node_class
 class ReferenceTable:
-    """The reference at t = i * ``spacing``, i = 0 .. rows - 1: ``points``, a RefPoint of arrays, rows first."""
+    """The reference at t = i * ``spacing``, i = 0 .. rows - 1: ``points``, a RefPoint of arrays, rows first; and
+    ``mid``, None or x_d = [nu_d; eta_d] at the midpoints t = (2i + 1) * (spacing / 2), i = 0 .. rows - 2 (what a
+    controller state's RK4 stages read between the steps: the rest of the reference is not computed there)."""
 
-    def __init__(self, points: RefPoint, spacing: float):
-        self.points, self.spacing = points, spacing
+    def __init__(self, points: RefPoint, spacing: float, mid=None):
+        self.points, self.spacing, self.mid = points, spacing, mid
 
     @property
     def rows(self) -> int:
         return int(np.shape(self.points.eta)[0])
 
     def tree_flatten(self):
-        return (self.points,), self.spacing
+        return (self.points, self.mid), self.spacing
 
     @classmethod
     def tree_unflatten(cls, spacing, children):
-        return cls(children[0], spacing)
+        return cls(children[0], spacing, children[1])
 
 
-def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float) -> ReferenceTable:
-    """The reference at t = i * spacing, i = 0 .. rows - 1 (one vectorised evaluation over the grid)."""
-    return ReferenceTable(jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing), spacing)
+def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float, midpoints: bool = False) -> ReferenceTable:
+    """The reference at t = i * spacing, i = 0 .. rows - 1, and with ``midpoints`` x_d at t = (2i + 1) (spacing / 2),
+    i = 0 .. rows - 2 (each one vectorised evaluation over its grid)."""
+    points = jax.vmap(lambda tt: reference_point(veh, ref, tt))(jnp.arange(rows) * spacing)
+    mid = None
+    if midpoints:  # x_d alone: its tangent's second derivative (nu_d') is not computed
+        mid = jax.vmap(lambda tt: reference_point(veh, ref, tt).x)(jnp.arange(1, 2 * rows - 1, 2) * (0.5 * spacing))
+    return ReferenceTable(points, spacing, mid)
 
 
 def _grid_of(ctrl: Controller, dt: float, n_steps: int, record_every: int, record: bool, has_rate: bool):
-    """(rows, spacing) of the table a held-control :func:`closed_loop` with these arguments reads: its steps, the
-    frozen steps after the end where it records, and the lookahead past the last step."""
+    """(rows, spacing, midpoints) of the table a held-control :func:`closed_loop` with these arguments reads: its
+    steps, the frozen steps after the end where it records, and the lookahead past the last step."""
     look_steps, _, stride = lookahead_grid(ctrl, dt)
     extra = record_every if record else 0
     return table_grid(n_steps + extra + look_steps * stride, dt, has_rate)
@@ -203,7 +211,7 @@ def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: f
     return _tabulated(veh, ref, *_grid_of(ctrl, dt, n_steps, record_every, record, controller_has_rate(veh, ctrl, x0)))
 
 
-_tabulated = jax.jit(tabulate, static_argnums=(2, 3))
+_tabulated = jax.jit(tabulate, static_argnums=(2, 3, 4))
 
 
 def context_at(veh: Vehicle, ref: Reference, ctrl: Controller, t, k=0) -> Context:
@@ -287,19 +295,21 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         grid = _grid_of(ctrl, dt, n_steps, record_every, record, has_rate)
         if table is None:
             table = tabulate(veh, ref, *grid)
-        elif (table.rows, table.spacing) != grid:
-            raise ConfigError(f"the reference table has {table.rows} rows {table.spacing:g} s apart; this loop reads "
-                              f"{grid[0]} rows {grid[1]:g} s apart (make it with reference_table and this loop's "
-                              "arguments)")
+        elif (table.rows, table.spacing, table.mid is not None) != grid:
+            said = lambda rows, spacing, mid: (f"{rows} rows {spacing:g} s apart"  # noqa: E731
+                                               + (" and x_d at the half steps" if mid else ""))
+            raise ConfigError(f"the reference table has {said(table.rows, table.spacing, table.mid is not None)}; this "
+                              f"loop reads {said(*grid)} (make it with reference_table and this loop's arguments)")
         points = table.points
-    if precompute_reference and has_rate:  # the controller state's RK4 needs x_d at the half steps too
-        rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[2 * i], points)  # noqa: E731
-        xd_half = lambda j: jnp.concatenate([points.nu[j], points.eta[j]])  # noqa: E731
-    elif precompute_reference:  # (2i) (h/2) == i h exactly, so this table equals the even rows of a half-step one
         rp_at = lambda i: jax.tree_util.tree_map(lambda a: a[i], points)  # noqa: E731
     else:
         rp_at = lambda i: reference_point(veh, ref, i * h)  # noqa: E731
-        xd_half = lambda j: reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
+    # x_d at t + h/2 and t + h for the controller state's RK4 at step k (t = k h = (2k) (h/2) exactly)
+    if precompute_reference and has_rate:
+        xd_stages = lambda k, rp: (rp.x, table.mid[k], rp_at(k + 1).x)  # noqa: E731
+    else:
+        xd_stages = lambda k, rp: (rp.x, *(reference_point(veh, ref, j * (0.5 * h)).x  # noqa: E731
+                                           for j in (2 * k + 1, 2 * k + 2)))
 
     def context(k, current=None):
         t = k * h
@@ -331,7 +341,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
                     thrust_rate(thr, uu, demand) if lagged else (),
                     jnp.sum(power(thr, uu)) if lagged else ())
 
-        x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else ((), (), ())
+        x_d = xd_stages(k, rp) if has_rate else ((), (), ())
         z0 = (x, s, env.thrust, jnp.asarray(0.0) if lagged else ())
         x_next, s_next, u_next, energy = rk4(rates, z0, h, tuple(zip((t, t + 0.5 * h, t + h), x_d)),
                                              stage_components)
@@ -349,7 +359,7 @@ def closed_loop(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Controller
         ctx = context(k)
         rp, t = ctx.rp, ctx.t
         u, s = control_instant(veh, ctrl, ctx, x, s, carry.u, k, control_every)
-        x_d = (rp.x, xd_half(2 * k + 1), xd_half(2 * k + 2)) if has_rate else None
+        x_d = xd_stages(k, rp) if has_rate else None
         x_next, s_next = zoh_step(rhs, ctrl, veh, x, s, u.f, t, h, x_d, stage_components)
         return rp, u, x_next, s_next, carry.blocks
 

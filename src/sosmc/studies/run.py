@@ -136,8 +136,8 @@ RECORD_COPIES = 2  # the records on the device, then their NumPy/xarray copy for
 def memory_estimate(p: Plan) -> dict:
     """Bytes a :class:`Plan` needs at its peak: the tabulated reference and the records (see the constants).
 
-    The loop tabulates the reference at every step (twice per step when the controller has a continuous
-    state, for RK4's half steps) and, with ``record``, stacks ~(4n + 3m + 2n + 1) floats per record.
+    The loop tabulates the reference at every step (and x_d at the half steps between when the controller has a
+    continuous state, for its RK4) and, with ``record``, stacks ~(4n + 3m + 2n + 1) floats per record.
     """
     veh, ctrl, x0 = p.args[0], p.args[3], p.args[4]
     kw = p.kwargs
@@ -148,8 +148,8 @@ def memory_estimate(p: Plan) -> dict:
     look = ctrl.lookahead[0] if ctrl.lookahead is not None else 0
     rows = 0
     if num.hold:
-        rows = (2 if has_rate else 1) * (n_steps + every + look + 1)
-    table = table_bytes(n, rows)
+        rows = n_steps + every + look + 1
+    table = table_bytes(n, rows, has_rate)
     records = 0.0
     if kw["record"]:
         fields = 2 * n + 2 * n + 4 * m + n + 2 * n + 1  # x, eta_d + nu_d, f f1 f2 f3, sigma, P, effort_cum
@@ -158,9 +158,10 @@ def memory_estimate(p: Plan) -> dict:
                 n_records=n_steps // every + 1 if kw["record"] else 0)
 
 
-def table_bytes(n_free: int, rows: int) -> float:
-    """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, and XLA's temporaries)."""
-    return rows * 4 * n_free * FLOAT * TABLE_MARGIN
+def table_bytes(n_free: int, rows: int, midpoints: bool = False) -> float:
+    """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, 2 n more with x_d at the
+    ``midpoints``, and XLA's temporaries)."""
+    return rows * (6 if midpoints else 4) * n_free * FLOAT * TABLE_MARGIN
 
 
 def available_memory() -> float | None:

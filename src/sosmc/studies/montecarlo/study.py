@@ -113,8 +113,8 @@ def memory_needed(spec: StudySpec) -> tuple[int, float, float]:
     tables = 0.0
     if NUMERICS[spec.numerics].hold:
         for kind in spec.controllers:
-            rows = (2 if controller_has_rate(veh, scn.controller(kind, spec.costate), x0) else 1) * (n_steps + 1)
-            tables += table_bytes(veh.n_free, rows)
+            has_rate = controller_has_rate(veh, scn.controller(kind, spec.costate), x0)
+            tables += table_bytes(veh.n_free, n_steps + 1, has_rate)
     return n_steps, tables, spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
 
 
