@@ -4,7 +4,8 @@
 Each round starts one fresh process per checkout, in turn, with ``PYTHONPATH=<checkout>/src``; it times, with that
 checkout's package, single XLA runs of ``lawnmower_25x15`` (20 000 steps, SMC and SOSMC windowed, metrics only:
 the median of 9 calls of the compiled program) and the JAX batched loop (``simulate_batch(kernel="jax")``, 256
-drawn plants x 1000 steps: the median of 7 calls). Prints each checkout's medians over the rounds, SOSMC / SMC, and
+drawn plants x 1000 steps: the median of 7 calls). Prints each checkout's medians over the rounds (and the least of
+all its calls: on a machine shared with others, the minima move less), SOSMC / SMC, and
 the effort (equal across checkouts to rounding, or the comparison is void); writes ``benchmarks/ab_jax_loop.json``.
 Run it with a Python that has the dependencies but not sosmc installed: an installed sosmc (an editable one above
 all) is imported instead of each checkout's, and the script refuses.
@@ -45,7 +46,7 @@ def worker() -> dict:
             t0 = time.perf_counter()
             r = jax.block_until_ready(run(veh, unc, ref, ctrl, x0))
             ts.append(time.perf_counter() - t0)
-        out[f"single {kind}"] = (statistics.median(ts), float(r.metrics["effort"]))
+        out[f"single {kind}"] = (statistics.median(ts), float(r.metrics["effort"]), min(ts))
     B = 256
     uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), random_bounds()))(
         jax.numpy.arange(B))
@@ -58,7 +59,7 @@ def worker() -> dict:
             t0 = time.perf_counter()
             r = simulate_batch(veh, uncs, ref, ctrl, x0, **kw)
             ts.append(time.perf_counter() - t0)
-        out[f"batch {kind}"] = (statistics.median(ts), float(np.sum(r.metrics["effort"])))
+        out[f"batch {kind}"] = (statistics.median(ts), float(np.sum(r.metrics["effort"])), min(ts))
     return out
 
 
@@ -85,9 +86,12 @@ def main() -> None:
     rows = {}
     for name, runs in got.items():
         med = {k: statistics.median(r[k][0] for r in runs) for k in runs[0]}
-        rows[name] = {k: dict(median_ms=round(v * 1e3, 2), effort=runs[0][k][1]) for k, v in med.items()}
+        low = {k: min(r[k][2] for r in runs) for k in runs[0]}
+        rows[name] = {k: dict(median_ms=round(v * 1e3, 2), min_ms=round(low[k] * 1e3, 2), effort=runs[0][k][1])
+                      for k, v in med.items()}
         for path in ("single", "batch"):
             rows[name][f"{path} sosmc/smc"] = round(med[f"{path} sosmc"] / med[f"{path} smc"], 3)
+            rows[name][f"{path} sosmc/smc by minima"] = round(low[f"{path} sosmc"] / low[f"{path} smc"], 3)
         print(name, json.dumps(rows[name]))
     info = dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(), load=os.getloadavg(),
                 rounds=a.rounds, checkouts={k: str(v) for k, v in trees.items()})
