@@ -155,13 +155,6 @@ def lookahead_grid(ctrl: Controller, dt: float) -> tuple[int, float, int]:
     return look_steps, look_h, int(round(r)) if abs(r - round(r)) < 1e-9 and round(r) >= 1 else 0
 
 
-def table_grid(steps: int, h: float, has_rate: bool) -> tuple[int, float, bool]:
-    """(rows, spacing, midpoints) of the reference table of a held-control loop that reads ``steps`` steps of ``h``
-    past t = 0: the reference at every step and, where the controller's state is integrated by RK4 beside the plant,
-    x_d at the half steps between them too."""
-    return steps + 1, h, has_rate
-
-
 @jax.tree_util.register_pytree_node_class
 class ReferenceTable:
     """The reference at t = i * ``spacing``, i = 0 .. rows - 1: ``points``, a RefPoint of arrays, rows first; and
@@ -194,11 +187,12 @@ def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float, midpoints:
 
 
 def _grid_of(ctrl: Controller, dt: float, n_steps: int, record_every: int, record: bool, has_rate: bool):
-    """(rows, spacing, midpoints) of the table a held-control :func:`closed_loop` with these arguments reads: its
-    steps, the frozen steps after the end where it records, and the lookahead past the last step."""
+    """(rows, spacing, midpoints) of the table a held-control :func:`closed_loop` with these arguments reads: the
+    reference at its steps, the frozen steps after the end where it records and the lookahead past the last step;
+    and, where the controller's state is integrated by RK4 beside the plant, x_d at the half steps between."""
     look_steps, _, stride = lookahead_grid(ctrl, dt)
     extra = record_every if record else 0
-    return table_grid(n_steps + extra + look_steps * stride, dt, has_rate)
+    return n_steps + extra + look_steps * stride + 1, dt, has_rate
 
 
 def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,
