@@ -431,6 +431,19 @@ def test_the_same_seed_gives_the_same_run_and_another_seed_another():
     assert not np.array_equal(np.asarray(sen_other["measured"]), np.asarray(base["measured"]))
 
 
+def test_the_streams_of_a_seed_use_no_key_of_a_random_plant_drawn_with_that_seed():
+    """`sosmc run --uncertainty random --seed s` draws the plant's 8 fields from split(PRNGKey(s), 8), which JAX's
+    partitionable threefry makes fold_in(PRNGKey(s), j): a current or a noise of seed s keyed fold_in(PRNGKey(s), 1)
+    or 2 would be the plant's own draws again. Their streams' keys are none of those, nor each other."""
+    seed = 5
+    plant = {tuple(np.asarray(k).tolist()) for k in jax.random.split(jax.random.PRNGKey(seed), 8)}
+    plant.add(tuple(np.asarray(jax.random.PRNGKey(seed)).tolist()))
+    cur = tuple(np.asarray(CurrentSpec(speed_sigma=0.1, seed=seed).build().key).tolist())
+    sen = tuple(np.asarray(SensorSpec(dt=0.1, pose_sigma=(0.1,) * 6, seed=seed).build(load_scenario("depth").vehicle,
+                                                                                    0.01).key).tolist())
+    assert cur not in plant and sen not in plant and cur != sen
+
+
 PAPER = ("effort", "effort_input", "mechanical_work_J", "path_error_max_mm", "path_error_avg_mm",
          "yaw_error_max_deg", "yaw_error_avg_deg", "x_error_avg_mm", "effort_late", "effort_peak")
 

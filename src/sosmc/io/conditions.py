@@ -10,10 +10,10 @@ import dataclasses
 
 import numpy as np
 
-from .._jax import jax, jnp
+from .._jax import jnp
 from ..errors import ConfigError
 from ..model.current import Current
-from ..sim.conditions import ACTUATION, Conditions, Sensors
+from ..sim.conditions import ACTUATION, Conditions, Sensors, stream_key
 from ..sim.loop import check_multiple
 from .toml import Table, check_seed
 
@@ -32,9 +32,10 @@ class CurrentSpec:
     seed: int = 0
 
     def build(self, seed: int | None = None, key=None) -> Current:
-        """The loop's :class:`~sosmc.model.current.Current` (``key`` or ``PRNGKey(seed)`` for its random walk)."""
-        if key is None:  # tagged 1: its own stream even when the sensors' seed is the same
-            key = jax.random.fold_in(jax.random.PRNGKey(self.seed if seed is None else seed), 1)
+        """The loop's :class:`~sosmc.model.current.Current`; its random walk from ``key``, else from the stream 1 of
+        ``seed`` (or its own), apart from the noise's and from a random plant's draws with the same seed."""
+        if key is None:
+            key = stream_key(self.seed if seed is None else seed, 1)
         a = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         return Current(a(self.velocity), a(self.speed_tau), a(self.speed_sigma), a(self.direction_tau),
                        a(np.radians(self.direction_sigma_deg)), key, self.known)
@@ -66,8 +67,8 @@ class SensorSpec:
     def build(self, veh, dt: float, seed: int | None = None, key=None) -> Sensors:
         """The loop's :class:`~sosmc.sim.conditions.Sensors` for a run of step ``dt``."""
         check_multiple(self.dt, dt, "sensors.dt")
-        if key is None:  # tagged 2, as the current's is 1 (sim.batch.with_streams tags a study's keys alike)
-            key = jax.random.fold_in(jax.random.PRNGKey(self.seed if seed is None else seed), 2)
+        if key is None:  # the stream 2, as the current's is 1 (sim.batch.with_streams tags a study's keys alike)
+            key = stream_key(self.seed if seed is None else seed, 2)
         return Sensors(jnp.asarray(self.sigma(veh)), key, int(round(self.dt / dt)))
 
     def to_dict(self) -> dict:

@@ -26,6 +26,18 @@ from ..model import elementary
 from ..model.current import Current, current_ned, gauss_markov_start, gauss_markov_step
 from ..model.thrusters import Thrusters, allocate
 
+#: Folded into the key of a seed (in a study: of run i) for its current's and its sensor noise's streams, which are
+#: then fold_in(S, 1) and fold_in(S, 2) of that S (:func:`stream_key`). A random plant draws its fields from
+#: split(key, 8), and with JAX's partitionable threefry split(k, n)[j] is fold_in(k, j): a small tag would reuse a
+#: plant field's key when the seeds are equal.
+STREAMS = 0x7FFFFFFF
+
+
+def stream_key(seed: int, which: int):
+    """The key of the stream ``which`` (1: the current, 2: the sensor noise) of ``seed``:
+    fold_in(fold_in(PRNGKey(seed), STREAMS), which)."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), STREAMS), which)
+
 ACTUATION = ("ideal", "thrusters")
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from ...io.scenarios import load_scenario
 from ...model.plant import Uncertainty, draw_random
+from ...sim.conditions import STREAMS
 from ...sim.metrics import METRICS
 from .spec import CONTROLLERS, StudySpec
 
@@ -181,11 +182,6 @@ def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int, start: int) ->
         cond = with_streams(cond, stream_keys(spec, start, spec.chunk_size))
         options["batched"] = ("unc", "cond")
     return dict(options, conditions=cond)
-
-
-# Folded into run i's key for its streams. draw_random splits run i's key into one key per drawn field, and with
-# JAX's partitionable threefry split(k, n)[j] is fold_in(k, j): a small tag would reuse a plant field's key.
-STREAMS = 0x7FFFFFFF
 
 
 def stream_keys(spec: StudySpec, start: int, count: int):
