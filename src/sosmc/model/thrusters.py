@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from .._jax import jnp
+from .ops import matvec
 
 WATER_DENSITY = 1025.0  # kg/m^3, sea water
 
@@ -146,15 +147,15 @@ def allocate(thr: Thrusters, tau_r):
     by more than rounding (a demand the redistribution meets within the limits is not saturated).
     """
     Tr = thr.T[list(thr.free), :]
-    u = thr.alloc @ tau_r
+    u = matvec(thr.alloc, tau_r)
     lo, hi = -thr.reverse, thr.forward
     over = (u > hi) | (u < lo)
 
     def one_pass(state):
         u, fixed, _ = state
         u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
-        rest = tau_r - Tr @ u_fixed
-        share = _subset_pinv(thr, Tr, ~fixed) @ rest
+        rest = tau_r - matvec(Tr, u_fixed)
+        share = matvec(_subset_pinv(thr, Tr, ~fixed), rest)
         u = jnp.where(fixed, u_fixed, share)
         now = fixed | (u > hi) | (u < lo)
         return u, now, jnp.any(now != fixed)
@@ -171,7 +172,7 @@ def allocate(thr: Thrusters, tau_r):
     # run of the tile needs it.
     u = jax.lax.cond(jnp.any(over), redistribute, lambda u: u, u)
     u = jnp.clip(u, lo, hi)
-    miss = tau_r - Tr @ u
+    miss = tau_r - matvec(Tr, u)
     scale = jnp.sum(jnp.abs(Tr), axis=1) * jnp.maximum(thr.forward.max(), thr.reverse.max())
     return u, jnp.any(jnp.abs(miss) > 1e-9 * scale)
 
@@ -183,7 +184,7 @@ def thrust_rate(thr: Thrusters, u, command):
 
 def delivered_force(thr: Thrusters, u):
     """The generalized force T u the thrusters deliver (6-vector, full DOFs)."""
-    return thr.T @ u
+    return matvec(thr.T, u)
 
 
 def power(thr: Thrusters, u):

@@ -24,6 +24,7 @@ import jax
 from .._jax import jnp
 from ..model import elementary
 from ..model.current import Current, current_ned, gauss_markov_start, gauss_markov_step
+from ..model.ops import matvec
 from ..model.thrusters import Thrusters, allocate
 
 #: Folded into the key of a seed (in a study: of run i) for its current's and its sensor noise's streams, which are
@@ -128,11 +129,11 @@ def thrust_demand(veh, thr: Thrusters, f, limited: bool):
     Returns (u, saturated): ``saturated`` when the thrusters, within their limits, cannot deliver B f
     (:func:`~sosmc.model.thrusters.allocate`; with ideal actuation: would not have delivered it).
     """
-    tau_r = veh.B_r @ f
+    tau_r = matvec(veh.B_r, f)
     limited_u, saturated = allocate(thr, tau_r)
     if limited:
         return limited_u, saturated
-    return thr.alloc @ tau_r, saturated
+    return matvec(thr.alloc, tau_r), saturated
 
 
 __all__ = ["ACTUATION", "Conditions", "Sensors", "Current", "Thrusters", "EnvState"]
