@@ -235,3 +235,33 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
     with pytest.raises(ConfigError, match="needs the reference, controller and x0 shared"):
         simulate_batch(veh, stack(plants), ref, ctrl, jax.numpy.stack([x0] * 5), batched=("unc", "x0"), table=table,
                        **kw)
+
+
+@pytest.mark.parametrize("kernel", ["jax", pytest.param("native", marks=pytest.mark.skipif(
+    __import__("sosmc.sim.native", fromlist=["compiler"]).compiler() is None, reason="no C compiler"))])
+def test_each_runs_own_streams_give_what_one_run_with_that_key_gives(kernel):
+    """``streams``: run i draws the shared conditions' current and sensor noise from its key (keyed), whichever
+    loop runs the batch (XLA's with the conditions tiled, the compiled one with them shared)."""
+    import tomllib
+    from pathlib import Path
+
+    from realism_tables import REALISM
+    from sosmc.io.scenarios import scenario_from_dict
+    from sosmc.sim.batch import keyed
+
+    path = Path(sosmc.__file__).parent / "scenarios" / "heading.toml"
+    scn = scenario_from_dict(tomllib.loads(path.read_text() + REALISM), base=path.parent)
+    cond = scn.conditions()
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(9), i))(np.arange(8))
+    res = scenario_batch(scn, "smc", conditions=cond, streams=keys, t_final=0.3, kernel=kernel)
+    efforts = set()
+    for i in (0, 5):
+        one = closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.controller("smc"),
+                          scn.initial_state(), dt=scn.dt, n_steps=30, record=False, conditions=keyed(cond, keys[i]))
+        for k in KEYS:
+            assert_close(res.metrics[k][i], one.metrics[k], f"run {i} {k}")
+        assert_close(res.x_final[i], one.x_final, f"run {i} x_final")
+        efforts.add(float(res.metrics["effort"][i]))
+    assert len(efforts) == 2  # the runs' streams differ
+    with pytest.raises(ConfigError, match="raw PRNG keys"):
+        scenario_batch(scn, "smc", conditions=cond, streams=np.zeros((8, 3)), t_final=0.3)

@@ -4,9 +4,9 @@
 The runs may differ in the plant (an :class:`~sosmc.model.plant.Uncertainty` per run), the
 initial state, the gains (``lam``, ``delta``, ``gamma``, ``S1``, ``S2`` and the rest of the
 :class:`~sosmc.control.Controller` arrays), the reference parameters (lane width,
-spacing, depth, speeds) or the realism conditions (``cond``: e.g. one current and sensor-noise
-stream per run, :func:`with_streams`). Each of the five inputs is either shared by every run or
-carries a leading batch axis on every array leaf (name it in ``batched``).
+spacing, depth, speeds), the realism conditions (``cond``) or only their random streams (``streams``: one
+key per run for its current and sensor noise, the rest of ``cond`` shared). Each of the six inputs is either
+shared by every run or carries a leading batch axis on every array leaf (name it in ``batched``).
 
 Large batches run in chunks of one fixed size (the last one padded), so a single
 compiled function serves every chunk; the chunk size follows a memory budget. On the CPU a chunk
@@ -41,7 +41,7 @@ from .loop import closed_loop
 
 log = logging.getLogger("sosmc")
 
-INPUTS = ("unc", "ref", "ctrl", "x0", "cond")
+INPUTS = ("unc", "ref", "ctrl", "x0", "cond", "streams")
 MODES = ("metrics", "trajectory")
 KERNELS = ("auto", "native", "jax")
 NATIVE_MIN_WORK = 1_000_000  # vehicle-steps (runs x steps) from which "auto" builds the compiled loop
@@ -131,18 +131,31 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
     return jax.vmap(lambda c: prepare(veh, c))(raw)
 
 
+def keyed(cond: Conditions, key) -> Conditions:
+    """``cond`` with its current drawn from fold_in(key, 1) and its sensor noise from fold_in(key, 2) (one raw key):
+    one run's streams, as :func:`simulate_batch` gives run i with ``streams[i]``."""
+    out = cond
+    if cond.current is not None:
+        out = out.replace(current=out.current.replace(key=jax.random.fold_in(key, 1)))
+    if cond.sensors is not None:
+        out = out.replace(sensors=dataclasses.replace(out.sensors, key=jax.random.fold_in(key, 2)))
+    return out
+
+
 def with_streams(cond: Conditions, keys) -> Conditions:
-    """Batched conditions: ``cond`` with run i's current and sensor noise drawn from ``keys[i]`` (B x 2 raw keys,
-    e.g. ``jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))``); the rest is broadcast."""
+    """Batched conditions: :func:`keyed` by each of ``keys`` (B x 2 raw keys, e.g.
+    ``jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))``), the rest tiled. A batch runs faster with
+    ``cond`` shared and the keys as ``streams`` (:func:`simulate_batch`): the same runs, without a copy of every
+    thruster and current setting per run."""
     keys = jnp.asarray(keys)
     B = keys.shape[0]
     tile = lambda tree: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), tree)  # noqa: E731
+    keys_of = jax.vmap(lambda k: keyed(cond, k))(keys)
     out = tile(cond)
     if cond.current is not None:
-        out = out.replace(current=out.current.replace(key=jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)))
+        out = out.replace(current=out.current.replace(key=keys_of.current.key))
     if cond.sensors is not None:
-        out = out.replace(sensors=dataclasses.replace(out.sensors,
-                                                      key=jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)))
+        out = out.replace(sensors=dataclasses.replace(out.sensors, key=keys_of.sensors.key))
     return out
 
 
@@ -158,11 +171,14 @@ def with_reference_params(ref: Reference, params) -> Reference:
 @functools.lru_cache(maxsize=64)
 def _one(dt: float, n_steps: int, record: bool, record_every: int, control_every: int, precompute_reference: bool,
          numerics="exact", stage_components: bool = False) -> Callable:
-    """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond, table)`` (one function per
-    configuration, so the compiled kernels built from it are cached by it); ``table``: the shared reference
-    table, or None (tabulated in the loop); ``stage_components``: :func:`~sosmc.sim.loop.closed_loop`'s, set for
-    the vmapped JAX loop's tiles of COMPONENT_TILE runs or more (the compiled loop reads the plain program)."""
-    def one(veh, unc, ref, ctrl, x0, cond, table):
+    """One run of the closed loop for a configuration: ``one(veh, unc, ref, ctrl, x0, cond, streams, table)`` (one
+    function per configuration, so the compiled kernels built from it are cached by it); ``streams``: the run's
+    key for :func:`keyed`, or None; ``table``: the shared reference table, or None (tabulated in the loop);
+    ``stage_components``: :func:`~sosmc.sim.loop.closed_loop`'s, set for the vmapped JAX loop's tiles of
+    COMPONENT_TILE runs or more (the compiled loop reads the plain program)."""
+    def one(veh, unc, ref, ctrl, x0, cond, streams, table):
+        if streams is not None:
+            cond = keyed(cond, streams)
         out = closed_loop(veh, unc, ref, ctrl, x0, dt=dt, n_steps=n_steps, record_every=record_every,
                           control_every=control_every, precompute_reference=precompute_reference, record=record,
                           numerics=numerics, conditions=cond, table=table, stage_components=stage_components)
@@ -272,12 +288,13 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                    memory_budget: int | None = None, precompute_reference: bool | None = None,
                    on_chunk: Callable[[int, int], None] | None = None, numerics="exact",
                    conditions: Conditions | None = None, kernel: str = "auto",
-                   prepare: bool = False, table=None) -> BatchResult | None:
+                   prepare: bool = False, table=None, streams=None) -> BatchResult | None:
     """Simulate B closed loops at once; each result equals :func:`~sosmc.sim.loop.closed_loop` on that run's inputs.
 
     ``batched`` names the inputs that carry a leading run axis (``unc``, ``ref``, ``ctrl``,
     ``x0``, ``cond``; a batched ``ctrl`` must be prepared per run, see :func:`with_gains`;
-    ``conditions``, see :func:`with_streams`). Runs are
+    ``conditions``, see :func:`with_streams`). ``streams`` (B x 2 raw keys, always batched): run i draws the
+    current and the sensor noise of the shared ``conditions`` from ``streams[i]`` (:func:`keyed`). Runs are
     processed in chunks of ``chunk_size`` (default: as many as fit ``memory_budget`` bytes,
     :func:`default_memory_budget`, at most 4096 on the CPU and 2^18 on an accelerator); every chunk has the same
     shape, so one compilation serves them all.
@@ -294,7 +311,14 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     from .loop import numerics_of
 
     numerics = numerics_of(numerics)
-    batched = frozenset(batched)
+    batched = frozenset(batched) | ({"streams"} if streams is not None else set())
+    if streams is not None:
+        streams = jnp.asarray(streams)
+        if conditions is None:
+            raise ConfigError("'streams' need 'conditions' (a current or sensors) to draw from")
+        if streams.ndim != 2 or streams.shape[1] != 2 or streams.dtype != jnp.uint32:
+            raise ConfigError(f"'streams' must be B x 2 raw PRNG keys (uint32), one per run (got {streams.dtype} "
+                              f"{tuple(streams.shape)})")
     if not batched <= set(INPUTS) or not batched:
         raise ConfigError(f"'batched' must name one or more of {', '.join(INPUTS)} (got {sorted(batched)})")
     if mode not in MODES:
@@ -309,7 +333,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     record = mode == "trajectory"
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
-    inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0), cond=conditions)
+    inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0), cond=conditions, streams=streams)
     B = batch_size([inputs[k] for k in sorted(batched)])
     if precompute_reference is None:
         precompute_reference = "ref" not in batched  # a shared reference is tabulated once for all runs
@@ -347,6 +371,9 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             log.info("batched runs in JAX: %s", why)
             fn = None
     if fn is None:
+        if "streams" in batched:  # XLA's loop is the faster with the conditions tiled per run (BENCHMARKS.md)
+            inputs.update(cond=with_streams(conditions, streams), streams=None)
+            batched = (batched - {"streams"}) | {"cond"}
         fn = _kernel(batched, *config)
     LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
@@ -395,7 +422,7 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     ``uncertainties``: a batched Uncertainty (e.g. ``jax.vmap(draw_random)``); ``x0``: (B, 2n);
     ``gains``: per-run arrays for :func:`with_gains`; ``reference_params``: (B, 3). What is not
     given is the scenario's own. ``conditions``: the realism layer shared by the runs, with ``streams``
-    (B x 2 keys) the runs' own current and noise streams (:func:`with_streams`). Other keywords go to
+    (B x 2 keys) the runs' own current and noise streams (:func:`keyed`). Other keywords go to
     :func:`simulate_batch`.
     """
     from .loop import check_multiple
@@ -423,10 +450,7 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
         x0 = jnp.asarray(x0, dtype=float)
         batched.append("x0")
     if streams is not None:
-        if conditions is None:
-            raise ConfigError("'streams' need 'conditions' (a current or sensors) to draw from")
-        conditions = with_streams(conditions, streams)
-        batched.append("cond")
+        batched.append("streams")
     if not batched:
         raise ConfigError("nothing varies across the batch: give uncertainties, x0, gains, reference_params or "
                           "streams")
@@ -436,10 +460,11 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
         control_every = int(round(control_dt / dt))
     kwargs.setdefault("numerics", scn.numerics)
     return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
-                          control_every=control_every, conditions=conditions, **kwargs)
+                          control_every=control_every, conditions=conditions, streams=streams, **kwargs)
 
 
 __all__ = [
     "BatchResult", "simulate_batch", "scenario_batch", "stack", "batch_size", "with_gains",
-    "with_reference_params", "with_streams", "run_bytes", "chunk_size_for", "accelerated", "default_memory_budget",
+    "with_reference_params", "with_streams", "keyed", "run_bytes", "chunk_size_for", "accelerated",
+    "default_memory_budget",
 ]

@@ -12,7 +12,7 @@ thruster layout in the loop so that the electrical energy (thrusters and hotel l
 The current and the sensors are the scenario's ``[current]`` and ``[sensors]`` where it has them, else
 :data:`DEFAULT_CURRENT` and :data:`DEFAULT_SENSORS` (assumed values, documented below and in summary.json).
 Run i of a random condition draws its current and noise from ``fold_in(PRNGKey(seed), i)`` (via
-:func:`sosmc.sim.batch.with_streams`), the same draw for SMC and SOSMC, so their difference is paired;
+:func:`sosmc.sim.batch.keyed`), the same draw for SMC and SOSMC, so their difference is paired;
 a condition with nothing random (``ideal``, ``thrusters``) is run once (n = 1).
 
 Outputs in the folder (:func:`run_energy`): ``energy.parquet`` (one row per condition, controller and
@@ -39,7 +39,7 @@ from ..io.files import atomic_write_text, json_text, write_problem
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seed
-from ..sim.batch import scenario_batch, with_streams
+from ..sim.batch import keyed, scenario_batch
 from ..sim.loop import check_multiple, check_steps, closed_loop
 from ..sim.metrics import ENERGY_METRICS, METRICS
 from .extras import require
@@ -338,7 +338,7 @@ def record_run(scn, controller: str, condition: str, seed: int, *, t_final: floa
     Returns (records, record step in s); ``records["power"]`` (T, p) is each thruster's electrical power (W).
     """
     cond = condition_of(scn, condition)
-    one = jax.tree_util.tree_map(lambda a: a[0], with_streams(cond, stream_keys(seed, 1)))
+    one = keyed(cond, stream_keys(seed, 1)[0])
     n_steps = int(round(t_final / dt))
     every = _record_every(n_steps)
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))

@@ -5,7 +5,7 @@ run's plant depends only on (seed, i), whatever the chunking, the scheduler or a
 scenario's realism settings (thrusters, ``[current]``, ``[sensors]``; docs/realism.md) apply to every
 run. Run i's current and sensor noise come from its stream key ``S_i = fold_in(fold_in(PRNGKey(s), i),
 STREAMS)`` (the current from ``fold_in(S_i, 1)``, the noise from ``fold_in(S_i, 2)``:
-:func:`~sosmc.sim.batch.with_streams`), the same for SMC and SOSMC; the scenario's own ``seed`` of
+:func:`~sosmc.sim.batch.keyed`), the same for SMC and SOSMC; the scenario's own ``seed`` of
 ``[current]`` and ``[sensors]`` is not used.
 """
 
@@ -171,16 +171,13 @@ def _setup(spec_json: str):
 
 def _batch_options(spec: StudySpec, scn, dt: float, n_steps: int, start: int) -> dict:
     """The :func:`~sosmc.sim.batch.simulate_batch` options of the chunk whose first run is ``start``: the
-    scenario's realism conditions, with each run's own current and noise streams where it has them."""
-    from ...sim.batch import with_streams
-
+    scenario's realism conditions, shared, with each run's own current and noise streams where it has them."""
     control_every = 1 if scn.control_dt is None else int(round(scn.control_dt / dt))
     options = dict(dt=dt, n_steps=n_steps, batched=("unc",), chunk_size=spec.chunk_size, control_every=control_every,
                    numerics=spec.numerics)
     cond = scn.replace(dt=dt).conditions()
     if cond is not None and (cond.current is not None or cond.sensors is not None):
-        cond = with_streams(cond, stream_keys(spec, start, spec.chunk_size))
-        options["batched"] = ("unc", "cond")
+        options["streams"] = stream_keys(spec, start, spec.chunk_size)
     return dict(options, conditions=cond)
 
 
