@@ -147,16 +147,7 @@ def with_streams(cond: Conditions, keys) -> Conditions:
     ``jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(B))``), the rest tiled. A batch runs faster with
     ``cond`` shared and the keys as ``streams`` (:func:`simulate_batch`): the same runs, without a copy of every
     thruster and current setting per run."""
-    keys = jnp.asarray(keys)
-    B = keys.shape[0]
-    tile = lambda tree: jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)), tree)  # noqa: E731
-    keys_of = jax.vmap(lambda k: keyed(cond, k))(keys)
-    out = tile(cond)
-    if cond.current is not None:
-        out = out.replace(current=out.current.replace(key=keys_of.current.key))
-    if cond.sensors is not None:
-        out = out.replace(sensors=dataclasses.replace(out.sensors, key=keys_of.sensors.key))
-    return out
+    return jax.vmap(lambda k: keyed(cond, k))(jnp.asarray(keys))  # an output that is not mapped is tiled
 
 
 def with_reference_params(ref: Reference, params) -> Reference:
