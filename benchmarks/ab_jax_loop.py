@@ -63,8 +63,12 @@ def worker() -> dict:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def compare(script: str, worker, out: Path, summarise=None) -> None:
+    """The command line of an A/B script (``NAME=CHECKOUT ... [--rounds N]``): each round runs ``script --worker``
+    once per checkout, in turn, in a fresh process with ``PYTHONPATH=<checkout>/src``; ``worker()`` returns
+    {label: (median s, effort, least s)} and the sosmc it imported. Prints and writes (``out``) each checkout's
+    medians over the rounds and least of all calls; ``summarise(rows, medians, minima)`` adds to a checkout's row."""
+    ap = argparse.ArgumentParser(description=sys.modules["__main__"].__doc__.split("\n")[0])
     ap.add_argument("checkouts", nargs="*", metavar="NAME=CHECKOUT")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -77,7 +81,7 @@ def main() -> None:
     for _ in range(a.rounds):
         for name, tree in trees.items():
             env = dict(os.environ, PYTHONPATH=str(tree / "src"))
-            line = subprocess.run([sys.executable, __file__, "--worker"], env=env, check=True, capture_output=True,
+            line = subprocess.run([sys.executable, script, "--worker"], env=env, check=True, capture_output=True,
                                   text=True).stdout.strip().splitlines()[-1]
             res = json.loads(line)
             if not Path(res.pop("sosmc")).is_relative_to(tree):
@@ -89,13 +93,23 @@ def main() -> None:
         low = {k: min(r[k][2] for r in runs) for k in runs[0]}
         rows[name] = {k: dict(median_ms=round(v * 1e3, 2), min_ms=round(low[k] * 1e3, 2), effort=runs[0][k][1])
                       for k, v in med.items()}
-        for path in ("single", "batch"):
-            rows[name][f"{path} sosmc/smc"] = round(med[f"{path} sosmc"] / med[f"{path} smc"], 3)
-            rows[name][f"{path} sosmc/smc by minima"] = round(low[f"{path} sosmc"] / low[f"{path} smc"], 3)
+        if summarise is not None:
+            summarise(rows[name], med, low)
         print(name, json.dumps(rows[name]))
     info = dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(), load=os.getloadavg(),
                 rounds=a.rounds, checkouts={k: str(v) for k, v in trees.items()})
-    Path(__file__).with_name("ab_jax_loop.json").write_text(json.dumps(dict(info=info, results=rows), indent=1))
+    out.write_text(json.dumps(dict(info=info, results=rows), indent=1))
+
+
+def ratios(row: dict, med: dict, low: dict) -> None:
+    """SOSMC / SMC of the single and the batched runs, by medians and by minima."""
+    for path in ("single", "batch"):
+        row[f"{path} sosmc/smc"] = round(med[f"{path} sosmc"] / med[f"{path} smc"], 3)
+        row[f"{path} sosmc/smc by minima"] = round(low[f"{path} sosmc"] / low[f"{path} smc"], 3)
+
+
+def main() -> None:
+    compare(__file__, worker, Path(__file__).with_name("ab_jax_loop.json"), ratios)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,8 @@ effort sums are printed so that the runs can be seen to be the same (to rounding
 
 from __future__ import annotations
 
-import argparse
 import inspect
-import json
-import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 import tomllib
@@ -69,35 +64,9 @@ def worker() -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("checkouts", nargs="*", metavar="NAME=CHECKOUT")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    a = ap.parse_args()
-    if a.worker:
-        print(json.dumps(worker()))
-        return
-    trees = {name: Path(path).resolve() for name, path in (c.split("=", 1) for c in a.checkouts)}
-    got: dict = {name: [] for name in trees}
-    for _ in range(a.rounds):
-        for name, tree in trees.items():
-            env = dict(os.environ, PYTHONPATH=str(tree / "src"))
-            line = subprocess.run([sys.executable, __file__, "--worker"], env=env, check=True, capture_output=True,
-                                  text=True).stdout.strip().splitlines()[-1]
-            res = json.loads(line)
-            if not Path(res.pop("sosmc")).is_relative_to(tree):
-                sys.exit(f"{name}: the worker imported another sosmc than {tree}'s (is sosmc installed?)")
-            got[name].append(res)
-    rows = {}
-    for name, runs in got.items():
-        med = {k: statistics.median(r[k][0] for r in runs) for k in runs[0]}
-        low = {k: min(r[k][2] for r in runs) for k in runs[0]}
-        rows[name] = {k: dict(median_ms=round(v * 1e3, 2), min_ms=round(low[k] * 1e3, 2), effort=runs[0][k][1])
-                      for k, v in med.items()}
-        print(name, json.dumps(rows[name]))
-    info = dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(), load=os.getloadavg(),
-                rounds=a.rounds, checkouts={k: str(v) for k, v in trees.items()})
-    HERE.joinpath("ab_realism_batch.json").write_text(json.dumps(dict(info=info, results=rows), indent=1))
+    from ab_jax_loop import compare  # beside this script
+
+    compare(__file__, worker, HERE / "ab_realism_batch.json")
 
 
 if __name__ == "__main__":
