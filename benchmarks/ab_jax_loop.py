@@ -26,7 +26,6 @@ from pathlib import Path
 
 def worker() -> dict:
     import jax
-    import numpy as np
 
     import sosmc
     from sosmc.io.scenarios import load_scenario
@@ -41,12 +40,8 @@ def worker() -> dict:
     for kind in ("smc", "sosmc"):
         ctrl = scn.controller(kind)
         run = closed_loop.lower(veh, unc, ref, ctrl, x0, dt=scn.dt, n_steps=scn.n_steps, record=False).compile()
-        ts = []
-        for _ in range(9):
-            t0 = time.perf_counter()
-            r = jax.block_until_ready(run(veh, unc, ref, ctrl, x0))
-            ts.append(time.perf_counter() - t0)
-        out[f"single {kind}"] = (statistics.median(ts), float(r.metrics["effort"]), min(ts))
+        out[f"single {kind}"] = timed(lambda: jax.block_until_ready(run(veh, unc, ref, ctrl, x0)), 9,
+                                      lambda r: float(r.metrics["effort"]))
     B = 256
     uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), random_bounds()))(
         jax.numpy.arange(B))
@@ -54,13 +49,25 @@ def worker() -> dict:
         ctrl = scn.controller(kind)
         kw = dict(dt=scn.dt, n_steps=1000, chunk_size=B, mode="metrics", kernel="jax")
         simulate_batch(veh, uncs, ref, ctrl, x0, **kw)
-        ts = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            r = simulate_batch(veh, uncs, ref, ctrl, x0, **kw)
-            ts.append(time.perf_counter() - t0)
-        out[f"batch {kind}"] = (statistics.median(ts), float(np.sum(r.metrics["effort"])), min(ts))
+        out[f"batch {kind}"] = timed(lambda: simulate_batch(veh, uncs, ref, ctrl, x0, **kw), 7, batch_effort)
     return out
+
+
+def timed(call, repeats: int, effort) -> tuple:
+    """(median s, effort(the last result), least s) of ``repeats`` calls of ``call()``: a worker's entry."""
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = call()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), effort(r), min(ts)
+
+
+def batch_effort(res) -> float:
+    """The sum of a batch's efforts (equal across checkouts to rounding, or the comparison is void)."""
+    import numpy as np
+
+    return float(np.sum(res.metrics["effort"]))
 
 
 def compare(script: str, worker, out: Path, summarise=None) -> None:

@@ -14,9 +14,7 @@ effort sums are printed so that the runs can be seen to be the same (to rounding
 from __future__ import annotations
 
 import inspect
-import statistics
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -25,7 +23,6 @@ HERE = Path(__file__).resolve().parent
 
 def worker() -> dict:
     import jax
-    import numpy as np
 
     import sosmc
     from sosmc.io.scenarios import scenario_from_dict
@@ -34,6 +31,7 @@ def worker() -> dict:
     from sosmc.sim.batch import simulate_batch, with_streams
 
     sys.path.insert(0, str(HERE.parent / "tests"))
+    from ab_jax_loop import batch_effort, timed  # beside this script
     from realism_tables import REALISM
 
     path = Path(sosmc.__file__).parent / "scenarios" / "lawnmower_25x15.toml"
@@ -54,12 +52,7 @@ def worker() -> dict:
             ctrl = scn.controller(kind)
             kw = dict(dt=scn.dt, n_steps=1000, chunk_size=B, mode="metrics", kernel=kernel, **given)
             simulate_batch(veh, uncs, ref, ctrl, x0, **kw)
-            ts = []
-            for _ in range(5):
-                t0 = time.perf_counter()
-                r = simulate_batch(veh, uncs, ref, ctrl, x0, **kw)
-                ts.append(time.perf_counter() - t0)
-            out[f"{kernel} {kind}"] = (statistics.median(ts), float(np.sum(r.metrics["effort"])), min(ts))
+            out[f"{kernel} {kind}"] = timed(lambda: simulate_batch(veh, uncs, ref, ctrl, x0, **kw), 5, batch_effort)
     return out
 
 
