@@ -67,7 +67,7 @@ class SensorSpec:
     def build(self, veh, dt: float, seed: int | None = None, key=None) -> Sensors:
         """The loop's :class:`~sosmc.sim.conditions.Sensors` for a run of step ``dt``."""
         check_multiple(self.dt, dt, "sensors.dt")
-        if key is None:  # the stream 2, as the current's is 1 (sim.batch.with_streams tags a study's keys alike)
+        if key is None:  # the stream 2, as the current's is 1 (sim.batch.keyed tags a study's keys alike)
             key = stream_key(self.seed if seed is None else seed, 2)
         return Sensors(jnp.asarray(self.sigma(veh)), key, int(round(self.dt / dt)))
 
