@@ -61,7 +61,7 @@ for ctl, B in (("smc", 0), ("sosmc", 0), ("smc", 256)):
         low = closed_loop.lower(*args, dt=scn.dt, n_steps=scn.n_steps, record=False)
     else:
         uncs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * B), unc)
-        args = (veh, uncs, ref, ctrl, x0, None, None)
+        args = (veh, uncs, ref, ctrl, x0, None, None, None)  # cond, streams, table
         low = _kernel(frozenset({"unc"}), float(scn.dt), 1000, False, 1, 1, True, numerics_of("exact")).lower(*args)
     c0 = cpu()
     fn = low.compile()

@@ -116,7 +116,8 @@ def test_a_batched_closed_loop_calls_no_library_function():
     uncs = jax.vmap(lambda i: draw_random(jax.random.fold_in(jax.random.PRNGKey(0), i), random_bounds()))(
         np.arange(8))
     fn = _kernel(frozenset({"unc"}), scn.dt, 10, False, 1, 1, True, numerics_of("exact"))
-    hlo = fn.lower(scn.vehicle, uncs, scn.reference, scn.controller("smc"), scn.initial_state(), None, None).as_text()
+    hlo = fn.lower(scn.vehicle, uncs, scn.reference, scn.controller("smc"), scn.initial_state(), None, None,
+                   None).as_text()
     for op in ("sine", "cosine", "tanh", "atan2", "tan"):
         assert f"stablehlo.{op} " not in hlo and f"= {op}(" not in hlo, op
 
