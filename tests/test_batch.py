@@ -265,3 +265,6 @@ def test_each_runs_own_streams_give_what_one_run_with_that_key_gives(kernel):
     assert len(efforts) == 2  # the runs' streams differ
     with pytest.raises(ConfigError, match="raw PRNG keys"):
         scenario_batch(scn, "smc", conditions=cond, streams=np.zeros((8, 3)), t_final=0.3)
+    with pytest.raises(ConfigError, match="names 'streams' but none"):
+        simulate_batch(scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.controller("smc"),
+                       scn.initial_state(), dt=scn.dt, n_steps=3, conditions=cond, batched=("streams",))

@@ -312,6 +312,8 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                               f"{tuple(streams.shape)})")
     if not batched <= set(INPUTS) or not batched:
         raise ConfigError(f"'batched' must name one or more of {', '.join(INPUTS)} (got {sorted(batched)})")
+    if "streams" in batched and streams is None:
+        raise ConfigError("'batched' names 'streams' but none are given; pass streams=keys (B x 2 raw keys)")
     if mode not in MODES:
         raise ConfigError(f"unknown output mode '{mode}'; choose 'metrics' or 'trajectory'")
     if kernel not in KERNELS:
