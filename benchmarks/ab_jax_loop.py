@@ -70,12 +70,13 @@ def batch_effort(res) -> float:
     return float(np.sum(res.metrics["effort"]))
 
 
-def compare(script: str, worker, out: Path, summarise=None) -> None:
-    """The command line of an A/B script (``NAME=CHECKOUT ... [--rounds N]``): each round runs ``script --worker``
-    once per checkout, in turn, in a fresh process with ``PYTHONPATH=<checkout>/src``; ``worker()`` returns
+def compare(script: str, doc: str, worker, out: Path, summarise=None) -> None:
+    """The command line of an A/B script (``NAME=CHECKOUT ... [--rounds N]``, described by ``doc``): each round
+    runs ``script --worker`` once per checkout, in turn, in a fresh process with ``PYTHONPATH=<checkout>/src``;
+    ``worker()`` returns
     {label: (median s, effort, least s)} and the sosmc it imported. Prints and writes (``out``) each checkout's
     medians over the rounds and least of all calls; ``summarise(rows, medians, minima)`` adds to a checkout's row."""
-    ap = argparse.ArgumentParser(description=sys.modules["__main__"].__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("checkouts", nargs="*", metavar="NAME=CHECKOUT")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -116,7 +117,7 @@ def ratios(row: dict, med: dict, low: dict) -> None:
 
 
 def main() -> None:
-    compare(__file__, worker, Path(__file__).with_name("ab_jax_loop.json"), ratios)
+    compare(__file__, __doc__, worker, Path(__file__).with_name("ab_jax_loop.json"), ratios)
 
 
 if __name__ == "__main__":

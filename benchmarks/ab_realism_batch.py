@@ -59,7 +59,7 @@ def worker() -> dict:
 def main() -> None:
     from ab_jax_loop import compare  # beside this script
 
-    compare(__file__, worker, HERE / "ab_realism_batch.json")
+    compare(__file__, __doc__, worker, HERE / "ab_realism_batch.json")
 
 
 if __name__ == "__main__":
