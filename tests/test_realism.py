@@ -170,6 +170,57 @@ def test_skipping_the_passes_that_fix_no_new_thruster_changes_no_command(auv):
     assert 0.5 < at_limit.any(axis=1).mean() < 1.0  # most demands saturate some thruster, some none
 
 
+def _shapes(jaxpr):
+    """The shapes of every value a jaxpr computes, its inner jaxprs' (loops, branches, calls) included."""
+    out = []
+    for eqn in jaxpr.eqns:
+        out += [tuple(v.aval.shape) for v in eqn.outvars if hasattr(v.aval, "shape")]
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr's jaxpr, or a Jaxpr
+                if hasattr(inner, "eqns"):
+                    out += _shapes(inner)
+    return out
+
+
+def test_a_batch_of_allocations_keeps_one_copy_of_the_shared_subset_table(auv):
+    """Batched over the demands, with the layout shared, the redistribution reads the one table of 2^p subset
+    allocations: no value of the batched computation is a per-run copy of it (lax.cond under vmap broadcasts
+    every operand of its branches to the batch, which made realism batches 1.6-1.7 x slower). The commands are
+    each demand's own."""
+    thr = auv[1]
+    rng = np.random.default_rng(3)
+    taus = jnp.asarray([_inside(thr, rng, 3.0) for _ in range(16)])
+    batched = lambda t: jax.vmap(lambda tau: allocate(thr, tau))(t)  # noqa: E731
+    table = tuple(thr.alloc_sets.shape)
+    assert (16,) + table not in _shapes(jax.make_jaxpr(batched)(taus).jaxpr)
+    u, saturated = batched(taus)
+    for i in (0, 7, 15):
+        one = allocate(thr, taus[i])
+        np.testing.assert_array_equal(np.asarray(u[i]), np.asarray(one[0]))
+        assert bool(saturated[i]) == bool(one[1])
+
+
+@pytest.mark.parametrize("pred_batched", [False, True])
+def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(pred_batched):
+    """sosmc.model.ops.cond equals lax.cond: one run, a batch with a per-run or a shared predicate (both
+    branches taken in the batch), with shared and batched operands, and in its reverse-mode derivative."""
+    from sosmc.model.ops import cond
+
+    big, small = (lambda x, a: (jnp.sin(x) * a, x + a.sum())), (lambda x, a: (x * x * a, x - a.sum()))
+    x = jnp.linspace(-1.0, 2.0, 6)
+    a = jnp.array([0.5, -1.5])  # shared by the runs
+    pred = (x > 0.4) if pred_batched else jnp.asarray(True)
+    mine = lambda p, xi: cond(p, big, small, xi, a)  # noqa: E731
+    ref = lambda p, xi: jax.lax.cond(p, big, small, xi, a)  # noqa: E731
+    axes = (0 if pred_batched else None, 0)
+    for got, want in zip(jax.vmap(mine, axes)(pred, x), jax.vmap(ref, axes)(pred, x)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert bool(jnp.all(cond(jnp.asarray(False), big, small, x[2], a)[1] == small(x[2], a)[1]))
+    loss = lambda f: lambda xs: jnp.sum(jax.vmap(f, axes)(pred, xs)[0])  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.grad(loss(mine))(x)), np.asarray(jax.grad(loss(ref))(x)), rtol=1e-15)
+
+
 @pytest.fixture(scope="module")
 def thruster_run():
     """Depth under SMC with thrusters, the first 2 s (the start-up saturates)."""

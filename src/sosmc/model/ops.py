@@ -7,6 +7,10 @@ gathers or scatters: see that module). Vectors are free-DOF arrays of shape (n, 
 
 from __future__ import annotations
 
+import jax
+from jax import lax
+from jax.custom_batching import custom_vmap
+
 from .._jax import jnp
 from . import _components as C
 from . import elementary
@@ -20,6 +24,53 @@ def matvec(A, v):
 def dot(a, b):
     """a' b of two vectors, entry by entry."""
     return C.dot(C.comps(a), C.comps(b))
+
+
+def cond(pred, true_fun, false_fun, *operands):
+    """``lax.cond(pred, true_fun, false_fun, *operands)``, whose batched form leaves what the runs share unbatched.
+
+    Under ``vmap`` with a per-run ``pred``, ``lax.cond`` computes both branches and selects, after broadcasting
+    every operand, and every value its branches close over, to one copy per run, at every call (in a loop: at
+    every step). Here the branches see each operand as it is, shared or batched: where no run's ``pred`` holds,
+    ``false_fun`` alone runs; else both run on the batch and each run takes its own branch's result (the values
+    ``lax.cond``'s select gives, to the bit). A shared ``pred`` branches once for the batch. The branches must
+    not close over traced values: pass them as ``operands``. The derivative is each branch's, selected by
+    ``pred`` (as ``lax.cond``'s is under ``vmap``).
+    """
+    return _cond(true_fun, false_fun)(pred, *operands)
+
+
+def _cond(true_fun, false_fun):
+    def plain(pred, *operands):
+        return lax.cond(pred, true_fun, false_fun, *operands)
+
+    shared = custom_vmap(plain)
+
+    @shared.def_vmap
+    def batched(axis_size, in_batched, pred, *operands):
+        axes = tuple(jax.tree_util.tree_map(lambda b: 0 if b else None, b) for b in in_batched[1:])
+        each = lambda fun: jax.vmap(fun, in_axes=axes, axis_size=axis_size)  # noqa: E731  (outputs batched)
+        if not in_batched[0]:
+            out = cond(pred, each(true_fun), each(false_fun), *operands)
+        else:
+            def both(*ops):
+                t, f = each(true_fun)(*ops), each(false_fun)(*ops)
+                return jax.tree_util.tree_map(
+                    lambda a, b: jnp.where(jnp.reshape(pred, pred.shape + (1,) * (a.ndim - 1)), a, b), t, f)
+
+            out = cond(jnp.any(pred), both, each(false_fun), *operands)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    differentiable = jax.custom_jvp(shared)
+
+    @differentiable.defjvp
+    def tangent(primals, tangents):
+        pred, *operands = primals
+        t = [jax.jvp(fun, tuple(operands), tuple(tangents[1:])) for fun in (true_fun, false_fun)]
+        pick = lambda a, b: jnp.where(jnp.reshape(pred, pred.shape + (1,) * (jnp.ndim(a) - jnp.ndim(pred))), a, b)  # noqa: E731
+        return shared(*primals), jax.tree_util.tree_map(pick, t[0][1], t[1][1])
+
+    return differentiable
 
 
 def forces(veh, x, smooth: bool = False, v_c=None):

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from .._jax import jnp
-from .ops import matvec
+from .ops import cond, matvec
 
 WATER_DENSITY = 1025.0  # kg/m^3, sea water
 
@@ -148,33 +148,39 @@ def allocate(thr: Thrusters, tau_r):
     """
     Tr = thr.T[list(thr.free), :]
     u = matvec(thr.alloc, tau_r)
-    lo, hi = -thr.reverse, thr.forward
-    over = (u > hi) | (u < lo)
-
-    def one_pass(state):
-        u, fixed, _ = state
-        u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
-        rest = tau_r - matvec(Tr, u_fixed)
-        share = matvec(_subset_pinv(thr, Tr, ~fixed), rest)
-        u = jnp.where(fixed, u_fixed, share)
-        now = fixed | (u > hi) | (u < lo)
-        return u, now, jnp.any(now != fixed)
-
-    def redistribute(u):
-        state = one_pass((u, over, True))
-        for _ in range(thr.count - 2):
-            state = jax.lax.cond(state[2], one_pass, lambda s: s, state)
-        return state[0]
-
+    over = (u > thr.forward) | (u < -thr.reverse)
     # A pass that fixes no new thruster leaves the next one nothing to change (it would compute the same u again),
     # and with no command beyond its limits the passes would allocate tau_r over all thrusters again: u itself.
-    # So those are skipped. Under vmap each cond is a select of both; the compiled loop runs a pass only where some
-    # run of the tile needs it.
-    u = jax.lax.cond(jnp.any(over), redistribute, lambda u: u, u)
-    u = jnp.clip(u, lo, hi)
+    # So those are skipped (ops.cond: batched, a pass runs where some run needs it, the layout shared by the runs
+    # left unbatched; the compiled loop runs a pass only where some run of the tile needs it).
+    u = cond(jnp.any(over), _redistribute, lambda u, over, thr, tau_r: u, u, over, thr, tau_r)
+    u = jnp.clip(u, -thr.reverse, thr.forward)
     miss = tau_r - matvec(Tr, u)
     scale = jnp.sum(jnp.abs(Tr), axis=1) * jnp.maximum(thr.forward.max(), thr.reverse.max())
     return u, jnp.any(jnp.abs(miss) > 1e-9 * scale)
+
+
+def _pass(state, thr: Thrusters, tau_r):
+    """One pass of :func:`allocate`'s redistribution: the thrusters ``fixed`` so far held at their limits, what
+    they leave undone allocated over the others. Returns (u, fixed now, whether a thruster was newly fixed)."""
+    u, fixed, _ = state
+    Tr = thr.T[list(thr.free), :]
+    lo, hi = -thr.reverse, thr.forward
+    u_fixed = jnp.where(fixed, jnp.clip(u, lo, hi), 0.0)
+    rest = tau_r - matvec(Tr, u_fixed)
+    share = matvec(_subset_pinv(thr, Tr, ~fixed), rest)
+    u = jnp.where(fixed, u_fixed, share)
+    now = fixed | (u > hi) | (u < lo)
+    return u, now, jnp.any(now != fixed)
+
+
+def _redistribute(u, over, thr: Thrusters, tau_r):
+    """Up to p - 1 passes (:func:`_pass`) from the thrusters ``over`` their limits, each only while the last one
+    fixed a new thruster."""
+    state = _pass((u, over, True), thr, tau_r)
+    for _ in range(thr.count - 2):
+        state = cond(state[2], _pass, lambda s, thr, tau_r: s, state, thr, tau_r)
+    return state[0]
 
 
 def thrust_rate(thr: Thrusters, u, command):

@@ -364,9 +364,6 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             log.info("batched runs in JAX: %s", why)
             fn = None
     if fn is None:
-        if "streams" in batched:  # XLA's loop is the faster with the conditions tiled per run (BENCHMARKS.md)
-            inputs.update(cond=with_streams(conditions, streams), streams=None)
-            batched = (batched - {"streams"}) | {"cond"}
         fn = _kernel(batched, *config)
     LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
