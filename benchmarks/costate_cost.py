@@ -14,6 +14,11 @@ interleaved, so that a busy spell on a shared machine slows every variant alike;
 - ``closed_form``: (dF/dx)' P in closed form (below; checked against AD first, 1.3e-15).
 
 Prints a Markdown table; nothing of this is shipped: the closed form is kept here as the experiment.
+
+``python benchmarks/costate_cost.py --xla-single`` times the same variants (and ``costate_reference_only``,
+P' = Q x_d: the costate integrated beside the plant without reading the plant's stage state) as single XLA runs
+of 20 000 steps instead: each variant's loop compiled in turn in this process, its reference table made once, the
+loops called interleaved (``costate_cost_xla.json``).
 """
 
 from __future__ import annotations
@@ -103,6 +108,7 @@ def _patch(variant: str) -> None:
         return jax.numpy.stack([ctrl.Q[i, i] for i in range(e.shape[0])]) * e
 
     rhs = {
+        "costate_reference_only": lambda veh, ctrl, x, x_d, P: S.matvec(ctrl.Q, x_d),
         "costate_Q_only": lambda veh, ctrl, x, x_d, P: -S.matvec(ctrl.Q, x - x_d),
         "costate_diagonal_Q": lambda veh, ctrl, x, x_d, P: -q_diag(ctrl, x - x_d),
         "still_water_nonsmooth": lambda veh, ctrl, x, x_d, P: -S.matvec(ctrl.Q, x - x_d) - still_water(veh, x, P, False),
@@ -198,9 +204,63 @@ def load_kernel(saved: dict, stem: Path) -> tuple:
     return fn, saved["n_tiles"], ip, op, ins, outs
 
 
+XLA_VARIANTS = ("smc", "sosmc_none", "costate_reference_only", "costate_Q_only", "still_water_nonsmooth",
+                "sosmc_windowed", "closed_form")
+
+
+def xla_single(calls: int = 15) -> None:
+    """Single XLA runs of each of XLA_VARIANTS, the loop alone (its table made once, outside the timing): built
+    in turn in this process (each with the costate of its variant), then called interleaved ``calls`` times."""
+    import os
+
+    import jax
+
+    import sosmc.control.sosmc as S
+    from sosmc.io.scenarios import load_scenario
+    from sosmc.sim import loop as L
+
+    scn = load_scenario("lawnmower_25x15")
+    veh, unc, ref, x0 = scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.initial_state()
+    original, loops = S.costate_rhs, {}
+    for v in XLA_VARIANTS:
+        S.costate_rhs = original
+        _patch(v)
+        jax.clear_caches()  # the variant's costate is traced anew, not found in a cache under the same arguments
+        L.closed_loop._programs.clear()
+        ctrl = scn.controller("smc" if v == "smc" else "sosmc")
+        if v == "sosmc_none":
+            ctrl = ctrl.replace(costate="none")
+        kw = dict(dt=scn.dt, n_steps=scn.n_steps, record=False)
+        table = L.reference_table(veh, ref, ctrl, x0, **kw)
+        loops[v] = (L.closed_loop.lower(veh, unc, ref, ctrl, x0, table=table, **kw).compile(), ctrl, table)
+    S.costate_rhs = original
+    times: dict = {v: [] for v in loops}
+    efforts = {}
+    for _ in range(calls):
+        for v, (run, ctrl, table) in loops.items():
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(run(veh, unc, ref, ctrl, x0, table=table))
+            times[v].append(time.perf_counter() - t0)
+            efforts[v] = float(out.metrics["effort"])
+    smc_min, smc_med = min(times["smc"]), statistics.median(times["smc"])
+    print(f"single XLA runs of {scn.n_steps} steps (the loop alone), {calls} interleaved calls each, "
+          f"load {os.getloadavg()}")
+    print("| variant | loop time (min) | ÷ SMC | median ÷ SMC median | effort |")
+    print("|---|---|---|---|---|")
+    rows = {}
+    for v, t in times.items():
+        rows[v] = {"min_s": min(t), "median_s": statistics.median(t), "effort": efforts[v]}
+        print(f"| {v} | {min(t) * 1e3:.2f} ms | {min(t) / smc_min:.2f} | {statistics.median(t) / smc_med:.2f} | "
+              f"{efforts[v]:.10e} |")
+    Path(__file__).with_name("costate_cost_xla.json").write_text(json.dumps(rows, indent=1))
+
+
 def main() -> None:
     if sys.argv[1:2] == ["--worker"]:
         worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
+        return
+    if sys.argv[1:2] == ["--xla-single"]:
+        xla_single()
         return
     import ctypes
     import os
