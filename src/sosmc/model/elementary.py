@@ -189,7 +189,7 @@ def tanh_each(*xs):
     compiled loop's, which takes it per tile of runs and tells the C compiler it is rare,
     sosmc.sim.native.emit.rare). Under ``vmap`` the batch branches as one, on every element of every run (its
     runs could need different branches, and a cond on a per-run predicate would compute both). On an accelerator
-    nothing branches: :func:`rare_tanh_anywhere` runs (:func:`_branch_pays`). Compiled by XLA, either gives the
+    nothing branches: :func:`rare_tanh_anywhere` runs (:func:`branch_pays`). Compiled by XLA, either gives the
     same bits (called eagerly, the cond runs compiled too, so eager values are the jitted ones; the compiled loop
     rounds as its compiler contracts multiply-adds, as everywhere in it).
     """
@@ -201,7 +201,7 @@ def _tanh_each(*xs):
     return _tanh_branches(*xs)
 
 
-def _branch_pays() -> bool:
+def branch_pays() -> bool:
     """Whether a branch inside a loop pays: on the CPU it does; on an accelerator XLA may bring the predicate back to
     the host at every step, so there (not measured yet: no GPU was lent) the form that serves every x runs."""
     return jax.default_backend() == "cpu"
@@ -220,7 +220,7 @@ def _tanh_batched(axis_size, in_batched, *xs):
 
 def _tanh_one_branch(xs):
     """The near-zero rational alone where every element of every x is below 0.625, else the form for any x."""
-    if not _branch_pays():
+    if not branch_pays():
         return rare_tanh_each(xs)
     near = functools.reduce(lax.bitwise_and, [jnp.all(lax.lt(lax.abs(x), 0.625)) for x in xs])
     return lax.cond(near, _tanh_near_zero_each, rare_tanh_each, xs)
@@ -325,7 +325,7 @@ def erfinv(x):
 
 @custom_vmap
 def _erfinv_branches(x, w):
-    if not _branch_pays():
+    if not branch_pays():
         return rare_erfinv_anywhere(x, w)
     return lax.cond(jnp.all(lax.lt(w, 6.25)), _erfinv_central, rare_erfinv_anywhere, x, w)
 

@@ -32,10 +32,10 @@ def cond(pred, true_fun, false_fun, *operands):
     Under ``vmap`` with a per-run ``pred``, ``lax.cond`` computes both branches and selects, after broadcasting
     every operand, and every value its branches close over, to one copy per run, at every call (in a loop: at
     every step). Here the branches see each operand as it is, shared or batched: where no run's ``pred`` holds,
-    ``false_fun`` alone runs; else both run on the batch and each run takes its own branch's result (the values
-    ``lax.cond``'s select gives, to the bit). A shared ``pred`` branches once for the batch. The branches must
-    not close over traced values: pass them as ``operands``. The derivative is each branch's, selected by
-    ``pred`` (as ``lax.cond``'s is under ``vmap``).
+    ``false_fun`` alone runs (on the CPU; an accelerator always runs both); else both run on the batch and each
+    run takes its own branch's result (the values ``lax.cond``'s select gives, to the bit). A shared ``pred``
+    branches once for the batch. The branches must not close over traced values: pass them as ``operands``. The
+    derivative is each branch's, selected by ``pred`` (as ``lax.cond``'s is under ``vmap``).
     """
     return _cond(true_fun, false_fun)(pred, *operands)
 
@@ -55,10 +55,11 @@ def _cond(true_fun, false_fun):
         else:
             def both(*ops):
                 t, f = each(true_fun)(*ops), each(false_fun)(*ops)
-                return jax.tree_util.tree_map(
-                    lambda a, b: jnp.where(jnp.reshape(pred, pred.shape + (1,) * (a.ndim - 1)), a, b), t, f)
+                return jax.tree_util.tree_map(lambda a, b: _where(pred, a, b), t, f)
 
-            out = cond(jnp.any(pred), both, each(false_fun), *operands)
+            # on an accelerator a branch in a loop may bring its predicate to the host: both run there
+            some = elementary.branch_pays()
+            out = cond(jnp.any(pred), both, each(false_fun), *operands) if some else both(*operands)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     differentiable = jax.custom_jvp(shared)
@@ -67,10 +68,14 @@ def _cond(true_fun, false_fun):
     def tangent(primals, tangents):
         pred, *operands = primals
         t = [jax.jvp(fun, tuple(operands), tuple(tangents[1:])) for fun in (true_fun, false_fun)]
-        pick = lambda a, b: jnp.where(jnp.reshape(pred, pred.shape + (1,) * (jnp.ndim(a) - jnp.ndim(pred))), a, b)  # noqa: E731
-        return shared(*primals), jax.tree_util.tree_map(pick, t[0][1], t[1][1])
+        return shared(*primals), jax.tree_util.tree_map(lambda a, b: _where(pred, a, b), t[0][1], t[1][1])
 
     return differentiable
+
+
+def _where(pred, a, b):
+    """a where ``pred`` (a scalar, or one per run along a's first axis), else b."""
+    return jnp.where(jnp.reshape(pred, jnp.shape(pred) + (1,) * (jnp.ndim(a) - jnp.ndim(pred))), a, b)
 
 
 def forces(veh, x, smooth: bool = False, v_c=None):
