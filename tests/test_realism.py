@@ -201,11 +201,16 @@ def test_a_batch_of_allocations_keeps_one_copy_of_the_shared_subset_table(auv):
         assert bool(saturated[i]) == bool(one[1])
 
 
+@pytest.mark.parametrize("branching", [True, False], ids=["cpu", "accelerator"])
 @pytest.mark.parametrize("pred_batched", [False, True])
-def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(pred_batched):
+def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(pred_batched, branching, monkeypatch):
     """sosmc.model.ops.cond equals lax.cond: one run, a batch with a per-run or a shared predicate (both
-    branches taken in the batch), with shared and batched operands, and in its reverse-mode derivative."""
+    branches taken in the batch), with shared and batched operands, and in its reverse-mode derivative; also
+    where the batch does not branch (an accelerator's form)."""
+    from sosmc.model import elementary
     from sosmc.model.ops import cond
+
+    monkeypatch.setattr(elementary, "branch_pays", lambda: branching)
 
     big, small = (lambda x, a: (jnp.sin(x) * a, x + a.sum())), (lambda x, a: (x * x * a, x - a.sum()))
     x = jnp.linspace(-1.0, 2.0, 6)
