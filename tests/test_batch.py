@@ -241,7 +241,7 @@ def test_a_shared_reference_table_gives_what_each_batch_tabulates(scn, plants, k
     __import__("sosmc.sim.native", fromlist=["compiler"]).compiler() is None, reason="no C compiler"))])
 def test_each_runs_own_streams_give_what_one_run_with_that_key_gives(kernel):
     """``streams``: run i draws the shared conditions' current and sensor noise from its key (keyed), whichever
-    loop runs the batch (XLA's with the conditions tiled, the compiled one with them shared)."""
+    loop runs the batch (both with the rest of the conditions shared)."""
     import tomllib
     from pathlib import Path
 

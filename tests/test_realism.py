@@ -202,28 +202,38 @@ def test_a_batch_of_allocations_keeps_one_copy_of_the_shared_subset_table(auv):
 
 
 @pytest.mark.parametrize("branching", [True, False], ids=["cpu", "accelerator"])
-@pytest.mark.parametrize("pred_batched", [False, True])
-def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(pred_batched, branching, monkeypatch):
-    """sosmc.model.ops.cond equals lax.cond: one run, a batch with a per-run or a shared predicate (both
-    branches taken in the batch), with shared and batched operands, and in its reverse-mode derivative; also
-    where the batch does not branch (an accelerator's form)."""
+@pytest.mark.parametrize("pred", ["shared", "per run", "none of the runs"])
+def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(pred, branching, monkeypatch):
+    """sosmc.model.ops.cond equals lax.cond: one run; a batch with a shared or a per-run predicate (both branches
+    taken in the batch, or none of its runs taking the first) with shared and batched operands; two nested
+    batches; the reverse-mode derivative, also where the branch not taken has an infinite one (sqrt at 0);
+    on the CPU and where the batch does not branch (an accelerator's form)."""
     from sosmc.model import elementary
     from sosmc.model.ops import cond
 
     monkeypatch.setattr(elementary, "branch_pays", lambda: branching)
-
-    big, small = (lambda x, a: (jnp.sin(x) * a, x + a.sum())), (lambda x, a: (x * x * a, x - a.sum()))
-    x = jnp.linspace(-1.0, 2.0, 6)
+    big = lambda x, a: (jnp.sin(x) * a, jnp.sqrt(jnp.maximum(x, 0.0)) + a.sum())  # noqa: E731
+    small = lambda x, a: (x * x * a, x - a.sum())  # noqa: E731
+    x = jnp.linspace(-1.0, 2.0, 6).at[1].set(0.0)  # at x = 0 sqrt's derivative is infinite; small is taken there
     a = jnp.array([0.5, -1.5])  # shared by the runs
-    pred = (x > 0.4) if pred_batched else jnp.asarray(True)
-    mine = lambda p, xi: cond(p, big, small, xi, a)  # noqa: E731
-    ref = lambda p, xi: jax.lax.cond(p, big, small, xi, a)  # noqa: E731
-    axes = (0 if pred_batched else None, 0)
-    for got, want in zip(jax.vmap(mine, axes)(pred, x), jax.vmap(ref, axes)(pred, x)):
+    p = {"shared": jnp.asarray(False), "per run": x > 0.1, "none of the runs": x > 10.0}[pred]
+    axes = (None if pred == "shared" else 0, 0)
+    mine = lambda q, xi: cond(q, big, small, xi, a)  # noqa: E731
+    ref = lambda q, xi: jax.lax.cond(q, big, small, xi, a)  # noqa: E731
+    for q in (p, ~p) if pred == "shared" else (p,):
+        for got, want in zip(jax.vmap(mine, axes)(q, x), jax.vmap(ref, axes)(q, x)):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    nested = lambda f: jax.vmap(jax.vmap(f, axes), (None if pred == "shared" else 0, 0))  # noqa: E731
+    ps = p if pred == "shared" else jnp.stack([p, ~p])
+    for got, want in zip(nested(mine)(ps, jnp.stack([x, -x])), nested(ref)(ps, jnp.stack([x, -x]))):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert bool(jnp.all(cond(jnp.asarray(False), big, small, x[2], a)[1] == small(x[2], a)[1]))
-    loss = lambda f: lambda xs: jnp.sum(jax.vmap(f, axes)(pred, xs)[0])  # noqa: E731
-    np.testing.assert_allclose(np.asarray(jax.grad(loss(mine))(x)), np.asarray(jax.grad(loss(ref))(x)), rtol=1e-15)
+    loss = lambda f: lambda xs: jnp.sum(sum(jax.vmap(f, axes)(p, xs)[k].sum() for k in (0, 1)))  # noqa: E731
+    g_mine, g_ref = jax.grad(loss(mine))(x), jax.grad(loss(ref))(x)
+    assert bool(jnp.all(jnp.isfinite(g_mine)))  # big is never taken at x <= 0
+    np.testing.assert_allclose(np.asarray(g_mine), np.asarray(g_ref), rtol=1e-15)
+    one = lambda xi: cond(xi > 0.1, big, small, xi, a)[1]  # noqa: E731
+    assert float(jax.grad(one)(0.0)) == 1.0  # small's slope; big's infinite one not taken
 
 
 @pytest.fixture(scope="module")

@@ -371,4 +371,5 @@ def normal(key, shape=()):
     return _mul(_SQRT2, erfinv(u))
 
 
-__all__ = ["sincos", "sin", "cos", "tan", "tanh", "tanh_each", "wrapped_abs", "erfinv", "normal", "EXACT_REDUCTION"]
+__all__ = ["sincos", "sin", "cos", "tan", "tanh", "tanh_each", "wrapped_abs", "erfinv", "normal", "branch_pays",
+           "EXACT_REDUCTION"]

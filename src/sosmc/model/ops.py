@@ -34,8 +34,9 @@ def cond(pred, true_fun, false_fun, *operands):
     every step). Here the branches see each operand as it is, shared or batched: where no run's ``pred`` holds,
     ``false_fun`` alone runs (on the CPU; an accelerator always runs both); else both run on the batch and each
     run takes its own branch's result (the values ``lax.cond``'s select gives, to the bit). A shared ``pred``
-    branches once for the batch. The branches must not close over traced values: pass them as ``operands``. The
-    derivative is each branch's, selected by ``pred`` (as ``lax.cond``'s is under ``vmap``).
+    branches once for the batch, at each level of nested ``vmap``. The branches must not close over traced
+    values: pass them as ``operands``. The derivative is the taken branch's (the other's sees zero tangents, so
+    that its infinities do not reach a gradient).
     """
     return _cond(true_fun, false_fun)(pred, *operands)
 
@@ -53,13 +54,15 @@ def _cond(true_fun, false_fun):
         if not in_batched[0]:
             out = cond(pred, each(true_fun), each(false_fun), *operands)
         else:
-            def both(*ops):
+            def both(p, *ops):  # p: an operand, not closed over (an outer vmap may batch it)
                 t, f = each(true_fun)(*ops), each(false_fun)(*ops)
-                return jax.tree_util.tree_map(lambda a, b: _where(pred, a, b), t, f)
+                return jax.tree_util.tree_map(lambda a, b: _where(p, a, b), t, f)
 
             # on an accelerator a branch in a loop may bring its predicate to the host: both run there
-            some = elementary.branch_pays()
-            out = cond(jnp.any(pred), both, each(false_fun), *operands) if some else both(*operands)
+            if elementary.branch_pays():
+                out = cond(jnp.any(pred), both, lambda p, *ops: each(false_fun)(*ops), pred, *operands)
+            else:
+                out = both(pred, *operands)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     differentiable = jax.custom_jvp(shared)
@@ -67,10 +70,21 @@ def _cond(true_fun, false_fun):
     @differentiable.defjvp
     def tangent(primals, tangents):
         pred, *operands = primals
-        t = [jax.jvp(fun, tuple(operands), tuple(tangents[1:])) for fun in (true_fun, false_fun)]
-        return shared(*primals), jax.tree_util.tree_map(lambda a, b: _where(pred, a, b), t[0][1], t[1][1])
+        taken = jnp.asarray(pred) != 0
+        outs = []
+        for fun, keep in ((true_fun, taken), (false_fun, ~taken)):
+            masked = jax.tree_util.tree_map(lambda t: t if _float0(t) else _where(keep, t, jnp.zeros_like(t)),
+                                            tuple(tangents[1:]))
+            outs.append(jax.jvp(fun, tuple(operands), masked)[1])
+        pick = lambda a, b: a if _float0(a) else _where(taken, a, b)  # noqa: E731
+        return shared(*primals), jax.tree_util.tree_map(pick, *outs)
 
     return differentiable
+
+
+def _float0(t) -> bool:
+    """Whether t is the tangent of an integer or boolean value (dtype float0: nothing to select)."""
+    return jnp.result_type(t) == jax.dtypes.float0
 
 
 def _where(pred, a, b):

@@ -151,8 +151,8 @@ def allocate(thr: Thrusters, tau_r):
     over = (u > thr.forward) | (u < -thr.reverse)
     # A pass that fixes no new thruster leaves the next one nothing to change (it would compute the same u again),
     # and with no command beyond its limits the passes would allocate tau_r over all thrusters again: u itself.
-    # So those are skipped (ops.cond: batched, a pass runs where some run needs it, the layout shared by the runs
-    # left unbatched; the compiled loop runs a pass only where some run of the tile needs it).
+    # So those are skipped (ops.cond: batched on the CPU, a pass runs where some run needs it, the layout shared by
+    # the runs left unbatched; the compiled loop runs a pass only where some run of the tile needs it).
     u = cond(jnp.any(over), _redistribute, lambda u, over, thr, tau_r: u, u, over, thr, tau_r)
     u = jnp.clip(u, -thr.reverse, thr.forward)
     miss = tau_r - matvec(Tr, u)
