@@ -295,6 +295,8 @@ _MOVES = {
 }
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
           "custom_jvp_call": "call_jaxpr"}  # inlined (differentiation is done: the jaxpr is what runs)
+# not inlined: custom_vmap_call (elementary's tanh and erfinv branches, sosmc.model.ops.cond), whose batching rule
+# traces its Python functions again; it is bound as it is, so the zeros of its operands are not folded inside it
 # primitives whose result tells +0 from -0 in an operand: they get the plain program's operands
 _SIGNED = {"atan2", "sign", "copysign", "nextafter"}
 
