@@ -236,6 +236,34 @@ def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(p
     assert float(jax.grad(one)(0.0)) == 1.0  # small's slope; big's infinite one not taken
 
 
+@pytest.mark.parametrize("branching", [True, False], ids=["cpu", "accelerator"])
+@pytest.mark.parametrize("pred", ["shared", "per run"])
+def test_the_models_cond_passes_what_its_branches_close_over_to_them(pred, branching, monkeypatch):
+    """Branches closing over a value batched with the runs (a scale c per run, an offset j per run) give
+    lax.cond's values in one batch and in two nested ones, and its derivative with respect to the closed-over c
+    (its batching rule sees only its operands: the closure used to end in a bare AssertionError)."""
+    from sosmc.model import elementary
+    from sosmc.model.ops import cond
+
+    monkeypatch.setattr(elementary, "branch_pays", lambda: branching)
+    x = jnp.linspace(-1.0, 2.0, 6)
+    c, j = 1.0 + 0.25 * x, jnp.arange(6)
+    p = jnp.asarray(True) if pred == "shared" else x > 0.1
+    qa = None if pred == "shared" else 0
+
+    def run(branch):
+        return lambda q, xi, ci, ji: branch(q, lambda y: jnp.sin(y) * ci + ji, lambda y: y * ci, xi)
+
+    mine, ref = run(cond), run(jax.lax.cond)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(mine, (qa, 0, 0, 0))(p, x, c, j)),
+                                  np.asarray(jax.vmap(ref, (qa, 0, 0, 0))(p, x, c, j)))
+    nested = lambda f: jax.vmap(jax.vmap(f, (qa, 0, 0, 0)), (qa, 0, None, 0))  # noqa: E731
+    ps = p if pred == "shared" else jnp.stack([p, ~p])
+    np.testing.assert_array_equal(np.asarray(nested(mine)(ps, jnp.stack([x, -x]), c, jnp.stack([j, j + 1]))),
+                                  np.asarray(nested(ref)(ps, jnp.stack([x, -x]), c, jnp.stack([j, j + 1]))))
+    loss = lambda f: lambda cs: jnp.sum(jax.vmap(f, (qa, 0, 0, 0))(p, x, cs, j))  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.grad(loss(mine))(c)), np.asarray(jax.grad(loss(ref))(c)), rtol=1e-15)
+
 @pytest.fixture(scope="module")
 def thruster_run():
     """Depth under SMC with thrusters, the first 2 s (the start-up saturates)."""

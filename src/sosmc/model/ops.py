@@ -7,6 +7,8 @@ gathers or scatters: see that module). Vectors are free-DOF arrays of shape (n, 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 from jax import lax
 from jax.custom_batching import custom_vmap
@@ -34,11 +36,37 @@ def cond(pred, true_fun, false_fun, *operands):
     every step). Here the branches see each operand as it is, shared or batched: where no run's ``pred`` holds,
     ``false_fun`` alone runs (on the CPU; an accelerator always runs both); else both run on the batch and each
     run takes its own branch's result (the values ``lax.cond``'s select gives, to the bit). A shared ``pred``
-    branches once for the batch, at each level of nested ``vmap``. The branches must not close over traced
-    values: pass them as ``operands``. The derivative is the taken branch's (the other's sees zero tangents, so
-    that its infinities do not reach a gradient).
+    branches once for the batch, at each level of nested ``vmap``. Traced values the branches close over are
+    passed to them as operands (:func:`_hoisted`). The derivative is the taken branch's (the other's sees zero
+    tangents, so that its infinities do not reach a gradient).
     """
-    return _cond(true_fun, false_fun)(pred, *operands)
+    (true_fun, false_fun), extra = _hoisted((true_fun, false_fun), operands)
+    return _cond(true_fun, false_fun)(pred, *operands, *extra)
+
+
+def _hoisted(funs, operands):
+    """The functions, and the traced values they close over, as functions of (*operands, *those values).
+
+    A batching rule sees only its operands: a closed-over value batched by ``vmap`` would reach the branches
+    unbatched, and JAX stops with a bare assertion. Each function is traced once on the operands; where none
+    closes over a traced value, the functions come back as they are, with no extra operands."""
+    traced = [jax.make_jaxpr(fun, return_shape=True)(*operands) for fun in funs]
+    flags = [[isinstance(c, jax.core.Tracer) for c in closed.consts] for closed, _ in traced]
+    if not any(map(any, flags)):
+        return funs, ()
+    extra, out = [], []
+    for fun, (closed, shape), hoist in zip(funs, traced, flags):
+        first = len(operands) + len(extra)
+        extra += [c for c, h in zip(closed.consts, hoist) if h]
+
+        def converted(*args, closed=closed, tree=jax.tree_util.tree_structure(shape), hoist=hoist, first=first):
+            given = iter(args[first:])
+            consts = [next(given) if h else c for c, h in zip(closed.consts, hoist)]
+            flat = jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree_util.tree_leaves(args[:len(operands)]))
+            return jax.tree_util.tree_unflatten(tree, flat)
+
+        out.append(functools.wraps(fun)(converted))
+    return tuple(out), tuple(extra)
 
 
 def _cond(true_fun, false_fun):
