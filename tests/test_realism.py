@@ -240,8 +240,9 @@ def test_the_models_cond_gives_lax_conds_values_and_derivatives_batched_or_not(p
 @pytest.mark.parametrize("pred", ["shared", "per run"])
 def test_the_models_cond_passes_what_its_branches_close_over_to_them(pred, branching, monkeypatch):
     """Branches closing over a value batched with the runs (a scale c per run, an offset j per run) give
-    lax.cond's values in one batch and in two nested ones, and its derivative with respect to the closed-over c
-    (its batching rule sees only its operands: the closure used to end in a bare AssertionError)."""
+    lax.cond's values in one batch and in two nested ones, and its derivative with respect to the closed-over c,
+    batched and in one run (the closure used to end in a bare AssertionError, and under grad in an
+    UnexpectedTracerError: the batching rule and the derivative rule see only the operands)."""
     from sosmc.model import elementary
     from sosmc.model.ops import cond
 
@@ -263,6 +264,9 @@ def test_the_models_cond_passes_what_its_branches_close_over_to_them(pred, branc
                                   np.asarray(nested(ref)(ps, jnp.stack([x, -x]), c, jnp.stack([j, j + 1]))))
     loss = lambda f: lambda cs: jnp.sum(jax.vmap(f, (qa, 0, 0, 0))(p, x, cs, j))  # noqa: E731
     np.testing.assert_allclose(np.asarray(jax.grad(loss(mine))(c)), np.asarray(jax.grad(loss(ref))(c)), rtol=1e-15)
+    for q in (True, False):  # one run: the closure was an UnexpectedTracerError under grad
+        slope = [float(jax.grad(lambda ci, f=f: f(jnp.asarray(q), 1.5, ci, 0))(2.0)) for f in (mine, ref)]
+        assert slope[0] == slope[1] == pytest.approx(np.sin(1.5) if q else 1.5, rel=1e-15)
 
 @pytest.fixture(scope="module")
 def thruster_run():
