@@ -2,7 +2,7 @@
 
 Layers, each importing only itself and those before it::
 
-    base (_jax, errors, _version) < model < control < sim < studies
+    base (_jax, errors, _version, _console) < model < control < sim < studies
 
 ``io`` (files) may import base, model, control and sim; model, control and sim never import io;
 studies may import io. ``cli`` is the leaf: nothing but cli imports it. The package root
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / "src"
 PACKAGE = "sosmc"
 
-BASE = {"_jax", "errors", "_version"}
+BASE = {"_jax", "errors", "_version", "_console"}
 LAYERS = ("base", "model", "control", "sim", "studies")
 ALLOWED = {
     "base": {"base"},

@@ -1,6 +1,7 @@
 """Every bad input gets one clean line and exit status 2; outputs are never half-written."""
 
 import importlib.resources as res
+import os
 
 import pytest
 import xarray as xr
@@ -70,6 +71,22 @@ def test_bad_command_line_values(args, needle):
     assert_clean_error(invoke(*args), needle)
 
 
+def test_a_file_that_is_not_a_scenario_is_named_for_what_it_is(tmp_path):
+    """A vehicle file, a device, a pipe and a dangling link given as the scenario: each said for what it is (a
+    pipe used to be read, which waits for a writer); and a dangling link as --out names the folder it leads to."""
+    vehicle = tmp_path / "veh.toml"
+    vehicle.write_text(vehicle_text())
+    assert_clean_error(invoke("run", vehicle), "describes a vehicle, not a scenario")
+    assert_clean_error(invoke("run", "/dev/null"), "is not a regular file")
+    os.mkfifo(tmp_path / "pipe.toml")
+    assert_clean_error(invoke("run", tmp_path / "pipe.toml"), "is not a regular file")
+    (tmp_path / "link.toml").symlink_to(tmp_path / "gone.toml")
+    assert_clean_error(invoke("run", tmp_path / "link.toml"), "is a symbolic link to nothing")
+    (tmp_path / "out.nc").symlink_to("/nonexistent_dir_sosmc/x.nc")
+    assert_clean_error(invoke("run", "heading", "--out", tmp_path / "out.nc"),
+                       "the folder '/nonexistent_dir_sosmc' does not exist")
+
+
 def test_usage_error_for_a_non_number_is_status_2():
     r = invoke("run", "heading", "--dt", "abc")
     assert r.exit_code == 2 and "Traceback" not in r.output
@@ -94,6 +111,11 @@ def test_usage_error_for_a_non_number_is_status_2():
          "'initial.attitude_deg' must be 0 on the vehicle's locked angles"),
         (lambda s: s.replace("position = [0.0, 0.0, 0.0]", "from_reference = 1"),
          "'initial.from_reference' must be true or false"),
+        (lambda s: s + "\nzz = " + "[" * 5000 + "]" * 5000 + "\n", "nests arrays or tables too deeply"),
+        (lambda s: s.replace("t_final = 30.0", "t_final = 30.0\ncontrol_dt = 40.0"),
+         "'control_dt' = 40 s is longer than the run ('t_final' = 30 s)"),
+        (lambda s: s + "\n[sensors]\ndt = 40.0\n", "'sensors.dt' = 40 s is longer than the run"),
+        (lambda s: s + "\n[current]\nvelocity = [1e300, 0.0, 0.0]\n", "'current.velocity' = [1e+300, 0, 0] m/s"),
     ],
 )
 def test_bad_scenario_files(tmp_path, edit, needle):
@@ -114,6 +136,9 @@ def test_bad_scenario_files(tmp_path, edit, needle):
                              "[0,0,0,0,1204,0],[0,0,0,0,0,1204]]"), "must be symmetric"),
         (lambda s: s.replace('locked = ["roll"]', "locked = []"), "fully actuated"),
         (lambda s: s.replace('locked = ["roll"]', 'locked = ["rol"]'), "unknown degree of freedom 'rol'"),
+        (lambda s: s.replace('locked = ["roll"]', 'locked = ["roll", "roll"]'), "names 'roll' more than once"),
+        (lambda s: s.replace('locked = ["roll"]', 'locked = ["surge", "sway", "heave", "roll", "pitch", "yaw"]'),
+         "locks all six DOFs"),
         (lambda s: s.replace('locked = ["roll"]', 'locked = ["roll"]\nB = [[1,0,0,0,0],[0,1,0,0,0],[0,0,1,0,0],'
                              '[0,0.5,0,0,0],[0,0,0,1,0],[0,0,0,0,1]]'), "non-zero rows for the locked DOF(s) roll"),
         (lambda s: s.replace("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, 0.0, 0.012]\nrg = 1"),

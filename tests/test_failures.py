@@ -142,6 +142,29 @@ def test_ctrl_c_inside_an_ignored_callback_still_interrupts(tmp_path):
                                              "left half-written"], p.stderr
 
 
+CONSOLE_SCRIPT = Path(sys.executable).with_name("sosmc")
+
+
+@pytest.mark.skipif(not CONSOLE_SCRIPT.exists(), reason="the sosmc console script is not installed next to Python")
+def test_ctrl_c_while_the_console_script_starts_ends_in_one_line(tmp_path):
+    """A SIGINT in the console script's first second (while the package imports) ended in a traceback, an
+    ImportError from the extension it interrupted, or, landing in JAX's gc callback, nowhere: the run went on,
+    wrote its output and exited 0. It is held until the command line runs, which ends at once in the one
+    line, status 2, with nothing written (a signal landing later, in the command, ends the same way)."""
+    out = tmp_path / "r.nc"
+    for delay in (0.1, 0.3, 0.6, 0.9):
+        p = subprocess.Popen([sys.executable, str(CONSOLE_SCRIPT), "run", "depth", "--t-final", "2", "--out",
+                              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                             preexec_fn=_default_sigint)
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        _, stderr = p.communicate(timeout=120)
+        assert p.returncode == 2, (delay, p.returncode, stderr)
+        assert stderr.strip().splitlines() == ["error: interrupted; outputs already written are complete, nothing "
+                                               "was left half-written"], (delay, stderr)
+        assert not out.exists() and not list(tmp_path.iterdir()), delay
+
+
 LATE_INTERRUPT = """
 import os, signal, time
 from sosmc.cli import main
@@ -359,3 +382,51 @@ def test_a_ctrl_c_is_told_from_an_error_inside_a_jax_callback():
     assert interrupted_in_callback(raised(KeyboardInterrupt()))
     assert not interrupted_in_callback(raised(ValueError("not a KeyboardInterrupt")))
     assert not interrupted_in_callback(RuntimeError("KeyboardInterrupt"))
+
+
+def test_the_api_takes_paths_and_numpy_numbers_and_raises_its_own_errors():
+    """sosmc.simulate / plan: a pathlib.Path scenario and NumPy integers are taken; a scenario of another type,
+    a time that is not a number (a bool included), an unknown option (with the near name) and an empty name are
+    one-line ConfigErrors, where they were AttributeError or TypeError from deep inside."""
+    import numpy as np
+
+    from sosmc.studies.run import plan
+
+    path = Path(sosmc.__file__).parent / "scenarios" / "heading.toml"
+    assert plan(path, t_final=1.0).scenario.name == "heading"
+    p = plan("heading", uncertainty="random", seed=np.int64(3), record_every=np.int64(2), t_final=1.0)
+    assert p.scenario.seed == 3 and p.kwargs["record_every"] == 2
+    for kwargs, needle in ((dict(scenario=5), "the scenario must be a Scenario"),
+                           (dict(scenario=None), "the scenario must be a Scenario"),
+                           (dict(dt="0.01"), "dt must be a number of seconds"),
+                           (dict(t_final=[1]), "t_final must be a number of seconds"),
+                           (dict(dt=True), "dt must be a number of seconds (got True)"),
+                           (dict(scenario=""), "the scenario's name is empty"),
+                           (dict(tfinal=1.0), "unknown option 'tfinal' of simulate; did you mean 't_final'?")):
+        kwargs = {"scenario": "heading", **kwargs}
+        with pytest.raises(ConfigError) as info:
+            sosmc.simulate(kwargs.pop("scenario"), **kwargs)
+        assert needle in str(info.value) and "\n" not in str(info.value), (kwargs, info.value)
+
+
+def test_writing_a_run_where_it_cannot_go_is_a_one_line_sosmc_error(tmp_path):
+    """Run.to_netcdf into a folder, under a missing folder, or of a run without records: SosmcErrors naming the
+    path the user gave (the missing folder's error named the temporary file), and nothing is left behind."""
+    run = sosmc.simulate("heading", "smc", t_final=0.5)
+    for target, needle in ((tmp_path, "is a folder"), (tmp_path / "no" / "x.nc", "does not exist; create it")):
+        with pytest.raises(sosmc.SosmcError) as info:
+            run.to_netcdf(target)
+        assert needle in str(info.value) and str(target) in str(info.value), info.value
+    with pytest.raises(ConfigError, match="simulated with record=False"):
+        sosmc.simulate("heading", "smc", t_final=0.5, record=False).to_netcdf(tmp_path / "x.nc")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("content", ["[]", "{}", '{"spec": 3}'])
+def test_resuming_a_study_whose_settings_file_is_damaged_says_so(tmp_path, content):
+    """A study.json that parses but holds no settings (a list, an empty object) ended in an AttributeError, or
+    in "started with other settings"."""
+    (tmp_path / "mc" / "chunks").mkdir(parents=True)
+    (tmp_path / "mc" / "chunks" / "study.json").write_text(content)
+    r = invoke("montecarlo", "depth", "--runs", "2", "--resume", "--t-final", "1", "--out", tmp_path / "mc")
+    assert_clean_error(r, "study.json' is damaged (it holds no study settings)", "to start the study afresh")

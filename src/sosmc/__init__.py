@@ -11,6 +11,7 @@ reference, integrators) -> ``control`` (the controller protocol, SMC, SOSMC, the
 Monte Carlo, optimum, frontier, tune); ``io`` reads and writes files; ``cli`` is the leaf.
 """
 
+from . import _console  # noqa: F401  (first: the console script holds a Ctrl-C while the package imports)
 from ._version import __version__
 
 from . import _jax  # noqa: F401  (enables float64 before anything else touches JAX)

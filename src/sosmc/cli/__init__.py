@@ -7,11 +7,12 @@ Importing this package imports the command modules, which register their command
 
 import sys
 
+from .. import _console
 from .._jax import enable_compilation_cache, plugin_errors_in_one_line
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
 from . import run, montecarlo, energy, optimal, frontier, tune  # noqa: F401
-from .app import PROCESS, app, at_exit_ignore_ctrl_c, err_console, interrupted
+from .app import PROCESS, app, at_exit_ignore_ctrl_c, err_console, interrupted, unraisable_ctrl_c_raised
 
 __all__ = ["app", "main"]
 
@@ -21,7 +22,11 @@ def main() -> None:
 
     Click runs outside its standalone mode, so that a usage error (an unknown command or option, a value of the
     wrong type or out of range, a missing argument) is one line naming it and the command's --help, exit status
-    2, like every other error; ``sosmc`` alone still prints the help."""
+    2, like every other error; ``sosmc`` alone still prints the help. A Ctrl-C while the package imported
+    (held by :mod:`sosmc._console`) ends here, before any work, in the same one line as any other."""
+    unraisable_ctrl_c_raised()
+    if _console.release():
+        interrupted()
     enable_compilation_cache()
     plugin_errors_in_one_line()
     PROCESS["console_script"] = True

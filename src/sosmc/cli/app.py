@@ -20,7 +20,7 @@ from rich.table import Table
 
 from .._version import __version__
 from ..errors import SosmcError, interrupted_in_callback, out_of_memory
-from ..io.files import write_problem
+from ..io.files import output_file_ok, write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
 
@@ -107,13 +107,18 @@ def _unraisable(hook):
     return unraisable
 
 
+def unraisable_ctrl_c_raised() -> None:
+    """Install :func:`_unraisable` as Python's hook for exceptions it would ignore (once per process)."""
+    if not getattr(sys.unraisablehook, "sosmc", False):
+        sys.unraisablehook = _unraisable(sys.unraisablehook)
+
+
 def user_errors(fn):
     """Turn SosmcError (and a Ctrl-C) into a one-line message and exit status 2, never a traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        if not getattr(sys.unraisablehook, "sosmc", False):
-            sys.unraisablehook = _unraisable(sys.unraisablehook)
+        unraisable_ctrl_c_raised()
         PROCESS["depth"] += 1
         try:
             return fn(*args, **kwargs)
@@ -156,19 +161,7 @@ def at_exit_ignore_ctrl_c() -> None:
 
 def check_output_file(path, option: str = "--out") -> None:
     """Before any work: ``path`` is not a folder, its folder exists and can be written in."""
-    from pathlib import Path
-
-    path = Path(path)
-    if path.is_dir():
-        raise SosmcError(f"{option} '{path}' is a folder; give a file name inside it")
-    parent = path.resolve().parent
-    if parent.exists() and not parent.is_dir():
-        raise SosmcError(f"{option} '{path}': '{path.parent}' is a file, not a folder; choose another path")
-    if not parent.is_dir():
-        raise SosmcError(f"{option} '{path}': the folder '{path.parent}' does not exist; create it first")
-    if write_problem(parent):
-        raise SosmcError(f"{option} '{path}': cannot write in the folder '{path.parent}'; choose another "
-                         "folder or fix its permissions")
+    output_file_ok(path, option)
 
 
 def check_output_folder(path, option: str = "--out") -> None:

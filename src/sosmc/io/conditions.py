@@ -93,7 +93,7 @@ def current_from_table(t: Table) -> CurrentSpec:
         raise ConfigError(f"'{w('known')}' must be true or false (got {known!r})")
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
-    if float(np.linalg.norm(velocity)) + 3 * speed_sigma > 5.0:
+    if float(np.max(np.abs(velocity))) > 5.0 or float(np.linalg.norm(velocity)) + 3 * speed_sigma > 5.0:
         raise ConfigError(f"'{w('velocity')}' = {_list(velocity)} m/s with speed_sigma = {speed_sigma:g} m/s reaches "
                           "beyond 5 m/s (10 knots), more than an AUV of this class can hold against; give the "
                           "current in m/s")

@@ -81,6 +81,25 @@ def interrupts_held():
             previous(signal.SIGINT, None)  # Python's default raises KeyboardInterrupt
 
 
+def output_file_ok(path: str | Path, what: str = "the output") -> None:
+    """Before any work: ``path`` is not a folder, and its folder exists and can be written in (else a one-line
+    SosmcError naming ``what``, the path and the fix). A symbolic link is checked where it points."""
+    from ..errors import SosmcError
+
+    path = Path(path)
+    if path.is_dir():
+        raise SosmcError(f"{what} '{path}' is a folder; give a file name inside it")
+    parent = path.resolve().parent
+    shown = str(parent) if path.is_symlink() else str(path.parent)  # the folder a link leads to, not the link's
+    if parent.exists() and not parent.is_dir():
+        raise SosmcError(f"{what} '{path}': '{shown}' is a file, not a folder; choose another path")
+    if not parent.is_dir():
+        raise SosmcError(f"{what} '{path}': the folder '{shown}' does not exist; create it first")
+    if write_problem(parent):
+        raise SosmcError(f"{what} '{path}': cannot write in the folder '{shown}'; choose another folder or fix "
+                         "its permissions")
+
+
 def write_problem(folder: str | Path) -> str | None:
     """Why no file can be created in ``folder`` (the system's reason), or None if one can: tried, not guessed
     from permission bits (root, ACLs, read-only file systems, /proc)."""

@@ -35,6 +35,7 @@ import xarray as xr
 
 from .._jax import jnp
 from .._version import __version__
+from ..errors import ConfigError
 from ..model.plant import excitation
 from ..sim.metrics import ENERGY_METRICS, METRICS, error_series
 from .files import atomic_write
@@ -153,7 +154,7 @@ def run_dataset(run) -> xr.Dataset:
     """Time series of one run: state, reference, errors, inputs f, f1/f2/f3, sigma and (SOSMC) the costate."""
     rec = run.outcome.records
     if rec is None:
-        raise ValueError("this run was simulated with record=False; simulate again with record=True")
+        raise ConfigError("this run was simulated with record=False; simulate again with record=True")
     scn = run.scenario
     veh = scn.vehicle
     n = veh.n_free

@@ -330,6 +330,9 @@ def builtin_path(name: str):
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """A built-in scenario by name (``sosmc scenarios`` lists them) or a scenario TOML file."""
     s = str(name_or_path)
+    if not s.strip():
+        raise ConfigError("the scenario's name is empty; give a built-in scenario's name ('sosmc scenarios' lists "
+                          "them) or the path of a .toml file")
     if s in builtin_names():
         with resources.as_file(builtin_path(s)) as p:
             return scenario_from_dict(read_toml(p, "scenario"), source=s, base=None)
@@ -342,6 +345,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None) -> Scenario:
     """Validate a parsed scenario document; every error names its field."""
+    if isinstance(data, dict) and "rigid_body" in data and "reference" not in data:
+        raise ConfigError(f"'{source}' describes a vehicle, not a scenario; give a scenario file, which names its "
+                          "vehicle in 'vehicle = \"path/to/vehicle.toml\"'")
     top = Table(data, "")
     name = top.string("name", Path(source).stem)
     description = top.string("description", "")

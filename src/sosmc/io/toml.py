@@ -23,6 +23,11 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     if p.is_dir():
         raise ConfigError(f"{what} file '{p}' is a folder; give the path of a .toml file")
     if not p.is_file():
+        if p.exists():  # a device, a pipe or a socket (reading a pipe would wait for a writer)
+            raise ConfigError(f"{what} file '{p}' is not a regular file; give the path of a .toml file")
+        if p.is_symlink():
+            raise ConfigError(f"{what} file '{p}' is a symbolic link to nothing (or a loop of links); check the "
+                              "link or give the file's own path")
         raise ConfigError(f"{what} file '{p}' does not exist; check the path")
     try:
         with p.open("rb") as fh:
@@ -34,6 +39,9 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
         raise ConfigError(f"{what} file '{p}' is not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{what} file '{p}' cannot be read: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{what} file '{p}' nests arrays or tables too deeply to be read; flatten its "
+                          "values") from None
 
 
 class Table:
@@ -162,7 +170,9 @@ def check_seed(value, name: str = "seed") -> int:
     """A seed of the random plant: a whole number 0 <= seed < 2**63 (jax.random.PRNGKey takes an int64)."""
     if isinstance(value, float) and value.is_integer() and abs(value) < 2.0**53:
         value = int(value)
-    if isinstance(value, bool) or not isinstance(value, int):
+    if isinstance(value, np.integer):  # a NumPy integer (a seed from an array, np.int64(3))
+        value = int(value)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, int):
         raise ConfigError(f"'{name}' must be a whole number 0 <= seed < 2**63 (got {value!r})")
     if not 0 <= value < SEED_LIMIT:
         raise ConfigError(f"'{name}' = {value} is out of range: a seed must be 0 <= seed < 2**63 "

@@ -221,7 +221,13 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
     if not isinstance(locked_names, list):
         raise ConfigError("'actuation.locked' must be a list of DOF names, e.g. [\"roll\"]")
     locked = sorted({_dof_index(n, "actuation.locked") for n in locked_names})
+    if len(locked) < len(locked_names):
+        twice = next(n for i, n in enumerate(locked_names) if n in locked_names[:i])
+        raise ConfigError(f"'actuation.locked' names '{twice}' more than once; list each locked DOF once")
     free = tuple(i for i in range(6) if i not in locked)
+    if not free:
+        raise ConfigError("'actuation.locked' locks all six DOFs, which leaves nothing to control; leave at least "
+                          "one DOF free")
     if ac.has("B"):
         B = ac.matrix("B", (6, len(inputs)))
     else:

@@ -415,7 +415,7 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     (B x 2 keys) the runs' own current and noise streams (:func:`keyed`). Other keywords go to
     :func:`simulate_batch`.
     """
-    from .loop import check_multiple
+    from .loop import check_multiple, check_period
 
     dt = float(dt if dt is not None else scn.dt)
     t_final = float(t_final if t_final is not None else scn.t_final)
@@ -447,7 +447,10 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     control_every = 1
     control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
     if control_dt is not None:  # the scenario's, else the controller's own (NMPC: its step)
+        check_period(control_dt, t_final, "control_dt")
         control_every = int(round(control_dt / dt))
+    if scn.sensors is not None and conditions is not None and conditions.sensors is not None:
+        check_period(scn.sensors.dt, t_final, "sensors.dt")
     kwargs.setdefault("numerics", scn.numerics)
     return simulate_batch(veh, unc, ref, ctrl, x0, dt=dt, n_steps=int(round(t_final / dt)), batched=batched,
                           control_every=control_every, conditions=conditions, streams=streams, **kwargs)

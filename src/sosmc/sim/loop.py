@@ -544,3 +544,11 @@ def check_multiple(value: float, dt: float, name: str, step_name: str = "dt") ->
                           f"{step_name} or a shorter run")
     if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
         raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of {step_name} = {dt:g}")
+
+
+def check_period(period: float, t_final: float, name: str) -> None:
+    """A sample period ``period`` (named ``name``: a held control's, the sensors') must fit in the run: a longer
+    one samples once, at t = 0, and holds that sample to the end."""
+    if period > t_final * (1.0 + 1e-12):
+        raise ConfigError(f"'{name}' = {period:g} s is longer than the run ('t_final' = {t_final:g} s), so it would "
+                          f"sample only once, at t = 0; use a '{name}' <= t_final")

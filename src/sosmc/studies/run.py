@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import math
 import os
 from typing import NamedTuple
@@ -11,9 +13,9 @@ import numpy as np
 from .._jax import jax, jnp
 from ..errors import ConfigError, DivergenceError, SosmcError, out_of_memory
 from ..io.conditions import actuation_of
-from ..io.scenarios import check_seed, load_scenario
+from ..io.scenarios import Scenario, check_seed, load_scenario
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import Outcome, check_multiple, check_steps, closed_loop, controller_has_rate, divergence_message
+from ..sim.loop import Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate, divergence_message
 
 AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
@@ -49,9 +51,16 @@ class Run:
         return run_dataset(self)
 
     def to_netcdf(self, path) -> None:
+        """Write the run as a netCDF file, atomically; a path that cannot be written is a one-line SosmcError."""
+        from ..io.files import output_file_ok
         from ..io.results import write_netcdf
 
-        write_netcdf(self.dataset, path)  # built inside the write, where Ctrl-C is held off
+        output_file_ok(path, "the netCDF file")
+        try:
+            write_netcdf(self.dataset, path)  # built inside the write, where Ctrl-C is held off
+        except OSError as exc:
+            raise SosmcError(f"cannot write the netCDF file '{path}': {exc.strerror or exc}; check the path and its "
+                             "permissions") from None
 
 
 class Plan(NamedTuple):
@@ -75,7 +84,13 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
          actuation: str | None = None) -> Plan:
     """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
 
-    scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    if isinstance(scenario, (str, os.PathLike)):
+        scn = load_scenario(os.fspath(scenario))
+    elif isinstance(scenario, Scenario):
+        scn = scenario
+    else:
+        raise ConfigError(f"the scenario must be a Scenario, a built-in scenario's name or a .toml path (got "
+                          f"{type(scenario).__name__}); see sosmc.builtin_names()")
     if numerics is not None:
         if numerics not in NUMERICS:
             raise ConfigError(f"unknown numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
@@ -88,13 +103,9 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if dt is None:
             dt = AUTHORS_DT  # docs/numerics.md: the authors' fixed step
     if dt is not None:
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ConfigError(f"dt must be a finite number > 0 (got {dt})")
-        scn = scn.replace(dt=float(dt))
+        scn = scn.replace(dt=_seconds(dt, "dt"))
     if t_final is not None:
-        if not (t_final > 0 and math.isfinite(t_final)):
-            raise ConfigError(f"t_final must be a finite number > 0 (got {t_final})")
-        scn = scn.replace(t_final=float(t_final))
+        scn = scn.replace(t_final=_seconds(t_final, "t_final"))
     check_multiple(scn.t_final, scn.dt, "t_final")
     check_steps(scn.t_final, scn.dt)
     if seed is not None:
@@ -110,10 +121,14 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     control_dt = scn.control_dt if scn.control_dt is not None else getattr(ctrl, "control_dt", None)
     if control_dt is not None:  # the scenario's, else the controller's own (NMPC: its step)
         check_multiple(control_dt, scn.dt, "control_dt")
+        check_period(control_dt, scn.t_final, "control_dt")
         control_every = int(round(control_dt / scn.dt))
+    if scn.sensors is not None:
+        check_period(scn.sensors.dt, scn.t_final, "sensors.dt")
     n_steps = scn.n_steps
-    if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
+    if isinstance(record_every, (bool, np.bool_)) or not isinstance(record_every, (int, np.integer)) or record_every < 1:
         raise ConfigError(f"record_every must be a whole number >= 1 (got {record_every!r})")
+    record_every = int(record_every)
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     args = (scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrl, scn.initial_state())
@@ -126,6 +141,15 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record,
                   numerics=scn.numerics, conditions=conditions)
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
+
+
+def _seconds(value, name: str) -> float:
+    """A time step or a duration given to :func:`plan`: a real number, finite and > 0, as a float."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{name} must be a number of seconds (got {value!r})")
+    if not (value > 0 and math.isfinite(value)):
+        raise ConfigError(f"{name} must be a finite number > 0 (got {value})")
+    return float(value)
 
 
 FLOAT = 8  # bytes of a float64
@@ -243,4 +267,9 @@ def simulate(scenario, controller: str = "sosmc", **options) -> Run:
     ``[sensors]`` apply too, docs/realism.md). Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
     non-finite or |theta| reaches 89 deg.
     """
+    unknown = sorted(set(options) - set(inspect.signature(plan).parameters) - {"scenario", "controller"})
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], list(inspect.signature(plan).parameters)[2:], n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else "; see help(sosmc.simulate)"
+        raise ConfigError(f"unknown option '{unknown[0]}' of simulate{hint}")
     return execute(plan(scenario, controller, **options))

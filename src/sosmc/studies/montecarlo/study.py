@@ -157,6 +157,9 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
             old = json.loads(study.read_text())
         except (OSError, ValueError):
             raise ConfigError(f"'{study}' is unreadable; delete '{out / 'chunks'}' to start the study afresh") from None
+        if not isinstance(old, dict) or not isinstance(old.get("spec"), dict):
+            raise ConfigError(f"'{study}' is damaged (it holds no study settings); delete '{out / 'chunks'}' to start "
+                              "the study afresh")
         if not resume:
             raise ConfigError(f"'{out}' already holds a study; pass --resume to continue it or choose another --out")
         if old.get("spec") != spec.to_dict():
