@@ -87,6 +87,23 @@ def test_a_file_that_is_not_a_scenario_is_named_for_what_it_is(tmp_path):
                        "the folder '/nonexistent_dir_sosmc' does not exist")
 
 
+def test_an_out_that_is_a_link_is_written_through_and_a_loop_of_links_refused(tmp_path):
+    """--out a symbolic link: the file it points to is written and the link kept (the write replaced the link,
+    while the checks looked where it pointed); a loop of links is one line (it was a RuntimeError traceback)."""
+    (tmp_path / "data").mkdir()
+    link = tmp_path / "run.nc"
+    link.symlink_to(tmp_path / "data" / "real.nc")
+    r = invoke("run", "heading", "-c", "smc", "--t-final", "0.5", "--out", link)
+    assert r.exit_code == 0, r.output
+    assert link.is_symlink() and (tmp_path / "data" / "real.nc").is_file()
+    (tmp_path / "a.nc").symlink_to(tmp_path / "b.nc")
+    (tmp_path / "b.nc").symlink_to(tmp_path / "a.nc")
+    assert_clean_error(invoke("run", "heading", "--out", tmp_path / "a.nc"), "is a loop of symbolic links")
+    (tmp_path / "c").symlink_to(tmp_path / "d")
+    (tmp_path / "d").symlink_to(tmp_path / "c")
+    assert_clean_error(invoke("optimal", "heading", "--out", tmp_path / "c" / "o"), "is a loop of symbolic links")
+
+
 def test_usage_error_for_a_non_number_is_status_2():
     r = invoke("run", "heading", "--dt", "abc")
     assert r.exit_code == 2 and "Traceback" not in r.output

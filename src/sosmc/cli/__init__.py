@@ -12,7 +12,7 @@ from .._jax import enable_compilation_cache, plugin_errors_in_one_line
 from ..errors import SosmcError
 # each registers its commands on app, in this order (the order of `sosmc --help`)
 from . import run, montecarlo, energy, optimal, frontier, tune  # noqa: F401
-from .app import PROCESS, app, at_exit_ignore_ctrl_c, err_console, interrupted, unraisable_ctrl_c_raised
+from .app import PROCESS, app, at_exit_ignore_ctrl_c, err_console, interrupted, catch_ignored_ctrl_c
 
 __all__ = ["app", "main"]
 
@@ -24,7 +24,7 @@ def main() -> None:
     wrong type or out of range, a missing argument) is one line naming it and the command's --help, exit status
     2, like every other error; ``sosmc`` alone still prints the help. A Ctrl-C while the package imported
     (held by :mod:`sosmc._console`) ends here, before any work, in the same one line as any other."""
-    unraisable_ctrl_c_raised()
+    catch_ignored_ctrl_c()
     if _console.release():
         interrupted()
     enable_compilation_cache()

@@ -20,7 +20,7 @@ from rich.table import Table
 
 from .._version import __version__
 from ..errors import SosmcError, interrupted_in_callback, out_of_memory
-from ..io.files import output_file_ok, write_problem
+from ..io.files import output_file_ok, resolved, write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
 
@@ -107,7 +107,7 @@ def _unraisable(hook):
     return unraisable
 
 
-def unraisable_ctrl_c_raised() -> None:
+def catch_ignored_ctrl_c() -> None:
     """Install :func:`_unraisable` as Python's hook for exceptions it would ignore (once per process)."""
     if not getattr(sys.unraisablehook, "sosmc", False):
         sys.unraisablehook = _unraisable(sys.unraisablehook)
@@ -118,7 +118,7 @@ def user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        unraisable_ctrl_c_raised()
+        catch_ignored_ctrl_c()
         PROCESS["depth"] += 1
         try:
             return fn(*args, **kwargs)
@@ -171,7 +171,7 @@ def check_output_folder(path, option: str = "--out") -> None:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise SosmcError(f"{option} '{path}' exists and is not a folder")
-    existing = path.resolve()
+    existing = resolved(path, option)
     while not existing.exists():  # the nearest folder that exists must let us create the rest
         existing = existing.parent
     if not existing.is_dir():

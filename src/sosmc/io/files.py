@@ -9,6 +9,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from ..errors import SosmcError
+
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, lambda p: Path(p).write_text(text))
@@ -36,8 +38,11 @@ def json_text(obj) -> str:
 
 
 def atomic_write(path: str | Path, writer) -> None:
-    """Write via a temporary file in the same folder and rename, so a reader never sees half a file."""
+    """Write via a temporary file in the same folder and rename, so a reader never sees half a file. A symbolic
+    link is written through: the file it points to is replaced, the link kept."""
     path = Path(path)
+    if path.is_symlink():
+        path = resolved(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -81,15 +86,23 @@ def interrupts_held():
             previous(signal.SIGINT, None)  # Python's default raises KeyboardInterrupt
 
 
+def resolved(path: str | Path, what: str = "the output") -> Path:
+    """``path`` with its symbolic links followed; a loop of links is a one-line SosmcError naming ``what``."""
+    try:
+        return Path(path).resolve()
+    except (RuntimeError, OSError):  # Python 3.11-3.12 raise RuntimeError for a loop, later ones OSError
+        raise SosmcError(f"{what} '{path}' is a loop of symbolic links; remove the links or choose another "
+                         "path") from None
+
+
 def output_file_ok(path: str | Path, what: str = "the output") -> None:
     """Before any work: ``path`` is not a folder, and its folder exists and can be written in (else a one-line
-    SosmcError naming ``what``, the path and the fix). A symbolic link is checked where it points."""
-    from ..errors import SosmcError
-
+    SosmcError naming ``what``, the path and the fix). A symbolic link is checked where it points, where
+    :func:`atomic_write` writes."""
     path = Path(path)
     if path.is_dir():
         raise SosmcError(f"{what} '{path}' is a folder; give a file name inside it")
-    parent = path.resolve().parent
+    parent = resolved(path, what).parent
     shown = str(parent) if path.is_symlink() else str(path.parent)  # the folder a link leads to, not the link's
     if parent.exists() and not parent.is_dir():
         raise SosmcError(f"{what} '{path}': '{shown}' is a file, not a folder; choose another path")
