@@ -417,3 +417,42 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
     with pytest.raises(SosmcError, match="cannot reach the Dask scheduler"):
         run_study(spec(runs=2), out, scheduler="tcp://127.0.0.1:1", figures=False)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["optimal", "heading", "--q", "1e300"], "the cost's gradient overflows at the start"),
+    (["frontier", "heading", "--costates", "", "--no-tune", "--no-report"], "--costates is empty"),
+    (["frontier", "heading", "--opt-dt", "0.7", "--no-tune", "--no-report"], "whole multiple of --opt-dt = 0.7"),
+    (["montecarlo", "heading", "--runs", "2", "--t-final", "0.01"], "a run needs at least 2 steps"),
+    (["montecarlo", "heading", "--runs", "2", "--controller", "smc", "--costate", "receding"],
+     "--costate applies to SOSMC only"),
+])
+def test_study_options_the_second_sweep_found_accepted_are_refused(tmp_path, args, needle):
+    """Each was accepted: an optimum 'converged' with an infinite gradient, a frontier without its SOSMC sweep,
+    an --opt-dt refused under another name after the sweeps had run, a one-step study, an ignored --costate."""
+    from clihelp import assert_clean_error, invoke
+
+    assert_clean_error(invoke(*args, "--out", tmp_path / "out"), needle)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.parquet"))
+
+
+def test_tune_refuses_to_overwrite_the_scenario_it_tunes(tmp_path):
+    from clihelp import assert_clean_error, invoke
+
+    scn = tmp_path / "mine.toml"
+    text = (Path(__import__("sosmc").__file__).parent / "scenarios" / "heading.toml").read_text()
+    scn.write_text(text)
+    assert_clean_error(invoke("tune", scn, "--path-error-mm", "200", "--out", scn), "is the scenario being tuned")
+    assert scn.read_text() == text
+
+
+def test_resume_into_chunks_without_their_study_file_is_refused(tmp_path):
+    """Chunk files with no study.json beside them were kept by --resume whatever their seed and settings: a
+    study of another seed reported the old one's draws."""
+    from clihelp import assert_clean_error, invoke
+
+    (tmp_path / "mc" / "chunks").mkdir(parents=True)
+    (tmp_path / "mc" / "chunks" / "chunk_0000.parquet").write_bytes(b"")
+    r = invoke("montecarlo", "heading", "--runs", "2", "--resume", "--out", tmp_path / "mc")
+    assert_clean_error(r, "holds chunk files but no study.json", "delete")
+    assert not (tmp_path / "mc" / "chunks" / STUDY_FILE).exists()

@@ -170,7 +170,7 @@ def check_output_folder(path, option: str = "--out") -> None:
 
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise SosmcError(f"{option} '{path}' exists and is not a folder")
+        raise SosmcError(f"{option} '{path}' exists and is not a folder; choose another {option}")
     existing = resolved(path, option)
     while not existing.exists():  # the nearest folder that exists must let us create the rest
         existing = existing.parent

@@ -36,6 +36,8 @@ def tune(
     if out.suffix != ".toml":
         raise SosmcError(f"--out '{out}' should end in .toml")
     check_output_file(out)
+    if Path(scenario).is_file() and out.resolve() == Path(scenario).resolve():
+        raise SosmcError(f"--out '{out}' is the scenario being tuned; write the tuned one to another file")
     if costate is not None and costate not in COSTATE_MODES:
         raise SosmcError(f"unknown costate mode '{costate}'; choose from {', '.join(COSTATE_MODES)}")
     scn = load_scenario(scenario)

@@ -41,6 +41,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..control.smc import COSTATE_MODES
 from ..errors import ConfigError, SosmcError
 from ..io.files import atomic_write_text, json_text
 from ..io.frontier import figure, report_markdown, write_table
@@ -202,8 +203,12 @@ def frontier(scn: Scenario, *, dt: float = DEFAULT_DT, delta_scales=DEFAULT_DELT
     say = progress or (lambda msg: None)
     check_ideal_loop(scn)
     controllers = check_controllers(scn, controllers)
+    check_multiple(scn.t_final, opt_dt, "t_final", step_name="--opt-dt")  # before the sweeps, not after them
     if "sosmc" in controllers:
         check_delta_scales(scn, delta_scales)
+        if not tuple(costates):
+            raise ConfigError(f"--costates is empty; choose from {', '.join(COSTATE_MODES)} (or leave sosmc out of "
+                              "--controllers)")
     scales_of = dict(bandwidth_scales=bandwidth_scales, nmpc_scales=nmpc_scales)
     t0 = time.perf_counter()
     rows = []

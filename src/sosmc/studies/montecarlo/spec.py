@@ -11,7 +11,7 @@ from ...errors import ConfigError
 from ...io.scenarios import SEED_LIMIT, check_seed, load_scenario
 from ...io.uncertainty import random_bounds
 from ...sim.feedforward import NUMERICS
-from ...sim.loop import check_multiple
+from ...sim.loop import check_multiple, check_period, check_steps
 from ..run import AUTHORS_DT
 
 CONTROLLERS = ("smc", "sosmc")
@@ -122,6 +122,8 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
             raise ConfigError(f"{name} must be > 0 (got {value:g})")
     scn = load_scenario(scenario)
     scn.controller("sosmc", costate)  # validates the costate mode
+    if costate is not None and controller == "smc":
+        raise ConfigError("--costate applies to SOSMC only; leave it out for --controller smc (or use sosmc or both)")
     numerics = scn.numerics if numerics is None else numerics
     if numerics not in NUMERICS:
         raise ConfigError(f"unknown --numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
@@ -131,8 +133,10 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
     step = dt or (AUTHORS_DT if numerics == "authors" else scn.dt)
     step_name = "--dt" if dt else "dt"
     check_multiple(t_final or scn.t_final, step, "--t-final" if t_final else "t_final", step_name=step_name)
+    check_steps(t_final or scn.t_final, step)
     if scn.control_dt is not None:
         check_multiple(scn.control_dt, step, "control_dt", step_name=step_name)
+        check_period(scn.control_dt, t_final or scn.t_final, "control_dt")
     if scn.realism():
         if numerics != "exact":
             raise ConfigError(f"the scenario's {', '.join(scn.realism())} run with numerics 'exact' (a held "

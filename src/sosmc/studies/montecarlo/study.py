@@ -172,6 +172,9 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, note: Callable[[str],
                               f"{_realism_text(realism)}); choose another --out")
         new = False
     else:
+        if resume and any((out / "chunks").glob("chunk_*.parquet")):  # whose settings nothing records: not reused
+            raise ConfigError(f"--resume: '{out / 'chunks'}' holds chunk files but no {STUDY_FILE}, so the settings "
+                              f"they were run with are unknown; delete '{out / 'chunks'}' or choose another --out")
         if resume:
             note(f"--resume: '{out}' holds no study yet; starting it")
         atomic_write_text(study, json.dumps({"sosmc_version": __version__, "spec": spec.to_dict(), "realism": realism},

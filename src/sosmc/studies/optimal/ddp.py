@@ -169,6 +169,9 @@ class DDP:
         g0 = float(jnp.linalg.norm(self.grad(x0, F, xd, Q, U)))
         if not np.isfinite(J0):
             raise DivergenceError("the start force history leaves the model's validity (J is not finite)")
+        if not np.isfinite(g0):
+            raise ConfigError(f"the cost's gradient overflows at the start (J = {J0:.3g}, |dJ/df| = {g0}): the "
+                              "weights are too large for float64; use smaller --q / --u (Q and U of Eq. 20)")
         J = J0
         mu, mu_min = 0.0, 1e-6
         n_eval, n_ddp, n_gn, it = 1, 0, 0, 0
