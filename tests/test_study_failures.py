@@ -420,7 +420,7 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["optimal", "heading", "--q", "1e300"], "the cost's gradient overflows at the start"),
+    (["optimal", "heading", "--q", "1e300"], "the cost's gradient is not finite at the start"),
     (["frontier", "heading", "--costates", "", "--no-tune", "--no-report"], "--costates is empty"),
     (["frontier", "heading", "--opt-dt", "0.7", "--no-tune", "--no-report"], "whole multiple of --opt-dt = 0.7"),
     (["montecarlo", "heading", "--runs", "2", "--t-final", "0.01"], "a run needs at least 2 steps"),

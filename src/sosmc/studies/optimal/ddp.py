@@ -170,7 +170,7 @@ class DDP:
         if not np.isfinite(J0):
             raise DivergenceError("the start force history leaves the model's validity (J is not finite)")
         if not np.isfinite(g0):
-            raise ConfigError(f"the cost's gradient overflows at the start (J = {J0:.3g}, |dJ/df| = {g0}): the "
+            raise ConfigError(f"the cost's gradient is not finite at the start (J = {J0:.3g}, |dJ/df| = {g0}): the "
                               "weights are too large for float64; use smaller --q / --u (Q and U of Eq. 20)")
         J = J0
         mu, mu_min = 0.0, 1e-6
