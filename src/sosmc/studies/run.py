@@ -267,9 +267,10 @@ def simulate(scenario, controller: str = "sosmc", **options) -> Run:
     ``[sensors]`` apply too, docs/realism.md). Raises :class:`~sosmc.errors.DivergenceError` when the state becomes
     non-finite or |theta| reaches 89 deg.
     """
-    unknown = sorted(set(options) - set(inspect.signature(plan).parameters) - {"scenario", "controller"})
+    names = list(inspect.signature(plan).parameters)[2:]  # plan's options, after the scenario and the controller
+    unknown = sorted(set(options) - set(names))
     if unknown:
-        close = difflib.get_close_matches(unknown[0], list(inspect.signature(plan).parameters)[2:], n=1)
+        close = difflib.get_close_matches(unknown[0], names, n=1)
         hint = f"; did you mean '{close[0]}'?" if close else "; see help(sosmc.simulate)"
         raise ConfigError(f"unknown option '{unknown[0]}' of simulate{hint}")
     return execute(plan(scenario, controller, **options))
