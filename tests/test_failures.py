@@ -430,3 +430,16 @@ def test_resuming_a_study_whose_settings_file_is_damaged_says_so(tmp_path, conte
     (tmp_path / "mc" / "chunks" / "study.json").write_text(content)
     r = invoke("montecarlo", "depth", "--runs", "2", "--resume", "--t-final", "1", "--out", tmp_path / "mc")
     assert_clean_error(r, "study.json' is damaged (it holds no study settings)", "to start the study afresh")
+
+
+def test_an_atomic_write_through_a_dangling_link_makes_no_folder_and_names_the_file(tmp_path):
+    """Written through, a link's target folder must exist, as for open(): the folders of the target are not
+    made, and the error names the file the link leads to, not the temporary one."""
+    from sosmc.io.files import atomic_write_text
+
+    link = tmp_path / "out.json"
+    link.symlink_to(tmp_path / "nowhere" / "x.json")
+    with pytest.raises(OSError) as info:
+        atomic_write_text(link, "{}")
+    assert info.value.filename == str(tmp_path / "nowhere" / "x.json")
+    assert not (tmp_path / "nowhere").exists() and link.is_symlink()

@@ -39,12 +39,17 @@ def json_text(obj) -> str:
 
 def atomic_write(path: str | Path, writer) -> None:
     """Write via a temporary file in the same folder and rename, so a reader never sees half a file. A symbolic
-    link is written through: the file it points to is replaced, the link kept."""
+    link is written through: the file it points to is replaced, the link kept; its folder must exist (as for
+    ``open``), where the folders of a plain path are made."""
     path = Path(path)
     if path.is_symlink():
         path = resolved(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # name the file the user asked for, not the temporary one
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
     os.close(fd)
     try:
         with interrupts_held():
