@@ -300,6 +300,33 @@ def test_batched_closed_loops_equal_the_jax_loop(lawnmower, controller):
     np.testing.assert_array_equal(got.failed, want.failed)
 
 
+@pytest.mark.parametrize("controller, every", [("smc", 1), ("sosmc", 5), ("pid", 2)])
+def test_recorded_trajectories_equal_the_jax_loops(lawnmower, controller, every):
+    """Every ``every``-th step of each run, written by the compiled loop straight into its output, and the last
+    instant's record (the frozen steps after the end)."""
+    kw = dict(uncertainties=plants(11), t_final=1.0, mode="trajectory", record_every=every)
+    got = scenario_batch(lawnmower, controller, kernel="native", **kw)
+    want = scenario_batch(lawnmower, controller, kernel="jax", **kw)
+    assert got.records["x"].shape == (11, round(1.0 / lawnmower.dt) // every + 1, 2 * lawnmower.vehicle.n_free)
+    assert sorted(got.records) == sorted(want.records)
+    assert_close((got.records, got.metrics, got.x_final), (want.records, want.metrics, want.x_final))
+
+
+def test_recorded_trajectories_with_thrusters_a_current_and_sensors_equal_the_jax_loops(tmp_path):
+    from realism_tables import REALISM
+
+    (tmp_path / "noisy.toml").write_text(sosmc.load_scenario("lawnmower_25x15").to_toml() + REALISM)
+    scn = sosmc.load_scenario(str(tmp_path / "noisy.toml")).replace(actuation="thrusters")
+    streams = jax.vmap(jax.random.PRNGKey)(jnp.arange(9))  # each run its own current and noise
+    kw = dict(uncertainties=plants(9), t_final=0.5, mode="trajectory", record_every=2, conditions=scn.conditions(),
+              streams=streams)
+    got = scenario_batch(scn, "sosmc", kernel="native", **kw)
+    want = scenario_batch(scn, "sosmc", kernel="jax", **kw)
+    assert {"thrust", "power", "current", "measured"} <= set(want.records)
+    assert sorted(got.records) == sorted(want.records)
+    assert_close((got.records, got.metrics, got.x_final), (want.records, want.metrics, want.x_final))
+
+
 def test_per_run_reference_gains_and_start_equal_the_jax_loop(lawnmower):
     runs = 6
     params = np.asarray(lawnmower.reference.params)[None] * np.linspace(0.9, 1.1, runs)[:, None]
@@ -356,8 +383,6 @@ def test_kernel_choices_are_validated(lawnmower):
     kw = dict(uncertainties=plants(2), t_final=0.1)
     with pytest.raises(ConfigError, match="unknown kernel 'fast'"):
         scenario_batch(lawnmower, "smc", kernel="fast", **kw)
-    with pytest.raises(ConfigError, match="metrics only"):
-        scenario_batch(lawnmower, "smc", kernel="native", mode="trajectory", **kw)
 
 
 def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypatch):
@@ -387,6 +412,15 @@ def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypat
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     simulate_batch(*args, dt=lawnmower.dt, n_steps=29)  # 87 vehicle-steps: below the threshold, the JAX loop
     assert len(calls) == 1
+    n, m = veh.n_free, veh.B.shape[1]
+    series = 3 * (batch.run_bytes(n, m, 30, mode="trajectory") - batch.run_bytes(n, m, 30))  # 3 runs' records
+    monkeypatch.setattr(batch, "NATIVE_MAX_SERIES", series)
+    got = simulate_batch(*args, dt=lawnmower.dt, n_steps=30, mode="trajectory")
+    assert len(calls) == 2  # recorded in the compiled loop
+    monkeypatch.setattr(batch, "NATIVE_MAX_SERIES", series - 1)
+    want = simulate_batch(*args, dt=lawnmower.dt, n_steps=30, mode="trajectory")
+    assert len(calls) == 2  # too many bytes of records: the JAX loop
+    assert_close(got.records, want.records)
 
 
 @pytest.mark.parametrize("realism", [False, True])

@@ -46,6 +46,9 @@ MODES = ("metrics", "trajectory")
 KERNELS = ("auto", "native", "jax")
 NATIVE_MIN_WORK = 1_000_000  # vehicle-steps (runs x steps) from which "auto" builds the compiled loop
 NATIVE_MIN_RUNS = 8          # and runs: fewer leave most of a tile of SIMD lanes idle (slower than JAX)
+NATIVE_MAX_SERIES = 256 << 20  # bytes of recorded series per chunk (the batch, where no chunk size is given) up to
+                               # which "auto" records in the compiled loop (beyond, writing them to fresh memory
+                               # costs it more than it saves; BENCHMARKS.md, twenty-fourth round)
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes per chunk on the CPU
 MAX_CHUNK = 4096
 MAX_CHUNK_ACCELERATOR = 1 << 18  # runs per chunk on a GPU: enough to fill one, with the progress still shown
@@ -237,17 +240,18 @@ def tile_for(size: int, accelerator: bool = False) -> int:
 
 
 def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", record_every: int = 1,
-              ref_batched: bool = False, precompute_reference: bool = True) -> int:
+              ref_batched: bool = False, precompute_reference: bool = True, compiled: bool = False) -> int:
     """A conservative estimate of the memory one run of a batch needs (bytes).
 
     Working set of one RK4 step (a few hundred doubles, counted as 4096 to cover XLA's
-    temporaries), plus the recorded series in ``"trajectory"`` mode, plus the per-run
+    temporaries), plus the recorded series in ``"trajectory"`` mode (two copies of them in the ``compiled``
+    loop: its own buffers and XLA's copy of them), plus the per-run
     precomputed reference when the reference is batched.
     """
     per = 4096 * 8
     if mode == "trajectory":
         n_rec = n_steps // record_every + 1
-        per += n_rec * (4 * n_free + 4 * m + 2 * n_free + 2 * n_free) * 8
+        per += n_rec * (4 * n_free + 4 * m + 2 * n_free + 2 * n_free) * 8 * (2 if compiled else 1)
     if ref_batched and precompute_reference:
         per += (2 * n_steps + 1) * 4 * n_free * 8 * 2
     return per
@@ -318,9 +322,6 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
         raise ConfigError(f"unknown output mode '{mode}'; choose 'metrics' or 'trajectory'")
     if kernel not in KERNELS:
         raise ConfigError(f"unknown kernel '{kernel}'; choose {', '.join(KERNELS)}")
-    if kernel == "native" and mode != "metrics":
-        raise ConfigError("the compiled loop (kernel='native') computes metrics only; use kernel='auto' or 'jax' "
-                          "for mode='trajectory'")
     if n_steps < 1 or not dt > 0:
         raise ConfigError(f"need n_steps >= 1 and dt > 0 (got {n_steps}, {dt})")
     record = mode == "trajectory"
@@ -333,19 +334,17 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     if table is not None and (not precompute_reference or batched & {"ref", "ctrl", "x0"}):
         raise ConfigError("a shared reference table needs the reference, controller and x0 shared by the runs "
                           "(not batched) and precompute_reference; leave table=None")
-    n, m = veh.n_free, veh.B.shape[1]
-    if chunk_size is None:
-        per = run_bytes(n, m, n_steps, mode=mode, record_every=record_every, ref_batched="ref" in batched,
-                        precompute_reference=precompute_reference)
-        chunk_size = chunk_size_for(default_memory_budget() if memory_budget is None else memory_budget, per)
-    if chunk_size < 1:
+    if chunk_size is not None and chunk_size < 1:
         raise ConfigError(f"chunk size must be >= 1 (got {chunk_size})")
-    size = min(int(chunk_size), B)
     config = (float(dt), int(n_steps), record, int(record_every) if record else 1, int(control_every),
               bool(precompute_reference), numerics)
     fn, why = None, None
     worth = B * int(n_steps) >= NATIVE_MIN_WORK and B >= NATIVE_MIN_RUNS  # else it does not repay the compiler
-    if kernel == "native" or (kernel == "auto" and worth and not record and native.enabled()):
+    if record:  # and recorded series small enough that the fresh memory they are written to does not outweigh it
+        series = run_bytes(veh.n_free, veh.B.shape[1], n_steps, mode=mode, record_every=record_every) - run_bytes(
+            veh.n_free, veh.B.shape[1], n_steps)
+        worth = worth and min(B, chunk_size or B) * series <= NATIVE_MAX_SERIES
+    if kernel == "native" or (kernel == "auto" and worth and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
         try:  # the kernel depends on the per-run shapes only, which the whole batch shows as well as a chunk
             fn = native.loop_function(_one(*config), veh, [inputs[k] for k in INPUTS] + [table], axes + (None,))
@@ -365,6 +364,12 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             fn = None
     if fn is None:
         fn = _kernel(batched, *config)
+    if chunk_size is None:
+        per = run_bytes(veh.n_free, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
+                        ref_batched="ref" in batched, precompute_reference=precompute_reference,
+                        compiled=hasattr(fn, "kernel"))
+        chunk_size = chunk_size_for(default_memory_budget() if memory_budget is None else memory_budget, per)
+    size = min(int(chunk_size), B)
     LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
     for lo in range(0, B, size):

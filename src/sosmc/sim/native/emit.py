@@ -1063,7 +1063,7 @@ class Translator:
             self.em.lines.append("}")
         return [Val(tuple(a.shape), kinds[j], vary[j], names[j]) for j, a in enumerate(avals)]
 
-    def scan(self, ins, params, force_loop: bool = False) -> list[Val]:
+    def scan(self, ins, params, force_loop: bool = False, ys_to: list[str] | None = None) -> list[Val]:
         nc, nk, length = params["num_consts"], params["num_carry"], int(params["length"])
         body, reverse = params["jaxpr"], params["reverse"]
         consts, carry, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
@@ -1075,7 +1075,7 @@ class Translator:
             ys = [self._join([s[j] for s in steps], lambda a: np.stack(a, 0), _Aval((length,) + s0.shape, None, s0.kind))
                   for j, s0 in enumerate(steps[0] if steps else [])]
             return carry + ys
-        return self.loop(consts, carry, xs, body, length, reverse)
+        return self.loop(consts, carry, xs, body, length, reverse, ys_to)
 
     def _row(self, x: Val, i) -> Val:
         """Row i of an array scanned over (its leading axis); i is an int or a C expression."""
@@ -1088,8 +1088,10 @@ class Translator:
                         for j in range(size)], dtype=object)
         return Val(shape, x.kind, x.vary, out.reshape(shape))
 
-    def loop(self, consts, init, xs, body, length: int, reverse: bool) -> list[Val]:
-        """A scan as a C ``for`` loop: the carry in local arrays, the body emitted once."""
+    def loop(self, consts, init, xs, body, length: int, reverse: bool, ys_to: list[str] | None = None) -> list[Val]:
+        """A scan as a C ``for`` loop: the carry in local arrays, the body emitted once. ``ys_to``: per per-step
+        output, the name of the output buffer it is written to (step-major, runs innermost); else they are kept
+        in local arrays."""
         nk = len(init)
         fixed = [v.vary for v in consts]
         cflags = [v.vary for v in init]
@@ -1108,11 +1110,14 @@ class Translator:
             carries.append(Val(v.shape, v.kind, fl, np.array([f"{name}[{i}]" for i in range(el.size)],
                                                              dtype=object).reshape(v.shape)))
         yavals = [a for a in body.jaxpr.outvars[nk:]]
+        if ys_to is not None:
+            yflags = [True] * len(yavals)
         ys = []
-        for a, fl in zip(yavals, yflags):
+        for i, (a, fl) in enumerate(zip(yavals, yflags)):
             size = int(np.prod(a.aval.shape, dtype=np.int64)) * length
-            name = self.em.fresh("y")
-            self.em.lines.append(f"{ctype(kind_of(a.aval), fl)} {name}[{max(1, size)}];")
+            name = self.em.fresh("y") if ys_to is None else ys_to[i]
+            if ys_to is None:
+                self.em.lines.append(f"{ctype(kind_of(a.aval), fl)} {name}[{max(1, size)}];")
             ys.append(Val((length,) + tuple(a.aval.shape), kind_of(a.aval), fl, mem=name))
         k = self.em.fresh("k")
         self.em.lines.append(f"for (long long {k} = 0; {k} < {length}LL; ++{k}) {{")
@@ -1126,12 +1131,15 @@ class Translator:
         for o, y in zip(outs[nk:], ys):  # before the carry moves on: an output may be the carry itself
             rs = int(np.prod(o.shape, dtype=np.int64))
             for j, e in enumerate(as_vary(o, y.vary).ravel()):
-                self.em.lines.append(f"{y.mem}[({row}) * {rs}LL + {j}] = {e};")
+                if ys_to is None:
+                    self.em.lines.append(f"{y.mem}[({row}) * {rs}LL + {j}] = {e};")
+                else:
+                    self.em.lines.append(f"ST{'V' if y.kind == 'f' else 'I'}({y.mem} + (({row}) * {rs}LL + {j}) * LANES, {e});")
         for c, vals in zip(carries, news):
             for dst, src in zip(c.el.ravel(), vals):
                 self.em.lines.append(f"{dst} = {src};")
         self.em.lines.append("}")
-        return carries + [Val(y.shape, y.kind, y.vary, mem=y.mem, local=True) for y in ys]
+        return carries + [Val(y.shape, y.kind, y.vary, mem=y.mem, local=ys_to is None) for y in ys]
 
 
 class _Aval:
@@ -1250,7 +1258,8 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
     ``in``: one buffer per scan operand, in the equation's order; a varying operand of s elements holds,
     per tile, s groups of ``lanes`` values (element-major, runs innermost), a uniform one its s values.
     Floats are doubles, ints and bools 64-bit ints (a varying bool is a lane mask, -1 true). ``out``: the
-    final carry, laid out alike. The scan may have no per-step outputs.
+    final carry, laid out alike, then the per-step outputs, each varying (per tile, steps x elements groups of
+    ``lanes`` values).
 
     ``zeros``: per operand, None or a boolean mask of the entries of a small shared float operand that
     are exactly zero (a vehicle's or a controller's matrices); the kernel is specialised on them (no
@@ -1259,8 +1268,7 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
     """
     nk = params["num_carry"]
     body = params["jaxpr"]
-    if len(body.jaxpr.outvars) != nk:
-        raise Unsupported("a loop that records per-step outputs")
+    length = int(params["length"])
     em = Emitter()
     tr = Translator(em)
     kinds = [kind_of(a) for a in in_avals]
@@ -1278,9 +1286,15 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
                           dtype=object).reshape(shape)
             v = Val(shape, k, fl, el)
         ins.append(v)
-    outs = tr.scan(ins, params, force_loop=True)
+    ys_to = []
+    for j, a in enumerate(body.jaxpr.outvars[nk:]):  # per-step outputs go straight to their buffers
+        base = "double" if kind_of(a.aval) == "f" else "long long"
+        size = int(np.prod(a.aval.shape, dtype=np.int64)) * length
+        ys_to.append(f"ys{j}")
+        em.lines.append(f"{base} *ys{j} = ({base} *)out[{nk + j}] + tile * {size}LL * LANES;")
+    outs = tr.scan(ins, params, force_loop=True, ys_to=ys_to)
     out_vary = [o.vary for o in outs]
-    for j, o in enumerate(outs):
+    for j, o in enumerate(outs[:nk]):
         base = "double" if o.kind == "f" else "long long"
         size = o.size
         tile = f" + tile * {size}LL * LANES" if o.vary else ""
@@ -1296,5 +1310,5 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
     source = (prelude.format(lanes=lanes, bd=", ".join(["x"] * lanes))
               + f"\nvoid {ENTRY}(long long first, long long end, const void *const *in, void *const *out)\n{{\n"
               + "  for (long long tile = first; tile < end; ++tile) {\n    " + body_c + "\n  }\n}\n")
-    return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs], [o.shape for o in outs],
+    return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs], [tuple(o.shape) for o in outs],
                    lanes, {"statements": len(em.lines)})
