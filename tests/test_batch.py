@@ -108,9 +108,8 @@ def test_memory_budget_sets_chunks(scn, plants):
 def test_divergence_is_recorded_and_confined(scn):
     """A run whose gains blow it up is flagged with its divergence step; the other runs are untouched."""
     base = scn.controller("sosmc", "none")
-    delta = np.tile(np.asarray(base.delta), (3, 1))
-    delta[1] = 500.0  # f = (1 - 500) f_SMC: violently unstable
-    ctrls = with_gains(scn.vehicle, base, delta=delta)
+    # f = (1 - 500) f_SMC: violently unstable (with_gains refuses a delta >= 1, as a scenario file does)
+    ctrls = stack([base, base.replace(delta=np.full_like(np.asarray(base.delta), 500.0)), base])
     res = simulate_batch(scn.vehicle, scn.plant_uncertainty(), scn.reference, ctrls, scn.initial_state(),
                          dt=scn.dt, n_steps=N_STEPS, batched=("ctrl",))
     assert res.failed.tolist() == [False, True, False]
@@ -132,6 +131,40 @@ def test_scenario_batch_and_errors(scn, plants):
                        dt=0.01, n_steps=10, mode="everything")
     with pytest.raises(ConfigError, match="gain"):
         with_gains(scn.vehicle, scn.controller("smc"), kappa=np.ones((2, 5)))
+
+
+def test_bad_batches_are_refused_in_one_line(scn, plants):
+    """What a scenario file refuses is refused batched too, naming the run; so are inputs of the wrong shape."""
+    veh, ctrl = scn.vehicle, scn.controller("sosmc")
+    n = veh.n_free
+    args = (veh, stack(plants[:2]), scn.reference, ctrl)
+    kw = dict(dt=0.01, n_steps=10)
+    none = jax.tree_util.tree_map(lambda a: a[:0], stack(plants[:2]))
+    reversing = np.full((3, 5), 0.5)
+    reversing[2, 0] = 1.0
+    cases = [
+        (lambda: simulate_batch(veh, none, scn.reference, ctrl, scn.initial_state(), **kw), "has no runs"),
+        (lambda: simulate_batch(*args, np.zeros(2 * n + 1), **kw), rf"x0 must have shape \({2 * n},\)"),
+        (lambda: scenario_batch(scn, "smc", x0=np.zeros(2 * n), t_final=0.1), rf"x0 must have shape \(runs, {2 * n}\) .*got \({2 * n},\)"),
+        (lambda: scenario_batch(scn, "smc", x0=np.zeros((2, n)), t_final=0.1), "one state per run"),
+        (lambda: simulate_batch(*args, scn.initial_state(), record_every=0, mode="trajectory", **kw),
+         "record_every must be a whole number >= 1"),
+        (lambda: simulate_batch(*args, scn.initial_state(), control_every=1.5, **kw), "control_every must be"),
+        (lambda: scenario_batch(scn, "smc", uncertainties=stack(plants[:2]), t_final=0.1, chunksize=2),
+         "unknown option 'chunksize' of scenario_batch; did you mean 'chunk_size'"),
+        (lambda: with_gains(veh, ctrl, lam=np.stack([np.ones(n), -np.ones(n)])), r"gain 'lam' of run 1 .* must be > 0"),
+        (lambda: with_gains(veh, ctrl, delta=reversing), r"gain 'delta' of run 2 .* must be in \[0, 1\)"),
+        (lambda: with_gains(veh, ctrl, gamma=np.array([1.0, np.nan])), "gain 'gamma' of run 1 = .* must be finite"),
+        (lambda: with_gains(veh, ctrl, U=np.stack([np.eye(5), -np.eye(5)])), "gain 'U' of run 1 .* positive definite"),
+        (lambda: with_gains(veh, ctrl, S2=np.stack([np.eye(5), -np.eye(5)])), "gain 'S2' of run 1 .* does not decay"),
+        (lambda: with_gains(veh, ctrl, delta=np.full((2, 5), 0.9), U=np.stack([np.eye(5), 1.5 * np.eye(5)])),
+         "gain 'delta' of run 1 .* with U: I - diag"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            call()
+    ok = with_gains(veh, ctrl, lam=np.stack([np.ones(n), 2 * np.ones(n)]), delta=np.full((2, 5), 0.5))
+    assert np.asarray(ok.delta).shape == (2, 5)
 
 
 def test_tiles_divide_the_chunk():

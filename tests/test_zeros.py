@@ -10,7 +10,7 @@ import sosmc  # noqa: F401  (float64)
 from sosmc.io.scenarios import load_scenario
 from sosmc.model.ops import matvec
 from sosmc.sim import zeros
-from sosmc.sim.batch import simulate_batch, with_gains
+from sosmc.sim.batch import simulate_batch, stack
 from sosmc.sim.loop import closed_loop
 
 N_STEPS = 150
@@ -91,7 +91,7 @@ def test_a_diverging_run_fails_at_the_same_step(scn):
     assert bool(ours.failed) and bool(plain.failed)
     assert int(ours.fail_step) == int(plain.fail_step) > 0
     np.testing.assert_allclose(ours.x_final, plain.x_final, rtol=1e-12, atol=1e-9)
-    ctrls = with_gains(scn.vehicle, base, delta=np.stack([np.asarray(base.delta), np.asarray(ctrl.delta)]))
+    ctrls = stack([base, ctrl])  # with_gains refuses a delta >= 1, as a scenario file does
     res = simulate_batch(*args[:3], ctrls, args[4], dt=scn.dt, n_steps=N_STEPS, batched=("ctrl",), kernel="jax")
     assert res.failed.tolist() == [False, True] and int(res.fail_step[1]) == int(plain.fail_step)
 

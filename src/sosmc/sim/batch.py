@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import difflib
 import functools
+import inspect
 import logging
 from typing import Callable, Iterable, NamedTuple, Sequence
 
@@ -128,10 +130,57 @@ def with_gains(veh: Vehicle, ctrl: Controller, **gains) -> Controller:
             raise ConfigError(f"gain '{name}' must have shape (runs, {', '.join(map(str, base.shape))}) "
                               f"(got {tuple(v.shape)})")
         fields[name] = v
+    check_gains(fields, set(arrays))
     if not (hasattr(ctrl, "A") or hasattr(ctrl, "smc")):  # no sliding-mode matrices to factor (e.g. NMPC's Q, U)
         return ctrl.replace(**fields)
     raw = ctrl.replace(A=None, K=None, Minv=None, **fields)
     return jax.vmap(lambda c: prepare(veh, c))(raw)
+
+
+UNBOUNDED_GAINS = ("limit", "lo", "hi")  # may be infinite: a PID's integral clamp, an NMPC's force box
+
+
+def check_gains(fields: dict, given: set) -> None:
+    """Per-run gains (B, ...) checked as a scenario's [controller] table is: finite, lam and gamma > 0, delta in
+    [0, 1), Q >= 0 and U > 0 symmetric, S1 invertible with S1^-1 S2 stable, I - diag(delta) U without a
+    reversing eigenvalue. The error names the gain and the first run that breaks it. Traced gains pass."""
+    if any(isinstance(v, jax.core.Tracer) for v in fields.values()):
+        return
+    a = {k: np.asarray(v, dtype=float) for k, v in fields.items()}
+
+    def fail(name, bad, why):
+        bad = np.asarray(bad).reshape(len(bad), -1).any(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ConfigError(f"gain '{name}' of run {i} = {np.round(a[name][i], 6).tolist()} {why}")
+
+    for name in sorted(given):
+        if name not in UNBOUNDED_GAINS:
+            fail(name, ~np.isfinite(a[name]), "must be finite")
+    if "lam" in a:
+        fail("lam", a["lam"] <= 0, "must be > 0 (a zero switching gain leaves that sliding variable unforced, Eq. 11)")
+    if "gamma" in a:
+        fail("gamma", a["gamma"] <= 0, "must be > 0 (the width of the smooth switching, Eq. 12)")
+    if "delta" in a:
+        fail("delta", (a["delta"] < 0) | (a["delta"] >= 1), "must be in [0, 1) per entry: a step delta >= 1 "
+             "reverses the force it is meant to reduce (Eq. 26)")
+    sym = lambda M: np.abs(M - np.swapaxes(M, -1, -2)).max(axis=(-1, -2)) > 1e-9 * (1 + np.abs(M).max(axis=(-1, -2)))  # noqa: E731
+    eig = lambda M: np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2)))  # noqa: E731
+    if "Q" in given and a["Q"].ndim == 3:
+        fail("Q", sym(a["Q"]) | (eig(a["Q"]).min(axis=-1) < -1e-12), "must be symmetric positive semi-definite "
+             "(the state cost of Eq. 20 must not reward an error)")
+    if "U" in given and a["U"].ndim == 3:
+        fail("U", sym(a["U"]) | (eig(a["U"]).min(axis=-1) <= 1e-12), "must be symmetric positive definite (the "
+             "input cost of Eq. 20 and the step of Eq. 26 need it)")
+    if given & {"delta", "U"} and {"delta", "U"} <= set(a) and a["U"].ndim == 3:
+        step = np.linalg.eigvals(np.eye(a["U"].shape[-1]) - a["delta"][:, :, None] * a["U"]).real.min(axis=-1)
+        fail("delta", step <= 0, "with U: I - diag(delta) U has an eigenvalue <= 0, so the step of Eq. 26 reverses "
+             "the force; use a smaller delta or U")
+    if given & {"S1", "S2"} and {"S1", "S2"} <= set(a):
+        fail("S1", np.linalg.cond(a["S1"]) > 1e12, "is singular; S1 must be invertible (Eq. 17)")
+        poles = np.linalg.eigvals(np.linalg.solve(a["S1"], a["S2"])).real.min(axis=-1)
+        fail("S2", poles <= 0, "with S1: S1^-1 S2 has an eigenvalue with real part <= 0, so on sigma = 0 the error "
+             "does not decay (Eq. 4)")
 
 
 def keyed(cond: Conditions, key) -> Conditions:
@@ -324,11 +373,21 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
         raise ConfigError(f"unknown kernel '{kernel}'; choose {', '.join(KERNELS)}")
     if n_steps < 1 or not dt > 0:
         raise ConfigError(f"need n_steps >= 1 and dt > 0 (got {n_steps}, {dt})")
+    for name, value in (("n_steps", n_steps), ("record_every", record_every), ("control_every", control_every)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ConfigError(f"{name} must be a whole number >= 1 (got {value!r})")
     record = mode == "trajectory"
     if record and n_steps % record_every:
         raise ConfigError(f"record_every = {record_every} must divide the {n_steps} steps")
     inputs = dict(unc=unc, ref=ref, ctrl=ctrl, x0=jnp.asarray(x0), cond=conditions, streams=streams)
     B = batch_size([inputs[k] for k in sorted(batched)])
+    if B < 1:
+        raise ConfigError("the batch has no runs (its batched inputs have a leading axis of length 0)")
+    shape = tuple(inputs["x0"].shape)
+    if shape[int("x0" in batched):] != (2 * veh.n_free,) or len(shape) != 1 + int("x0" in batched):
+        width = f"(runs, {2 * veh.n_free})" if "x0" in batched else f"({2 * veh.n_free},)"
+        raise ConfigError(f"x0 must have shape {width} ({'one state per run: ' if 'x0' in batched else ''}"
+                          f"[nu, eta] over the vehicle's {veh.n_free} free DOFs; got {shape})")
     if precompute_reference is None:
         precompute_reference = "ref" not in batched  # a shared reference is tabulated once for all runs
     if table is not None and (not precompute_reference or batched & {"ref", "ctrl", "x0"}):
@@ -408,6 +467,10 @@ def loop_name(fn, why: str | None = None) -> str:
 
 
 # --------------------------------------------------------------------------- scenario-level helper
+_SCENARIO_SUPPLIED = ("veh", "unc", "ref", "ctrl", "x0", "dt", "n_steps", "batched", "control_every", "conditions",
+                      "streams")  # simulate_batch's arguments that scenario_batch makes from its own
+
+
 def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None, uncertainties: Uncertainty | None = None,
                    x0=None, gains: dict | None = None, reference_params=None, t_final: float | None = None,
                    dt: float | None = None, conditions: Conditions | None = None, streams=None,
@@ -422,6 +485,12 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
     """
     from .loop import check_multiple, check_period
 
+    options = [p for p in inspect.signature(simulate_batch).parameters if p not in _SCENARIO_SUPPLIED]
+    unknown = sorted(set(kwargs) - set(options))
+    if unknown:
+        close = difflib.get_close_matches(unknown[0], options, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else "; see help(sosmc.sim.batch.simulate_batch)"
+        raise ConfigError(f"unknown option '{unknown[0]}' of scenario_batch{hint}")
     dt = float(dt if dt is not None else scn.dt)
     t_final = float(t_final if t_final is not None else scn.t_final)
     check_multiple(t_final, dt, "t_final")
