@@ -269,6 +269,8 @@ def test_bad_run_values_end_in_one_line(args, needle):
      "'uncertainty.seed' = 9223372036854775808 is out of range"),
     (lambda s: s.replace('kind = "reference"', 'kind = "random"\nseed = 1.5'), "'uncertainty.seed' must be a whole"),
     (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 90.0, 0.0]"), "pitch = 90 deg"),
+    (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 0.0, 720.0]"),
+     "'initial.attitude_deg' = [0, 0, 720]: roll and yaw must be within +-180 deg"),
 ])
 def test_gains_out_of_what_the_equations_allow_are_named(tmp_path, edit, needle):
     text = builtin_text("heading")

@@ -1,6 +1,8 @@
 """The paper's scenarios end where the paper says, and the metrics are what §8 defines."""
 
+import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -170,3 +172,32 @@ def test_a_written_scenario_keeps_its_angles_as_given():
         scn = load_scenario(name)
         assert tomllib.loads(scn.to_toml())["reference"][key] == given
         assert scenario_from_dict(tomllib.loads(scn.to_toml()), name).reference.params[2] == scn.reference.params[2]
+
+
+def test_replace_checks_the_changed_scenario_as_its_file_would_be():
+    """A scenario changed in Python is refused where the same values in its file would be, under the file's key."""
+    scn = load_scenario("depth")
+    assert scn.replace(dt=0.02).dt == 0.02 and scn.replace(name="other").name == "other"
+    for changes, needle in [
+        (dict(nu0=(0.0, 0.0, 0.0)), "Scenario.replace(nu0): 'initial.nu' must have 6 entries"),
+        (dict(seed=-1), "Scenario.replace(seed): 'seed' = -1 is out of range"),
+        (dict(t_final=-1.0), "'t_final' must be > 0"),
+        (dict(dt=0.07), "must be a whole multiple of dt"),
+        (dict(dt="fast"), "'dt' must be a number"),
+        (dict(numerics="magic"), "'numerics' = 'magic' is unknown"),
+        (dict(attitude0_deg=(0.0, 0.0, 720.0)), "roll and yaw must be within +-180 deg"),
+        (dict(gains=dataclasses.replace(scn.gains, delta=(1.5,) * 6)), "'controller.delta'"),
+    ]:
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            scn.replace(**changes)
+
+
+def test_a_yaw_series_longer_than_the_table_can_afford_is_refused(tmp_path):
+    text = sosmc.load_scenario("lawnmower_25x15").to_toml()
+    assert "terms = 100" in text
+    path = tmp_path / "long.toml"
+    path.write_text(text.replace("terms = 100", "terms = 10000000000"))
+    with pytest.raises(ConfigError, match=r"'reference.terms' = 1e\+10 terms; use at most 100000"):
+        load_scenario(str(path))
+    path.write_text(text.replace("terms = 100", "terms = 100000"))
+    assert load_scenario(str(path)).reference.yaw_coeffs.shape == (100_000,)

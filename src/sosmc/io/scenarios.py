@@ -111,7 +111,25 @@ class Scenario:
     vehicle_text: str | None = dataclasses.field(default=None, repr=False, compare=False)  # and its text, as read
 
     def replace(self, **changes) -> "Scenario":
-        return dataclasses.replace(self, **changes)
+        """The scenario with ``changes``, checked as a scenario file is (:func:`scenario_from_dict`: the error names
+        the file's key). A change of the vehicle itself (``vehicle``, ``vehicle_spec``, ``thrusters``, ...) is
+        taken as given."""
+        new = dataclasses.replace(self, **changes)
+        if not changes.keys() & _VEHICLE_FIELDS:
+            what = f"Scenario.replace({', '.join(sorted(changes))})"
+            if "seed" in changes:
+                try:
+                    check_seed(new.seed, "seed")
+                except ConfigError as exc:
+                    raise ConfigError(f"{what}: {exc}") from None
+            try:
+                scenario_from_dict(new.to_dict(), source=new.source or new.name,
+                                   vehicle=(new.vehicle, new.thrusters, new.vehicle_file, new.vehicle_text))
+            except ConfigError as exc:
+                raise ConfigError(f"{what}: {exc}") from None
+            except (TypeError, ValueError, AttributeError) as exc:  # a value of another type than the field's
+                raise ConfigError(f"{what}: a value of the wrong type ({type(exc).__name__}: {exc})") from None
+        return new
 
     # -- pieces for the simulation
     def plant_uncertainty(self, kind: str | None = None, seed: int | None = None) -> Uncertainty:
@@ -343,8 +361,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     )
 
 
-def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None) -> Scenario:
-    """Validate a parsed scenario document; every error names its field."""
+_VEHICLE_FIELDS = {"vehicle", "vehicle_spec", "thrusters", "vehicle_file", "vehicle_text"}
+
+
+def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None, vehicle=None) -> Scenario:
+    """Validate a parsed scenario document; every error names its field. ``vehicle``: (vehicle, thrusters,
+    vehicle_file, vehicle_text) already read, where the document's ``vehicle`` entry is not to be read again
+    (:meth:`Scenario.replace`)."""
     if isinstance(data, dict) and "rigid_body" in data and "reference" not in data:
         raise ConfigError(f"'{source}' describes a vehicle, not a scenario; give a scenario file, which names its "
                           "vehicle in 'vehicle = \"path/to/vehicle.toml\"'")
@@ -355,10 +378,13 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     veh_path = vehicle_spec
     if base is not None and (vehicle_spec.endswith(".toml") or "/" in vehicle_spec):
         veh_path = str((base / vehicle_spec)) if not Path(vehicle_spec).is_absolute() else vehicle_spec
-    vehicle, thrusters = read_vehicle(veh_path)
-    preset = vehicle_spec in preset_names() and not (vehicle_spec.endswith(".toml") or "/" in vehicle_spec)
-    vehicle_file = None if preset else str(Path(veh_path).resolve())  # read_vehicle read a file
-    vehicle_text = None if preset else Path(veh_path).read_text(encoding="utf-8-sig")
+    if vehicle is not None:
+        vehicle, thrusters, vehicle_file, vehicle_text = vehicle
+    else:
+        vehicle, thrusters = read_vehicle(veh_path)
+        preset = vehicle_spec in preset_names() and not (vehicle_spec.endswith(".toml") or "/" in vehicle_spec)
+        vehicle_file = None if preset else str(Path(veh_path).resolve())  # read_vehicle read a file
+        vehicle_text = None if preset else Path(veh_path).read_text(encoding="utf-8-sig")
     t_final = top.number("t_final", positive=True)
     dt = top.number("dt", 0.01, positive=True)
     control_dt = top.raw("control_dt", None)
@@ -394,6 +420,9 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         position0 = tuple(it.vector("position", 3, [0.0] * 3))
         attitude0 = tuple(it.vector("attitude_deg", 3, [0.0] * 3))
     it.finish()
+    if abs(attitude0[0]) > 180 or abs(attitude0[2]) > 180:
+        raise ConfigError(f"'initial.attitude_deg' = [{', '.join(f'{a:g}' for a in attitude0)}]: roll and yaw must be within +-180 deg (an "
+                          "angle of 360 deg more is the same attitude; give it in [-180, 180])")
     if abs(attitude0[1]) >= THETA_LIMIT_DEG:
         raise ConfigError(f"'initial.attitude_deg' pitch = {attitude0[1]:g} deg must be within +-{THETA_LIMIT_DEG:g} "
                           "deg (J(eta) is singular at 90 deg)")
@@ -557,10 +586,21 @@ def reference_from_table(t: Table) -> Reference:
         ref = lawnmower_reference(
             t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True),
             t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
-            int(t.number("terms", 100, positive=True, integer=True)),
+            _terms(t.number("terms", 100, positive=True, integer=True), t._name("terms")),
         )
     t.finish()
     return ref
+
+
+MAX_TERMS = 100_000
+
+
+def _terms(value: float, key: str) -> int:
+    """The yaw series' length: at most MAX_TERMS (the reference table costs terms x steps; the authors' is 100)."""
+    if value > MAX_TERMS:
+        raise ConfigError(f"'{key}' = {value:g} terms; use at most {MAX_TERMS} (the series' terms fall as 1/n, the "
+                          "reference table costs terms x steps; the authors' series has 100)")
+    return int(value)
 
 
 def _degrees(rad: float) -> float:

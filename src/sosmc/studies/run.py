@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import inspect
 import math
@@ -82,7 +83,8 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
          seed: int | None = None, dt: float | None = None, t_final: float | None = None,
          record: bool = True, record_every: int = 1, numerics: str | None = None,
          actuation: str | None = None) -> Plan:
-    """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`)."""
+    """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`). The
+    overrides are applied unchecked (``dataclasses.replace``) and checked here, each under its option's name."""
 
     if isinstance(scenario, (str, os.PathLike)):
         scn = load_scenario(os.fspath(scenario))
@@ -94,7 +96,7 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if numerics is not None:
         if numerics not in NUMERICS:
             raise ConfigError(f"unknown numerics '{numerics}'; choose one of {', '.join(NUMERICS)}")
-        scn = scn.replace(numerics=numerics)
+        scn = dataclasses.replace(scn, numerics=numerics)
     if scn.numerics != "exact" and (scn.actuation != "ideal" or scn.current is not None or scn.sensors is not None):
         raise ConfigError("thrusters, '[current]' and '[sensors]' run with numerics 'exact' (a held control) only")
     if scn.numerics == "authors":
@@ -103,17 +105,17 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if dt is None:
             dt = AUTHORS_DT  # docs/numerics.md: the authors' fixed step
     if dt is not None:
-        scn = scn.replace(dt=_seconds(dt, "dt"))
+        scn = dataclasses.replace(scn, dt=_seconds(dt, "dt"))
     if t_final is not None:
-        scn = scn.replace(t_final=_seconds(t_final, "t_final"))
+        scn = dataclasses.replace(scn, t_final=_seconds(t_final, "t_final"))
     check_multiple(scn.t_final, scn.dt, "t_final")
     check_steps(scn.t_final, scn.dt)
     if seed is not None:
         seed = check_seed(seed, "seed")
     if uncertainty is not None or seed is not None:
-        scn = scn.replace(uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else seed)
+        scn = dataclasses.replace(scn, uncertainty=uncertainty or scn.uncertainty, seed=scn.seed if seed is None else seed)
     if actuation is not None:  # before the controller: the NMPC takes its force box from the thrusters
-        scn = scn.replace(actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
+        scn = dataclasses.replace(scn, actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
     ctrl = scn.controller(controller, costate)
     if costate is not None and controller != "sosmc":  # after the controller: an unknown name is named first
         raise ConfigError(f"--costate applies to SOSMC only; leave it out for -c {controller} (or run -c sosmc)")
