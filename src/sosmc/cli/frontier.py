@@ -13,7 +13,7 @@ from ..errors import SosmcError
 from ..io.summaries import optimum_lines
 from ..studies.frontier import frontier, frontier_study
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS
-from ._options import csv, defaults, parse_floats, progress_bar
+from ._options import csv, defaults, parse_floats, progress_bar, split_list
 from .app import app, check_output_folder, console, user_errors
 
 _F, _S = defaults(frontier), defaults(frontier_study)
@@ -62,8 +62,8 @@ def frontier_command(
     qs = parse_floats(q_scales, "--q-scales", positive=True)
     bs = parse_floats(bandwidth_scales, "--bandwidth-scales", positive=True)
     ns = parse_floats(nmpc_scales, "--nmpc-scales", positive=True)
-    ctl = tuple(c.strip() for c in controllers.split(",") if c.strip())
-    cs = tuple(c.strip() for c in costates.split(",") if c.strip())
+    ctl = split_list(controllers, "--controllers", "controller")
+    cs = split_list(costates, "--costates", "costate mode")
     for c in cs:
         if c not in COSTATE_MODES:
             raise SosmcError(f"unknown costate mode '{c}'; choose from {', '.join(COSTATE_MODES)}")
