@@ -20,7 +20,7 @@ from rich.table import Table
 
 from .._version import __version__
 from ..errors import SosmcError, interrupted_in_callback, out_of_memory
-from ..io.files import output_file_ok, resolved, write_problem
+from ..io.files import dangling_link_message, output_file_ok, resolved, write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
 
@@ -34,8 +34,30 @@ app = typer.Typer(
     help="Simulate the AUV-150 (or your vehicle) and compare SMC with the energy sub-optimal SOSMC. "
          f"Documentation: {DOCS}.",
 )
-console = Console()
-err_console = Console(stderr=True)
+# the width of the lines printed where the output is not a terminal (a pipe, a file)
+PIPED_WIDTH = 10_000
+
+
+class _Console(Console):
+    """Rich's console, except where its output is not a terminal: there rich wrapped every line at 80 columns, so
+    a one-line result (or a table too wide for 80 columns) arrived broken across lines in a pipe or a file. Not
+    on a terminal its lines are as wide as their text (up to :data:`PIPED_WIDTH`); a terminal, or an explicit
+    width (``COLUMNS``), is rich's own."""
+
+    @property
+    def size(self):
+        size = super().size
+        if self._width is None and not self.is_terminal:
+            return size._replace(width=PIPED_WIDTH)
+        return size
+
+    @size.setter
+    def size(self, new_size) -> None:
+        Console.size.fset(self, new_size)
+
+
+console = _Console()
+err_console = _Console(stderr=True)
 
 
 def _print_version(value: bool) -> None:
@@ -171,7 +193,10 @@ def check_output_folder(path, option: str = "--out") -> None:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise SosmcError(f"{option} '{path}' exists and is not a folder; choose another {option}")
-    existing = resolved(path, option)
+    existing = resolved(path, option)  # a loop of links: its own message
+    dangling = dangling_link_message(path, option)
+    if dangling:
+        raise SosmcError(dangling)
     while not existing.exists():  # the nearest folder that exists must let us create the rest
         existing = existing.parent
     if not existing.is_dir():

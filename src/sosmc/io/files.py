@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import signal
 import tempfile
@@ -98,6 +99,37 @@ def resolved(path: str | Path, what: str = "the output") -> Path:
     except (RuntimeError, OSError):  # Python 3.11-3.12 raise RuntimeError for a loop, later ones OSError
         raise SosmcError(f"{what} '{path}' is a loop of symbolic links; remove the links or choose another "
                          "path") from None
+
+
+def dangling_link(path: str | Path) -> tuple[Path, str] | None:
+    """The symbolic link on ``path`` (itself or a folder above it) whose target does not exist, with that target
+    as written in the link; None if there is none (a loop of links is not one: :func:`resolved` names it). Such a
+    path cannot be made: the link is in the way."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.is_symlink() and not p.exists():
+            try:
+                os.stat(p)
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    return None
+            try:
+                return p, os.readlink(p)
+            except OSError:
+                return p, "?"
+    return None
+
+
+def dangling_link_message(path: str | Path, what: str = "--out") -> str | None:
+    """The one-line error for a folder ``path`` that a dangling symbolic link blocks, naming the link, its
+    missing target and the fix; None where there is no such link."""
+    found = dangling_link(path)
+    if found is None:
+        return None
+    link, target = found
+    where = f"'{path}' is a symbolic link" if link == Path(path) else f"'{path}': '{link}' is a symbolic link"
+    return (f"{what} {where} to '{target}', which does not exist; remove the link, create its target folder, or "
+            f"choose another {what}")
 
 
 def output_file_ok(path: str | Path, what: str = "the output") -> None:
