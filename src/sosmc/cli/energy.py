@@ -98,6 +98,11 @@ def energy(
     once = [c for c, d in summary["conditions"].items() if not d["random"]]
     if once:
         console.print(f"{', '.join(once)}: nothing random, run once (n = 1), no confidence interval", highlight=False)
-    console.print(f"Δ = SOSMC - SMC on the same draws (negative energy: SOSMC saves); {wall:.1f} s", highlight=False)
+    if summary["paired"]:  # both controllers ran: the table has Δ rows
+        console.print(f"Δ = SOSMC - SMC on the same draws (negative energy: SOSMC saves); {wall:.1f} s",
+                      highlight=False)
+    else:  # one controller ran: no pair, no difference
+        console.print(f"{spec.controllers[0].upper()} only, no paired difference (--controller both runs SMC and "
+                      f"SOSMC on the same draws); {wall:.1f} s", highlight=False)
     console.print(f"wrote {out / 'energy.parquet'}, {out / 'summary.json'}"
                   + ("" if no_figures else f" and {out / 'figures'}/"), highlight=False)

@@ -335,7 +335,14 @@ def frontier_study(scenarios, out, *, dt: float = DEFAULT_DT, tune_delta: bool =
     names = [scn.name for scn in scns]
     for name in names:
         if names.count(name) > 1:
-            raise ConfigError(f"the scenario '{name}' is given {names.count(name)} times; give each scenario once")
+            given = list(dict.fromkeys(scn.source or scn.name for scn in scns if scn.name == name))
+            if len(given) == 1:
+                raise ConfigError(f"the scenario '{name}' is given {names.count(name)} times; give each scenario once")
+            # different arguments (a built-in and a copy of it, two files) with one name: their outputs, named
+            # after it (frontier_<name>.png, its rows), would be one scenario's
+            raise ConfigError(f"the scenarios {' and '.join(repr(g) for g in given)} have the same name '{name}', "
+                              "which names their outputs; give each scenario once, or give one of them another "
+                              "'name' in its file")
     for scn in scns:  # refuse an unknown or unavailable controller, or a delta step >= 1, before any sweep runs
         check_ideal_loop(scn)
         check_controllers(scn, options.get("controllers", DEFAULT_CONTROLLERS))
