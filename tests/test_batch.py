@@ -145,7 +145,8 @@ def test_bad_batches_are_refused_in_one_line(scn, plants):
     cases = [
         (lambda: simulate_batch(veh, none, scn.reference, ctrl, scn.initial_state(), **kw), "has no runs"),
         (lambda: simulate_batch(*args, np.zeros(2 * n + 1), **kw), rf"x0 must have shape \({2 * n},\)"),
-        (lambda: scenario_batch(scn, "smc", x0=np.zeros(2 * n), t_final=0.1), rf"x0 must have shape \(runs, {2 * n}\) .*got \({2 * n},\)"),
+        (lambda: scenario_batch(scn, "smc", x0=np.zeros(2 * n), t_final=0.1),
+         rf"x0 must have shape \(runs, {2 * n}\) .*got \({2 * n},\)"),
         (lambda: scenario_batch(scn, "smc", x0=np.zeros((2, n)), t_final=0.1), "one state per run"),
         (lambda: simulate_batch(*args, scn.initial_state(), record_every=0, mode="trajectory", **kw),
          "record_every must be a whole number >= 1"),

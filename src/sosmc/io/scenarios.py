@@ -421,8 +421,9 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         attitude0 = tuple(it.vector("attitude_deg", 3, [0.0] * 3))
     it.finish()
     if abs(attitude0[0]) > 180 or abs(attitude0[2]) > 180:
-        raise ConfigError(f"'initial.attitude_deg' = [{', '.join(f'{a:g}' for a in attitude0)}]: roll and yaw must be within +-180 deg (an "
-                          "angle of 360 deg more is the same attitude; give it in [-180, 180])")
+        given = ", ".join(f"{a:g}" for a in attitude0)
+        raise ConfigError(f"'initial.attitude_deg' = [{given}]: roll and yaw must be within +-180 deg (an angle of "
+                          "360 deg more is the same attitude; give it in [-180, 180])")
     if abs(attitude0[1]) >= THETA_LIMIT_DEG:
         raise ConfigError(f"'initial.attitude_deg' pitch = {attitude0[1]:g} deg must be within +-{THETA_LIMIT_DEG:g} "
                           "deg (J(eta) is singular at 90 deg)")

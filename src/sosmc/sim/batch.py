@@ -164,8 +164,12 @@ def check_gains(fields: dict, given: set) -> None:
     if "delta" in a:
         fail("delta", (a["delta"] < 0) | (a["delta"] >= 1), "must be in [0, 1) per entry: a step delta >= 1 "
              "reverses the force it is meant to reduce (Eq. 26)")
-    sym = lambda M: np.abs(M - np.swapaxes(M, -1, -2)).max(axis=(-1, -2)) > 1e-9 * (1 + np.abs(M).max(axis=(-1, -2)))  # noqa: E731
-    eig = lambda M: np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2)))  # noqa: E731
+    def sym(M):  # not symmetric, per run
+        return np.abs(M - np.swapaxes(M, -1, -2)).max(axis=(-1, -2)) > 1e-9 * (1 + np.abs(M).max(axis=(-1, -2)))
+
+    def eig(M):
+        return np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2)))
+
     if "Q" in given and a["Q"].ndim == 3:
         fail("Q", sym(a["Q"]) | (eig(a["Q"]).min(axis=-1) < -1e-12), "must be symmetric positive semi-definite "
              "(the state cost of Eq. 20 must not reward an error)")

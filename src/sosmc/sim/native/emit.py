@@ -1134,7 +1134,8 @@ class Translator:
                 if ys_to is None:
                     self.em.lines.append(f"{y.mem}[({row}) * {rs}LL + {j}] = {e};")
                 else:
-                    self.em.lines.append(f"ST{'V' if y.kind == 'f' else 'I'}({y.mem} + (({row}) * {rs}LL + {j}) * LANES, {e});")
+                    store = "STV" if y.kind == "f" else "STI"
+                    self.em.lines.append(f"{store}({y.mem} + (({row}) * {rs}LL + {j}) * LANES, {e});")
         for c, vals in zip(carries, news):
             for dst, src in zip(c.el.ravel(), vals):
                 self.em.lines.append(f"{dst} = {src};")
@@ -1310,5 +1311,6 @@ def scan_program(params, in_avals, in_vary, lanes: int = 8, zeros=None) -> Progr
     source = (prelude.format(lanes=lanes, bd=", ".join(["x"] * lanes))
               + f"\nvoid {ENTRY}(long long first, long long end, const void *const *in, void *const *out)\n{{\n"
               + "  for (long long tile = first; tile < end; ++tile) {\n    " + body_c + "\n  }\n}\n")
-    return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs], [tuple(o.shape) for o in outs],
+    return Program(source, list(in_vary), kinds, shapes, out_vary, [o.kind for o in outs],
+                   [tuple(o.shape) for o in outs],
                    lanes, {"statements": len(em.lines)})
