@@ -412,8 +412,7 @@ def test_simulate_batch_uses_the_compiled_loop_when_enabled(lawnmower, monkeypat
     monkeypatch.setenv("SOSMC_NATIVE", "1")
     simulate_batch(*args, dt=lawnmower.dt, n_steps=29)  # 87 vehicle-steps: below the threshold, the JAX loop
     assert len(calls) == 1
-    n, m = veh.n_free, veh.B.shape[1]
-    series = 3 * (batch.run_bytes(n, m, 30, mode="trajectory") - batch.run_bytes(n, m, 30))  # 3 runs' records
+    series = 3 * batch.series_bytes(veh.n_free, veh.B.shape[1], 30)  # 3 runs' records
     monkeypatch.setattr(batch, "NATIVE_MAX_SERIES", series)
     got = simulate_batch(*args, dt=lawnmower.dt, n_steps=30, mode="trajectory")
     assert len(calls) == 2  # recorded in the compiled loop

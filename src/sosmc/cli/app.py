@@ -20,7 +20,7 @@ from rich.table import Table
 
 from .._version import __version__
 from ..errors import SosmcError, interrupted_in_callback, out_of_memory
-from ..io.files import dangling_link_message, output_file_ok, resolved, write_problem
+from ..io.files import check_links, output_file_ok, write_problem
 
 DOCS = "docs/ in the source tree (build with 'mkdocs build' or browse with 'mkdocs serve'); cli.md lists every option"
 
@@ -193,10 +193,8 @@ def check_output_folder(path, option: str = "--out") -> None:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise SosmcError(f"{option} '{path}' exists and is not a folder; choose another {option}")
-    existing = resolved(path, option)  # a loop of links: its own message
-    dangling = dangling_link_message(path, option)
-    if dangling:
-        raise SosmcError(dangling)
+    check_links(path, option)
+    existing = path.resolve()
     while not existing.exists():  # the nearest folder that exists must let us create the rest
         existing = existing.parent
     if not existing.is_dir():

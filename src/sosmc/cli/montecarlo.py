@@ -8,8 +8,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from ..errors import SosmcError
-from ..io.files import dangling_link_message, resolved
+from ..io.files import check_links
 from ..studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
 from ._options import defaults
 from .app import PROCESS, app, console, err_console, user_errors
@@ -49,11 +48,7 @@ def montecarlo(
                                            "Derivative-block feed-forward); default: the scenario's, exact"),
 ) -> None:
     """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""
-    # a loop of symbolic links, or a link to nothing, named (the study's mkdir said "not writable (File exists)")
-    resolved(out, "--out")
-    dangling = dangling_link_message(out)
-    if dangling:
-        raise SosmcError(dangling)
+    check_links(out)  # before --resume reads the folder
     spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
                      scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt,
                      numerics=numerics, resume_from=out if resume else None)

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import signal
 import tempfile
 import threading
 from pathlib import Path
 
-from ..errors import SosmcError
+from ..errors import ConfigError, SosmcError
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -101,35 +100,17 @@ def resolved(path: str | Path, what: str = "the output") -> Path:
                          "path") from None
 
 
-def dangling_link(path: str | Path) -> tuple[Path, str] | None:
-    """The symbolic link on ``path`` (itself or a folder above it) whose target does not exist, with that target
-    as written in the link; None if there is none (a loop of links is not one: :func:`resolved` names it). Such a
-    path cannot be made: the link is in the way."""
+def check_links(path: str | Path, what: str = "--out") -> None:
+    """A folder ``path`` that a symbolic link blocks: a loop of links (:func:`resolved`), or a link to nothing,
+    ``path`` itself or a folder above it, which no folder can be made through. A one-line SosmcError naming the
+    link, its missing target and the fix (a ConfigError)."""
+    resolved(path, what)
     path = Path(path)
     for p in (path, *path.parents):
         if p.is_symlink() and not p.exists():
-            try:
-                os.stat(p)
-            except OSError as exc:
-                if exc.errno == errno.ELOOP:
-                    return None
-            try:
-                return p, os.readlink(p)
-            except OSError:
-                return p, "?"
-    return None
-
-
-def dangling_link_message(path: str | Path, what: str = "--out") -> str | None:
-    """The one-line error for a folder ``path`` that a dangling symbolic link blocks, naming the link, its
-    missing target and the fix; None where there is no such link."""
-    found = dangling_link(path)
-    if found is None:
-        return None
-    link, target = found
-    where = f"'{path}' is a symbolic link" if link == Path(path) else f"'{path}': '{link}' is a symbolic link"
-    return (f"{what} {where} to '{target}', which does not exist; remove the link, create its target folder, or "
-            f"choose another {what}")
+            where = f"'{path}' is a symbolic link" if p == path else f"'{path}': '{p}' is a symbolic link"
+            raise ConfigError(f"{what} {where} to '{os.readlink(p)}', which does not exist; remove the link, create "
+                              f"its target folder, or choose another {what}")
 
 
 def output_file_ok(path: str | Path, what: str = "the output") -> None:

@@ -292,6 +292,11 @@ def tile_for(size: int, accelerator: bool = False) -> int:
     return size
 
 
+def series_bytes(n_free: int, m: int, n_steps: int, record_every: int = 1) -> int:
+    """The recorded series of one run in ``"trajectory"`` mode (bytes, an estimate that errs high)."""
+    return (n_steps // record_every + 1) * (8 * n_free + 4 * m) * 8
+
+
 def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", record_every: int = 1,
               ref_batched: bool = False, precompute_reference: bool = True, compiled: bool = False) -> int:
     """A conservative estimate of the memory one run of a batch needs (bytes).
@@ -303,8 +308,7 @@ def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", recor
     """
     per = 4096 * 8
     if mode == "trajectory":
-        n_rec = n_steps // record_every + 1
-        per += n_rec * (4 * n_free + 4 * m + 2 * n_free + 2 * n_free) * 8 * (2 if compiled else 1)
+        per += series_bytes(n_free, m, n_steps, record_every) * (2 if compiled else 1)
     if ref_batched and precompute_reference:
         per += (2 * n_steps + 1) * 4 * n_free * 8 * 2
     return per
@@ -404,8 +408,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
     fn, why = None, None
     worth = B * int(n_steps) >= NATIVE_MIN_WORK and B >= NATIVE_MIN_RUNS  # else it does not repay the compiler
     if record:  # and recorded series small enough that the fresh memory they are written to does not outweigh it
-        series = run_bytes(veh.n_free, veh.B.shape[1], n_steps, mode=mode, record_every=record_every) - run_bytes(
-            veh.n_free, veh.B.shape[1], n_steps)
+        series = series_bytes(veh.n_free, veh.B.shape[1], n_steps, record_every)
         worth = worth and min(B, chunk_size or B) * series <= NATIVE_MAX_SERIES
     if kernel == "native" or (kernel == "auto" and worth and native.enabled()):
         axes = tuple(0 if k in batched else None for k in INPUTS)
@@ -536,6 +539,6 @@ def scenario_batch(scn, controller: str = "sosmc", *, costate: str | None = None
 
 __all__ = [
     "BatchResult", "simulate_batch", "scenario_batch", "stack", "batch_size", "with_gains",
-    "with_reference_params", "with_streams", "keyed", "run_bytes", "chunk_size_for", "accelerated",
+    "with_reference_params", "with_streams", "keyed", "run_bytes", "series_bytes", "chunk_size_for", "accelerated",
     "default_memory_budget",
 ]

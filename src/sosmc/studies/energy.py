@@ -35,7 +35,7 @@ from .._jax import jax, jnp
 from .._version import __version__
 from ..errors import ConfigError
 from ..io.conditions import CurrentSpec, SensorSpec
-from ..io.files import atomic_write_text, dangling_link_message, json_text, write_problem
+from ..io.files import atomic_write_text, check_links, json_text, write_problem
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seed
@@ -351,9 +351,7 @@ def record_run(scn, controller: str, condition: str, seed: int, *, t_final: floa
 def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
-    dangling = dangling_link_message(out)
-    if dangling:
-        raise ConfigError(dangling)
+    check_links(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -15,7 +15,7 @@ from typing import Callable
 
 from ..._version import __version__
 from ...errors import ConfigError
-from ...io.files import atomic_write_text, json_text, write_problem
+from ...io.files import atomic_write_text, check_links, json_text, write_problem
 from ...io.montecarlo_figures import write_figures
 from ...io.tables import write_parquet
 from ..extras import require
@@ -36,6 +36,7 @@ def _check_writable(out: Path) -> list[Path]:
     """Make ``out`` (and ``out/chunks``) if needed and try a file in each; return the folders made here."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
+    check_links(out)
     made = []
     for folder in (out, out / "chunks"):
         try:
