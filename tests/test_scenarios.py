@@ -192,6 +192,25 @@ def test_replace_checks_the_changed_scenario_as_its_file_would_be():
             scn.replace(**changes)
 
 
+def test_an_initial_pose_beside_a_start_on_the_reference_is_refused_not_dropped(tmp_path):
+    """A lawn-mower run starts on the reference pose: an initial attitude given to it was silently unused."""
+    scn = load_scenario("lawnmower_25x15")
+    assert scn.position0 is None
+    with pytest.raises(ConfigError, match=re.escape("Scenario.replace(attitude0_deg): the scenario starts on the "
+                                                    "reference pose")):
+        scn.replace(attitude0_deg=(0.0, 0.0, 10.0))
+    moved = scn.replace(position0=(1.0, 2.0, 3.0), attitude0_deg=(0.0, 0.0, 10.0))
+    eta0 = np.asarray(moved.vehicle.expand(moved.initial_state()[moved.vehicle.n_free:]))
+    assert np.allclose(eta0, [1.0, 2.0, 3.0, 0.0, 0.0, np.radians(10.0)])
+    text = scn.to_toml()
+    for key, line in (("attitude_deg", "attitude_deg = [0.0, 0.0, 10.0]"), ("position", "position = [1.0, 0.0, 0.0]")):
+        path = tmp_path / f"{key}.toml"
+        path.write_text(text.replace("from_reference = true", f"from_reference = true\n{line}"))
+        with pytest.raises(ConfigError, match=re.escape(f"'initial.{key}' is not used with 'initial.from_reference' "
+                                                        "= true")):
+            load_scenario(str(path))
+
+
 def test_a_yaw_series_longer_than_the_table_can_afford_is_refused(tmp_path):
     text = sosmc.load_scenario("lawnmower_25x15").to_toml()
     assert "terms = 100" in text

@@ -117,6 +117,10 @@ class Scenario:
         new = dataclasses.replace(self, **changes)
         if not changes.keys() & _VEHICLE_FIELDS:
             what = f"Scenario.replace({', '.join(sorted(changes))})"
+            if new.position0 is None and "attitude0_deg" in changes:
+                raise ConfigError(f"{what}: the scenario starts on the reference pose (position0 = None, the file's "
+                                  "'initial.from_reference' = true), so an initial attitude is not used; give "
+                                  "position0 as well to start elsewhere")
             if "seed" in changes:
                 try:
                     check_seed(new.seed, "seed")
@@ -414,6 +418,10 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     if not isinstance(from_reference, bool):
         raise ConfigError(f"'initial.from_reference' must be true or false (got {from_reference!r})")
     if from_reference:
+        for key in ("position", "attitude_deg"):
+            if it.has(key):
+                raise ConfigError(f"'initial.{key}' is not used with 'initial.from_reference' = true (the run starts on "
+                                  f"the reference pose eta_d(0)); remove it, or set from_reference = false")
         position0 = None
         attitude0 = (0.0, 0.0, 0.0)
     else:
