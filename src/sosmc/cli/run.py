@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +9,7 @@ import typer
 from rich.table import Table
 
 from ..errors import SosmcError
+from ..io.toml import check_seconds
 from ..sim.feedforward import NUMERICS
 from ..studies.reproduce import REPRODUCE_NUMERICS, reproduce as run_all
 from ..studies.run import execute, plan, simulate
@@ -53,9 +53,7 @@ def run(
     The scenario's [current] and [sensors] tables, if any, apply (docs/realism.md)."""
     from ..io.scenarios import load_scenario
 
-    for value, name in ((dt, "--dt"), (t_final, "--t-final")):
-        if value is not None and not (value > 0 and math.isfinite(value)):
-            raise SosmcError(f"{name} must be a finite number > 0 (got {value:g})")
+    check_seconds(dt, "--dt"), check_seconds(t_final, "--t-final")
     if seed is not None and not 0 <= seed < 2**63:
         raise SosmcError(f"--seed must be a whole number 0 <= seed < 2**63 (jax.random's int64 key; got {seed})")
     if numerics is not None and numerics not in NUMERICS:

@@ -130,6 +130,18 @@ def check_number(value: Any, name: str, *, positive=False, nonnegative=False, in
     return v
 
 
+def check_seconds(value: Any, name: str) -> float | None:
+    """A time step or a duration given as an option (``name``, e.g. ``--dt``): None (the scenario's own), else a
+    real number, finite and > 0, as a float."""
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{name} must be a number of seconds (got {value!r})")
+    if not (value > 0 and math.isfinite(value)):
+        raise ConfigError(f"{name} must be a finite number > 0 (got {value:g})")
+    return float(value)
+
+
 def check_vector(value: Any, name: str, length: int | tuple[int, ...], *, nonnegative=False,
                  positive=False) -> np.ndarray:
     lengths = (length,) if isinstance(length, int) else tuple(length)

@@ -24,7 +24,6 @@ run), ``summary.json`` (means and 95 % confidence intervals; the paired SOSMC - 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -38,7 +37,7 @@ from ..io.conditions import CurrentSpec, SensorSpec
 from ..io.files import atomic_write_text, check_links, json_text, write_problem
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
-from ..io.toml import check_seed
+from ..io.toml import check_seconds, check_seed
 from ..sim.batch import keyed, scenario_batch
 from ..sim.loop import check_multiple, check_steps, closed_loop
 from ..sim.metrics import ENERGY_METRICS, METRICS
@@ -153,12 +152,6 @@ def study_scenario(scn):
     return scn.replace(current=scn.current or DEFAULT_CURRENT, sensors=scn.sensors or DEFAULT_SENSORS), origin
 
 
-def _positive(value, name):
-    if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} must be a finite number > 0 (got {value})")
-    return None if value is None else float(value)
-
-
 def make_spec(scenario: str, *, conditions="ideal,thrusters,current,noise,all", runs: int = 8, seed: int = 0,
               controller: str = "both", t_final: float | None = None, dt: float | None = None) -> EnergySpec:
     """Validate an energy study's settings; every error names the option and the fix (before any work)."""
@@ -171,7 +164,7 @@ def make_spec(scenario: str, *, conditions="ideal,thrusters,current,noise,all", 
     seed = check_seed(seed, "--seed")
     if controller not in ("smc", "sosmc", "both"):
         raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
-    t_final, dt = _positive(t_final, "--t-final"), _positive(dt, "--dt")
+    t_final, dt = check_seconds(t_final, "--t-final"), check_seconds(dt, "--dt")
     scn = load_scenario(scenario)
     if scn.thrusters is None:
         raise ConfigError(f"the energy study meters the thrusters' electrical energy, but vehicle '{scn.vehicle_spec}' "

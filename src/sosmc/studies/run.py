@@ -15,6 +15,7 @@ from .._jax import jax, jnp
 from ..errors import ConfigError, DivergenceError, SosmcError, out_of_memory
 from ..io.conditions import actuation_of
 from ..io.scenarios import Scenario, check_seed, load_scenario
+from ..io.toml import check_seconds
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate, divergence_message
 
@@ -105,9 +106,9 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if dt is None:
             dt = AUTHORS_DT  # docs/numerics.md: the authors' fixed step
     if dt is not None:
-        scn = dataclasses.replace(scn, dt=_seconds(dt, "dt"))
+        scn = dataclasses.replace(scn, dt=check_seconds(dt, "dt"))
     if t_final is not None:
-        scn = dataclasses.replace(scn, t_final=_seconds(t_final, "t_final"))
+        scn = dataclasses.replace(scn, t_final=check_seconds(t_final, "t_final"))
     check_multiple(scn.t_final, scn.dt, "t_final")
     check_steps(scn.t_final, scn.dt)
     if seed is not None:
@@ -144,15 +145,6 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     kwargs = dict(dt=scn.dt, n_steps=n_steps, record_every=record_every, control_every=control_every, record=record,
                   numerics=scn.numerics, conditions=conditions)
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
-
-
-def _seconds(value, name: str) -> float:
-    """A time step or a duration given to :func:`plan`: a real number, finite and > 0, as a float."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ConfigError(f"{name} must be a number of seconds (got {value!r})")
-    if not (value > 0 and math.isfinite(value)):
-        raise ConfigError(f"{name} must be a finite number > 0 (got {value})")
-    return float(value)
 
 
 FLOAT = 8  # bytes of a float64

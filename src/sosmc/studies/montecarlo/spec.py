@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ...errors import ConfigError
 from ...io.scenarios import SEED_LIMIT, check_seed, load_scenario
+from ...io.toml import check_seconds
 from ...io.uncertainty import random_bounds
 from ...sim.feedforward import NUMERICS
 from ...sim.loop import check_multiple, check_period, check_steps
@@ -117,9 +118,7 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         raise ConfigError(f"--uncertainty '{uncertainty}' cannot be drawn at random; choose random or table2")
     if chunk_size is not None and chunk_size < 1:
         raise ConfigError(f"--chunk-size must be >= 1 (got {chunk_size})")
-    for value, name in ((t_final, "--t-final"), (dt, "--dt")):
-        if value is not None and not value > 0:
-            raise ConfigError(f"{name} must be > 0 (got {value:g})")
+    check_seconds(t_final, "--t-final"), check_seconds(dt, "--dt")
     scn = load_scenario(scenario)
     scn.controller("sosmc", costate)  # validates the costate mode
     if costate is not None and controller == "smc":
