@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -434,6 +435,17 @@ def test_study_options_the_second_sweep_found_accepted_are_refused(tmp_path, arg
 
     assert_clean_error(invoke(*args, "--out", tmp_path / "out"), needle)
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.parquet"))
+
+
+@pytest.mark.parametrize("options,needle", [
+    (dict(t_final="10"), "--t-final must be a number of seconds (got '10')"),
+    (dict(dt=float("nan")), "--dt must be a finite number > 0 (got nan)"),
+    (dict(t_final=float("inf")), "--t-final must be a finite number > 0 (got inf)"),
+])
+def test_a_studys_time_options_are_checked_as_the_runs_are(options, needle):
+    """make_spec compared a string with 0 (a TypeError) and let inf through to a check under another name."""
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        make_spec("heading", 2, **options)
 
 
 def test_tune_refuses_to_overwrite_the_scenario_it_tunes(tmp_path):
