@@ -16,8 +16,8 @@ interleaved, so that a busy spell on a shared machine slows every variant alike;
 Prints a Markdown table; nothing of this is shipped: the closed form is kept here as the experiment.
 
 ``python benchmarks/costate_cost.py --xla-single`` times the same variants (and ``costate_reference_only``,
-P' = Q x_d: the costate integrated beside the plant without reading the plant's stage state) as single XLA runs
-of 20 000 steps instead: each variant's loop compiled in turn in this process, its reference table made once, the
+P' = Q x_d: the costate integrated beside the plant without reading the plant's stage state; and SMC and SOSMC
+with sin and cos in two other forms, the same bits, ``SINCOS``) as single XLA runs of 20 000 steps instead: each variant's loop compiled in turn in this process, its reference table made once, the
 loops called interleaved (``costate_cost_xla.json``).
 """
 
@@ -94,6 +94,55 @@ def closed_form_vjp(veh, x, P, smooth: bool = False):
     return stack(free(veh, g_nu) + free(veh, [0.0, 0.0, 0.0, g_phi, g_th, g_psi]), x[0])
 
 
+def sincos_signs(x):
+    """elementary's sincos with the quadrant's sign applied as a product by +-1 (the same bits as the negation),
+    so that each of sin and cos is one select of the two kernels and one product: values used once."""
+    from jax import lax
+
+    import sosmc.model.elementary as E
+
+    n, r, r_lo = E._reduce(x)
+    s, c = E._kernel_sin(r, r_lo), E._kernel_cos(r, r_lo)
+    q = E._sub(n, E._mul(4.0, lax.floor(E._mul(0.25, n))))
+    one, two = lax.eq(q, 1.0), lax.eq(q, 2.0)
+    odd = lax.bitwise_or(one, lax.eq(q, 3.0))
+    sign_s, sign_c = E._select(lax.ge(q, 2.0), -1.0, 1.0), E._select(lax.bitwise_or(one, two), -1.0, 1.0)
+    return E._mul(E._select(odd, c, s), sign_s), E._mul(E._select(odd, s, c), sign_c)
+
+
+def sincos_pair(x):
+    """elementary's sincos as one array [sin, cos] along a last axis of 2: cos x is sin in the next quadrant."""
+    import jax.numpy as jnp
+    from jax import lax
+
+    import sosmc.model.elementary as E
+
+    n, r, r_lo = E._reduce(x)
+    s, c = E._kernel_sin(r, r_lo), E._kernel_cos(r, r_lo)
+    quarter = jnp.add(n[..., None], jnp.array([0.0, 1.0]))
+    q = E._sub(quarter, E._mul(4.0, lax.floor(E._mul(0.25, quarter))))
+    v = E._select(lax.bitwise_or(lax.eq(q, 1.0), lax.eq(q, 3.0)), c[..., None], s[..., None])
+    v = E._select(lax.ge(q, 2.0), E._neg(v), v)
+    return v[..., 0], v[..., 1]
+
+
+SINCOS = {"sincos_signs": sincos_signs, "sincos_pair": sincos_pair}
+_SINCOS = None  # elementary's own, kept at the first patch
+
+
+def _check_sincos() -> bool:
+    """Whether each form of SINCOS gives elementary's sin and cos to the bit, over |x| <= 50 and random |x| <= 1e5."""
+    import jax
+    import numpy as np
+
+    import sosmc.model.elementary as E
+
+    rng = np.random.default_rng(0)
+    x = jax.numpy.asarray(np.concatenate([np.linspace(-50.0, 50.0, 200_001), rng.uniform(-1e5, 1e5, 100_000)]))
+    want = [np.asarray(a) for a in jax.jit(E._sincos)(x)]
+    return all(np.array_equal(np.asarray(a), b) for f in SINCOS.values() for a, b in zip(jax.jit(f)(x), want))
+
+
 def _patch(variant: str) -> None:
     import jax
 
@@ -116,6 +165,11 @@ def _patch(variant: str) -> None:
     }.get(variant)
     if rhs is not None:
         S.costate_rhs = rhs
+    import sosmc.model.elementary as E
+
+    global _SINCOS
+    _SINCOS = _SINCOS or E._sincos
+    E._sincos = next((f for k, f in SINCOS.items() if variant.endswith(k)), _SINCOS)
 
 
 def _check_closed_form() -> float:
@@ -205,7 +259,8 @@ def load_kernel(saved: dict, stem: Path) -> tuple:
 
 
 XLA_VARIANTS = ("smc", "sosmc_none", "costate_reference_only", "costate_Q_only", "still_water_nonsmooth",
-                "sosmc_windowed", "closed_form")
+                "sosmc_windowed", "closed_form", "smc_sincos_signs", "sosmc_windowed_sincos_signs", "smc_sincos_pair",
+                "sosmc_windowed_sincos_pair")
 
 
 def xla_single(calls: int = 15) -> None:
@@ -227,7 +282,7 @@ def xla_single(calls: int = 15) -> None:
         _patch(v)
         jax.clear_caches()  # the variant's costate is traced anew, not found in a cache under the same arguments
         L.closed_loop._programs.clear()
-        ctrl = scn.controller("smc" if v == "smc" else "sosmc")
+        ctrl = scn.controller("smc" if v.startswith("smc") else "sosmc")
         if v == "sosmc_none":
             ctrl = ctrl.replace(costate="none")
         kw = dict(dt=scn.dt, n_steps=scn.n_steps, record=False)
@@ -252,6 +307,12 @@ def xla_single(calls: int = 15) -> None:
         rows[v] = {"min_s": min(t), "median_s": statistics.median(t), "effort": efforts[v]}
         print(f"| {v} | {min(t) * 1e3:.2f} ms | {min(t) / smc_min:.2f} | {statistics.median(t) / smc_med:.2f} | "
               f"{efforts[v]:.10e} |")
+    for form in SINCOS:
+        a, b = rows[f"smc_{form}"], rows[f"sosmc_windowed_{form}"]
+        print(f"{form}: SMC {a['min_s'] / smc_min:.2f} x the package's SMC, SOSMC {b['min_s'] / a['min_s']:.2f} x "
+              f"its SMC (least), {b['median_s'] / a['median_s']:.2f} (medians)")
+    rows["sincos_forms_equal_to_the_bit"] = _check_sincos()
+    print("the sincos forms equal elementary's to the bit:", rows["sincos_forms_equal_to_the_bit"])
     Path(__file__).with_name("costate_cost_xla.json").write_text(json.dumps(rows, indent=1))
 
 
