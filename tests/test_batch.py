@@ -10,7 +10,7 @@ from sosmc.sim.batch import scenario_batch, simulate_batch, stack, with_gains, w
 from sosmc.errors import ConfigError
 from sosmc.model.plant import draw_random
 from sosmc.io.uncertainty import random_bounds
-from sosmc.io.scenarios import load_scenario
+from sosmc.io.scenarios import builtin_path, load_scenario
 from sosmc.sim.loop import closed_loop
 
 N_STEPS = 150  # 1.5 s at h = 0.01 s
@@ -131,6 +131,42 @@ def test_scenario_batch_and_errors(scn, plants):
                        dt=0.01, n_steps=10, mode="everything")
     with pytest.raises(ConfigError, match="gain"):
         with_gains(scn.vehicle, scn.controller("smc"), kappa=np.ones((2, 5)))
+
+
+@pytest.mark.parametrize("file_edit,batched,why", [
+    (("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 0.0, 8.0, 1.0, 3.0, 1.0]"),
+     lambda n, m: dict(lam=np.stack([np.ones(n), np.r_[1.0, 0.0, np.ones(n - 2)]])), "must be > 0 on every free DOF"),
+    (("delta = [0.2, 0.3, 0.27, 0.0, 0.1, 0.1]", "delta = [0.2, 1.0, 0.27, 0.0, 0.1, 0.1]"),
+     lambda n, m: dict(delta=np.stack([np.full(m, 0.2), np.r_[0.2, 1.0, np.full(m - 2, 0.2)]])), "must be in [0, 1)"),
+    (("Q = 2.0 ", "Q = -2.0 "), lambda n, m: dict(Q=np.stack([np.eye(2 * n), -np.eye(2 * n)])),
+     "must be symmetric positive semi-definite"),
+    (("U = 1.0 ", "U = [1.0, -1.0, 1.0, 1.0, 1.0] "),
+     lambda n, m: dict(U=np.stack([np.eye(m), np.diag(np.r_[1.0, -1.0, np.ones(m - 2)])])),
+     "must be symmetric positive definite"),
+    (("U = 1.0 ", "U = 4.0 "), lambda n, m: dict(U=np.stack([np.eye(m), 4 * np.eye(m)])),
+     "with U: I - diag(delta) U has an eigenvalue <= 0"),
+    (("S1 = 1.0 ", "S1 = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0] "),
+     lambda n, m: dict(S1=np.stack([np.eye(n), np.diag(np.r_[1.0, 1.0, 0.0, np.ones(n - 3)])])), "is singular"),
+    (("S2 = 1.0", "S2 = -1.0"), lambda n, m: dict(S2=np.stack([np.eye(n), -np.eye(n)])),
+     "with S1: S1^-1 S2 has an eigenvalue with real part <= 0"),
+])
+def test_a_gain_a_file_refuses_is_refused_batched_for_the_same_reason(tmp_path, file_edit, batched, why):
+    """The scenario file's [controller] and with_gains check one set of conditions (sosmc.control.gains): the same
+    gain is refused by both, and the reason is the same text."""
+    text = builtin_path("heading").read_text()
+    assert file_edit[0] in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(file_edit[0], file_edit[1]))
+    with pytest.raises(ConfigError) as from_file:
+        load_scenario(str(path))
+    scn = load_scenario("heading")
+    veh = scn.vehicle
+    with pytest.raises(ConfigError) as from_batch:
+        with_gains(veh, scn.controller("sosmc"), **batched(veh.n_free, veh.B.shape[1]))
+    file_msg, batch_msg = str(from_file.value), str(from_batch.value)
+    assert why in file_msg and why in batch_msg, (file_msg, batch_msg)
+    assert file_msg[file_msg.index(why):] == batch_msg[batch_msg.index(why):]
+    assert "of run 1" in batch_msg
 
 
 def test_bad_batches_are_refused_in_one_line(scn, plants):

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .._jax import jax, jnp
+from ..control.gains import first_fault
 from ..control.smc import COSTATE_MODES, CONTROLLER_KINDS, SMC, SURFACES, prepare
 from ..control.pid import PID, linear_model, pole_placement, prepare_pid
 from ..control.nmpc import NMPC, NMPCSettings
@@ -469,13 +470,7 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
     free = list(vehicle.free)
     w = t._name
     lam = t.vector("lambda", 6, positive=False, nonnegative=True)
-    if np.any(lam[free] <= 0):
-        raise ConfigError(f"'{w('lambda')}' = {lam.tolist()} must be > 0 on every free DOF (X, Y, Z, K, M, N; "
-                          "a zero switching gain leaves that sliding variable unforced, Eq. 11)")
     delta = t.vector("delta", (6, m) if m != 6 else 6, nonnegative=True)
-    if np.any(delta >= 1):
-        raise ConfigError(f"'{w('delta')}' = {delta.tolist()} must be in [0, 1) per entry: a step delta >= 1 "
-                          "reverses the force it is meant to reduce, f = (1 - delta U) f_SMC (Eq. 26)")
     S1 = diagonal_or_matrix(t, "S1", 6, 1.0)
     S2 = diagonal_or_matrix(t, "S2", 6, 1.0)
     gamma = t.number("gamma", 1.5, positive=True)
@@ -487,28 +482,14 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
     prediction_dt = t.number("prediction_dt", 0.1, positive=True)
     surface = t.string("surface", "ned", choices=SURFACES)
     t.finish()
-    if not np.allclose(Q, Q.T) or np.any(np.linalg.eigvalsh(0.5 * (Q + Q.T)) < -1e-12):
-        raise ConfigError(f"'{w('Q')}' must be symmetric positive semi-definite (Q >= 0: the state cost "
-                          "(x - x_d)' Q (x - x_d) of Eq. 20 must not reward an error)")
-    if not np.allclose(U, U.T) or np.any(np.linalg.eigvalsh(0.5 * (U + U.T)) <= 1e-12):
-        raise ConfigError(f"'{w('U')}' must be symmetric positive definite (U > 0: the input cost f' U f of "
-                          "Eq. 20 and the step delta U f of Eq. 26 need it; got eigenvalues "
-                          f"{np.round(np.linalg.eigvalsh(0.5 * (U + U.T)), 6).tolist()})")
+    # the conditions of sosmc.control.gains, on the free DOFs and inputs (one run); Q as written, all 12 x 12
     d = delta[free] if delta.size == 6 and m != 6 else delta
-    step = np.linalg.eigvals(np.eye(m) - d[:, None] * U)
-    if np.any(step.real <= 0):
-        raise ConfigError(f"'{w('delta')}' with '{w('U')}': I - diag(delta) U has an eigenvalue "
-                          f"{float(step.real.min()):.3g} <= 0, so the step of Eq. 26 reverses the force; "
-                          "use a smaller delta or U")
-    S1r, S2r = S1[np.ix_(free, free)], S2[np.ix_(free, free)]
-    if np.linalg.cond(S1r) > 1e12:
-        raise ConfigError(f"'{w('S1')}' is singular on the free DOFs; S1 must be invertible "
-                          "(sigma = S1 (nu - nu_d) + S2 (eta - eta_d) is solved for nu, Eq. 17)")
-    poles = np.linalg.eigvals(np.linalg.solve(S1r, S2r))
-    if np.any(poles.real <= 0):
-        raise ConfigError(f"'{w('S2')}' with '{w('S1')}': S1^-1 S2 has an eigenvalue with real part "
-                          f"{float(poles.real.min()):.3g} <= 0, so on sigma = 0 the error "
-                          "eta - eta_d does not decay (Eq. 4); use S1^-1 S2 with eigenvalues > 0")
+    fault = first_fault(lam=lam[free][None], delta=d[None], Q=Q[None], U=U[None],
+                        S1=S1[np.ix_(free, free)][None], S2=S2[np.ix_(free, free)][None])
+    if fault is not None:
+        key = {"lam": "lambda"}.get(fault.gain, fault.gain)
+        shown = {"lambda": lam, "delta": delta}.get(key)
+        raise ConfigError(f"'{w(key)}'{'' if shown is None else f' = {shown.tolist()}'} {fault.why}")
     if prediction_dt > horizon:
         raise ConfigError(f"'{w('prediction_dt')}' = {prediction_dt:g} s must be <= '{w('horizon')}' = "
                           f"{horizon:g} s (the receding prediction takes horizon / prediction_dt steps)")

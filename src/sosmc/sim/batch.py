@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from .._jax import jnp
+from ..control.gains import first_fault
 from ..control.protocol import Controller
 from ..control.smc import prepare
 from ..errors import ConfigError
@@ -141,50 +142,27 @@ UNBOUNDED_GAINS = ("limit", "lo", "hi")  # may be infinite: a PID's integral cla
 
 
 def check_gains(fields: dict, given: set) -> None:
-    """Per-run gains (B, ...) checked as a scenario's [controller] table is: finite, lam and gamma > 0, delta in
-    [0, 1), Q >= 0 and U > 0 symmetric, S1 invertible with S1^-1 S2 stable, I - diag(delta) U without a
-    reversing eigenvalue. The error names the gain and the first run that breaks it. Traced gains pass."""
+    """Per-run gains (B, ...) checked as a scenario's [controller] table is (:mod:`sosmc.control.gains`), and finite.
+    Those given are checked, with the gain each is checked against (delta with U, S1 with S2). The error names the
+    gain and the first run that breaks it. Traced gains pass."""
     if any(isinstance(v, jax.core.Tracer) for v in fields.values()):
         return
     a = {k: np.asarray(v, dtype=float) for k, v in fields.items()}
 
-    def fail(name, bad, why):
-        bad = np.asarray(bad).reshape(len(bad), -1).any(axis=1)
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise ConfigError(f"gain '{name}' of run {i} = {np.round(a[name][i], 6).tolist()} {why}")
+    def fail(name, run, why):
+        raise ConfigError(f"gain '{name}' of run {run} = {np.round(a[name][run], 6).tolist()} {why}")
 
     for name in sorted(given):
-        if name not in UNBOUNDED_GAINS:
-            fail(name, ~np.isfinite(a[name]), "must be finite")
-    if "lam" in a:
-        fail("lam", a["lam"] <= 0, "must be > 0 (a zero switching gain leaves that sliding variable unforced, Eq. 11)")
-    if "gamma" in a:
-        fail("gamma", a["gamma"] <= 0, "must be > 0 (the width of the smooth switching, Eq. 12)")
-    if "delta" in a:
-        fail("delta", (a["delta"] < 0) | (a["delta"] >= 1), "must be in [0, 1) per entry: a step delta >= 1 "
-             "reverses the force it is meant to reduce (Eq. 26)")
-    def sym(M):  # not symmetric, per run
-        return np.abs(M - np.swapaxes(M, -1, -2)).max(axis=(-1, -2)) > 1e-9 * (1 + np.abs(M).max(axis=(-1, -2)))
-
-    def eig(M):
-        return np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2)))
-
-    if "Q" in given and a["Q"].ndim == 3:
-        fail("Q", sym(a["Q"]) | (eig(a["Q"]).min(axis=-1) < -1e-12), "must be symmetric positive semi-definite "
-             "(the state cost of Eq. 20 must not reward an error)")
-    if "U" in given and a["U"].ndim == 3:
-        fail("U", sym(a["U"]) | (eig(a["U"]).min(axis=-1) <= 1e-12), "must be symmetric positive definite (the "
-             "input cost of Eq. 20 and the step of Eq. 26 need it)")
-    if given & {"delta", "U"} and {"delta", "U"} <= set(a) and a["U"].ndim == 3:
-        step = np.linalg.eigvals(np.eye(a["U"].shape[-1]) - a["delta"][:, :, None] * a["U"]).real.min(axis=-1)
-        fail("delta", step <= 0, "with U: I - diag(delta) U has an eigenvalue <= 0, so the step of Eq. 26 reverses "
-             "the force; use a smaller delta or U")
-    if given & {"S1", "S2"} and {"S1", "S2"} <= set(a):
-        fail("S1", np.linalg.cond(a["S1"]) > 1e12, "is singular; S1 must be invertible (Eq. 17)")
-        poles = np.linalg.eigvals(np.linalg.solve(a["S1"], a["S2"])).real.min(axis=-1)
-        fail("S2", poles <= 0, "with S1: S1^-1 S2 has an eigenvalue with real part <= 0, so on sigma = 0 the error "
-             "does not decay (Eq. 4)")
+        bad = ~np.isfinite(a[name]).reshape(len(a[name]), -1).all(axis=1)
+        if name not in UNBOUNDED_GAINS and bad.any():
+            fail(name, int(np.argmax(bad)), "must be finite")
+    checked = set(given)
+    for pair in ({"delta", "U"}, {"S1", "S2"}):
+        if checked & pair:
+            checked |= pair
+    fault = first_fault(**{k: a[k] for k in checked & set(a) & {"lam", "gamma", "delta", "Q", "U", "S1", "S2"}})
+    if fault is not None:
+        fail(*fault)
 
 
 def keyed(cond: Conditions, key) -> Conditions:
