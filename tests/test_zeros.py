@@ -49,6 +49,24 @@ def test_known_zeros_reach_into_loops_and_branches():
     np.testing.assert_allclose(jax.jit(g)(A, x), jax.jit(f)(A, x), rtol=1e-15, atol=0)
 
 
+def test_known_zeros_reach_into_a_branch_whose_batched_form_is_its_own():
+    """ops.cond (a custom_vmap, like the tanh's branch): a single run folds its operands' zeros in the branches;
+    batched, its rule runs as before; the values are the same either way."""
+    from sosmc.model.ops import cond
+
+    def f(A, x):
+        return cond(x[0] > 0.0, lambda A, z: matvec(A, z), lambda A, z: -z, A, x)
+
+    A, x = -np.eye(6), np.linspace(0.1, 0.6, 6)
+    g = folded(f, A, x)
+    assert muls(g, A, x) == 6 < muls(f, A, x) == 36
+    np.testing.assert_array_equal(jax.jit(g)(A, x), jax.jit(f)(A, x))
+    xs = np.stack([x, -x, 2 * x])
+    batched = jax.jit(jax.vmap(g, in_axes=(None, 0)))(A, xs)
+    np.testing.assert_array_equal(batched, jax.jit(jax.vmap(f, in_axes=(None, 0)))(A, xs))
+    np.testing.assert_array_equal(batched, np.stack([jax.jit(g)(A, r) for r in xs]))
+
+
 @pytest.fixture(scope="module")
 def scn():
     return load_scenario("lawnmower_25x15")

@@ -295,8 +295,8 @@ _MOVES = {
 }
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
           "custom_jvp_call": "call_jaxpr"}  # inlined (differentiation is done: the jaxpr is what runs)
-# not inlined: custom_vmap_call (elementary's tanh and erfinv branches, sosmc.model.ops.cond), whose batching rule
-# traces its Python functions again; it is bound as it is, so the zeros of its operands are not folded inside it
+# not inlined: custom_vmap_call (elementary's tanh and erfinv branches, sosmc.model.ops.cond), which is bound again
+# with its function folded and its batching rule as it was (:func:`_custom_vmap`)
 # primitives whose result tells +0 from -0 in an operand: they get the plain program's operands
 _SIGNED = {"atan2", "sign", "copysign", "nextafter"}
 
@@ -314,6 +314,8 @@ def _rule(eqn, ins):
         return _scan(eqn, ins), False
     if name == "cond":
         return _cond(eqn, ins), False
+    if name == "custom_vmap_call":
+        return _custom_vmap(eqn, ins), False
     if eqn.primitive.multiple_results:
         if name == "unstack" and eqn.invars[0].aval.dtype == _F64:
             m, axis = _dense(masks[0], eqn.invars[0].aval), eqn.params["axis"]
@@ -372,6 +374,23 @@ def _scan(eqn, ins):
     carry, ys = lax.scan(step, _values(carry0, eqn.invars[nc:nc + nk]), _values(xs, eqn.invars[nc + nk:]),
                          length=p["length"], reverse=p["reverse"], unroll=p.get("unroll", 1))
     return [(c, None) for c in carry] + [(y, None) for y in ys]
+
+
+def _custom_vmap(eqn, ins):
+    """A custom_vmap_call whose operands have known zeros: its function (what runs unbatched: a single run) evaluated
+    with them; its batching rule, which traces its Python functions again, stays as it was (a batch folds nothing in
+    it). Bound as it is where the folded function holds constants of its own."""
+    call = eqn.params["call"]
+    masks = [m for _, m in ins]
+
+    def function(*vals):
+        return _values(_eval(call.jaxpr, _consts(call), list(zip(vals, masks))), call.jaxpr.outvars)
+
+    vals = _values(ins, eqn.invars)
+    closed = jax.make_jaxpr(function)(*vals)
+    if closed.consts:
+        return _computed(eqn, ins)[0]
+    return [(o, None) for o in _bind_values(eqn.replace(params=dict(eqn.params, call=closed)), vals)]
 
 
 def _cond(eqn, ins):
