@@ -53,7 +53,8 @@ def run(
     The scenario's [current] and [sensors] tables, if any, apply (docs/realism.md)."""
     from ..io.scenarios import load_scenario
 
-    check_seconds(dt, "--dt"), check_seconds(t_final, "--t-final")
+    check_seconds(dt, "--dt")
+    check_seconds(t_final, "--t-final")
     if seed is not None and not 0 <= seed < 2**63:
         raise SosmcError(f"--seed must be a whole number 0 <= seed < 2**63 (jax.random's int64 key; got {seed})")
     if numerics is not None and numerics not in NUMERICS:

@@ -118,7 +118,8 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         raise ConfigError(f"--uncertainty '{uncertainty}' cannot be drawn at random; choose random or table2")
     if chunk_size is not None and chunk_size < 1:
         raise ConfigError(f"--chunk-size must be >= 1 (got {chunk_size})")
-    check_seconds(t_final, "--t-final"), check_seconds(dt, "--dt")
+    check_seconds(t_final, "--t-final")
+    check_seconds(dt, "--dt")
     scn = load_scenario(scenario)
     scn.controller("sosmc", costate)  # validates the costate mode
     if costate is not None and controller == "smc":
