@@ -10,7 +10,7 @@ import pytest
 import sosmc
 from sosmc.sim.metrics import effort_improvement
 from sosmc.errors import ConfigError
-from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, load_scenario, scenario_from_dict
+from sosmc.io.scenarios import PAPER_SCENARIOS, builtin_names, builtin_path, load_scenario, scenario_from_dict
 from sosmc.io.results import inputs, pose, velocity
 import tomllib
 
@@ -209,6 +209,20 @@ def test_an_initial_pose_beside_a_start_on_the_reference_is_refused_not_dropped(
         with pytest.raises(ConfigError, match=re.escape(f"'initial.{key}' is not used with 'initial.from_reference' "
                                                         "= true")):
             load_scenario(str(path))
+
+
+@pytest.mark.parametrize("name,why", [("x/../../../escaped", "has '/'"), ("a\x00b", "has '\\x00'"),
+                                      ("..", "is '..'"), ("  ", "is empty"), ("n" * 101, "is longer than 100")])
+def test_a_name_that_is_not_a_plain_file_name_is_refused(tmp_path, name, why):
+    """frontier wrote frontier_<name>.png: a name with '/' and '..' put the figure outside --out."""
+    text = builtin_path("heading").read_text().replace('name = "heading"', f"name = {json.dumps(name)}")
+    path = tmp_path / "named.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=re.escape(f"'name' = {name!r} {why}")):
+        load_scenario(str(path))
+    with pytest.raises(ConfigError, match=re.escape(f"Scenario.replace(name): 'name' = {name!r} {why}")):
+        load_scenario("heading").replace(name=name)
+    assert load_scenario("heading").replace(name="heading 2.b_c-d").name == "heading 2.b_c-d"
 
 
 def test_a_yaw_series_longer_than_the_table_can_afford_is_refused(tmp_path):

@@ -369,6 +369,22 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 _VEHICLE_FIELDS = {"vehicle", "vehicle_spec", "thrusters", "vehicle_file", "vehicle_text"}
 
 
+NAME_LENGTH = 100
+_NOT_IN_NAMES = set('/\\:*?"<>|')
+
+
+def check_name(name: str, key: str = "name") -> str:
+    """A scenario's name, which names its output files (frontier_<name>.png, <name>_tuned.toml, ...): a plain file
+    name on every system, no folder in it."""
+    bad = sorted({c for c in name if c in _NOT_IN_NAMES or ord(c) < 32 or ord(c) == 127})
+    if bad or name.strip() in ("", ".", "..") or len(name) > NAME_LENGTH:
+        why = (f"has {', '.join(repr(c) for c in bad)}" if bad else "is empty" if not name.strip()
+               else f"is longer than {NAME_LENGTH} characters" if len(name) > NAME_LENGTH else f"is {name!r}")
+        raise ConfigError(f"'{key}' = {name!r} {why}, but it names output files (e.g. frontier_<name>.png); use "
+                          "letters, digits, spaces, '-', '_' and '.'")
+    return name
+
+
 def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None, vehicle=None) -> Scenario:
     """Validate a parsed scenario document; every error names its field. ``vehicle``: (vehicle, thrusters,
     vehicle_file, vehicle_text) already read, where the document's ``vehicle`` entry is not to be read again
@@ -377,7 +393,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         raise ConfigError(f"'{source}' describes a vehicle, not a scenario; give a scenario file, which names its "
                           "vehicle in 'vehicle = \"path/to/vehicle.toml\"'")
     top = Table(data, "")
-    name = top.string("name", Path(source).stem)
+    name = check_name(top.string("name", Path(source).stem))
     description = top.string("description", "")
     vehicle_spec = top.string("vehicle", "auv150")
     veh_path = vehicle_spec
