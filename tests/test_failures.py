@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 
 import sosmc
-from sosmc.errors import ConfigError
+from sosmc.errors import ConfigError, SosmcError
 
 from clihelp import assert_clean_error, invoke
 
@@ -302,6 +302,29 @@ def test_a_run_too_large_for_the_memory_is_refused_before_compiling(tmp_path):
     r = invoke("run", "heading", "--t-final", "1e6", "--out", out)
     assert_clean_error(r, "of memory", "is available", "--t-final", "--dt")
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_receding_horizon_far_past_the_run_counts_in_the_memory_check(tmp_path):
+    """The receding costate reads the reference a horizon past each step: 1e6 s at a prediction_dt of 100 s is 1e8
+    rows of table past a 30 s run. The estimates left them out, and the run was killed by the system instead."""
+    from sosmc.io.scenarios import builtin_path
+    from sosmc.studies.montecarlo import make_spec
+    from sosmc.studies.montecarlo.study import check_memory as study_memory
+    from sosmc.studies.run import check_memory, memory_estimate, plan
+
+    text = builtin_path("heading").read_text()
+    for key, value in (("horizon", "1000000.0"), ("prediction_dt", "100.0"), ("costate", '"receding"')):
+        text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} = ") else line for line in text.splitlines())
+    path = tmp_path / "far.toml"
+    path.write_text(text)
+    p = plan(str(path), "sosmc", record=False)
+    est = memory_estimate(p)
+    assert est["look_rows"] == 10**8 and est["table"] > 10**8 * 4 * 5 * 8
+    with pytest.raises(SosmcError, match=r"use a shorter controller horizon \(now 1e\+06 s, tabulated 100000000 "
+                                         r"steps past the end\)"):
+        check_memory(p, available=16e9)
+    with pytest.raises(ConfigError, match="use a shorter controller.horizon in the scenario"):
+        study_memory(make_spec(str(path), 2, costate="receding"), 1, available=16e9)
 
 
 def test_the_memory_estimate_bounds_what_xla_allocates():

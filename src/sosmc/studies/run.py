@@ -17,7 +17,8 @@ from ..io.conditions import actuation_of
 from ..io.scenarios import Scenario, check_seed, load_scenario
 from ..io.toml import check_seconds
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate, divergence_message
+from ..sim.loop import (Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate,
+                        divergence_message, lookahead_grid)
 
 AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
@@ -164,7 +165,8 @@ def memory_estimate(p: Plan) -> dict:
     n_steps, every = kw["n_steps"], kw["record_every"]
     num = NUMERICS[kw["numerics"]] if isinstance(kw["numerics"], str) else kw["numerics"]
     has_rate = controller_has_rate(veh, ctrl, x0)
-    look = ctrl.lookahead[0] if ctrl.lookahead is not None else 0
+    look_steps, look_h, stride = lookahead_grid(ctrl, kw["dt"])  # a lookahead on the step grid: rows of the table
+    look = look_steps * stride
     rows = 0
     if num.hold:
         rows = n_steps + every + look + 1
@@ -174,7 +176,8 @@ def memory_estimate(p: Plan) -> dict:
         fields = 2 * n + 2 * n + 4 * m + n + 2 * n + 1  # x, eta_d + nu_d, f f1 f2 f3, sigma, P, effort_cum
         records = (n_steps // every + 1) * fields * FLOAT * RECORD_COPIES
     return dict(table=table, records=records, total=table + records, n_steps=n_steps,
-                n_records=n_steps // every + 1 if kw["record"] else 0)
+                n_records=n_steps // every + 1 if kw["record"] else 0, look_rows=look if num.hold else 0,
+                lookahead_s=look_steps * look_h)
 
 
 def table_bytes(n_free: int, rows: int, midpoints: bool = False) -> float:
@@ -214,6 +217,9 @@ def check_memory(p: Plan, available: float | None = None) -> dict:
             every = math.ceil(est["records"] / room)
             fix.append(f"--record-every N (N >= {every}, dividing the {est['n_steps']} steps)")
         fix += ["a shorter --t-final", f"a larger --dt (now {scn.dt:g} s)"]
+        if est["look_rows"] > est["n_steps"]:  # the controller's lookahead, tabulated past the end, is most of it
+            fix = [f"a shorter controller horizon (now {est['lookahead_s']:g} s, tabulated {est['look_rows']} steps "
+                   "past the end)"] + fix
         parts = f"reference table {gigabytes(est['table'])}"
         if est["records"]:
             parts += f", {est['n_records']} records {gigabytes(est['records'])}"

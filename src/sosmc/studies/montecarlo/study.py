@@ -105,17 +105,19 @@ def memory_needed(spec: StudySpec) -> tuple[int, float, float]:
     from ...io.scenarios import load_scenario
     from ...sim.batch import run_bytes
     from ...sim.feedforward import NUMERICS
-    from ...sim.loop import controller_has_rate
+    from ...sim.loop import controller_has_rate, lookahead_grid
     from ..run import table_bytes
 
     scn = load_scenario(spec.scenario)
     veh, x0 = scn.vehicle, scn.initial_state()
-    n_steps = int(round((spec.t_final or scn.t_final) / (spec.step or scn.dt)))
+    dt = spec.step or scn.dt
+    n_steps = int(round((spec.t_final or scn.t_final) / dt))
     tables = 0.0
     if NUMERICS[spec.numerics].hold:
         for kind in spec.controllers:
-            has_rate = controller_has_rate(veh, scn.controller(kind, spec.costate), x0)
-            tables += table_bytes(veh.n_free, n_steps + 1, has_rate)
+            ctrl = scn.controller(kind, spec.costate)
+            look_steps, _, stride = lookahead_grid(ctrl, dt)  # a receding costate's lookahead: rows past the end
+            tables += table_bytes(veh.n_free, n_steps + 1 + look_steps * stride, controller_has_rate(veh, ctrl, x0))
     return n_steps, tables, spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
 
 
@@ -128,6 +130,8 @@ def check_memory(spec: StudySpec, processes: int = 1, available: float | None = 
     avail = available_memory() if available is None else available
     if avail is not None and processes * (tables + runs) > avail:
         fix = ["a shorter --t-final", "a larger --dt"] if tables >= runs else ["a smaller --chunk-size"]
+        if tables >= runs and spec.costate == "receding":  # its reference is tabulated a horizon past the end
+            fix = ["a shorter controller.horizon in the scenario"] + fix
         fix += ["fewer --workers"] if processes > 1 else []
         each = f" in each of {processes} worker processes" if processes > 1 else ""
         raise ConfigError(f"this study needs about {gigabytes(processes * (tables + runs))} of memory ({n_steps} "
