@@ -427,6 +427,9 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
     (["montecarlo", "heading", "--runs", "2", "--t-final", "0.01"], "a run needs at least 2 steps"),
     (["montecarlo", "heading", "--runs", "2", "--controller", "smc", "--costate", "receding"],
      "--costate applies to SOSMC only"),
+    (["montecarlo", "heading", "--runs", "2", "--scale", "0", "inf"], "both finite (got 0 inf)"),
+    (["montecarlo", "heading", "--runs", "2", "--uncertainty", "table2", "--table2-scale", "inf"],
+     "--table2-scale must be a finite number >= 0 (got inf)"),
 ])
 def test_study_options_the_second_sweep_found_accepted_are_refused(tmp_path, args, needle):
     """Each was accepted: an optimum 'converged' with an infinite gradient, a frontier without its SOSMC sweep,
@@ -446,6 +449,16 @@ def test_a_studys_time_options_are_checked_as_the_runs_are(options, needle):
     """make_spec compared a string with 0 (a TypeError) and let inf through to a check under another name."""
     with pytest.raises(ConfigError, match=re.escape(needle)):
         make_spec("heading", 2, **options)
+
+
+def test_tune_refuses_a_robust_set_it_cannot_simulate_at_every_step(tmp_path):
+    """--robust 1e9 made a list of 1e9 plants before the first step: no output for minutes, then gigabytes."""
+    from clihelp import assert_clean_error, invoke
+
+    out = tmp_path / "t.toml"
+    assert_clean_error(invoke("tune", "heading", "--path-error-mm", "5", "--robust", "1000000000", "--out", out),
+                       "--robust must be 0 <= N <= 10000 (got 1000000000)")
+    assert not out.exists()
 
 
 def test_tune_refuses_to_overwrite_the_scenario_it_tunes(tmp_path):

@@ -70,6 +70,9 @@ class TuneResult:
     dt_search: float
 
 
+ROBUST_PLANTS = 10_000  # the most random plants a search simulates at each of its steps
+
+
 def _plants(scn: Scenario, robust: int):
     uncs = [scn.plant_uncertainty()]
     uncs += [scn.plant_uncertainty("random", seed=s) for s in range(1, robust + 1)]
@@ -163,8 +166,10 @@ def tune(scn: Scenario, *, path_error_mm: float, peak_path_error_mm: float | Non
                   (yaw_error_deg, "--yaw-error-deg")):
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ConfigError(f"{nm} must be > 0 (got {v})")
-    if robust < 0:
-        raise ConfigError(f"--robust must be >= 0 (got {robust})")
+    if not 0 <= robust <= ROBUST_PLANTS:
+        raise ConfigError(f"--robust must be 0 <= N <= {ROBUST_PLANTS} (got {robust}): each step of the search "
+                          "simulates every plant; for a wider check of the tuned gains run "
+                          "'sosmc montecarlo' on the tuned scenario")
     if not dt > 0:
         raise ConfigError(f"dt must be > 0 (got {dt})")
     if not 0 < delta_max < 1:

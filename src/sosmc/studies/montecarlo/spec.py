@@ -145,10 +145,11 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
             scn.replace(dt=step).conditions()
         except ConfigError as exc:
             raise ConfigError(f"at the study's step {step_name} = {step:g}: {exc}") from None
-    if scale is not None and not 0.0 <= float(scale[0]) <= float(scale[1]):
-        raise ConfigError(f"--scale LO HI must satisfy 0 <= LO <= HI (got {float(scale[0]):g} {float(scale[1]):g})")
-    if table2_scale is not None and not table2_scale >= 0:
-        raise ConfigError(f"--table2-scale must be >= 0 (got {table2_scale:g})")
+    if scale is not None and not 0.0 <= float(scale[0]) <= float(scale[1]) < math.inf:
+        raise ConfigError(f"--scale LO HI must satisfy 0 <= LO <= HI, both finite (got {float(scale[0]):g} "
+                          f"{float(scale[1]):g})")
+    if table2_scale is not None and not 0 <= table2_scale < math.inf:
+        raise ConfigError(f"--table2-scale must be a finite number >= 0 (got {table2_scale:g})")
     if scale is None or table2_scale is None:
         from ...io.toml import Table
         from ...io.uncertainty import _preset_sets
