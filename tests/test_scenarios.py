@@ -1,6 +1,7 @@
 """The paper's scenarios end where the paper says, and the metrics are what §8 defines."""
 
 import dataclasses
+import importlib.resources
 import json
 import re
 
@@ -223,6 +224,22 @@ def test_a_name_that_is_not_a_plain_file_name_is_refused(tmp_path, name, why):
     with pytest.raises(ConfigError, match=re.escape(f"Scenario.replace(name): 'name' = {name!r} {why}")):
         load_scenario("heading").replace(name=name)
     assert load_scenario("heading").replace(name="heading 2.b_c-d").name == "heading 2.b_c-d"
+
+
+def test_a_vehicle_file_named_without_a_suffix_is_found_beside_the_scenario(tmp_path, monkeypatch):
+    """vehicle = "myveh" (a file, no .toml) was looked up where sosmc ran, not beside the scenario file."""
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    (sub / "myveh").write_text(importlib.resources.files("sosmc").joinpath("presets/auv150.toml").read_text())
+    (sub / "s.toml").write_text(builtin_path("heading").read_text().replace('vehicle = "auv150"', 'vehicle = "myveh"'))
+    for where in (tmp_path, sub):
+        monkeypatch.chdir(where)
+        assert load_scenario(str(sub / "s.toml")).vehicle_file == str((sub / "myveh").resolve())
+    (tmp_path / "t.toml").write_text((sub / "s.toml").read_text())  # no myveh beside it, one where sosmc runs
+    monkeypatch.chdir(sub)
+    with pytest.raises(ConfigError, match="unknown vehicle 'myveh' .no preset, and no file of that name beside the "
+                                          "scenario in "):
+        load_scenario(str(tmp_path / "t.toml"))
 
 
 def test_a_yaw_series_longer_than_the_table_can_afford_is_refused(tmp_path):

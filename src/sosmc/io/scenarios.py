@@ -397,8 +397,14 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     description = top.string("description", "")
     vehicle_spec = top.string("vehicle", "auv150")
     veh_path = vehicle_spec
-    if base is not None and (vehicle_spec.endswith(".toml") or "/" in vehicle_spec):
-        veh_path = str((base / vehicle_spec)) if not Path(vehicle_spec).is_absolute() else vehicle_spec
+    named_file = vehicle_spec.endswith(".toml") or "/" in vehicle_spec
+    if base is not None and not Path(vehicle_spec).is_absolute() and vehicle_spec not in preset_names():
+        if named_file or (base / vehicle_spec).is_file():  # a file is found beside the scenario, not where we run
+            veh_path = str(base / vehicle_spec)
+        elif vehicle is None:
+            raise ConfigError(f"unknown vehicle '{vehicle_spec}' (no preset, and no file of that name beside the "
+                              f"scenario in {base}); use one of {', '.join(preset_names())} or a path to a vehicle "
+                              ".toml file, relative to the scenario file")
     if vehicle is not None:
         vehicle, thrusters, vehicle_file, vehicle_text = vehicle
     else:
