@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from ..errors import SosmcError
+from ..io.toml import check_seconds
 from ..io.summaries import optimum_lines
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
 from ._options import defaults
@@ -44,11 +45,14 @@ def optimal(
         raise SosmcError("--polish applies to --method lbfgs only (DDP needs no polish)")
     if (maxiter is not None and maxiter < 1) or (polish is not None and polish < 0):
         raise SosmcError("--maxiter must be >= 1 and --polish >= 0")
+    check_seconds(control_dt, "--control-dt")  # 0 used to mean the default
     scn = load_scenario(scenario)
-    if t_final is not None:
-        if not t_final > 0:
-            raise SosmcError(f"--t-final must be > 0 (got {t_final:g})")
-        scn = scn.replace(t_final=float(t_final))
+    if check_seconds(t_final, "--t-final") is not None:
+        try:
+            scn = scn.replace(t_final=float(t_final))
+        except SosmcError as exc:  # a run the scenario's dt cannot step: named under the option
+            raise SosmcError(str(exc).replace("Scenario.replace(t_final): ", "").replace("'t_final'", "--t-final")) \
+                from None
     path = None
     if out is not None:
         path = out / f"optimal_{scn.name}.nc" if (out.is_dir() or out.suffix == "") else out
@@ -59,7 +63,7 @@ def optimal(
         else:
             check_output_file(path)
     with console.status(f"optimising {scn.name} (compiling, then {method.upper()})") as status:
-        res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt or dt, method=method,
+        res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt if control_dt is not None else dt, method=method,
                     maxiter=maxiter, polish_iter=polish, progress=status.update)
     for line in optimum_lines(res):
         console.print(line, highlight=False)
