@@ -163,3 +163,25 @@ def test_an_error_in_a_vehicle_file_names_the_file(tmp_path):
     (tmp_path / "scn.toml").write_text(load_scenario("heading").to_toml(vehicle="light.toml"))
     with pytest.raises(ConfigError, match=r"^vehicle file '.*light\.toml': 'rigid_body\.mass' must be > 0"):
         load_scenario(str(tmp_path / "scn.toml"))
+
+
+@pytest.mark.parametrize("scale,singular", [(1e-3, False), (1e6, False), (1.0, True)])
+def test_an_input_matrix_is_singular_by_its_rank_not_its_scale(tmp_path, scale, singular):
+    """|det B_r| < 1e-12 refused B = 0.001 I (det 1e-15) as singular; a B that misses a DOF is refused at any scale."""
+    from pathlib import Path
+
+    import sosmc.io.vehicles as vehicles
+    from sosmc.errors import ConfigError
+
+    text = (Path(vehicles.__file__).parent.parent / "presets" / "auv150.toml").read_text()
+    columns = np.eye(6)[:, [0, 1, 2, 4, 5]] * scale
+    if singular:
+        columns[:, 4] = columns[:, 3]  # the yaw input pushes in pitch: nothing turns the vehicle
+    rows = ", ".join("[" + ", ".join(f"{v:g}" for v in row) + "]" for row in columns)
+    path = tmp_path / "b.toml"
+    path.write_text(text.replace('locked = ["roll"]', f'locked = ["roll"]\nB = [{rows}]', 1))
+    if singular:
+        with pytest.raises(ConfigError, match="'actuation.B' restricted to the free DOFs is singular"):
+            sosmc.load_vehicle(str(path))
+    else:
+        assert np.allclose(np.asarray(sosmc.load_vehicle(str(path)).B_r), scale * np.eye(5))

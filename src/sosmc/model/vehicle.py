@@ -123,7 +123,7 @@ def validate_vehicle(veh: Vehicle) -> None:
     if veh.locked and np.any(np.asarray(veh.B)[list(veh.locked), :] != 0):
         names = ", ".join(DOF_NAMES[i] for i in veh.locked)
         raise ConfigError(f"'actuation.B' has non-zero rows for the locked DOF(s) {names}; zero them or unlock")
-    if abs(np.linalg.det(Br)) < 1e-12:
+    if not np.all(np.isfinite(Br)) or np.linalg.cond(Br) > 1e12:  # a scale-free test: 0.001 I is not singular
         raise ConfigError("'actuation.B' restricted to the free DOFs is singular; every free DOF needs an input")
 
 
