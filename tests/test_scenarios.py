@@ -188,9 +188,14 @@ def test_replace_checks_the_changed_scenario_as_its_file_would_be():
         (dict(numerics="magic"), "'numerics' = 'magic' is unknown"),
         (dict(attitude0_deg=(0.0, 0.0, 720.0)), "roll and yaw must be within +-180 deg"),
         (dict(gains=dataclasses.replace(scn.gains, delta=(1.5,) * 6)), "'controller.delta'"),
+        (dict(tfinal=3.0), "Scenario.replace: unknown field 'tfinal'; did you mean 't_final'?"),
+        (dict(vehicle=None), "Scenario.replace(vehicle): got a value of type NoneType, but the field holds Vehicle"),
+        (dict(thrusters=5), "Scenario.replace(thrusters): got a value of type int, but the field holds Thrusters or"),
     ]:
         with pytest.raises(ConfigError, match=re.escape(needle)):
             scn.replace(**changes)
+    # gains as the file reads them: a scalar S1 (I times it) is its matrix, as simulate needs (a TypeError there)
+    assert np.array_equal(scn.replace(gains=dataclasses.replace(scn.gains, S1=2.0)).gains.S1, 2.0 * np.eye(6))
 
 
 def test_an_initial_pose_beside_a_start_on_the_reference_is_refused_not_dropped(tmp_path):

@@ -7,6 +7,7 @@ writes; ``Scenario.to_toml`` writes one back (``sosmc tune`` uses it).
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import os
 from importlib import resources
 from pathlib import Path
@@ -114,7 +115,18 @@ class Scenario:
     def replace(self, **changes) -> "Scenario":
         """The scenario with ``changes``, checked as a scenario file is (:func:`scenario_from_dict`: the error names
         the file's key). A change of the vehicle itself (``vehicle``, ``vehicle_spec``, ``thrusters``, ...) is
-        taken as given."""
+        taken as given, its types checked."""
+        fields = [f.name for f in dataclasses.fields(self)]
+        for key in changes:
+            if key not in fields:
+                near = difflib.get_close_matches(key, fields, n=1)
+                raise ConfigError(f"Scenario.replace: unknown field '{key}'"
+                                  + (f"; did you mean '{near[0]}'?" if near else f"; use one of {', '.join(fields)}"))
+        for key, kind in (("vehicle", Vehicle), ("thrusters", (Thrusters, type(None))), ("vehicle_spec", str)):
+            if key in changes and not isinstance(changes[key], kind):
+                raise ConfigError(f"Scenario.replace({key}): got a value of type {type(changes[key]).__name__}, but "
+                                  f"the field holds {kind.__name__ if isinstance(kind, type) else 'Thrusters or None'}"
+                                  " (read a vehicle file with sosmc.io.vehicles.read_vehicle)")
         new = dataclasses.replace(self, **changes)
         if not changes.keys() & _VEHICLE_FIELDS:
             what = f"Scenario.replace({', '.join(sorted(changes))})"
@@ -128,12 +140,14 @@ class Scenario:
                 except ConfigError as exc:
                     raise ConfigError(f"{what}: {exc}") from None
             try:
-                scenario_from_dict(new.to_dict(), source=new.source or new.name,
-                                   vehicle=(new.vehicle, new.thrusters, new.vehicle_file, new.vehicle_text))
+                checked = scenario_from_dict(new.to_dict(), source=new.source or new.name,
+                                             vehicle=(new.vehicle, new.thrusters, new.vehicle_file, new.vehicle_text))
             except ConfigError as exc:
                 raise ConfigError(f"{what}: {exc}") from None
             except (TypeError, ValueError, AttributeError) as exc:  # a value of another type than the field's
                 raise ConfigError(f"{what}: a value of the wrong type ({type(exc).__name__}: {exc})") from None
+            if "gains" in changes:  # as the file reads them: a scalar S1 becomes its matrix
+                new = dataclasses.replace(new, gains=checked.gains)
         return new
 
     # -- pieces for the simulation
