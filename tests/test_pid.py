@@ -181,6 +181,8 @@ def _scenario_with_pid(tmp_path, pid_lines):
         ("integral_limit = [1.0, 2.0]", "'pid.integral_limit' must be a number or 6 numbers"),
         ("feedforward = 1", "'pid.feedforward' must be true or false"),
         ("speed = -0.5", "'pid.speed' must be >= 0"),
+        ("speed = 1e300", "linearised at 1e+300 m/s); use a bandwidth > "),
+        ("speed = 1e300", "or a smaller 'pid.speed' (the damping d grows with it)"),
         ("kpp = 1.0", "unknown key 'pid.kpp'"),
     ],
 )

@@ -232,8 +232,9 @@ class Scenario:
                 i = int(np.argmin(gain))
                 raise ConfigError(
                     f"'pid.bandwidth' = {omega[i]:g} rad/s{scaled} gives K_{key[1]} = {formula} = {gain[i]:.4g} <= 0 "
-                    f"in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}); use a bandwidth > "
-                    f"{bound[i]:.4g} rad/s or give 'pid.{key}'")
+                    f"in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}, linearised at "
+                    f"{speed:g} m/s); use a bandwidth > {bound[i]:.4g} rad/s or give 'pid.{key}'"
+                    + (" or a smaller 'pid.speed' (the damping d grows with it)" if st.speed is not None else ""))
         if st.kp is not None:
             kp = np.asarray(st.kp)[free] * s**2
         if st.ki is not None:
