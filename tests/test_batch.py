@@ -184,6 +184,8 @@ def test_bad_batches_are_refused_in_one_line(scn, plants):
         (lambda: scenario_batch(scn, "smc", x0=np.zeros(2 * n), t_final=0.1),
          rf"x0 must have shape \(runs, {2 * n}\) .*got \({2 * n},\)"),
         (lambda: scenario_batch(scn, "smc", x0=np.zeros((2, n)), t_final=0.1), "one state per run"),
+        (lambda: scenario_batch(scn, "smc", uncertainties=stack(plants[:2]), t_final=1e7),
+         r"this batch needs about .* GB of memory \(1000000000 steps, a chunk of 2 runs\) but .* is available"),
         (lambda: simulate_batch(*args, scn.initial_state(), record_every=0, mode="trajectory", **kw),
          "record_every must be a whole number >= 1"),
         (lambda: simulate_batch(*args, scn.initial_state(), control_every=1.5, **kw), "control_every must be"),

@@ -244,7 +244,7 @@ def test_describe():
     (["--runs", "2", "--chunk-size", "0"], "--chunk-size"),
     (["--runs", "2", "--t-final", "-1"], "--t-final"),
     (["--runs", "2", "--scale", "2", "1"], "--scale LO HI must satisfy"),
-    (["--runs", "2", "--table2-scale", "-1"], "--table2-scale must be >= 0"),
+    (["--runs", "2", "--table2-scale", "-1"], "--table2-scale must be a finite number >= 0"),
     (["--runs", "2", "--costate", "sideways"], "costate"),
 ])
 def test_cli_bad_input_one_line_exit_2(args, needle):

@@ -25,6 +25,7 @@ import difflib
 import functools
 import inspect
 import logging
+import os
 from typing import Callable, Iterable, NamedTuple, Sequence
 
 import jax
@@ -34,7 +35,7 @@ from .._jax import jnp
 from ..control.gains import first_fault
 from ..control.protocol import Controller
 from ..control.smc import prepare
-from ..errors import ConfigError
+from ..errors import ConfigError, SosmcError, out_of_memory
 from ..model.plant import Uncertainty, with_common_pattern
 from ..model.reference import Reference
 from ..model.vehicle import Vehicle
@@ -292,6 +293,37 @@ def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", recor
     return per
 
 
+def available_memory() -> float | None:
+    """Bytes of memory available now: MemAvailable of /proc/meminfo, else the free physical pages."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(veh: Vehicle, n_steps: int, size: int, *, mode: str, record_every: int, has_table: bool,
+                 ref_batched: bool, table=None) -> None:
+    """Refuse a batch whose chunk of ``size`` runs, with its shared reference table (made in the loop where none
+    is given), would not fit in the memory available now (the system ends such a process without a word)."""
+    avail = available_memory()
+    n = veh.n_free
+    shared = (n_steps + record_every + 2) * 6 * n * 8 * 2 if has_table and table is None and not ref_batched else 0
+    need = shared + size * run_bytes(n, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
+                                     ref_batched=ref_batched, precompute_reference=has_table)
+    if avail is not None and need > avail:
+        raise ConfigError(f"this batch needs about {need / 1e9:.3g} GB of memory ({n_steps} steps, a chunk of {size} "
+                          f"runs) but {avail / 1e9:.3g} GB is available; use fewer steps (a shorter t_final or a "
+                          "larger dt)" + (", a larger record_every" if mode == "trajectory" else "")
+                          + " or a smaller chunk_size")
+
+
 def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int | None = None) -> int:
     """The largest chunk (at most ``cap``; default 4096 runs on the CPU, 2^18 on an accelerator) whose runs fit in
     ``budget_bytes``."""
@@ -414,12 +446,23 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                         compiled=hasattr(fn, "kernel"))
         chunk_size = chunk_size_for(default_memory_budget() if memory_budget is None else memory_budget, per)
     size = min(int(chunk_size), B)
+    check_memory(veh, n_steps, size, mode=mode, record_every=record_every, has_table=precompute_reference,
+                 ref_batched="ref" in batched, table=table)
     LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
     for lo in range(0, B, size):
         hi = min(B, lo + size)
         args = [(_take(inputs[k], lo, hi, size) if k in batched else inputs[k]) for k in INPUTS]
-        out = jax.device_get(fn(veh, *args, table))
+        try:
+            out = jax.device_get(fn(veh, *args, table))
+        except Exception as exc:
+            if not out_of_memory(exc):
+                raise
+            per = run_bytes(veh.n_free, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
+                            ref_batched="ref" in batched, precompute_reference=precompute_reference)
+            raise SosmcError(f"the batch ran out of memory in a chunk of {size} runs of {n_steps} steps (about "
+                             f"{per / 2**30:.3g} GiB a run); use a smaller chunk_size, fewer steps (a shorter "
+                             "t_final or a larger dt)" + (" or a larger record_every" if record else "")) from None
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: hi - lo], out))
         if on_chunk is not None:
             on_chunk(hi, B)

@@ -16,6 +16,7 @@ from ..errors import ConfigError, DivergenceError, SosmcError, out_of_memory
 from ..io.conditions import actuation_of
 from ..io.scenarios import Scenario, check_seed, load_scenario
 from ..io.toml import check_seconds
+from ..sim.batch import available_memory
 from ..sim.feedforward import NUMERICS
 from ..sim.loop import (Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate,
                         divergence_message, lookahead_grid)
@@ -184,21 +185,6 @@ def table_bytes(n_free: int, rows: int, midpoints: bool = False) -> float:
     """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, 2 n more with x_d at the
     ``midpoints``, and XLA's temporaries)."""
     return rows * (6 if midpoints else 4) * n_free * FLOAT * TABLE_MARGIN
-
-
-def available_memory() -> float | None:
-    """Bytes of memory available now: MemAvailable of /proc/meminfo, else the free physical pages."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return float(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def gigabytes(b: float) -> str:
