@@ -207,3 +207,12 @@ def test_a_study_without_figures_removes_an_earlier_studys_figures(tmp_path):
     run_energy(make_spec(SCN, conditions="ideal", runs=1, t_final=T_FINAL, controller="smc"), out, figures=False)
     assert (out / "energy.parquet").exists()
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["mine.png"]
+
+
+def test_a_study_too_large_for_the_memory_is_refused_before_its_folder_is_made(tmp_path):
+    """--t-final 1e7 (1e9 steps) printed a log line, then the error, and left an empty --out behind."""
+    out = tmp_path / "e"
+    r = invoke("energy", SCN, "--t-final", "1e7", "--runs", "2", "--out", out)
+    assert_clean_error(r, "GB of memory (1000000000 steps, a chunk of 1 run) but",
+                       "is available; use a shorter --t-final or a larger --dt")
+    assert not out.exists()

@@ -308,20 +308,21 @@ def available_memory() -> float | None:
         return None
 
 
-def check_memory(veh: Vehicle, n_steps: int, size: int, *, mode: str, record_every: int, has_table: bool,
-                 ref_batched: bool, table=None) -> None:
+def check_memory(veh: Vehicle, n_steps: int, size: int, *, mode: str = "metrics", record_every: int = 1,
+                 has_table: bool = True, ref_batched: bool = False, table=None, fix: str | None = None) -> None:
     """Refuse a batch whose chunk of ``size`` runs, with its shared reference table (made in the loop where none
-    is given), would not fit in the memory available now (the system ends such a process without a word)."""
+    is given), would not fit in the memory available now (the system ends such a process without a word);
+    ``fix``: what to do, in the caller's terms (default: simulate_batch's arguments)."""
     avail = available_memory()
     n = veh.n_free
     shared = (n_steps + record_every + 2) * 6 * n * 8 * 2 if has_table and table is None and not ref_batched else 0
     need = shared + size * run_bytes(n, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
                                      ref_batched=ref_batched, precompute_reference=has_table)
     if avail is not None and need > avail:
+        fix = fix or ("fewer steps (a shorter t_final or a larger dt)"
+                      + (", a larger record_every" if mode == "trajectory" else "") + " or a smaller chunk_size")
         raise ConfigError(f"this batch needs about {need / 1e9:.3g} GB of memory ({n_steps} steps, a chunk of {size} "
-                          f"runs) but {avail / 1e9:.3g} GB is available; use fewer steps (a shorter t_final or a "
-                          "larger dt)" + (", a larger record_every" if mode == "trajectory" else "")
-                          + " or a smaller chunk_size")
+                          f"run{'s' if size != 1 else ''}) but {avail / 1e9:.3g} GB is available; use {fix}")
 
 
 def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int | None = None) -> int:

@@ -38,7 +38,7 @@ from ..io.files import atomic_write_text, check_links, json_text, write_problem
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seconds, check_seed
-from ..sim.batch import keyed, scenario_batch
+from ..sim.batch import check_memory, keyed, scenario_batch
 from ..sim.loop import check_multiple, check_steps, closed_loop
 from ..sim.metrics import ENERGY_METRICS, METRICS
 from .extras import require
@@ -368,10 +368,11 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
 
     require("pyarrow", "sosmc energy (its Parquet table)")
     out = Path(out)
-    _check_out(out)
     scn, origin = study_scenario(load_scenario(spec.scenario))
     dt = spec.dt if spec.dt is not None else scn.dt
     t_final = spec.t_final if spec.t_final is not None else scn.t_final
+    check_memory(scn.vehicle, int(round(t_final / dt)), 1, fix="a shorter --t-final or a larger --dt")  # before --out
+    _check_out(out)
     scn = scn.replace(dt=dt, t_final=t_final)  # the conditions (sensor period in steps, lag check) at the study's step
     n_draws = draws(spec, scn)
     total = sum(n_draws.values()) * len(spec.controllers)
