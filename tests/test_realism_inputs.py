@@ -4,6 +4,7 @@
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import sosmc
@@ -65,6 +66,10 @@ VEHICLE_CASES = {
                            ["'thrusters[0].time_constant'", "below 1 ms"]),
     "rate limit negative": (once("rate_limit = 600.0 ", "rate_limit = -600.0 "), ["'thrusters[0].rate_limit'"]),
     "diameter zero": (once("diameter = 0.15 ", "diameter = 0.0 "), ["'thrusters[0].diameter'"]),
+    "diameter vanishing": (once("diameter = 0.15 ", "diameter = 1e-200 "),
+                           ["'thrusters[0].diameter' = 1e-200 m must be in [0.001, 100] m"]),
+    "position a kilometre off": (once("position = [-2.3, -0.2, 0.0]", "position = [-1e300, -0.2, 0.0]"),
+                                 ["'thrusters[0].position'", "is more than 1000 m from the body origin"]),
     "weight zero": (once(POWER_CURVE, "weight = 0.0\n" + POWER_CURVE), ["'thrusters[0].weight'"]),
     "no sway authority": (lambda s: s.replace("direction = [0.0, 1.0, 0.0]", "direction = [1.0, 0.0, 0.0]"),
                           ["cannot push in every free DOF", "sway"]),
@@ -170,3 +175,13 @@ def test_the_unedited_files_are_accepted(tmp_path):
     r = invoke("run", path, "--t-final", "0.1")
     assert r.exit_code == 0, r.output
     assert re.search(r"energy", r.output), r.output
+
+
+def test_a_direction_of_huge_entries_is_normalised_without_overflow(tmp_path):
+    """[1e308, 1e308, 0]: its norm overflowed to inf and the direction became zero, with only a warning."""
+    from sosmc.io.vehicles import read_vehicle
+
+    path = tmp_path / "v.toml"
+    path.write_text(VEHICLE.replace("direction = [1.0, 0.0, 0.0]", "direction = [1e308, 1e308, 0.0]", 1))
+    _, thr = read_vehicle(str(path))
+    assert np.allclose(np.asarray(thr.T)[:3, 0], [np.sqrt(0.5), np.sqrt(0.5), 0.0])  # T = [d; r x d]

@@ -61,6 +61,8 @@ def vehicle_and_thrusters(data: dict, source: str = "vehicle") -> tuple[Vehicle,
     return veh, thrusters_from_list(data["thrusters"], data.get("power", {}), veh)
 
 
+THRUSTER_REACH = 1000.0  # m: a thruster farther from the body origin is a unit or sign slip
+THRUSTER_DIAMETER = (1e-3, 100.0)  # m: a propeller disc outside these is not a vehicle's (1e-200 made the power nan)
 THRUSTER_KEYS = ("name", "position", "direction", "forward", "reverse", "time_constant", "rate_limit", "diameter",
                  "efficiency", "weight", "power_curve")
 
@@ -76,18 +78,26 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
         if name in names:
             raise ConfigError(f"'thrusters[{i}].name' = {name!r} is used twice; give each thruster its own name")
         names.append(name)
-        r.append(t.vector("position", 3))
+        p = t.vector("position", 3)
+        if np.abs(p).max() > THRUSTER_REACH:
+            raise ConfigError(f"'thrusters[{i}].position' = {p.tolist()} is more than {THRUSTER_REACH:g} m from the "
+                              "body origin; give it in metres from the origin of the body frame")
+        r.append(p)
         dd = t.vector("direction", 3)
-        norm = float(np.linalg.norm(dd))
-        if norm == 0:
+        big = float(np.abs(dd).max())
+        if big == 0:
             raise ConfigError(f"'thrusters[{i}].direction' is the zero vector; give the direction the thruster pushes")
-        d.append(dd / norm)
+        dd = dd / big  # scaled first: the norm of 1e308-sized entries overflows
+        d.append(dd / np.linalg.norm(dd))
         fwd.append(t.number("forward", positive=True))
         rev.append(t.number("reverse", positive=True))
         tau.append(t.number("time_constant"))  # >= 1 ms, checked below with the reason
         rl = t.raw("rate_limit", None)
         rate.append(np.inf if rl is None else check_number(rl, f"thrusters[{i}].rate_limit", positive=True))
         diam.append(t.number("diameter", positive=True))
+        if not THRUSTER_DIAMETER[0] <= diam[-1] <= THRUSTER_DIAMETER[1]:
+            raise ConfigError(f"'thrusters[{i}].diameter' = {diam[-1]:g} m must be in [{THRUSTER_DIAMETER[0]:g}, "
+                              f"{THRUSTER_DIAMETER[1]:g}] m (the propeller's disc sets its momentum-theory power)")
         e = t.number("efficiency", positive=True)
         if e > 1:
             raise ConfigError(f"'thrusters[{i}].efficiency' = {e:g} must be in (0, 1]: the share of electrical "
