@@ -50,6 +50,8 @@ def test_run_prints_metrics_and_writes_netcdf(tmp_path):
         (["run", "heading", "--controller", "lqr"], "unknown controller 'lqr'"),
         (["run", "heading", "--costate", "forward"], "unknown costate mode 'forward'"),
         (["run", "heading", "-c", "smc", "--costate", "receding"], "--costate applies to SOSMC only"),
+        (["run", "heading", "--costate", ""], "unknown costate mode ''"),  # an empty one ran the scenario's
+        (["run", "heading", "--uncertainty", ""], "unknown uncertainty ''"),
         (["run", "heading", "--seed", "5"], "--seed draws the 'random' uncertainty, but this run's is 'reference'"),
         (["run", "heading", "-c", "lqr", "--costate", "windowed"], "unknown controller 'lqr'"),
         (["run", "heading", "--uncertainty", "huge", "--seed", "1"], "unknown uncertainty 'huge'"),

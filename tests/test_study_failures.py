@@ -429,6 +429,7 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
      "--costate applies to SOSMC only"),
     (["montecarlo", "heading", "--runs", "2", "--scale", "0", "inf"], "both finite (got 0 inf)"),
     (["optimal", "heading", "--control-dt", "0"], "--control-dt must be a finite number > 0 (got 0)"),
+    (["montecarlo", "heading", "--runs", "2", "--scheduler", ""], "--scheduler is empty"),
     (["optimal", "heading", "--t-final", "inf"], "--t-final must be a finite number > 0 (got inf)"),
     (["optimal", "heading", "--t-final", "0.005"], "error: --t-final = 0.005 must be a whole multiple of dt"),
     (["montecarlo", "heading", "--runs", "2", "--uncertainty", "table2", "--table2-scale", "inf"],

@@ -8,6 +8,7 @@ from typing import Optional, Tuple
 
 import typer
 
+from ..errors import ConfigError
 from ..io.files import check_links
 from ..studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
 from ._options import defaults
@@ -49,6 +50,9 @@ def montecarlo(
 ) -> None:
     """Monte Carlo robustness: N random plants, SMC and SOSMC on the same draws; runs.parquet, summary.json, figures."""
     check_links(out)  # before --resume reads the folder
+    if scheduler is not None and not scheduler.strip():
+        raise ConfigError("--scheduler is empty; give the scheduler's address (e.g. tcp://host:8786) or leave it "
+                          "out to run here")
     spec = make_spec(scenario, runs, seed=seed, controller=controller, costate=costate, uncertainty=uncertainty,
                      scale=scale, table2_scale=table2_scale, chunk_size=chunk_size, t_final=t_final, dt=dt,
                      numerics=numerics, resume_from=out if resume else None)

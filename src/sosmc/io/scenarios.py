@@ -189,7 +189,7 @@ class Scenario:
             return self.pid_controller()
         if kind == "nmpc":
             return nmpc_controller(self)
-        costate = costate or self.gains.costate
+        costate = self.gains.costate if costate is None else costate
         if costate not in COSTATE_MODES:
             raise ConfigError(f"unknown costate mode '{costate}'; choose one of {', '.join(COSTATE_MODES)}")
         veh, g = self.vehicle, self.gains

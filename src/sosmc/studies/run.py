@@ -116,7 +116,7 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     if seed is not None:
         seed = check_seed(seed, "seed")
     if uncertainty is not None or seed is not None:
-        scn = dataclasses.replace(scn, uncertainty=uncertainty or scn.uncertainty,
+        scn = dataclasses.replace(scn, uncertainty=scn.uncertainty if uncertainty is None else uncertainty,
                                   seed=scn.seed if seed is None else seed)
     if actuation is not None:  # before the controller: the NMPC takes its force box from the thrusters
         scn = dataclasses.replace(scn, actuation=actuation_of(actuation, scn.thrusters, scn.vehicle_spec))
