@@ -87,6 +87,8 @@ VEHICLE_CASES = {
                               ["'thrusters[0].power_curve'", "at least 2"]),
     "power curve negative power": (once(POWER_CURVE, "power_curve = [[-60.0, -1.0], [120.0, 400.0]]\n"
                                         + POWER_CURVE), ["'thrusters[0].power_curve'", ">= 0 W", "pair 0 has -1 W at -60 N"]),
+    "empty name": (once('name = "main_starboard"', 'name = ""'),
+                   ["'thrusters[1].name' = '' is empty, but it names the netCDF variables thrust_<name>"]),
     "duplicate names": (once('name = "main_starboard"', 'name = "main_port"'),
                         ["'thrusters[1].name' = 'main_port' is used twice"]),
     "power without thrusters": (without_thruster_blocks, ["'power' is given but no '[[thrusters]]'"]),

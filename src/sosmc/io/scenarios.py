@@ -33,7 +33,7 @@ from ..model.thrusters import Thrusters
 from .conditions import CurrentSpec, SensorSpec, actuation_of, build_conditions, current_from_table, sensors_from_table
 from .files import atomic_write_text
 from .nmpc import nmpc_controller, nmpc_from_table
-from .toml import SEED_LIMIT, Table, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
+from .toml import SEED_LIMIT, Table, check_name, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
 from .uncertainty import named_uncertainty
 from .vehicles import preset_names, read_vehicle
 
@@ -382,22 +382,6 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 
 _VEHICLE_FIELDS = {"vehicle", "vehicle_spec", "thrusters", "vehicle_file", "vehicle_text"}
-
-
-NAME_LENGTH = 100
-_NOT_IN_NAMES = set('/\\:*?"<>|')
-
-
-def check_name(name: str, key: str = "name") -> str:
-    """A scenario's name, which names its output files (frontier_<name>.png, <name>_tuned.toml, ...): a plain file
-    name on every system, no folder in it."""
-    bad = sorted({c for c in name if c in _NOT_IN_NAMES or ord(c) < 32 or ord(c) == 127})
-    if bad or name.strip() in ("", ".", "..") or len(name) > NAME_LENGTH:
-        why = (f"has {', '.join(repr(c) for c in bad)}" if bad else "is empty" if not name.strip()
-               else f"is longer than {NAME_LENGTH} characters" if len(name) > NAME_LENGTH else f"is {name!r}")
-        raise ConfigError(f"'{key}' = {name!r} {why}, but it names output files (e.g. frontier_<name>.png); use "
-                          "letters, digits, spaces, '-', '_' and '.'")
-    return name
 
 
 def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None = None, vehicle=None) -> Scenario:

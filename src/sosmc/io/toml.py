@@ -130,6 +130,22 @@ def check_number(value: Any, name: str, *, positive=False, nonnegative=False, in
     return v
 
 
+NAME_LENGTH = 100
+_NOT_IN_NAMES = set('/\\:*?"<>|')
+
+
+def check_name(name: str, key: str = "name", names: str = "output files (e.g. frontier_<name>.png)") -> str:
+    """A name that ``names`` something (a scenario's its output files, frontier_<name>.png, <name>_tuned.toml; a
+    thruster's its netCDF variables): a plain file name on every system, no folder in it."""
+    bad = sorted({c for c in name if c in _NOT_IN_NAMES or ord(c) < 32 or ord(c) == 127})
+    if bad or name.strip() in ("", ".", "..") or len(name) > NAME_LENGTH:
+        why = (f"has {', '.join(repr(c) for c in bad)}" if bad else "is empty" if not name.strip()
+               else f"is longer than {NAME_LENGTH} characters" if len(name) > NAME_LENGTH else f"is {name!r}")
+        raise ConfigError(f"'{key}' = {name!r} {why}, but it names {names}; use letters, digits, spaces, '-', '_' "
+                          "and '.'")
+    return name
+
+
 def check_seconds(value: Any, name: str) -> float | None:
     """A time step or a duration given as an option (``name``, e.g. ``--dt``): None (the scenario's own), else a
     real number, finite and > 0, as a float."""

@@ -12,7 +12,7 @@ from ..errors import ConfigError
 from ..model.terms import DOF_NAMES, INPUT_NAMES
 from ..model.thrusters import WATER_DENSITY, Thrusters, configuration_matrix, momentum_power_coeff, prepare_thrusters
 from ..model.vehicle import Vehicle, validate_vehicle
-from .toml import Table, check_matrix, check_number, check_vector, read_toml
+from .toml import Table, check_matrix, check_name, check_number, check_vector, read_toml
 
 def preset_names() -> list[str]:
     """Names of the vehicle presets shipped with the package."""
@@ -74,7 +74,8 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
     names, r, d, fwd, rev, tau, rate, diam, eff, weight, curves = ([] for _ in range(11))
     for i, item in enumerate(items):
         t = Table(item, f"thrusters[{i}]")
-        name = t.string("name", f"T{i + 1}")
+        name = check_name(t.string("name", f"T{i + 1}"), f"thrusters[{i}].name",
+                          "the netCDF variables thrust_<name> and power_<name>")
         if name in names:
             raise ConfigError(f"'thrusters[{i}].name' = {name!r} is used twice; give each thruster its own name")
         names.append(name)
