@@ -63,8 +63,8 @@ def optimal(
         else:
             check_output_file(path)
     with console.status(f"optimising {scn.name} (compiling, then {method.upper()})") as status:
-        res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=control_dt if control_dt is not None else dt, method=method,
-                    maxiter=maxiter, polish_iter=polish, progress=status.update)
+        res = solve(scn, q_scale=q, u_scale=u, dt=dt, control_dt=dt if control_dt is None else control_dt,
+                    method=method, maxiter=maxiter, polish_iter=polish, progress=status.update)
     for line in optimum_lines(res):
         console.print(line, highlight=False)
     if path is not None:

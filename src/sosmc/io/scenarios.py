@@ -442,8 +442,8 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     if from_reference:
         for key in ("position", "attitude_deg"):
             if it.has(key):
-                raise ConfigError(f"'initial.{key}' is not used with 'initial.from_reference' = true (the run starts on "
-                                  f"the reference pose eta_d(0)); remove it, or set from_reference = false")
+                raise ConfigError(f"'initial.{key}' is not used with 'initial.from_reference' = true (the run starts "
+                                  f"on the reference pose eta_d(0)); remove it, or set from_reference = false")
         position0 = None
         attitude0 = (0.0, 0.0, 0.0)
     else:

@@ -311,13 +311,17 @@ def available_memory() -> float | None:
 def check_memory(veh: Vehicle, n_steps: int, size: int, *, mode: str = "metrics", record_every: int = 1,
                  has_table: bool = True, ref_batched: bool = False, table=None, fix: str | None = None) -> None:
     """Refuse a batch whose chunk of ``size`` runs, with its shared reference table (made in the loop where none
-    is given), would not fit in the memory available now (the system ends such a process without a word);
-    ``fix``: what to do, in the caller's terms (default: simulate_batch's arguments)."""
+    is given), would not fit in the memory available now (the system ends such a process without a word): the
+    tables and the recorded series, which grow with the steps; not the runs' working set, which is small and on an
+    accelerator in its own memory. ``fix``: what to do, in the caller's terms (default: simulate_batch's
+    arguments)."""
     avail = available_memory()
     n = veh.n_free
+    # the shared table: 6 n floats a row (x_d at the half steps included), twice for XLA's temporaries
     shared = (n_steps + record_every + 2) * 6 * n * 8 * 2 if has_table and table is None and not ref_batched else 0
-    need = shared + size * run_bytes(n, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
-                                     ref_batched=ref_batched, precompute_reference=has_table)
+    grows = run_bytes(n, veh.B.shape[1], n_steps, mode=mode, record_every=record_every, ref_batched=ref_batched,
+                      precompute_reference=has_table) - run_bytes(n, veh.B.shape[1], 1)
+    need = shared + size * grows
     if avail is not None and need > avail:
         fix = fix or ("fewer steps (a shorter t_final or a larger dt)"
                       + (", a larger record_every" if mode == "trajectory" else "") + " or a smaller chunk_size")
