@@ -169,8 +169,9 @@ def test_a_gain_a_file_refuses_is_refused_batched_for_the_same_reason(tmp_path, 
     assert "of run 1" in batch_msg
 
 
-def test_bad_batches_are_refused_in_one_line(scn, plants):
+def test_bad_batches_are_refused_in_one_line(scn, plants, monkeypatch):
     """What a scenario file refuses is refused batched too, naming the run; so are inputs of the wrong shape."""
+    monkeypatch.setattr("sosmc.sim.batch.available_memory", lambda: 16e9)  # a machine of 16 GB, whatever this one has
     veh, ctrl = scn.vehicle, scn.controller("sosmc")
     n = veh.n_free
     args = (veh, stack(plants[:2]), scn.reference, ctrl)

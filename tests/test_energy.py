@@ -209,8 +209,9 @@ def test_a_study_without_figures_removes_an_earlier_studys_figures(tmp_path):
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["mine.png"]
 
 
-def test_a_study_too_large_for_the_memory_is_refused_before_its_folder_is_made(tmp_path):
+def test_a_study_too_large_for_the_memory_is_refused_before_its_folder_is_made(tmp_path, monkeypatch):
     """--t-final 1e7 (1e9 steps) printed a log line, then the error, and left an empty --out behind."""
+    monkeypatch.setattr("sosmc.sim.batch.available_memory", lambda: 16e9)  # a machine of 16 GB, whatever this one has
     out = tmp_path / "e"
     r = invoke("energy", SCN, "--t-final", "1e7", "--runs", "2", "--out", out)
     assert_clean_error(r, "GB of memory (1000000000 steps, a chunk of 1 run) but",
