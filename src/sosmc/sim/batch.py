@@ -41,7 +41,7 @@ from ..model.reference import Reference
 from ..model.vehicle import Vehicle
 from . import native, zeros
 from .conditions import Conditions
-from .loop import closed_loop
+from .loop import closed_loop, table_bytes, table_rows
 
 log = logging.getLogger("sosmc")
 
@@ -276,16 +276,18 @@ def series_bytes(n_free: int, m: int, n_steps: int, record_every: int = 1) -> in
     return (n_steps // record_every + 1) * (8 * n_free + 4 * m) * 8
 
 
+WORKING_SET = 4096 * 8  # bytes of one run's RK4 step: a few hundred doubles, counted large for XLA's temporaries
+
+
 def run_bytes(n_free: int, m: int, n_steps: int, *, mode: str = "metrics", record_every: int = 1,
               ref_batched: bool = False, precompute_reference: bool = True, compiled: bool = False) -> int:
     """A conservative estimate of the memory one run of a batch needs (bytes).
 
-    Working set of one RK4 step (a few hundred doubles, counted as 4096 to cover XLA's
-    temporaries), plus the recorded series in ``"trajectory"`` mode (two copies of them in the ``compiled``
-    loop: its own buffers and XLA's copy of them), plus the per-run
+    Working set of one RK4 step (:data:`WORKING_SET`), plus the recorded series in ``"trajectory"`` mode (two
+    copies of them in the ``compiled`` loop: its own buffers and XLA's copy of them), plus the per-run
     precomputed reference when the reference is batched.
     """
-    per = 4096 * 8
+    per = WORKING_SET
     if mode == "trajectory":
         per += series_bytes(n_free, m, n_steps, record_every) * (2 if compiled else 1)
     if ref_batched and precompute_reference:
@@ -308,25 +310,27 @@ def available_memory() -> float | None:
         return None
 
 
-def check_memory(veh: Vehicle, n_steps: int, size: int, *, mode: str = "metrics", record_every: int = 1,
-                 has_table: bool = True, ref_batched: bool = False, table=None, fix: str | None = None) -> None:
-    """Refuse a batch whose chunk of ``size`` runs, with its shared reference table (made in the loop where none
-    is given), would not fit in the memory available now (the system ends such a process without a word): the
+def gigabytes(b: float) -> str:
+    return f"{b / 1e9:.3g} GB"
+
+
+def check_memory(veh: Vehicle, n_steps: int, size: int, rows: int, *, mode: str = "metrics",
+                 record_every: int = 1, ref_batched: bool = False, fix: str | None = None) -> None:
+    """Refuse a batch whose chunk of ``size`` runs, with the ``rows`` rows of its shared reference table (0:
+    none made), would not fit in the memory available now (the system ends such a process without a word): the
     tables and the recorded series, which grow with the steps; not the runs' working set, which is small and on an
     accelerator in its own memory. ``fix``: what to do, in the caller's terms (default: simulate_batch's
     arguments)."""
     avail = available_memory()
     n = veh.n_free
-    # the shared table: 6 n floats a row (x_d at the half steps included), twice for XLA's temporaries
-    shared = (n_steps + record_every + 2) * 6 * n * 8 * 2 if has_table and table is None and not ref_batched else 0
     grows = run_bytes(n, veh.B.shape[1], n_steps, mode=mode, record_every=record_every, ref_batched=ref_batched,
-                      precompute_reference=has_table) - run_bytes(n, veh.B.shape[1], 1)
-    need = shared + size * grows
+                      precompute_reference=True) - WORKING_SET
+    need = table_bytes(n, rows, midpoints=True) + size * grows  # x_d at the half steps: the larger table
     if avail is not None and need > avail:
         fix = fix or ("fewer steps (a shorter t_final or a larger dt)"
                       + (", a larger record_every" if mode == "trajectory" else "") + " or a smaller chunk_size")
-        raise ConfigError(f"this batch needs about {need / 1e9:.3g} GB of memory ({n_steps} steps, a chunk of {size} "
-                          f"run{'s' if size != 1 else ''}) but {avail / 1e9:.3g} GB is available; use {fix}")
+        raise ConfigError(f"this batch needs about {gigabytes(need)} of memory ({n_steps} steps, a chunk of {size} "
+                          f"run{'s' if size != 1 else ''}) but {gigabytes(avail)} is available; use {fix}")
 
 
 def chunk_size_for(budget_bytes: int, per_run_bytes: int, cap: int | None = None) -> int:
@@ -451,8 +455,9 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
                         compiled=hasattr(fn, "kernel"))
         chunk_size = chunk_size_for(default_memory_budget() if memory_budget is None else memory_budget, per)
     size = min(int(chunk_size), B)
-    check_memory(veh, n_steps, size, mode=mode, record_every=record_every, has_table=precompute_reference,
-                 ref_batched="ref" in batched, table=table)
+    shared = precompute_reference and table is None and "ref" not in batched  # one table, made in the loop
+    check_memory(veh, n_steps, size, table_rows(ctrl, dt, n_steps, record_every, record) if shared else 0,
+                 mode=mode, record_every=record_every, ref_batched="ref" in batched and precompute_reference)
     LOOPS.append((last_batch() + 1, loop_name(fn, why)))
     pieces = []
     for lo in range(0, B, size):

@@ -186,13 +186,28 @@ def tabulate(veh: Vehicle, ref: Reference, rows: int, spacing: float, midpoints:
     return ReferenceTable(points, spacing, mid)
 
 
-def _grid_of(ctrl: Controller, dt: float, n_steps: int, record_every: int, record: bool, has_rate: bool):
-    """(rows, spacing, midpoints) of the table a held-control :func:`closed_loop` with these arguments reads: the
-    reference at its steps, the frozen steps after the end where it records and the lookahead past the last step;
-    and, where the controller's state is integrated by RK4 beside the plant, x_d at the half steps between."""
+def table_rows(ctrl: Controller, dt: float, n_steps: int, record_every: int = 1, record: bool = True) -> int:
+    """The rows of the table a held-control :func:`closed_loop` with these arguments reads: the reference at its
+    steps, the frozen steps after the end where it records and the controller's lookahead past the last step."""
     look_steps, _, stride = lookahead_grid(ctrl, dt)
-    extra = record_every if record else 0
-    return n_steps + extra + look_steps * stride + 1, dt, has_rate
+    return n_steps + (record_every if record else 0) + look_steps * stride + 1
+
+
+FLOAT = 8  # bytes of a float64
+TABLE_MARGIN = 1.8  # XLA's temporaries while it tabulates the reference (measured 520 B/step for 320 B of table)
+
+
+def table_bytes(n_free: int, rows: int, midpoints: bool = False) -> float:
+    """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, 2 n more with x_d at the
+    ``midpoints``, and XLA's temporaries)."""
+    return rows * (6 if midpoints else 4) * n_free * FLOAT * TABLE_MARGIN
+
+
+def _grid_of(ctrl: Controller, dt: float, n_steps: int, record_every: int, record: bool, has_rate: bool):
+    """(rows, spacing, midpoints) of the table a held-control :func:`closed_loop` with these arguments reads
+    (:func:`table_rows`; and, where the controller's state is integrated by RK4 beside the plant, x_d at the half
+    steps between)."""
+    return table_rows(ctrl, dt, n_steps, record_every, record), dt, has_rate
 
 
 def reference_table(veh: Vehicle, ref: Reference, ctrl: Controller, x0, *, dt: float, n_steps: int,

@@ -39,7 +39,7 @@ from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seconds, check_seed
 from ..sim.batch import check_memory, keyed, scenario_batch
-from ..sim.loop import check_multiple, check_steps, closed_loop
+from ..sim.loop import check_multiple, check_steps, closed_loop, table_rows
 from ..sim.metrics import ENERGY_METRICS, METRICS
 from .extras import require
 from .montecarlo.statistics import describe
@@ -371,7 +371,9 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     scn, origin = study_scenario(load_scenario(spec.scenario))
     dt = spec.dt if spec.dt is not None else scn.dt
     t_final = spec.t_final if spec.t_final is not None else scn.t_final
-    check_memory(scn.vehicle, int(round(t_final / dt)), 1, fix="a shorter --t-final or a larger --dt")  # before --out
+    n_steps = int(round(t_final / dt))  # before --out is made: one run and its table must fit
+    check_memory(scn.vehicle, n_steps, 1, table_rows(scn.controller("sosmc"), dt, n_steps, record=False),
+                 fix="a shorter --t-final or a larger --dt")
     _check_out(out)
     scn = scn.replace(dt=dt, t_final=t_final)  # the conditions (sensor period in steps, lag check) at the study's step
     n_draws = draws(spec, scn)

@@ -16,10 +16,10 @@ from ..errors import ConfigError, DivergenceError, SosmcError, out_of_memory
 from ..io.conditions import actuation_of
 from ..io.scenarios import Scenario, check_seed, load_scenario
 from ..io.toml import check_seconds
-from ..sim.batch import available_memory
+from ..sim.batch import available_memory, gigabytes
 from ..sim.feedforward import NUMERICS
-from ..sim.loop import (Outcome, check_multiple, check_period, check_steps, closed_loop, controller_has_rate,
-                        divergence_message, lookahead_grid)
+from ..sim.loop import (FLOAT, Outcome, check_multiple, check_period, check_steps, closed_loop,
+                        controller_has_rate, divergence_message, lookahead_grid, table_bytes, table_rows)
 
 AUTHORS_DT = 0.1  # s, the fixed step of the authors' Simulink model (docs/numerics.md), used by numerics "authors"
 from ..sim.metrics import scalar_metrics
@@ -149,8 +149,6 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     return Plan(scn, controller, ctrl.costate if controller == "sosmc" else None, args, kwargs)
 
 
-FLOAT = 8  # bytes of a float64
-TABLE_MARGIN = 1.8  # XLA's temporaries while it tabulates the reference (measured 520 B/step for 320 B of table)
 RECORD_COPIES = 2  # the records on the device, then their NumPy/xarray copy for the netCDF file
 
 
@@ -168,9 +166,7 @@ def memory_estimate(p: Plan) -> dict:
     has_rate = controller_has_rate(veh, ctrl, x0)
     look_steps, look_h, stride = lookahead_grid(ctrl, kw["dt"])  # a lookahead on the step grid: rows of the table
     look = look_steps * stride
-    rows = 0
-    if num.hold:
-        rows = n_steps + every + look + 1
+    rows = table_rows(ctrl, kw["dt"], n_steps, every, kw["record"]) if num.hold else 0
     table = table_bytes(n, rows, has_rate)
     records = 0.0
     if kw["record"]:
@@ -179,16 +175,6 @@ def memory_estimate(p: Plan) -> dict:
     return dict(table=table, records=records, total=table + records, n_steps=n_steps,
                 n_records=n_steps // every + 1 if kw["record"] else 0, look_rows=look if num.hold else 0,
                 lookahead_s=look_steps * look_h)
-
-
-def table_bytes(n_free: int, rows: int, midpoints: bool = False) -> float:
-    """Peak bytes of tabulating ``rows`` rows of the reference (4 n floats a row, 2 n more with x_d at the
-    ``midpoints``, and XLA's temporaries)."""
-    return rows * (6 if midpoints else 4) * n_free * FLOAT * TABLE_MARGIN
-
-
-def gigabytes(b: float) -> str:
-    return f"{b / 1e9:.3g} GB"
 
 
 def check_memory(p: Plan, available: float | None = None) -> dict:

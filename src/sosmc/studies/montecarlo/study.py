@@ -100,13 +100,12 @@ class Chunks:
 
 def memory_needed(spec: StudySpec) -> tuple[int, float, float]:
     """(steps, bytes of the reference tables, bytes of one chunk's runs) a process running the study's chunks
-    holds: a table per controller, kept for every chunk (:func:`sosmc.studies.run.table_bytes`), and the chunk's
+    holds: a table per controller, kept for every chunk (:func:`sosmc.sim.loop.table_bytes`), and the chunk's
     working set (:func:`sosmc.sim.batch.run_bytes`)."""
     from ...io.scenarios import load_scenario
     from ...sim.batch import run_bytes
     from ...sim.feedforward import NUMERICS
-    from ...sim.loop import controller_has_rate, lookahead_grid
-    from ..run import table_bytes
+    from ...sim.loop import controller_has_rate, table_bytes, table_rows
 
     scn = load_scenario(spec.scenario)
     veh, x0 = scn.vehicle, scn.initial_state()
@@ -115,9 +114,9 @@ def memory_needed(spec: StudySpec) -> tuple[int, float, float]:
     tables = 0.0
     if NUMERICS[spec.numerics].hold:
         for kind in spec.controllers:
-            ctrl = scn.controller(kind, spec.costate)
-            look_steps, _, stride = lookahead_grid(ctrl, dt)  # a receding costate's lookahead: rows past the end
-            tables += table_bytes(veh.n_free, n_steps + 1 + look_steps * stride, controller_has_rate(veh, ctrl, x0))
+            ctrl = scn.controller(kind, spec.costate)  # a receding costate's lookahead: rows past the end
+            tables += table_bytes(veh.n_free, table_rows(ctrl, dt, n_steps, record=False),
+                                  controller_has_rate(veh, ctrl, x0))
     return n_steps, tables, spec.chunk_size * run_bytes(veh.n_free, veh.B.shape[1], n_steps)
 
 
