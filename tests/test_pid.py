@@ -184,8 +184,12 @@ def _scenario_with_pid(tmp_path, pid_lines):
         ("speed = 1e300", "linearised at 1e+300 m/s); use a bandwidth > "),
         ("speed = 1e300", "or a smaller 'pid.speed' (the damping d grows with it)"),
         ("kpp = 1.0", "unknown key 'pid.kpp'"),
+        ("bandwidth = 1e300", "the PID's K_p in surge (X) overflows (not a finite number) at the bandwidth 1e+300 "
+                              "rad/s; use a smaller 'pid.bandwidth'"),
+        ("bandwidth = 1e120", "the PID's K_i in surge (X) overflows"),
     ],
 )
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # numpy's overflow warnings were printed above the error
 def test_bad_pid_values_give_one_line_errors(tmp_path, lines, needle):
     assert_clean_error(invoke("run", _scenario_with_pid(tmp_path, lines), "--controller", "pid"), needle)
 

@@ -256,3 +256,26 @@ def test_a_yaw_series_longer_than_the_table_can_afford_is_refused(tmp_path):
         load_scenario(str(path))
     path.write_text(text.replace("terms = 100", "terms = 100000"))
     assert load_scenario(str(path)).reference.yaw_coeffs.shape == (100_000,)
+
+
+def test_one_number_stands_for_every_entry_of_a_per_dof_list_and_not_for_a_point(tmp_path):
+    """initial.position = 5 started the run at (5, 5, 5): a lone number was spread over every list."""
+    text = builtin_path("heading").read_text()
+    spread = tmp_path / "spread.toml"
+    spread.write_text(text.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = 2.0"))
+    assert np.array_equal(load_scenario(str(spread)).gains.lam, np.full(6, 2.0))
+    for line, key in (("position = [0.0, 0.0, 0.0]", "initial.position"),
+                      ("attitude_deg = [0.0, 0.0, 0.0]", "initial.attitude_deg")):
+        path = tmp_path / "point.toml"
+        path.write_text(text.replace(line, f"{key.split('.')[1]} = 5"))
+        with pytest.raises(ConfigError, match=re.escape(f"'{key}' must be a list of 3 numbers (got the single "
+                                                        "number 5); write every entry, e.g. [5, 5, 5]")):
+            load_scenario(str(path))
+
+
+@pytest.mark.parametrize("content", ["", "# a comment only\n", "\ufeff\n"])
+def test_an_empty_scenario_file_is_named_as_empty_not_as_missing_its_first_field(tmp_path, content):
+    path = tmp_path / "empty.toml"
+    path.write_text(content, encoding="utf-8")
+    with pytest.raises(ConfigError, match=re.escape(f"scenario file '{path}' is empty (it holds no fields)")):
+        load_scenario(str(path))

@@ -106,8 +106,8 @@ def sensors_from_table(t: Table, veh, dt: float) -> SensorSpec:
     w = t._name
     sample = t.number("dt", dt, positive=True)
     check_multiple(sample, dt, w("dt"))
-    vel = tuple(t.vector("velocity_sigma", 6, [0.0] * 6, nonnegative=True))
-    pose = tuple(t.vector("pose_sigma", 6, [0.0] * 6, nonnegative=True))
+    vel = tuple(t.vector("velocity_sigma", 6, [0.0] * 6, nonnegative=True, spread=True))
+    pose = tuple(t.vector("pose_sigma", 6, [0.0] * 6, nonnegative=True, spread=True))
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
     if max(pose[3:]) >= 45:

@@ -28,7 +28,7 @@ def nmpc_from_table(t: Table, vehicle: Vehicle) -> NMPCSettings:
         raise ConfigError(f"'{w('shrinking')}' must be true or false (got {shrinking!r})")
     limit = t.raw("force_limit", None)
     if limit is not None:
-        limit = tuple(float(v) for v in t.vector("force_limit", m, positive=True))
+        limit = tuple(float(v) for v in t.vector("force_limit", m, positive=True, spread=True))
     t.finish()
     for value, key in ((iterations, "iterations"), (first, "first_iterations")):
         if value > MAX_ITERATIONS:

@@ -223,7 +223,8 @@ class Scenario:
         omega = (np.asarray(st.bandwidth)[free] if st.bandwidth is not None else self.default_bandwidth()) * s
         speed = self.default_pid_speed() if st.speed is None else st.speed
         m, d, k = linear_model(veh, speed)
-        kp, ki, kd = pole_placement(m, d, k, omega)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is named below, not warned of
+            kp, ki, kd = pole_placement(m, d, k, omega)
         names = [f"{DOF_NAMES[i]} ({'XYZKMN'[i]})" for i in free]
         for gain, key, over, formula, bound in (
                 (kd, "kd", st.kd, "3 omega m - d", d / (3 * m)), (kp, "kp", st.kp, "3 omega^2 m - k",
@@ -235,12 +236,19 @@ class Scenario:
                     f"in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}, linearised at "
                     f"{speed:g} m/s); use a bandwidth > {bound[i]:.4g} rad/s or give 'pid.{key}'"
                     + (" or a smaller 'pid.speed' (the damping d grows with it)" if st.speed is not None else ""))
-        if st.kp is not None:
-            kp = np.asarray(st.kp)[free] * s**2
-        if st.ki is not None:
-            ki = np.asarray(st.ki)[free] * s**3
-        if st.kd is not None:
-            kd = np.asarray(st.kd)[free] * s
+        with np.errstate(over="ignore", invalid="ignore"):
+            if st.kp is not None:
+                kp = np.asarray(st.kp)[free] * s**2
+            if st.ki is not None:
+                ki = np.asarray(st.ki)[free] * s**3
+            if st.kd is not None:
+                kd = np.asarray(st.kd)[free] * s
+        for gain, name in ((kp, "K_p"), (ki, "K_i"), (kd, "K_d")):
+            if not np.all(np.isfinite(gain)):
+                i = int(np.argmin(np.isfinite(gain)))
+                raise ConfigError(f"the PID's {name} in {names[i]} overflows (not a finite number) at the bandwidth "
+                                  f"{omega[i]:g} rad/s{scaled}; use a smaller 'pid.bandwidth'"
+                                  + (" or bandwidth scale" if scaled else ""))
         limit = np.asarray(st.integral_limit)[free] if st.integral_limit is not None else self.default_integral_limit()
         return prepare_pid(veh, PID(Kp=jnp.asarray(kp), Ki=jnp.asarray(ki), Kd=jnp.asarray(kd),
                                     limit=jnp.asarray(limit, dtype=float), feedforward=st.feedforward))
@@ -435,7 +443,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     reference = reference_from_table(top.table("reference", required=True))
 
     it = top.table("initial")
-    nu0 = tuple(it.vector("nu", 6, [0.0] * 6))
+    nu0 = tuple(it.vector("nu", 6, [0.0] * 6, spread=True))
     from_reference = it.raw("from_reference", False)
     if not isinstance(from_reference, bool):
         raise ConfigError(f"'initial.from_reference' must be true or false (got {from_reference!r})")
@@ -490,8 +498,8 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
     m = vehicle.B.shape[1]
     free = list(vehicle.free)
     w = t._name
-    lam = t.vector("lambda", 6, positive=False, nonnegative=True)
-    delta = t.vector("delta", (6, m) if m != 6 else 6, nonnegative=True)
+    lam = t.vector("lambda", 6, nonnegative=True, spread=True)
+    delta = t.vector("delta", (6, m) if m != 6 else 6, nonnegative=True, spread=True)
     S1 = diagonal_or_matrix(t, "S1", 6, 1.0)
     S2 = diagonal_or_matrix(t, "S2", 6, 1.0)
     gamma = t.number("gamma", 1.5, positive=True)
@@ -526,13 +534,13 @@ def pid_from_table(t: Table) -> PIDSettings:
     w = t._name
     bandwidth = kp = ki = kd = limit = None
     if t.has("bandwidth"):
-        bandwidth = tuple(t.vector("bandwidth", 6, positive=True))
+        bandwidth = tuple(t.vector("bandwidth", 6, positive=True, spread=True))
     if t.has("kp"):
-        kp = tuple(t.vector("kp", 6, nonnegative=True))
+        kp = tuple(t.vector("kp", 6, nonnegative=True, spread=True))
     if t.has("ki"):
-        ki = tuple(t.vector("ki", 6, nonnegative=True))
+        ki = tuple(t.vector("ki", 6, nonnegative=True, spread=True))
     if t.has("kd"):
-        kd = tuple(t.vector("kd", 6, nonnegative=True))
+        kd = tuple(t.vector("kd", 6, nonnegative=True, spread=True))
     if t.has("integral_limit"):
         value = t.raw("integral_limit")
         items = [value] * 6 if isinstance(value, (int, float)) and not isinstance(value, bool) else value

@@ -34,7 +34,7 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
             raw = fh.read()
         if raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark (some Windows editors write one)
             raw = raw[3:]
-        return tomllib.loads(raw.decode("utf-8"))
+        data = tomllib.loads(raw.decode("utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{what} file '{p}' is not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -42,6 +42,10 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     except RecursionError:
         raise ConfigError(f"{what} file '{p}' nests arrays or tables too deeply to be read; flatten its "
                           "values") from None
+    if not data:  # read on, the first required field would be named as missing, not the file as empty
+        raise ConfigError(f"{what} file '{p}' is empty (it holds no fields); write its fields (docs/"
+                          f"{'uncertainty' if what == 'uncertainty' else 'scenarios'}.md lists them) or give another file")
+    return data
 
 
 class Table:
@@ -98,9 +102,9 @@ class Table:
         return check_number(value, self._name(key), positive=positive, nonnegative=nonnegative, integer=integer)
 
     def vector(self, key: str, length: int | tuple[int, ...], default: Any = ..., *, nonnegative: bool = False,
-               positive: bool = False) -> np.ndarray:
+               positive: bool = False, spread: bool = False) -> np.ndarray:
         value = self.raw(key, default)
-        return check_vector(value, self._name(key), length, nonnegative=nonnegative, positive=positive)
+        return check_vector(value, self._name(key), length, nonnegative=nonnegative, positive=positive, spread=spread)
 
     def matrix(self, key: str, shape: tuple[int, int], default: Any = ...) -> np.ndarray:
         value = self.raw(key, default)
@@ -159,10 +163,18 @@ def check_seconds(value: Any, name: str) -> float | None:
 
 
 def check_vector(value: Any, name: str, length: int | tuple[int, ...], *, nonnegative=False,
-                 positive=False) -> np.ndarray:
+                 positive=False, spread=False) -> np.ndarray:
+    """A list of ``length`` numbers (or one of the lengths). ``spread``: one number stands for every entry (a
+    per-DOF or per-input list: gains, velocities, drag); otherwise (a point, a direction, an interval) a lone number
+    is refused, as it would be read as the same value on every axis."""
     lengths = (length,) if isinstance(length, int) else tuple(length)
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and lengths:
+    lone = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if lone and spread and lengths:
         value = [value] * lengths[0]
+    elif lone:
+        want = " or ".join(str(n) for n in lengths)
+        raise ConfigError(f"'{name}' must be a list of {want} numbers (got the single number {value!r}); write every "
+                          f"entry, e.g. {[value] * lengths[0]!r}")
     if not isinstance(value, (list, tuple)):
         raise ConfigError(f"'{name}' must be a list of numbers (got {value!r})")
     if len(value) not in lengths:

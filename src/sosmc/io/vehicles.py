@@ -200,7 +200,7 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
     if am.has("matrix"):
         M_A = am.matrix("matrix", (6, 6))
     else:
-        M_A = np.diag(am.vector("diagonal", 6, [0.0] * 6, nonnegative=True))
+        M_A = np.diag(am.vector("diagonal", 6, [0.0] * 6, nonnegative=True, spread=True))
     am.finish()
     if not np.allclose(M_A, M_A.T, atol=1e-9 * max(1.0, np.abs(M_A).max())):
         raise ConfigError("'added_mass.matrix' must be symmetric")
@@ -209,8 +209,8 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
     if dm.has("linear") and isinstance(dm.data["linear"], list) and dm.data["linear"] and isinstance(dm.data["linear"][0], list):
         D_L = dm.matrix("linear", (6, 6))
     else:
-        D_L = np.diag(dm.vector("linear", 6, [0.0] * 6, nonnegative=True))
-    d_quad = dm.vector("quadratic", 6, [0.0] * 6, nonnegative=True)
+        D_L = np.diag(dm.vector("linear", 6, [0.0] * 6, nonnegative=True, spread=True))
+    d_quad = dm.vector("quadratic", 6, [0.0] * 6, nonnegative=True, spread=True)
     dm.finish()
     if np.any(np.linalg.eigvalsh(0.5 * (D_L + D_L.T)) < -1e-12):
         raise ConfigError("'damping.linear' must be positive semi-definite (dissipative)")
