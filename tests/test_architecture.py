@@ -5,7 +5,8 @@ Layers, each importing only itself and those before it::
     base (_jax, errors, _version, _console) < model < control < sim < studies
 
 ``io`` (files) may import base, model, control and sim; model, control and sim never import io;
-studies may import io. ``cli`` is the leaf: nothing but cli imports it. The package root
+studies may import io. ``cli`` is the leaf: nothing but cli imports it; ``sosmc/__main__.py`` (``python -m
+sosmc``) belongs to it. The package root
 (``sosmc/__init__.py``, the public facade) imports the layers, so no layer imports the root
 (``from .. import __version__`` is ``from .._version import __version__``).
 
@@ -63,6 +64,8 @@ def group(module: str) -> str:
     parts = module.split(".")
     if len(parts) == 1:
         return "root"
+    if parts[1] == "__main__":  # python -m sosmc runs the command: the leaf layer, never imported
+        return "cli"
     return "base" if parts[1] in BASE else parts[1]
 
 

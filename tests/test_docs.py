@@ -82,6 +82,16 @@ def test_version_prints_the_package_version():
     assert res.output.strip() == f"sosmc {sosmc.__version__}"
 
 
+@pytest.mark.parametrize("module", ["sosmc", "sosmc.cli"])
+def test_python_dash_m_runs_the_command(module):
+    """``python -m sosmc`` ended in "No module named sosmc.__main__"."""
+    src = str(Path(sosmc.__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert (p.returncode, p.stdout.strip(), p.stderr) == (0, f"sosmc {sosmc.__version__}", "")
+
+
 def test_help_output_has_no_type_tags_on_flags():
     runner = CliRunner()
     for path, cmd, ctx in _commands():
