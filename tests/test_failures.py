@@ -224,6 +224,25 @@ def test_usage_errors_of_the_command_are_one_line_naming_the_help():
         assert err.count("\n") == 1 and err.startswith("error: ") and needle in err and hint in err, (argv, err)
 
 
+def test_an_empty_out_is_refused_not_read_as_the_current_folder(tmp_path):
+    """`sosmc reproduce --out ""` (an unset shell variable) wrote results and figures where it ran."""
+    import json
+
+    commands = [["reproduce"], ["run", "depth"], ["montecarlo", "depth", "--runs", "2"],
+                ["energy", "depth", "--conditions", "ideal"], ["frontier", "depth"], ["optimal", "depth"],
+                ["tune", "depth"]]
+    cases = [[*c, "--out", empty] for c in commands for empty in ("", " ")]
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run([sys.executable, "-c", USAGE_ERRORS, json.dumps(cases)], capture_output=True, text=True,
+                       env=env, timeout=120, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    for argv, line in zip(cases, p.stdout.splitlines(), strict=True):
+        code, err = json.loads(line)
+        assert (code, err) == (2, "error: Invalid value for '--out' / '-o': is empty; give a path ('.' for the "
+                                  f"current folder) (see 'sosmc {argv[0]} --help')\n"), argv
+    assert list(tmp_path.iterdir()) == []
+
+
 def builtin_text(name):
     import importlib.resources as res
 

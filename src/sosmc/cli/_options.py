@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import inspect
+from pathlib import Path
 
 import numpy as np
+import typer
 
 from ..errors import SosmcError
 from .app import err_console
@@ -13,6 +15,14 @@ from .app import err_console
 def defaults(fn) -> dict:
     """The keyword defaults of a library function: the CLI shows and uses them, never a second copy."""
     return {k: p.default for k, p in inspect.signature(fn).parameters.items() if p.default is not p.empty}
+
+
+def out_path(text: str | Path) -> Path:
+    """The parser of every ``--out``: an empty text (an unset shell variable, ``--out ""``) would be the current
+    folder, where the outputs would land unasked; it is a one-line error instead."""
+    if isinstance(text, str) and not text.strip():
+        raise typer.BadParameter("is empty; give a path ('.' for the current folder)")
+    return Path(text)
 
 
 def csv(values) -> str:

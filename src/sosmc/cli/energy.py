@@ -12,7 +12,7 @@ from rich.table import Table
 
 from ..errors import SosmcError
 from ..studies.energy import CONDITIONS, RUNS_BOUND, divergence_line, make_spec, run_energy
-from ._options import defaults
+from ._options import defaults, out_path
 from .app import app, check_output_folder, console, err_console, user_errors
 
 _D = defaults(make_spec)
@@ -68,7 +68,7 @@ def energy(
     controller: str = typer.Option(_D["controller"], "--controller", "-c", help="smc | sosmc | both"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s); default: the scenario's"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s); default: the scenario's"),
-    out: Path = typer.Option(..., "--out", "-o", help="output folder: energy.parquet, summary.json, figures/"),
+    out: Path = typer.Option(..., "--out", "-o", parser=out_path, metavar="<path>", help="output folder: energy.parquet, summary.json, figures/"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
 ) -> None:
     """Energy study: SMC and SOSMC under ideal, thrusters, current, noise and all; Wh, endurance, tracking."""

@@ -13,7 +13,7 @@ from ..errors import SosmcError
 from ..io.summaries import optimum_lines
 from ..studies.frontier import frontier, frontier_study
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS
-from ._options import csv, defaults, parse_floats, progress_bar, split_list
+from ._options import csv, defaults, out_path, parse_floats, progress_bar, split_list
 from .app import app, check_output_folder, console, user_errors
 
 _F, _S = defaults(frontier), defaults(frontier_study)
@@ -23,7 +23,7 @@ _F, _S = defaults(frontier), defaults(frontier_study)
 @user_errors
 def frontier_command(
     scenarios: list[str] = typer.Argument(..., help="scenario names or .toml files"),
-    out: Path = typer.Option(Path("frontier"), "--out", "-o", help="output folder"),
+    out: Path = typer.Option(Path("frontier"), "--out", "-o", parser=out_path, metavar="<path>", help="output folder"),
     dt: float = typer.Option(_S["dt"], "--dt", help="RK4 step of the SMC/SOSMC sweeps (s)"),
     delta_scales: str = typer.Option(csv(_F["delta_scales"]), "--delta-scales",
                                      help="scales on the paper's delta for the SOSMC sweeps (0 = SMC)"),

@@ -11,7 +11,7 @@ import typer
 from ..errors import ConfigError
 from ..io.files import check_links
 from ..studies.montecarlo import ACCELERATOR_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, WARN_HOURS, make_spec, run_study
-from ._options import defaults
+from ._options import defaults, out_path
 from .app import PROCESS, app, console, err_console, user_errors
 
 _D, _R = defaults(make_spec), defaults(run_study)
@@ -32,7 +32,7 @@ def montecarlo(
                                                  "on each Table 2 deviation"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
-    out: Path = typer.Option(Path("montecarlo"), "--out", "-o", help="output folder"),
+    out: Path = typer.Option(Path("montecarlo"), "--out", "-o", parser=out_path, metavar="<path>", help="output folder"),
     scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler "
                                             "(needs pip install 'sosmc[dask]')"),
     workers: int = typer.Option(_R["workers"], "--workers", "-j", help="worker processes on this machine (one core "

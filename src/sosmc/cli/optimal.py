@@ -11,7 +11,7 @@ from ..errors import SosmcError
 from ..io.toml import check_seconds
 from ..io.summaries import optimum_lines
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
-from ._options import defaults
+from ._options import defaults, out_path
 from .app import app, check_output_file, check_output_folder, console, user_errors
 
 _D = defaults(solve)
@@ -33,7 +33,7 @@ def optimal(
     polish: Optional[int] = typer.Option(
         None, "--polish", help=f"lbfgs only: iterations in the plain f coordinates (default {_LBFGS.polish_iter})"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the optimum (netCDF file, or a folder)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>", help="write the optimum (netCDF file, or a folder)"),
 ) -> None:
     """The open-loop force history of least cost J (paper Eq. 20) on the nominal model, from the SMC history (DDP by default)."""
     from ..io.results import optimal_dataset, write_netcdf

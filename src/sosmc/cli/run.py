@@ -13,7 +13,7 @@ from ..io.toml import check_seconds
 from ..sim.feedforward import NUMERICS
 from ..studies.reproduce import REPRODUCE_NUMERICS, reproduce as run_all
 from ..studies.run import execute, plan, simulate
-from ._options import defaults
+from ._options import defaults, out_path
 from .app import app, check_output_file, check_output_folder, console, err_console, metrics_table, user_errors
 
 
@@ -37,7 +37,7 @@ def run(
     seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the time series to this netCDF file"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>", help="write the time series to this netCDF file"),
     record_every: int = typer.Option(1, "--record-every", min=1,
                                      help="with --out, record every N-th step (N divides the step count; "
                                           "a long run's records then fit in memory)"),
@@ -96,7 +96,7 @@ def run(
 @app.command()
 @user_errors
 def reproduce(
-    out: Path = typer.Option(Path("results"), "--out", "-o", help="output folder"),
+    out: Path = typer.Option(Path("results"), "--out", "-o", parser=out_path, metavar="<path>", help="output folder"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
     numerics: str = typer.Option(defaults(run_all)["numerics"], "--numerics",
                                  help="both (the exact loop and the authors' numerics, side by side) | exact "

@@ -11,7 +11,7 @@ from ..control.smc import COSTATE_MODES
 from ..errors import SosmcError
 from ..io.summaries import tune_lines
 from ..studies.tune import tune as run_tune
-from ._options import defaults, progress_bar
+from ._options import defaults, out_path, progress_bar
 from .app import app, check_output_file, console, user_errors
 
 _D = defaults(run_tune)
@@ -28,7 +28,7 @@ def tune(
     costate: Optional[str] = typer.Option(None, "--costate", help="windowed | receding | none"),
     dt: float = typer.Option(_D["dt"], "--dt",
                              help="RK4 step of the search (the result is re-checked at the scenario's)"),
-    out: Path = typer.Option(..., "--out", "-o", help="the tuned scenario (.toml)"),
+    out: Path = typer.Option(..., "--out", "-o", parser=out_path, metavar="<path>", help="the tuned scenario (.toml)"),
 ) -> None:
     """Per-input delta of least effort meeting the error bounds (batched pattern search, fresh re-check)."""
     from ..io.scenarios import load_scenario
