@@ -247,7 +247,15 @@ def test_paths_that_are_not_what_they_should_be_are_named_as_such(tmp_path):
     assert_clean_error(invoke("run", tmp_path), "is a folder; give the path of a .toml file")
     (tmp_path / "afile").write_text("")
     assert_clean_error(invoke("run", "heading", "--out", tmp_path / "afile" / "x.nc"), "'", "is a file, not a folder")
-    assert_clean_error(invoke("optimal", "heading", "--t-final", "0.1"), "leaves 1 step", "at least 2 steps")
+    assert_clean_error(invoke("optimal", "heading", "--t-final", "0.1"), "'--dt' = 0.1 s leaves 1 step in '--t-final' "
+                       "= 0.1 s; a run needs at least 2 steps (--dt <= --t-final / 2")
+
+
+def test_optimal_checks_its_horizon_against_its_own_step_not_the_scenarios():
+    """--t-final 0.015 --dt 0.005 was refused as no multiple of the scenario's dt (0.01), which the optimum
+    does not step at."""
+    res = invoke("optimal", "heading", "--t-final", "0.015", "--dt", "0.005")
+    assert res.exit_code == 0 and "optimum" in res.output.lower(), res.output
 
 
 def test_a_scenario_file_with_a_byte_order_mark_is_read(tmp_path):

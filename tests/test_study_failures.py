@@ -431,7 +431,9 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
     (["optimal", "heading", "--control-dt", "0"], "--control-dt must be a finite number > 0 (got 0)"),
     (["montecarlo", "heading", "--runs", "2", "--scheduler", ""], "--scheduler is empty"),
     (["optimal", "heading", "--t-final", "inf"], "--t-final must be a finite number > 0 (got inf)"),
-    (["optimal", "heading", "--t-final", "0.005"], "error: --t-final = 0.005 must be a whole multiple of dt"),
+    (["optimal", "heading", "--t-final", "0.005"], "error: '--t-final' = 0.005 must be a whole multiple of --dt = 0.1"),
+    (["optimal", "heading", "--t-final", "0.03", "--dt", "0.01", "--control-dt", "0.02"],
+     "error: '--t-final' = 0.03 must be a whole multiple of --control-dt = 0.02"),
     (["montecarlo", "heading", "--runs", "2", "--uncertainty", "table2", "--table2-scale", "inf"],
      "--table2-scale must be a finite number >= 0 (got inf)"),
 ])

@@ -68,7 +68,8 @@ def energy(
     controller: str = typer.Option(_D["controller"], "--controller", "-c", help="smc | sosmc | both"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s); default: the scenario's"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s); default: the scenario's"),
-    out: Path = typer.Option(..., "--out", "-o", parser=out_path, metavar="<path>", help="output folder: energy.parquet, summary.json, figures/"),
+    out: Path = typer.Option(..., "--out", "-o", parser=out_path, metavar="<path>",
+        help="output folder: energy.parquet, summary.json, figures/"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures"),
 ) -> None:
     """Energy study: SMC and SOSMC under ideal, thrusters, current, noise and all; Wh, endurance, tracking."""

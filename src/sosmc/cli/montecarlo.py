@@ -32,7 +32,8 @@ def montecarlo(
                                                  "on each Table 2 deviation"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
-    out: Path = typer.Option(Path("montecarlo"), "--out", "-o", parser=out_path, metavar="<path>", help="output folder"),
+    out: Path = typer.Option(Path("montecarlo"), "--out", "-o", parser=out_path, metavar="<path>",
+        help="output folder"),
     scheduler: Optional[str] = typer.Option(None, help="address of a running dask.distributed scheduler "
                                             "(needs pip install 'sosmc[dask]')"),
     workers: int = typer.Option(_R["workers"], "--workers", "-j", help="worker processes on this machine (one core "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -9,6 +10,7 @@ import typer
 
 from ..errors import SosmcError
 from ..io.toml import check_seconds
+from ..sim.loop import check_multiple, check_steps
 from ..io.summaries import optimum_lines
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
 from ._options import defaults, out_path
@@ -33,7 +35,8 @@ def optimal(
     polish: Optional[int] = typer.Option(
         None, "--polish", help=f"lbfgs only: iterations in the plain f coordinates (default {_LBFGS.polish_iter})"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="horizon (s; default the scenario's)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>", help="write the optimum (netCDF file, or a folder)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>",
+        help="write the optimum (netCDF file, or a folder)"),
 ) -> None:
     """The open-loop force history of least cost J (paper Eq. 20) on the nominal model, from the SMC history (DDP by default)."""
     from ..io.results import optimal_dataset, write_netcdf
@@ -48,11 +51,11 @@ def optimal(
     check_seconds(control_dt, "--control-dt")  # 0 used to mean the default
     scn = load_scenario(scenario)
     if check_seconds(t_final, "--t-final") is not None:
-        try:
-            scn = scn.replace(t_final=float(t_final))
-        except SosmcError as exc:  # a run the scenario's dt cannot step: named under the option
-            raise SosmcError(str(exc).replace("Scenario.replace(t_final): ", "").replace("'t_final'", "--t-final")) \
-                from None
+        # the optimum steps at --dt on the --control-dt grid, whatever the scenario's own dt and control_dt
+        grid = ("--control-dt", control_dt) if control_dt is not None else ("--dt", dt)
+        check_multiple(t_final, grid[1], "--t-final", step_name=grid[0])
+        check_steps(t_final, dt, "--t-final", "--dt")
+        scn = dataclasses.replace(scn, t_final=float(t_final))
     path = None
     if out is not None:
         path = out / f"optimal_{scn.name}.nc" if (out.is_dir() or out.suffix == "") else out

@@ -37,7 +37,8 @@ def run(
     seed: Optional[int] = typer.Option(None, help="seed of the 'random' uncertainty"),
     dt: Optional[float] = typer.Option(None, help="RK4 step (s)"),
     t_final: Optional[float] = typer.Option(None, "--t-final", help="simulated time (s)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>", help="write the time series to this netCDF file"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", parser=out_path, metavar="<path>",
+        help="write the time series to this netCDF file"),
     record_every: int = typer.Option(1, "--record-every", min=1,
                                      help="with --out, record every N-th step (N divides the step count; "
                                           "a long run's records then fit in memory)"),

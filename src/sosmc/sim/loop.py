@@ -540,12 +540,14 @@ def divergence_message(veh: Vehicle, x, t: float, dt: float | None = None) -> st
 MIN_STEPS = 2
 
 
-def check_steps(t_final: float, dt: float) -> None:
-    """A run needs at least MIN_STEPS steps: dt = t_final is one RK4 step across the whole manoeuvre."""
+def check_steps(t_final: float, dt: float, name: str = "t_final", step_name: str = "dt") -> None:
+    """A run needs at least MIN_STEPS steps: dt = t_final is one RK4 step across the whole manoeuvre (``name``,
+    ``step_name``: what the caller calls them, a field or an option)."""
     n = int(round(t_final / dt))
     if n < MIN_STEPS:
-        raise ConfigError(f"'dt' = {dt:g} s leaves {n} step in 't_final' = {t_final:g} s; a run needs at least "
-                          f"{MIN_STEPS} steps (dt <= t_final / {MIN_STEPS}; the scenarios use dt = 0.01 s)")
+        raise ConfigError(f"'{step_name}' = {dt:g} s leaves {n} step in '{name}' = {t_final:g} s; a run needs at "
+                          f"least {MIN_STEPS} steps ({step_name} <= {name} / {MIN_STEPS}; the scenarios use dt = 0.01 "
+                          "s)")
 
 
 def check_multiple(value: float, dt: float, name: str, step_name: str = "dt") -> None:

@@ -175,8 +175,9 @@ def make_spec(scenario: str, *, conditions="ideal,thrusters,current,noise,all", 
                           "with numerics \"exact\" (a held control) only; use a scenario with numerics = \"exact\"")
     h = dt if dt is not None else scn.dt
     tf = t_final if t_final is not None else scn.t_final
-    check_multiple(tf, h, "--t-final" if t_final is not None else "t_final", "--dt" if dt is not None else "dt")
-    check_steps(tf, h)
+    names = ("--t-final" if t_final is not None else "t_final", "--dt" if dt is not None else "dt")
+    check_multiple(tf, h, *names)
+    check_steps(tf, h, *names)
     if scn.control_dt is not None:
         check_multiple(scn.control_dt, h, "control_dt", "--dt" if dt is not None else "dt")
     if any(CONDITIONS[c][2] for c in conds):

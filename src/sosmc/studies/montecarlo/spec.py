@@ -133,7 +133,7 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
     step = dt or (AUTHORS_DT if numerics == "authors" else scn.dt)
     step_name = "--dt" if dt else "dt"
     check_multiple(t_final or scn.t_final, step, "--t-final" if t_final else "t_final", step_name=step_name)
-    check_steps(t_final or scn.t_final, step)
+    check_steps(t_final or scn.t_final, step, "--t-final" if t_final else "t_final", step_name)
     if scn.control_dt is not None:
         check_multiple(scn.control_dt, step, "control_dt", step_name=step_name)
         check_period(scn.control_dt, t_final or scn.t_final, "control_dt")
