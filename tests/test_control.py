@@ -127,6 +127,17 @@ def test_windowed_costate_resets_every_window():
     assert np.all(norms[[50, 150, 250]] > 0.0)
 
 
+def test_a_window_longer_than_any_run_never_restarts_the_costate():
+    """window = 1e300 s ended in an OverflowError (its step count, 1e302, as an integer of the program)."""
+    scn = sosmc.load_scenario("heading")
+    runs = [closed_loop(scn.vehicle, scn.plant_uncertainty(), scn.reference,
+                        scn.controller("sosmc", "windowed").replace(window=w), scn.initial_state(), dt=0.01,
+                        n_steps=150) for w in (1e300, 2.0)]
+    P = np.asarray(runs[0].records["P"])
+    assert np.linalg.norm(P[0]) == 0.0 and np.all(np.linalg.norm(P[1:], axis=1) > 0.0)
+    assert np.array_equal(P, np.asarray(runs[1].records["P"]))
+
+
 def test_receding_costate_is_the_backward_heun_step_from_a_zero_terminal_costate():
     """One prediction step: P(t) = h/2 [Q e(t+h) + Q e(t) + h A(t)' Q e(t+h)] with P(t + h) = 0 (Eq. 24)."""
     from sosmc.model.integrators import rk4

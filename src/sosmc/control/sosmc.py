@@ -86,11 +86,18 @@ class SOSMC:
         return costate_rhs(veh, self, x, x_d, state) if self.costate == "windowed" else None
 
     def update(self, veh, state, k, dt):
-        """The windowed costate restarts from 0 at every multiple of the window (k steps done)."""
+        """The windowed costate restarts from 0 at every multiple of the window (k steps done). A window of more
+        steps than any run has (``WINDOW_STEPS``) never restarts it, however long: its step count as an integer of
+        the program would overflow."""
         if self.costate != "windowed":
             return state
-        w_steps = max(1, int(round(self.window / dt)))
+        steps = self.window / dt
+        w_steps = max(1, int(round(steps))) if steps < WINDOW_STEPS else WINDOW_STEPS
         return jnp.where(k % w_steps == 0, jnp.zeros_like(state), state)
+
+
+#: more steps than a run may have (sosmc.sim.loop.check_multiple refuses a run of over 1e9 steps), within int32
+WINDOW_STEPS = 2**31 - 1
 
 
 _SMC_FIELDS = {f.name for f in dataclasses.fields(SMC)}
