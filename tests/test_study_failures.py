@@ -487,3 +487,26 @@ def test_resume_into_chunks_without_their_study_file_is_refused(tmp_path):
     r = invoke("montecarlo", "heading", "--runs", "2", "--resume", "--out", tmp_path / "mc")
     assert_clean_error(r, "holds chunk files but no study.json", "delete")
     assert not (tmp_path / "mc" / "chunks" / STUDY_FILE).exists()
+
+
+def test_an_energy_study_that_fails_after_making_out_leaves_no_empty_folder(tmp_path, monkeypatch):
+    """An error found after --out was made (the thrusters' lag at --dt 0.1; a run that raised) left an empty
+    folder; a folder that was there before stays."""
+    from sosmc.studies import energy
+
+    res = CliRunner().invoke(app, ["energy", "depth", "--t-final", "1", "--runs", "2", "--dt", "0.1", "--out",
+                                   str(tmp_path / "en")])
+    assert res.exit_code == 2 and "too long for the thruster lag" in res.output, res.output
+    assert not (tmp_path / "en").exists()
+
+    def fail(*_a, **_k):
+        raise ConfigError("a run failed")
+
+    monkeypatch.setattr(energy, "_study", fail)
+    spec = energy.make_spec("depth", conditions="ideal", controller="smc", t_final=0.1)
+    with pytest.raises(ConfigError, match="a run failed"):
+        energy.run_energy(spec, tmp_path / "a" / "b" / "c", figures=False)
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(ConfigError, match="a run failed"):
+        energy.run_energy(spec, tmp_path / "kept", figures=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept"]

@@ -365,8 +365,6 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     next, or "" at the end). Diverged runs do not stop the study: their rows have ``failed`` true and no
     metrics, and ``summary["diverged"]`` counts them per condition and controller (:func:`divergence_line`).
     """
-    import pandas as pd
-
     require("pyarrow", "sosmc energy (its Parquet table)")
     out = Path(out)
     scn, origin = study_scenario(load_scenario(spec.scenario))
@@ -375,8 +373,23 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     n_steps = int(round(t_final / dt))  # before --out is made: one run and its table must fit
     check_memory(scn.vehicle, n_steps, 1, table_rows(scn.controller("sosmc"), dt, n_steps, record=False),
                  fix="a shorter --t-final or a larger --dt")
-    _check_out(out)
     scn = scn.replace(dt=dt, t_final=t_final)  # the conditions (sensor period in steps, lag check) at the study's step
+    made = [p for p in (out, *out.parents) if not p.exists()]  # the folders _check_out makes, innermost first
+    _check_out(out)
+    try:
+        return _study(spec, scn, origin, out, dt, t_final, figures, progress)
+    except BaseException:  # an error or a Ctrl-C before anything was written: no empty --out is left behind
+        for folder in made:
+            if not folder.is_dir() or any(folder.iterdir()):
+                break
+            folder.rmdir()
+        raise
+
+
+def _study(spec: EnergySpec, scn, origin, out: Path, dt: float, t_final: float, figures: bool, progress) -> dict:
+    """The runs, the table, the figures and the summary of :func:`run_energy` (its checks done, ``out`` made)."""
+    import pandas as pd
+
     n_draws = draws(spec, scn)
     total = sum(n_draws.values()) * len(spec.controllers)
     tell = progress or (lambda _d, _t, _l: None)
