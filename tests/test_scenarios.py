@@ -279,3 +279,19 @@ def test_an_empty_scenario_file_is_named_as_empty_not_as_missing_its_first_field
     path.write_text(content, encoding="utf-8")
     with pytest.raises(ConfigError, match=re.escape(f"scenario file '{path}' is empty (it holds no fields)")):
         load_scenario(str(path))
+
+
+@pytest.mark.parametrize("line,needle", [
+    ("tyop_key = [1, 2]", "unknown key 'paper.tyop_key'"),
+    ('effort_improvement_pct = "x"', "'paper.effort_improvement_pct' must be a number (got 'x')"),
+    ("effort_improvement_pct = nan", "'paper.effort_improvement_pct' must be finite"),
+    ("x_error_avg_mm = [1.0]", "'paper.x_error_avg_mm' must have 2 entries (got 1)"),
+])
+def test_the_published_values_are_checked_as_every_other_table(tmp_path, line, needle):
+    """[paper] was read as it stood: an unknown key, a text or a pair of one reached the report unchecked."""
+    text = builtin_path("heading").read_text()
+    path = tmp_path / "paper.toml"
+    path.write_text(text[:text.index("[paper]")] + f"[paper]\n{line}\n")
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_scenario(str(path))
+    assert load_scenario("lawnmower_25x15").paper["path_error_max_mm"] == [241.0, 131.8]

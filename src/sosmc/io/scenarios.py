@@ -474,9 +474,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     pid = pid_from_table(top.table("pid")) if top.has("pid") else None
     nmpc = nmpc_from_table(top.table("nmpc"), vehicle) if top.has("nmpc") else None
 
-    pt = top.raw("paper", {})
-    if not isinstance(pt, dict):
-        raise ConfigError("'paper' must be a table of published values")
+    pt = paper_from_table(top.table("paper")) if top.has("paper") else {}
     top.finish()
     scn = Scenario(
         name=name, description=description, vehicle_spec=vehicle_spec, vehicle=vehicle, reference=reference,
@@ -527,6 +525,22 @@ def gains_from_table(t: Table, vehicle: Vehicle) -> Gains:
         raise ConfigError(f"'{w('horizon')}' / '{w('prediction_dt')}' = {horizon / prediction_dt:.3g} "
                           "prediction steps per control step; use at most 10000 (a larger prediction_dt)")
     return Gains(tuple(lam), tuple(delta), S1, S2, gamma, Q, U, costate, window, horizon, prediction_dt, surface)
+
+
+#: the published [SMC, SOSMC] pairs a [paper] table may hold beside effort_improvement_pct (docs/scenarios.md)
+PAPER_PAIRS = ("path_error_max_mm", "path_error_avg_mm", "yaw_error_max_deg", "yaw_error_avg_deg", "x_error_avg_mm")
+
+
+def paper_from_table(t: Table) -> dict:
+    """The published values the report compares against: the saving of Eq. 27 (%) and [SMC, SOSMC] pairs."""
+    out = {}
+    if t.has("effort_improvement_pct"):
+        out["effort_improvement_pct"] = t.number("effort_improvement_pct")
+    for key in PAPER_PAIRS:
+        if t.has(key):
+            out[key] = [float(v) for v in t.vector(key, 2, nonnegative=True)]
+    t.finish()
+    return out
 
 
 def pid_from_table(t: Table) -> PIDSettings:
