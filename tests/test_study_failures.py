@@ -436,6 +436,8 @@ def test_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch, distributed
      "error: '--t-final' = 0.03 must be a whole multiple of --control-dt = 0.02"),
     (["montecarlo", "heading", "--runs", "2", "--uncertainty", "table2", "--table2-scale", "inf"],
      "--table2-scale must be a finite number >= 0 (got inf)"),
+    (["montecarlo", "heading", "--runs", "2", "--uncertainty", "table2", "--scale", "0.5", "1.5"],
+     "--scale bounds the factor on the 'reference' coefficients, which --uncertainty table2 does not draw"),
 ])
 def test_study_options_the_second_sweep_found_accepted_are_refused(tmp_path, args, needle):
     """Each was accepted: an optimum 'converged' with an infinite gradient, a frontier without its SOSMC sweep,

@@ -116,6 +116,10 @@ def make_spec(scenario: str, runs: int, *, seed: int = StudySpec.seed, controlle
         raise ConfigError(f"unknown --controller '{controller}'; choose smc, sosmc or both")
     if uncertainty not in MC_UNCERTAINTIES:
         raise ConfigError(f"--uncertainty '{uncertainty}' cannot be drawn at random; choose random or table2")
+    if uncertainty == "table2" and scale is not None:
+        raise ConfigError("--scale bounds the factor on the 'reference' coefficients, which --uncertainty table2 does "
+                          "not draw (only the Table 2 deviations, bounded by --table2-scale); leave out --scale or use "
+                          "--uncertainty random")
     if chunk_size is not None and chunk_size < 1:
         raise ConfigError(f"--chunk-size must be >= 1 (got {chunk_size})")
     check_seconds(t_final, "--t-final")
