@@ -162,6 +162,12 @@ def test_bad_scenario_files(tmp_path, edit, needle):
                              '[0,0.5,0,0,0],[0,0,0,1,0],[0,0,0,0,1]]'), "non-zero rows for the locked DOF(s) roll"),
         (lambda s: s.replace("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, 0.0, 0.012]\nrg = 1"),
          "unknown key 'rigid_body.rg'"),
+        (lambda s: s.replace("diagonal = [49.0, 836.0, 836.0, 0.0, 1204.0, 1204.0]",
+                             "diagonal = [49.0, 836.0, 836.0, 0.0, 1204.0, 1204.0]\nmatrix = ["
+                             + ",".join(["[0,0,0,0,0,0]"] * 6) + "]"),
+         "'added_mass' gives both 'diagonal' and 'matrix'; give one of them"),
+        (lambda s: s.replace("inertia = [17.1, 632.0, 630.0]", "inertia = 600.0"),
+         "'rigid_body.inertia' must be a list of 3 numbers (got the single number 600.0)"),
     ],
 )
 def test_invalid_vehicle_files(tmp_path, edit, needle):

@@ -295,3 +295,14 @@ def test_the_published_values_are_checked_as_every_other_table(tmp_path, line, n
     with pytest.raises(ConfigError, match=re.escape(needle)):
         load_scenario(str(path))
     assert load_scenario("lawnmower_25x15").paper["path_error_max_mm"] == [241.0, 131.8]
+
+
+@pytest.mark.parametrize("spec", [".", "sub"])
+def test_a_vehicle_that_names_a_folder_is_named_as_a_folder(tmp_path, spec):
+    """vehicle = "." was "unknown vehicle '.' (no preset, and no file of that name ...)"."""
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "s.toml"
+    path.write_text(builtin_path("heading").read_text().replace('vehicle = "auv150"', f'vehicle = "{spec}"'))
+    with pytest.raises(ConfigError, match=re.escape(f"vehicle file '{(tmp_path / spec).resolve()}' is a folder; give "
+                                                    "the path of a .toml file")):
+        load_scenario(str(path))

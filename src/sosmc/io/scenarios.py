@@ -406,7 +406,8 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
     veh_path = vehicle_spec
     named_file = vehicle_spec.endswith(".toml") or "/" in vehicle_spec
     if base is not None and not Path(vehicle_spec).is_absolute() and vehicle_spec not in preset_names():
-        if named_file or (base / vehicle_spec).is_file():  # a file is found beside the scenario, not where we run
+        if named_file or (base / vehicle_spec).exists():  # found beside the scenario, not where we run (a folder
+            # there is read as the file, to be named as a folder)
             veh_path = str(base / vehicle_spec)
         elif vehicle is None:
             raise ConfigError(f"unknown vehicle '{vehicle_spec}' (no preset, and no file of that name beside the "

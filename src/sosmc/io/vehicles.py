@@ -33,7 +33,7 @@ def load_thrusters(name_or_path: str | Path) -> Thrusters | None:
 def read_vehicle(name_or_path: str | Path) -> tuple[Vehicle, Thrusters | None]:
     """A vehicle preset by name or a vehicle TOML file: the validated Vehicle and its thruster layout (or None)."""
     s = str(name_or_path)
-    if s.endswith(".toml") or "/" in s or (s not in preset_names() and Path(s).is_file()):
+    if s.endswith(".toml") or "/" in s or (s not in preset_names() and Path(s).exists()):
         data = read_toml(s, "vehicle")
         try:
             return vehicle_and_thrusters(data, source=s)
@@ -197,6 +197,9 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
         raise ConfigError("'rigid_body.inertia' must be positive definite")
 
     am = top.table("added_mass")
+    if am.has("matrix") and am.has("diagonal"):
+        raise ConfigError("'added_mass' gives both 'diagonal' and 'matrix'; give one of them (a full 'matrix' holds "
+                          "its diagonal)")
     if am.has("matrix"):
         M_A = am.matrix("matrix", (6, 6))
     else:
