@@ -135,6 +135,8 @@ def test_usage_error_for_a_non_number_is_status_2():
          "'control_dt' = 40 s is longer than the run ('t_final' = 30 s)"),
         (lambda s: s + "\n[sensors]\ndt = 40.0\n", "'sensors.dt' = 40 s is longer than the run"),
         (lambda s: s + "\n[current]\nvelocity = [1e300, 0.0, 0.0]\n", "'current.velocity' = [1e+300, 0, 0] m/s"),
+        (lambda s: s.replace("t_final = 30.0", "t_final = 30.0\ncontrol_dt = 1e300"),
+         "more than the 1e+09 a run may have; use a smaller 'control_dt' or a larger dt"),  # not "a shorter run"
     ],
 )
 def test_bad_scenario_files(tmp_path, edit, needle):

@@ -96,7 +96,7 @@ class SOSMC:
         return jnp.where(k % w_steps == 0, jnp.zeros_like(state), state)
 
 
-#: more steps than a run may have (sosmc.sim.loop.check_multiple refuses a run of over 1e9 steps), within int32
+#: more steps than a run may have (sosmc.sim.loop.MAX_STEPS, 1e9), within int32
 WINDOW_STEPS = 2**31 - 1
 
 

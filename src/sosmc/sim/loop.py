@@ -538,6 +538,7 @@ def divergence_message(veh: Vehicle, x, t: float, dt: float | None = None) -> st
 
 
 MIN_STEPS = 2
+MAX_STEPS = 1e9  # the most steps a run may have (more is a mistake of units, and days of computing)
 
 
 def check_steps(t_final: float, dt: float, name: str = "t_final", step_name: str = "dt") -> None:
@@ -556,9 +557,9 @@ def check_multiple(value: float, dt: float, name: str, step_name: str = "dt") ->
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
     k = value / dt
-    if not math.isfinite(k) or k > 1e9:
-        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of {step_name} = {dt:g}; use a larger "
-                          f"{step_name} or a shorter run")
+    if not math.isfinite(k) or k > MAX_STEPS:
+        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of {step_name} = {dt:g}, more than the {MAX_STEPS:.0e} "
+                          f"a run may have; use a smaller '{name}' or a larger {step_name}")
     if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
         raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of {step_name} = {dt:g}")
 
