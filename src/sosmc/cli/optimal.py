@@ -9,9 +9,9 @@ from typing import Optional
 import typer
 
 from ..errors import SosmcError
+from ..io.summaries import optimum_lines
 from ..io.toml import check_seconds
 from ..sim.loop import check_multiple, check_steps
-from ..io.summaries import optimum_lines
 from ..studies.optimal import METHODS, SOLVER_DEFAULTS, optimal as solve
 from ._options import defaults, out_path
 from .app import app, check_output_file, check_output_folder, console, user_errors

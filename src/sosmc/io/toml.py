@@ -43,8 +43,9 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
         raise ConfigError(f"{what} file '{p}' nests arrays or tables too deeply to be read; flatten its "
                           "values") from None
     if not data:  # read on, the first required field would be named as missing, not the file as empty
-        raise ConfigError(f"{what} file '{p}' is empty (it holds no fields); write its fields (docs/"
-                          f"{'uncertainty' if what == 'uncertainty' else 'scenarios'}.md lists them) or give another file")
+        docs = "uncertainty" if what == "uncertainty" else "scenarios"
+        raise ConfigError(f"{what} file '{p}' is empty (it holds no fields); write its fields (docs/{docs}.md lists "
+                          "them) or give another file")
     return data
 
 

@@ -558,8 +558,8 @@ def check_multiple(value: float, dt: float, name: str, step_name: str = "dt") ->
             raise ConfigError(f"'{nm}' must be a finite number > 0 (got {v:g})")
     k = value / dt
     if not math.isfinite(k) or k > MAX_STEPS:
-        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of {step_name} = {dt:g}, more than the {MAX_STEPS:.0e} "
-                          f"a run may have; use a smaller '{name}' or a larger {step_name}")
+        raise ConfigError(f"'{name}' = {value:g} is {k:.3g} steps of {step_name} = {dt:g}, more than the "
+                          f"{MAX_STEPS:.0e} a run may have; use a smaller '{name}' or a larger {step_name}")
     if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
         raise ConfigError(f"'{name}' = {value:g} must be a whole multiple of {step_name} = {dt:g}")
 
