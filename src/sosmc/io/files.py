@@ -139,3 +139,36 @@ def write_problem(folder: str | Path) -> str | None:
             return None
     except OSError as exc:
         return exc.strerror or str(exc)
+
+
+def make_output_folder(out: Path, inside: tuple[str, ...] = ()) -> list[Path]:
+    """Make the output folder ``out`` (and its subfolders ``inside``) where missing and try a file in each, before
+    any work; return the folders made here, outermost first (for :func:`remove_made`). A one-line ConfigError
+    names a file in the way, a blocking link or a folder that cannot be written in."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
+    check_links(out)
+    made: list[Path] = []
+    for folder in (out, *(out / name for name in inside)):
+        try:
+            for p in reversed([folder, *folder.parents]):
+                if not p.exists():
+                    p.mkdir()
+                    made.append(p)
+        except OSError as exc:
+            remove_made(made)
+            raise ConfigError(f"--out '{out}' is not writable ({exc.strerror or exc}); choose another --out or "
+                              "fix its permissions (nothing was computed)") from None
+        why = write_problem(folder)
+        if why:
+            remove_made(made)
+            raise ConfigError(f"--out '{out}' is not writable ({why}); choose another --out or fix its "
+                              "permissions (nothing was computed)")
+    return made
+
+
+def remove_made(made: list[Path]) -> None:
+    """Remove the folders :func:`make_output_folder` made, innermost first, each only if it is still empty."""
+    for p in reversed(made):
+        with contextlib.suppress(OSError):
+            p.rmdir()

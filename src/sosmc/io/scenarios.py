@@ -223,20 +223,19 @@ class Scenario:
         omega = (np.asarray(st.bandwidth)[free] if st.bandwidth is not None else self.default_bandwidth()) * s
         speed = self.default_pid_speed() if st.speed is None else st.speed
         m, d, k = linear_model(veh, speed)
+        names = [f"{DOF_NAMES[i]} ({'XYZKMN'[i]})" for i in free]
         with np.errstate(over="ignore", invalid="ignore"):  # an overflow is named below, not warned of
             kp, ki, kd = pole_placement(m, d, k, omega)
-        names = [f"{DOF_NAMES[i]} ({'XYZKMN'[i]})" for i in free]
-        for gain, key, over, formula, bound in (
-                (kd, "kd", st.kd, "3 omega m - d", d / (3 * m)), (kp, "kp", st.kp, "3 omega^2 m - k",
-                                                                  np.sqrt(np.maximum(k, 0) / (3 * m)))):
-            if over is None and np.any(gain <= 0):
-                i = int(np.argmin(gain))
-                raise ConfigError(
-                    f"'pid.bandwidth' = {omega[i]:g} rad/s{scaled} gives K_{key[1]} = {formula} = {gain[i]:.4g} <= 0 "
-                    f"in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}, linearised at "
-                    f"{speed:g} m/s); use a bandwidth > {bound[i]:.4g} rad/s or give 'pid.{key}'"
-                    + (" or a smaller 'pid.speed' (the damping d grows with it)" if st.speed is not None else ""))
-        with np.errstate(over="ignore", invalid="ignore"):
+            for gain, key, over, formula, bound in (
+                    (kd, "kd", st.kd, "3 omega m - d", d / (3 * m)), (kp, "kp", st.kp, "3 omega^2 m - k",
+                                                                      np.sqrt(np.maximum(k, 0) / (3 * m)))):
+                if over is None and np.any(gain <= 0):
+                    i = int(np.argmin(gain))
+                    raise ConfigError(
+                        f"'pid.bandwidth' = {omega[i]:g} rad/s{scaled} gives K_{key[1]} = {formula} = "
+                        f"{gain[i]:.4g} <= 0 in {names[i]} (m = {m[i]:.4g}, d = {d[i]:.4g}, k = {k[i]:.4g}, "
+                        f"linearised at {speed:g} m/s); use a bandwidth > {bound[i]:.4g} rad/s or give 'pid.{key}'"
+                        + (" or a smaller 'pid.speed' (the damping d grows with it)" if st.speed is not None else ""))
             if st.kp is not None:
                 kp = np.asarray(st.kp)[free] * s**2
             if st.ki is not None:

@@ -471,7 +471,7 @@ def simulate_batch(veh: Vehicle, unc: Uncertainty, ref: Reference, ctrl: Control
             per = run_bytes(veh.n_free, veh.B.shape[1], n_steps, mode=mode, record_every=record_every,
                             ref_batched="ref" in batched, precompute_reference=precompute_reference)
             raise SosmcError(f"the batch ran out of memory in a chunk of {size} runs of {n_steps} steps (about "
-                             f"{per / 2**30:.3g} GiB a run); use a smaller chunk_size, fewer steps (a shorter "
+                             f"{gigabytes(per)} a run); use a smaller chunk_size, fewer steps (a shorter "
                              "t_final or a larger dt)" + (" or a larger record_every" if record else "")) from None
         pieces.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: hi - lo], out))
         if on_chunk is not None:

@@ -34,7 +34,7 @@ from .._jax import jax, jnp
 from .._version import __version__
 from ..errors import ConfigError
 from ..io.conditions import CurrentSpec, SensorSpec
-from ..io.files import atomic_write_text, check_links, json_text, write_problem
+from ..io.files import atomic_write_text, json_text, make_output_folder, remove_made
 from ..io.scenarios import load_scenario
 from ..io.tables import TEXT, udunits, write_parquet
 from ..io.toml import check_seconds, check_seed
@@ -342,21 +342,6 @@ def record_run(scn, controller: str, condition: str, seed: int, *, t_final: floa
     return {k: np.asarray(v) for k, v in jax.device_get(out.records).items()}, every * dt
 
 
-def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
-    check_links(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out '{out}' is not writable ({exc.strerror or exc}); choose another --out or fix its "
-                          "permissions (nothing was computed)") from None
-    why = write_problem(out)
-    if why:
-        raise ConfigError(f"--out '{out}' is not writable ({why}); choose another --out or fix its permissions "
-                          "(nothing was computed)")
-
-
 def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
                progress: Callable[[int, int, str], None] | None = None) -> dict:
     """Run the study; write ``energy.parquet``, ``summary.json`` and the figures in ``out``; return the summary.
@@ -374,15 +359,11 @@ def run_energy(spec: EnergySpec, out: str | Path, *, figures: bool = True,
     check_memory(scn.vehicle, n_steps, 1, table_rows(scn.controller("sosmc"), dt, n_steps, record=False),
                  fix="a shorter --t-final or a larger --dt")
     scn = scn.replace(dt=dt, t_final=t_final)  # the conditions (sensor period in steps, lag check) at the study's step
-    made = [p for p in (out, *out.parents) if not p.exists()]  # the folders _check_out makes, innermost first
-    _check_out(out)
+    made = make_output_folder(out)
     try:
         return _study(spec, scn, origin, out, dt, t_final, figures, progress)
     except BaseException:  # an error or a Ctrl-C before anything was written: no empty --out is left behind
-        for folder in made:
-            if not folder.is_dir() or any(folder.iterdir()):
-                break
-            folder.rmdir()
+        remove_made(made)
         raise
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import math
@@ -15,7 +14,7 @@ from typing import Callable
 
 from ..._version import __version__
 from ...errors import ConfigError
-from ...io.files import atomic_write_text, check_links, json_text, write_problem
+from ...io.files import atomic_write_text, json_text, make_output_folder, remove_made
 from ...io.montecarlo_figures import write_figures
 from ...io.tables import write_parquet
 from ..extras import require
@@ -30,37 +29,6 @@ DEFAULT_MAX_HOURS = 24.0  # a study estimated to take longer is refused (run_stu
 
 def chunk_path(out: Path, chunk: int) -> Path:
     return out / "chunks" / f"chunk_{chunk:05d}.parquet"
-
-
-def _check_writable(out: Path) -> list[Path]:
-    """Make ``out`` (and ``out/chunks``) if needed and try a file in each; return the folders made here."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out '{out}' exists and is not a folder; choose another --out")
-    check_links(out)
-    made = []
-    for folder in (out, out / "chunks"):
-        try:
-            if not folder.exists():
-                for p in reversed([folder, *folder.parents]):
-                    if not p.exists():
-                        p.mkdir()
-                        made.append(p)
-        except OSError as exc:
-            _remove_made(made)
-            raise ConfigError(f"--out '{out}' is not writable ({exc.strerror or exc}); choose another --out or "
-                              "fix its permissions (nothing was computed)") from None
-        why = write_problem(folder)
-        if why:
-            _remove_made(made)
-            raise ConfigError(f"--out '{out}' is not writable ({why}); choose another --out or fix its "
-                              "permissions (nothing was computed)")
-    return made
-
-
-def _remove_made(made: list[Path]) -> None:
-    for p in reversed(made):
-        with contextlib.suppress(OSError):
-            p.rmdir()  # only if still empty
 
 
 def _chunk_ok(out: Path, spec: StudySpec, chunk: int, fields: dict) -> str | None:
@@ -272,12 +240,12 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
     out = Path(out)
     if scheduler is None:  # on a cluster the workers' memory counts, which this machine cannot see
         check_memory(spec, workers)
-    made = _check_writable(out)
+    made = make_output_folder(out, inside=("chunks",))
     fields = table_fields(spec)
     try:
         todo, new = _prepare_out(out, spec, resume, say, fields)
     except BaseException:
-        _remove_made(made)
+        remove_made(made)
         raise
     if max_chunks is not None:
         todo = todo.first(max_chunks)
@@ -306,7 +274,7 @@ def run_study(spec: StudySpec, out: str | Path, *, resume: bool = False, schedul
             for c in written:
                 chunk_path(out, c).unlink(missing_ok=True)
             (out / "chunks" / STUDY_FILE).unlink(missing_ok=True)
-            _remove_made(made)
+            remove_made(made)
         raise
     wall = time.perf_counter() - start
     missing = [c for c in range(spec.n_chunks) if not chunk_path(out, c).exists()]
