@@ -288,6 +288,8 @@ def test_bad_run_values_end_in_one_line(args, needle):
      "'uncertainty.seed' = 9223372036854775808 is out of range"),
     (lambda s: s.replace('kind = "reference"', 'kind = "random"\nseed = 1.5'), "'uncertainty.seed' must be a whole"),
     (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 90.0, 0.0]"), "pitch = 90 deg"),
+    (lambda s: s.replace("x_speed = 0.25 ", "x_speed = 1e300 "),
+     "'reference.x_speed' and 'reference.y_speed' make the path's speed reach 1e+300 m/s, more than the 100 m/s"),
     (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 0.0, 720.0]"),
      "'initial.attitude_deg' = [0, 0, 720]: roll and yaw must be within +-180 deg"),
 ])
@@ -298,6 +300,20 @@ def test_gains_out_of_what_the_equations_allow_are_named(tmp_path, edit, needle)
     path = tmp_path / "bad.toml"
     path.write_text(bad)
     assert_clean_error(invoke("run", path), needle)
+
+
+def test_a_lawnmower_path_too_fast_for_any_vehicle_is_named(tmp_path):
+    """width = 1e300 m (a path at 2.5e298 m/s) ended in 'simulation diverged' with advice on dt and gains; the
+    paper's widest survey (30 x 20 m) stays far below the bound."""
+    from sosmc.io.scenarios import load_scenario
+
+    text = builtin_text("lawnmower_25x15")
+    for width, needle in ((1e300, "make the path's speed reach 2.5e+298 m/s"), (5000.0, "reach 125 m/s")):
+        path = tmp_path / "wide.toml"
+        path.write_text(text.replace("width = 25.0 ", f"width = {width!r} "))
+        assert_clean_error(invoke("run", path), "'reference.width' and 'reference.spacing'", needle)
+    path.write_text(text.replace("width = 25.0 ", "width = 30.0 ").replace("spacing = 15.0 ", "spacing = 20.0 "))
+    assert load_scenario(str(path)).reference.kind == "lawnmower"
 
 
 def test_the_largest_seed_runs_and_a_whole_float_seed_is_accepted():

@@ -165,6 +165,33 @@ def test_an_error_in_a_vehicle_file_names_the_file(tmp_path):
         load_scenario(str(tmp_path / "scn.toml"))
 
 
+@pytest.mark.parametrize("old,new,needle", [
+    ("mass = 490.0", "mass = 1e300", "'rigid_body.mass' = 1e+300 is out of range: a vehicle's values must be at most "
+                                     "1e+15 in size (SI units: kg, m, s, N); check its units"),
+    ("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, 0.0, 1e300]", "'rigid_body.r_G[2]' = 1e+300 is out of range"),
+    ("r_G = [0.0, 0.0, 0.012]", "r_G = [0.0, -2e3, 0.012]",
+     "'rigid_body.r_G' = [0.0, -2000.0, 0.012] is more than 1000 m from the body origin"),
+    ("r_B = [0.0, 0.0, -0.0496]", "r_B = [5e3, 0.0, -0.0496]", "'restoring.r_B' = [5000.0, 0.0, -0.0496] is more than"),
+    ("weight = 4806.9", "weight = -1e300", "'restoring.weight' = -1e+300 is out of range"),
+    ('name = "auv150"', 'name = " "', "'name' is empty; give the vehicle a name"),
+])
+def test_a_vehicle_value_beyond_any_vessel_is_named(tmp_path, old, new, needle):
+    """mass = 1e300 was called a mass matrix that is not positive definite, and r_B = [1e300, 0, 0] or a weight of
+    1e300 ended in 'simulation diverged' with advice on dt and gains."""
+    from pathlib import Path
+
+    import sosmc.io.vehicles as vehicles
+    from sosmc.errors import ConfigError
+
+    text = (Path(vehicles.__file__).parent.parent / "presets" / "auv150.toml").read_text()
+    assert old in text
+    path = tmp_path / "big.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        sosmc.load_vehicle(str(path))
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
 @pytest.mark.parametrize("scale,singular", [(1e-3, False), (1e6, False), (1.0, True)])
 def test_an_input_matrix_is_singular_by_its_rank_not_its_scale(tmp_path, scale, singular):
     """|det B_r| < 1e-12 refused B = 0.001 I (det 1e-15) as singular; a B that misses a DOF is refused at any scale."""

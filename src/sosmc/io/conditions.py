@@ -102,6 +102,14 @@ def current_from_table(t: Table) -> CurrentSpec:
     return CurrentSpec(velocity, speed_sigma, speed_tau, direction_sigma, direction_tau, known, seed)
 
 
+#: (key, first of its 3 entries, what, bound, unit, whose, unit in words): a noise (standard deviation) at or
+#: above the bound is no sensor's (1e300 m of position noise made the first step diverge)
+NOISE_LIMITS = (("velocity_sigma", 0, "a velocity", 5.0, "m/s", "the velocities'", "m/s"),
+                ("velocity_sigma", 3, "a turn-rate", 45.0, "deg/s", "the rates'", "deg/s"),
+                ("pose_sigma", 0, "a position", 1000.0, "m", "the positions'", "metres"),
+                ("pose_sigma", 3, "an attitude", 45.0, "deg", "the angles'", "degrees"))
+
+
 def sensors_from_table(t: Table, veh, dt: float) -> SensorSpec:
     w = t._name
     sample = t.number("dt", dt, positive=True)
@@ -110,9 +118,11 @@ def sensors_from_table(t: Table, veh, dt: float) -> SensorSpec:
     pose = tuple(t.vector("pose_sigma", 6, [0.0] * 6, nonnegative=True, spread=True))
     seed = check_seed(t.raw("seed", 0), w("seed"))
     t.finish()
-    if max(pose[3:]) >= 45:
-        raise ConfigError(f"'{w('pose_sigma')}' = {_list(pose)}: an attitude noise of 45 deg or more is not a sensor; "
-                          "give the angles' standard deviations in degrees")
+    for key, first, what, bound, unit, whose, words in NOISE_LIMITS:
+        values = vel if key == "velocity_sigma" else pose
+        if max(values[first:first + 3]) >= bound:
+            raise ConfigError(f"'{w(key)}' = {_list(values)}: {what} noise of {bound:g} {unit} or more is not a "
+                              f"sensor; give {whose} standard deviations in {words}")
     return SensorSpec(sample, vel, pose, seed)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import os
 from importlib import resources
 from pathlib import Path
@@ -612,17 +613,34 @@ def reference_from_table(t: Table) -> Reference:
         if abs(pitch) >= THETA_LIMIT_DEG:
             raise ConfigError(f"'{t._name('pitch_deg')}' = {pitch:g} deg must be within +-{THETA_LIMIT_DEG:g} deg "
                               "(J(eta) is singular at 90 deg; the run stops at 89 deg)")
-        ref = depth_reference(t.number("surge_speed", 0.25), t.number("heave_speed", 0.09), pitch)
+        a, b = t.number("surge_speed", 0.25), t.number("heave_speed", 0.09)
+        _check_path_speed(math.hypot(a, b), t._name("surge_speed"), t._name("heave_speed"))
+        ref = depth_reference(a, b, pitch)
     elif kind == "heading":
-        ref = heading_reference(t.number("x_speed", 0.25), t.number("y_speed", 0.144), t.number("yaw_deg", 30.0))
+        a, b = t.number("x_speed", 0.25), t.number("y_speed", 0.144)
+        _check_path_speed(math.hypot(a, b), t._name("x_speed"), t._name("y_speed"))
+        ref = heading_reference(a, b, t.number("yaw_deg", 30.0))
     else:
+        width, spacing = t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True)
+        # x = 2.5 sin(0.1 t) + 0.25 (S/15) t, y = (W/2) cos(0.05 t): |x'| <= 0.25 (1 + S/15), |y'| <= W/40
+        _check_path_speed(math.hypot(0.25 * (1 + spacing / 15), width / 40), t._name("width"), t._name("spacing"))
         ref = lawnmower_reference(
-            t.number("width", 25.0, positive=True), t.number("spacing", 15.0, positive=True),
-            t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
+            width, spacing, t.number("depth", 50.0), t.string("yaw", "series", choices=YAW_MODES),
             _terms(t.number("terms", 100, positive=True, integer=True), t._name("terms")),
         )
     t.finish()
     return ref
+
+
+PATH_SPEED = 100.0  # m/s (about 200 knots): no underwater vehicle follows a faster path (1e300 made the run diverge)
+
+
+def _check_path_speed(speed: float, *keys: str) -> None:
+    """The reference path's largest speed (m/s) from its parameters ``keys``: at most PATH_SPEED."""
+    if not speed <= PATH_SPEED:
+        raise ConfigError(f"'{keys[0]}' and '{keys[1]}' make the path's speed reach {speed:.3g} m/s, more than the "
+                          f"{PATH_SPEED:g} m/s (about 200 knots) any underwater vehicle can follow; check their units "
+                          "(m, m/s)")
 
 
 MAX_TERMS = 100_000

@@ -61,7 +61,10 @@ def vehicle_and_thrusters(data: dict, source: str = "vehicle") -> tuple[Vehicle,
     return veh, thrusters_from_list(data["thrusters"], data.get("power", {}), veh)
 
 
-THRUSTER_REACH = 1000.0  # m: a thruster farther from the body origin is a unit or sign slip
+REACH = 1000.0  # m: a point of the body (a thruster, the centres of gravity and buoyancy) farther out is a unit slip
+MAGNITUDE = 1e15  # the largest number of a vehicle's body tables (SI units): beyond any vessel, and products of
+# a few such stay finite in float64 (1e300 made M's products overflow, or the first step diverge)
+WEIGHT_RANGE = (1e-6, 1e6)  # a thruster's allocation weight: relative to the others (1e300 overflowed the allocation)
 THRUSTER_DIAMETER = (1e-3, 100.0)  # m: a propeller disc outside these is not a vehicle's (1e-200 made the power nan)
 THRUSTER_KEYS = ("name", "position", "direction", "forward", "reverse", "time_constant", "rate_limit", "diameter",
                  "efficiency", "weight", "power_curve")
@@ -80,10 +83,7 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
             raise ConfigError(f"'thrusters[{i}].name' = {name!r} is used twice; give each thruster its own name")
         names.append(name)
         p = t.vector("position", 3)
-        if np.abs(p).max() > THRUSTER_REACH:
-            raise ConfigError(f"'thrusters[{i}].position' = {p.tolist()} is more than {THRUSTER_REACH:g} m from the "
-                              "body origin; give it in metres from the origin of the body frame")
-        r.append(p)
+        r.append(check_reach(p, f"thrusters[{i}].position"))
         dd = t.vector("direction", 3)
         big = float(np.abs(dd).max())
         if big == 0:
@@ -105,6 +105,10 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
                               "power that becomes ideal (momentum-theory) propulsive power")
         eff.append(e)
         weight.append(t.number("weight", 1.0, positive=True))
+        if not WEIGHT_RANGE[0] <= weight[-1] <= WEIGHT_RANGE[1]:
+            raise ConfigError(f"'thrusters[{i}].weight' = {weight[-1]:g} must be in [{WEIGHT_RANGE[0]:g}, "
+                              f"{WEIGHT_RANGE[1]:g}]: the weights are relative to each other (1, the default, for "
+                              "every thruster shares the force by least squares)")
         curves.append(_power_curve(t, i, fwd[-1], rev[-1]))
         t.finish()
     pw = Table(power, "power")
@@ -134,6 +138,26 @@ def thrusters_from_list(items, power, veh: Vehicle) -> Thrusters:
         free=veh.free,
     )
     return prepare_thrusters(thr)
+
+
+def check_reach(point: np.ndarray, name: str) -> np.ndarray:
+    """A point of the body (m): within REACH of the body origin on every axis."""
+    if np.abs(point).max() > REACH:
+        raise ConfigError(f"'{name}' = {point.tolist()} is more than {REACH:g} m from the body origin; give it in "
+                          "metres from the origin of the body frame")
+    return point
+
+
+def check_magnitudes(data, where: str = "") -> None:
+    """Every number in ``data`` (a vehicle's body tables) at most MAGNITUDE in size, the first larger one named."""
+    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
+    for key, value in items:
+        name = f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else key
+        if isinstance(value, (dict, list)):
+            check_magnitudes(value, name)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) > MAGNITUDE:
+            raise ConfigError(f"'{name}' = {value:g} is out of range: a vehicle's values must be at most "
+                              f"{MAGNITUDE:g} in size (SI units: kg, m, s, N); check its units")
 
 
 def _power_curve(t: Table, i: int, fwd: float, rev: float):
@@ -180,11 +204,16 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
     """Build and validate a Vehicle from a parsed vehicle TOML document (see presets/auv150.toml)."""
     top = Table(data, "")
     name = top.string("name", Path(source).stem)
+    if not name.strip():
+        raise ConfigError("'name' is empty; give the vehicle a name (it is recorded with each run) or leave the key "
+                          "out for the file's name")
     top.string("description", "")
+    check_magnitudes({k: data[k] for k in ("rigid_body", "added_mass", "damping", "restoring", "actuation")
+                      if k in data})
 
     rb = top.table("rigid_body", required=True)
     mass = rb.number("mass", positive=True)
-    r_G = rb.vector("r_G", 3)
+    r_G = check_reach(rb.vector("r_G", 3), "rigid_body.r_G")
     inertia_raw = rb.raw("inertia")
     if isinstance(inertia_raw, list) and inertia_raw and isinstance(inertia_raw[0], list):
         inertia = check_matrix(inertia_raw, "rigid_body.inertia", (3, 3))
@@ -222,7 +251,7 @@ def vehicle_from_dict(data: dict, source: str = "vehicle") -> Vehicle:
     g0 = rs.number("gravity", 9.81, positive=True)
     W = rs.number("weight", mass * g0, nonnegative=True)
     B_f = rs.number("buoyancy", W, nonnegative=True)
-    r_B = rs.vector("r_B", 3, [0.0, 0.0, 0.0])
+    r_B = check_reach(rs.vector("r_B", 3, [0.0, 0.0, 0.0]), "restoring.r_B")
     rs.finish()
 
     ac = top.table("actuation")
