@@ -260,11 +260,26 @@ def test_paths_that_are_not_what_they_should_be_are_named_as_such(tmp_path):
                        "= 0.1 s; a run needs at least 2 steps (--dt <= --t-final / 2")
 
 
-def test_optimal_checks_its_horizon_against_its_own_step_not_the_scenarios():
+def test_optimal_checks_its_horizon_against_its_own_step_not_the_scenarios(monkeypatch):
     """--t-final 0.015 --dt 0.005 was refused as no multiple of the scenario's dt (0.01), which the optimum
-    does not step at."""
+    does not step at. The solver is replaced by one that records what it was given (solving compiles for 30 s)."""
+    import sosmc.cli.optimal as command
+
+    given = {}
+
+    class Solved(Exception):
+        pass
+
+    def solver(scn, **options):
+        given.update(options, t_final=scn.t_final)
+        raise Solved
+
+    monkeypatch.setattr(command, "solve", solver)
     res = invoke("optimal", "heading", "--t-final", "0.015", "--dt", "0.005")
-    assert res.exit_code == 0 and "optimum" in res.output.lower(), res.output
+    assert isinstance(res.exception, Solved), res.output
+    assert given["t_final"] == 0.015 and given["dt"] == given["control_dt"] == 0.005
+    assert_clean_error(invoke("optimal", "heading", "--t-final", "0.0125", "--dt", "0.005"),
+                       "'--t-final' = 0.0125 must be a whole multiple of --dt = 0.005")
 
 
 def test_a_scenario_file_with_a_byte_order_mark_is_read(tmp_path):
