@@ -316,6 +316,29 @@ def test_a_lawnmower_path_too_fast_for_any_vehicle_is_named(tmp_path):
     assert load_scenario(str(path)).reference.kind == "lawnmower"
 
 
+def test_an_integer_too_large_for_a_float_is_named_not_a_traceback(tmp_path):
+    """TOML's parser reads an integer of any length; float() of one beyond 1.8e308 raised OverflowError, a
+    traceback, in the scenario, the vehicle and the Python API."""
+    import sosmc.io.vehicles as vehicles
+    from sosmc.errors import ConfigError
+
+    huge = "9" * 400
+    path = tmp_path / "long.toml"
+    path.write_text(builtin_text("heading").replace("t_final = 30.0", f"t_final = {huge}"))
+    assert_clean_error(invoke("run", path), f"scenario file '{path}': 't_final' = 999999... (400 digits) is too "
+                                            "large to compute with")
+    text = (Path(vehicles.__file__).parent.parent / "presets" / "auv150.toml").read_text()
+    (tmp_path / "heavy.toml").write_text(text.replace("mass = 490.0", f"mass = -{huge}"))
+    (tmp_path / "uses_heavy.toml").write_text(builtin_text("heading").replace('vehicle = "auv150"',
+                                                                             'vehicle = "heavy.toml"'))
+    assert_clean_error(invoke("run", tmp_path / "uses_heavy.toml"),
+                       "vehicle file", "'rigid_body.mass' = -999999... (400 digits) is too large")
+    with pytest.raises(ConfigError, match=r"^t_final = 100000\.\.\. \(401 digits\) is too large"):
+        sosmc.simulate("heading", "smc", t_final=10**400, record=False)
+    with pytest.raises(ConfigError, match=r"'rigid_body.mass' = 100000\.\.\. \(401 digits\) is out of range"):
+        vehicles.vehicle_from_dict({"rigid_body": {"mass": 10**400, "r_G": [0, 0, 0], "inertia": [1, 1, 1]}})
+
+
 def test_the_largest_seed_runs_and_a_whole_float_seed_is_accepted():
     from sosmc.io.scenarios import check_seed
 

@@ -42,11 +42,42 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     except RecursionError:
         raise ConfigError(f"{what} file '{p}' nests arrays or tables too deeply to be read; flatten its "
                           "values") from None
+    too_large = _first_huge_integer(data)
+    if too_large is not None:
+        key, value = too_large
+        raise ConfigError(f"{what} file '{p}': '{key}' = {number_text(value)} is too large to compute with (a number "
+                          "of the model is at most about 1.8e308); check the value")
     if not data:  # read on, the first required field would be named as missing, not the file as empty
         docs = "uncertainty" if what == "uncertainty" else "scenarios"
         raise ConfigError(f"{what} file '{p}' is empty (it holds no fields); write its fields (docs/{docs}.md lists "
                           "them) or give another file")
     return data
+
+
+def _first_huge_integer(data, where: str = ""):
+    """(key, value) of the first integer in ``data`` too large for a float (TOML's parser reads any number of
+    digits, and float() of it raises OverflowError), else None."""
+    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
+    for key, value in items:
+        name = f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else key
+        if isinstance(value, (dict, list)):
+            found = _first_huge_integer(value, name)
+            if found is not None:
+                return found
+        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > _FLOAT_MAX:
+            return name, value
+    return None
+
+
+_FLOAT_MAX = int(np.finfo(float).max)
+
+
+def number_text(value) -> str:
+    """A number for a message: ``:g``, or the first digits and their count for an integer too large for a float."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > _FLOAT_MAX:
+        digits = str(abs(value))
+        return f"{'-' if value < 0 else ''}{digits[:6]}... ({len(digits)} digits)"
+    return f"{value:g}"
 
 
 class Table:
@@ -123,6 +154,9 @@ class Table:
 def check_number(value: Any, name: str, *, positive=False, nonnegative=False, integer=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"'{name}' must be a number (got {value!r})")
+    if isinstance(value, int) and abs(value) > _FLOAT_MAX:  # float() would raise OverflowError
+        raise ConfigError(f"'{name}' = {number_text(value)} is too large to compute with (a number of the model is "
+                          "at most about 1.8e308)")
     v = float(value)
     if not math.isfinite(v):
         raise ConfigError(f"'{name}' must be finite (got {value!r})")
@@ -158,6 +192,8 @@ def check_seconds(value: Any, name: str) -> float | None:
         return None
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{name} must be a number of seconds (got {value!r})")
+    if isinstance(value, (int, np.integer)) and abs(int(value)) > _FLOAT_MAX:  # math.isfinite would raise
+        raise ConfigError(f"{name} = {number_text(int(value))} is too large to compute with (at most about 1.8e308)")
     if not (value > 0 and math.isfinite(value)):
         raise ConfigError(f"{name} must be a finite number > 0 (got {value:g})")
     return float(value)
