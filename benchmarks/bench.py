@@ -164,6 +164,9 @@ def numpy_baseline(n_steps: int) -> dict:
 
 # --------------------------------------------------------------------------- single runs
 def single_runs(repeats: int) -> dict:
+    """Each single-run program compiled first, then all called in turn, ``repeats`` rounds (the receding costate's
+    in 2 of them: it is 10 x slower), so that a slow spell of the shared machine slows every program alike and
+    their ratios hold (sequential medians once gave SOSMC / SMC 1.40 where interleaved calls gave 1.62-1.65)."""
     import jax
 
     import sosmc  # noqa: F401
@@ -172,22 +175,28 @@ def single_runs(repeats: int) -> dict:
 
     scn = load_scenario(SCENARIO)
     veh, unc, ref, x0 = scn.vehicle, scn.plant_uncertainty(), scn.reference, scn.initial_state()
-    out = {}
+    programs, out = {}, {}
     for label, kind, costate in (("smc", "smc", None), ("sosmc_windowed", "sosmc", "windowed"),
                                  ("sosmc_receding", "sosmc", "receding"), ("sosmc_none", "sosmc", "none")):
-        ctrl = scn.controller(kind, costate)
+        args = jax.device_put((veh, unc, ref, scn.controller(kind, costate), x0))
         t0 = time.perf_counter()
-        compiled = closed_loop.lower(veh, unc, ref, ctrl, x0, dt=scn.dt, n_steps=scn.n_steps, record=False).compile()
-        compile_s = time.perf_counter() - t0
-        reps = repeats if costate != "receding" else max(1, min(repeats, 2))
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(compiled(veh, unc, ref, ctrl, x0))
-            times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
-        out[label] = {"compile_s": compile_s, "run_s_median": med, "runs": reps, "steps_per_s": scn.n_steps / med,
-                      "real_time_factor": scn.t_final / med, "effort": float(res.metrics["effort"])}
+        compiled = closed_loop.lower(*args, dt=scn.dt, n_steps=scn.n_steps, record=False).compile()
+        programs[label] = (compiled, args, time.perf_counter() - t0, repeats if costate != "receding" else
+                           max(1, min(repeats, 2)))
+    times: dict = {label: [] for label in programs}
+    effort = {}
+    for r in range(repeats):
+        for label, (compiled, args, _, reps) in programs.items():
+            if r < reps:
+                t0 = time.perf_counter()
+                res = jax.block_until_ready(compiled(*args))
+                times[label].append(time.perf_counter() - t0)
+                effort[label] = float(res.metrics["effort"])
+    for label, (_, _, compile_s, reps) in programs.items():
+        med = statistics.median(times[label])
+        out[label] = {"compile_s": compile_s, "run_s_median": med, "run_s_min": min(times[label]), "runs": reps,
+                      "steps_per_s": scn.n_steps / med, "real_time_factor": scn.t_final / med,
+                      "effort": effort[label]}
     return out
 
 
@@ -382,6 +391,9 @@ def main() -> None:
         print(f"| sosmc reproduce, cold | {res['reproduce_cold']['wall_s']:.1f} s (rc {res['reproduce_cold']['returncode']}) | |")
     rel = abs(res["numpy_baseline"]["effort"] - res["single"]["smc"]["effort"]) / res["single"]["smc"]["effort"]
     print(f"\nNumPy baseline effort vs compiled SMC effort: relative difference {rel:.2e}")
+    one, win = res["single"]["smc"], res["single"]["sosmc_windowed"]
+    print(f"single runs (table and loop, interleaved calls): SOSMC windowed / SMC {win['run_s_median'] / one['run_s_median']:.2f} "
+          f"(medians), {win['run_s_min'] / one['run_s_min']:.2f} (least)")
 
 
 if __name__ == "__main__":
