@@ -15,6 +15,10 @@ interleaved, so that a busy spell on a shared machine slows every variant alike;
 
 Prints a Markdown table; nothing of this is shipped: the closed form is kept here as the experiment.
 
+``python benchmarks/costate_cost.py --one-lane`` builds the same variants with one run to a vector (scalar code,
+every value in registers) and times one run of 20 000 steps (``costate_cost_one_lane.json``): the costate's
+arithmetic alone, with no SIMD and none of XLA's memory traffic.
+
 ``python benchmarks/costate_cost.py --xla-single`` times the same variants (and ``costate_reference_only``,
 P' = Q x_d: the costate integrated beside the plant without reading the plant's stage state; and SMC and SOSMC
 with sin and cos in two other forms, the same bits, ``SINCOS``) as single XLA runs of 20 000 steps instead: each variant's loop compiled in turn in this process, its reference table made once, the
@@ -193,8 +197,9 @@ def _check_closed_form() -> float:
     return worst
 
 
-def worker(variant: str, runs: int, steps: int, out: str) -> None:
-    """Build the variant's compiled loop in this (fresh) process; save its C and one call's input buffers."""
+def worker(variant: str, runs: int, steps: int, out: str, lanes: int = 0) -> None:
+    """Build the variant's compiled loop in this (fresh) process, ``lanes`` runs to a vector where given (else the
+    CPU's); save its C and one call's input buffers."""
     import ctypes
 
     import jax
@@ -202,6 +207,9 @@ def worker(variant: str, runs: int, steps: int, out: str) -> None:
 
     _patch(variant)
     import sosmc.sim.native as N
+
+    if lanes:
+        N.lanes_for_cpu = lambda: lanes
     from sosmc.io.scenarios import load_scenario
     from sosmc.io.uncertainty import random_bounds
     from sosmc.model.plant import draw_random
@@ -318,7 +326,7 @@ def xla_single(calls: int = 15) -> None:
 
 def main() -> None:
     if sys.argv[1:2] == ["--worker"]:
-        worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
+        worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], int((sys.argv[6:] or [0])[0]))
         return
     if sys.argv[1:2] == ["--xla-single"]:
         xla_single()
@@ -327,15 +335,16 @@ def main() -> None:
     import os
     import tempfile
 
-    runs, steps, rounds = 256, 1000, 25
+    one_lane = sys.argv[1:2] == ["--one-lane"]
+    runs, steps, rounds, lanes = (1, 20000, 25, 1) if one_lane else (256, 1000, 25, 0)
     print(f"closed form against AD: worst relative difference {_check_closed_form():.1e}", flush=True)
     kernels = {}
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "SOSMC_NATIVE_THREADS": "1", "SOSMC_CACHE_DIR": tmp}
         for v in VARIANTS:
             dump = Path(tmp) / f"{v}.pkl"
-            subprocess.run([sys.executable, __file__, "--worker", v, str(runs), str(steps), str(dump)], check=True,
-                           env=env, capture_output=True, text=True)
+            subprocess.run([sys.executable, __file__, "--worker", v, str(runs), str(steps), str(dump), str(lanes)],
+                           check=True, env=env, capture_output=True, text=True)
             saved = pickle.loads(dump.read_bytes())
             kernels[v] = (*load_kernel(saved, Path(tmp) / v), saved["effort_sum"], saved["source"].count(";"))
             print(f"  built {v}", flush=True)
@@ -346,7 +355,8 @@ def main() -> None:
                 fn(0, n_tiles, ctypes.cast(ip, ctypes.c_void_p), ctypes.cast(op, ctypes.c_void_p))
                 times[v].append(time.perf_counter() - t0)
     smc_min, smc_med = min(times["smc"]), statistics.median(times["smc"])
-    print(f"\n{runs} runs x {steps} steps, one thread, {rounds} interleaved calls each, load {os.getloadavg()}")
+    width = f"{lanes} lane{'s' * (lanes > 1)}" if lanes else "the CPU's lanes"
+    print(f"\n{runs} runs x {steps} steps, {width}, one thread, {rounds} interleaved calls each, load {os.getloadavg()}")
     print("| variant | C statements | kernel time (min) | ÷ SMC | median ÷ SMC median | effort, sum over runs |")
     print("|---|---|---|---|---|---|")
     rows = {}
@@ -356,7 +366,8 @@ def main() -> None:
                    "statements": kernels[v][7]}
         print(f"| {v} | {kernels[v][7]} | {min(t) * 1e3:.1f} ms | {min(t) / smc_min:.2f} | "
               f"{statistics.median(t) / smc_med:.2f} | {kernels[v][6]:.10e} |")
-    Path(__file__).with_name("costate_cost.json").write_text(json.dumps(rows, indent=1))
+    name = "costate_cost_one_lane.json" if one_lane else "costate_cost.json"
+    Path(__file__).with_name(name).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
