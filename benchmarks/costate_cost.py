@@ -16,7 +16,7 @@ interleaved, so that a busy spell on a shared machine slows every variant alike;
 Prints a Markdown table; nothing of this is shipped: the closed form is kept here as the experiment.
 
 ``python benchmarks/costate_cost.py --one-lane`` builds the same variants with one run to a vector (scalar code,
-every value in registers) and times one run of 20 000 steps (``costate_cost_one_lane.json``): the costate's
+no XLA buffers) and times one run of 20 000 steps (``costate_cost_one_lane.json``): the costate's
 arithmetic alone, with no SIMD and none of XLA's memory traffic.
 
 ``python benchmarks/costate_cost.py --xla-single`` times the same variants (and ``costate_reference_only``,
