@@ -42,7 +42,7 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     except RecursionError:
         raise ConfigError(f"{what} file '{p}' nests arrays or tables too deeply to be read; flatten its "
                           "values") from None
-    too_large = _first_huge_integer(data)
+    too_large = next(((k, v) for k, v in number_leaves(data) if too_large_for_float(v)), None)
     if too_large is not None:
         key, value = too_large
         raise ConfigError(f"{what} file '{p}': '{key}' = {number_text(value)} is too large to compute with (a number "
@@ -54,19 +54,21 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     return data
 
 
-def _first_huge_integer(data, where: str = ""):
-    """(key, value) of the first integer in ``data`` too large for a float (TOML's parser reads any number of
-    digits, and float() of it raises OverflowError), else None."""
+def number_leaves(data, where: str = ""):
+    """(dotted key, value) of every number (not a bool) in nested tables and arrays, in file order."""
     items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
     for key, value in items:
         name = f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else key
         if isinstance(value, (dict, list)):
-            found = _first_huge_integer(value, name)
-            if found is not None:
-                return found
-        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > _FLOAT_MAX:
-            return name, value
-    return None
+            yield from number_leaves(value, name)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield name, value
+
+
+def too_large_for_float(value) -> bool:
+    """An integer beyond the largest float (TOML's parser reads any number of digits; float() of it raises
+    OverflowError)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and abs(int(value)) > _FLOAT_MAX
 
 
 _FLOAT_MAX = int(np.finfo(float).max)
@@ -74,8 +76,8 @@ _FLOAT_MAX = int(np.finfo(float).max)
 
 def number_text(value) -> str:
     """A number for a message: ``:g``, or the first digits and their count for an integer too large for a float."""
-    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > _FLOAT_MAX:
-        digits = str(abs(value))
+    if too_large_for_float(value):
+        digits = str(abs(int(value)))
         return f"{'-' if value < 0 else ''}{digits[:6]}... ({len(digits)} digits)"
     return f"{value:g}"
 
@@ -154,7 +156,7 @@ class Table:
 def check_number(value: Any, name: str, *, positive=False, nonnegative=False, integer=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"'{name}' must be a number (got {value!r})")
-    if isinstance(value, int) and abs(value) > _FLOAT_MAX:  # float() would raise OverflowError
+    if too_large_for_float(value):  # float() would raise OverflowError
         raise ConfigError(f"'{name}' = {number_text(value)} is too large to compute with (a number of the model is "
                           "at most about 1.8e308)")
     v = float(value)
@@ -192,8 +194,8 @@ def check_seconds(value: Any, name: str) -> float | None:
         return None
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{name} must be a number of seconds (got {value!r})")
-    if isinstance(value, (int, np.integer)) and abs(int(value)) > _FLOAT_MAX:  # math.isfinite would raise
-        raise ConfigError(f"{name} = {number_text(int(value))} is too large to compute with (at most about 1.8e308)")
+    if too_large_for_float(value):  # math.isfinite would raise
+        raise ConfigError(f"{name} = {number_text(value)} is too large to compute with (at most about 1.8e308)")
     if not (value > 0 and math.isfinite(value)):
         raise ConfigError(f"{name} must be a finite number > 0 (got {value:g})")
     return float(value)

@@ -12,7 +12,7 @@ from ..errors import ConfigError
 from ..model.terms import DOF_NAMES, INPUT_NAMES
 from ..model.thrusters import WATER_DENSITY, Thrusters, configuration_matrix, momentum_power_coeff, prepare_thrusters
 from ..model.vehicle import Vehicle, validate_vehicle
-from .toml import Table, check_matrix, check_name, check_number, check_vector, number_text, read_toml
+from .toml import Table, check_matrix, check_name, check_number, check_vector, number_leaves, number_text, read_toml
 
 def preset_names() -> list[str]:
     """Names of the vehicle presets shipped with the package."""
@@ -148,14 +148,10 @@ def check_reach(point: np.ndarray, name: str) -> np.ndarray:
     return point
 
 
-def check_magnitudes(data, where: str = "") -> None:
+def check_magnitudes(data) -> None:
     """Every number in ``data`` (a vehicle's body tables) at most MAGNITUDE in size, the first larger one named."""
-    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
-    for key, value in items:
-        name = f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else key
-        if isinstance(value, (dict, list)):
-            check_magnitudes(value, name)
-        elif isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) > MAGNITUDE:
+    for name, value in number_leaves(data):
+        if abs(value) > MAGNITUDE:
             raise ConfigError(f"'{name}' = {number_text(value)} is out of range: a vehicle's values must be at most "
                               f"{MAGNITUDE:g} in size (SI units: kg, m, s, N); check its units")
 
