@@ -292,6 +292,13 @@ def test_bad_run_values_end_in_one_line(args, needle):
      "'reference.x_speed' and 'reference.y_speed' make the path's speed reach 1e+300 m/s, more than the 100 m/s"),
     (lambda s: s.replace("attitude_deg = [0.0, 0.0, 0.0]", "attitude_deg = [0.0, 0.0, 720.0]"),
      "'initial.attitude_deg' = [0, 0, 720]: roll and yaw must be within +-180 deg"),
+    # these three ended in 'simulation diverged' with advice on dt and gains
+    (lambda s: s.replace("nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "nu = [1e300, 0.0, 0.0, 0.0, 0.0, 0.0]"),
+     "'initial.nu' starts at 1e+300 m/s, more than the 100 m/s"),
+    (lambda s: s.replace("nu = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "nu = [0.0, 0.0, 0.0, 0.0, 0.0, 30.0]"),
+     "'initial.nu' starts turning at 30 rad/s, more than a turn a second"),
+    (lambda s: s.replace("position = [0.0, 0.0, 0.0]", "position = [0.0, 2e6, 0.0]"),
+     "'initial.position' is 2e+06 m from the origin, more than 1000 km"),
 ])
 def test_gains_out_of_what_the_equations_allow_are_named(tmp_path, edit, needle):
     text = builtin_text("heading")
@@ -314,6 +321,32 @@ def test_a_lawnmower_path_too_fast_for_any_vehicle_is_named(tmp_path):
         assert_clean_error(invoke("run", path), "'reference.width' and 'reference.spacing'", needle)
     path.write_text(text.replace("width = 25.0 ", "width = 30.0 ").replace("spacing = 15.0 ", "spacing = 20.0 "))
     assert load_scenario(str(path)).reference.kind == "lawnmower"
+
+
+def test_a_table2_amplitude_that_leaves_no_body_is_named(tmp_path):
+    """Table 2 moves the centre of gravity by 0.08 m times e(t): at e = 100 the AUV-150's mass matrix is no longer
+    positive definite (m x_G^2 outgrows I_y) and the run diverged with advice on dt and gains. The bound named is
+    where the smallest eigenvalue of the plant's M(e) crosses zero."""
+    import numpy as np
+
+    from sosmc.io.scenarios import load_scenario
+    from sosmc.io.uncertainty import named_uncertainty
+    from sosmc.model.plant import plant_mass
+
+    text = builtin_text("heading").replace('kind = "reference"', 'kind = "table2"\namplitude = 100.0')
+    path = tmp_path / "big.toml"
+    path.write_text(text)
+    r = invoke("run", path)
+    assert_clean_error(r, "'uncertainty.amplitude' = 100: at the excitation e = ", "use an amplitude below ")
+    bound = float(r.output.rsplit("below ", 1)[1])
+    veh, unc = sosmc.load_vehicle("auv150"), named_uncertainty("table2")
+    lowest = [np.linalg.eigvalsh(veh.reduce_matrix(np.asarray(plant_mass(veh, unc, e))))[0]
+              for e in (0.0, 1.0, 0.999 * bound, 1.001 * bound)]
+    assert lowest[0] > 0 and lowest[1] > 0 and lowest[2] > 0 > lowest[3]
+    path.write_text(text.replace("amplitude = 100.0", "amplitude = 1e300"))
+    assert_clean_error(invoke("run", path), f"'uncertainty.amplitude' = 1e+300: at the excitation e = {bound:.3g} ")
+    path.write_text(text.replace("amplitude = 100.0", f"amplitude = {0.99 * bound!r}"))
+    assert load_scenario(str(path)).amplitude == 0.99 * bound  # just below: a body, loaded
 
 
 def test_an_integer_too_large_for_a_float_is_named_not_a_traceback(tmp_path):

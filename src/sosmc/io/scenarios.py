@@ -35,7 +35,7 @@ from .conditions import CurrentSpec, SensorSpec, actuation_of, build_conditions,
 from .files import atomic_write_text
 from .nmpc import nmpc_controller, nmpc_from_table
 from .toml import SEED_LIMIT, Table, check_name, check_seed, diagonal_or_matrix, read_toml  # noqa: F401 (re-exported)
-from .uncertainty import named_uncertainty
+from .uncertainty import check_plant_mass, named_uncertainty
 from .vehicles import preset_names, read_vehicle
 
 PAPER_SCENARIOS = ("depth", "heading", "lawnmower_25x15", "lawnmower_20x10", "lawnmower_30x20")
@@ -153,8 +153,11 @@ class Scenario:
 
     # -- pieces for the simulation
     def plant_uncertainty(self, kind: str | None = None, seed: int | None = None) -> Uncertainty:
-        return named_uncertainty(kind or self.uncertainty, seed=self.seed if seed is None else seed,
-                                 amplitude=self.amplitude)
+        kind = kind or self.uncertainty
+        unc = named_uncertainty(kind, seed=self.seed if seed is None else seed, amplitude=self.amplitude)
+        if kind == "table2":
+            check_plant_mass(self.vehicle, unc)
+        return unc
 
     def initial_state(self) -> jnp.ndarray:
         """x0 on the free DOFs; ``position0 = None`` means start on the reference pose eta_d(0)."""
@@ -468,6 +471,7 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
                           "deg (J(eta) is singular at 90 deg)")
     if any(abs(nu0[i]) > 0 for i in vehicle.locked):
         raise ConfigError("'initial.nu' must be 0 on the vehicle's locked DOFs")
+    _check_initial(nu0, position0)
     if any(abs(attitude0[i - 3]) > 0 for i in vehicle.locked if i >= 3):
         raise ConfigError("'initial.attitude_deg' must be 0 on the vehicle's locked angles (roll for the AUV-150)")
 
@@ -485,6 +489,8 @@ def scenario_from_dict(data: dict, source: str = "scenario", base: Path | None =
         vehicle_file=vehicle_file, vehicle_text=vehicle_text,
     )
     scn.controller("sosmc")  # fails early on a singular surface
+    if unc_kind == "table2":
+        scn.plant_uncertainty()  # and on an amplitude that makes the plant's mass matrix no mass matrix
     if pid is not None:
         scn.controller("pid")  # and on a bandwidth whose pole placement gives a gain <= 0
     return scn
@@ -641,6 +647,25 @@ def _check_path_speed(speed: float, *keys: str) -> None:
         raise ConfigError(f"'{keys[0]}' and '{keys[1]}' make the path's speed reach {speed:.3g} m/s, more than the "
                           f"{PATH_SPEED:g} m/s (about 200 knots) any underwater vehicle can follow; check their units "
                           "(m, m/s)")
+
+
+#: the largest initial turn rate (rad/s): a turn a second; and the farthest start from the origin (m)
+TURN_RATE = 2 * math.pi
+START_DISTANCE = 1e6
+
+
+def _check_initial(nu0, position0) -> None:
+    """The initial velocities within PATH_SPEED and TURN_RATE, the initial position within START_DISTANCE."""
+    speed, rate = math.hypot(*nu0[:3]), math.hypot(*nu0[3:])
+    if not speed <= PATH_SPEED:
+        raise ConfigError(f"'initial.nu' starts at {speed:.3g} m/s, more than the {PATH_SPEED:g} m/s (about 200 knots) "
+                          "of any underwater vehicle; check its units (u, v, w in m/s)")
+    if not rate <= TURN_RATE:
+        raise ConfigError(f"'initial.nu' starts turning at {rate:.3g} rad/s, more than a turn a second "
+                          f"({TURN_RATE:.3g} rad/s); check its units (p, q, r in rad/s)")
+    if position0 is not None and not math.hypot(*position0) <= START_DISTANCE:
+        raise ConfigError(f"'initial.position' is {math.hypot(*position0):.3g} m from the origin, more than "
+                          f"{START_DISTANCE / 1000:g} km; check its units (m)")
 
 
 MAX_TERMS = 100_000

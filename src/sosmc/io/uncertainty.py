@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from importlib import resources
 from typing import Any
@@ -11,7 +12,7 @@ import numpy as np
 
 from .._jax import jnp
 from ..errors import ConfigError
-from ..model.plant import UNCERTAINTY_KINDS, RandomBounds, Uncertainty, coriolis_terms_of, draw_random
+from ..model.plant import UNCERTAINTY_KINDS, RandomBounds, Uncertainty, coriolis_terms_of, draw_random, plant_mass
 from ..model.terms import NU_NAMES
 from .toml import Table, check_number, read_toml
 
@@ -112,6 +113,38 @@ def named_uncertainty(kind: str, *, seed: int = 0, amplitude: float = 1.0,
     lo, hi = scale if scale is not None else rnd.vector("scale", 2)
     t2 = table2_scale if table2_scale is not None else rnd.number("table2_scale", nonnegative=True)
     return draw_random(jax.random.PRNGKey(int(seed)), random_bounds(lo, hi, t2))
+
+
+def check_plant_mass(veh, unc: Uncertainty, key: str = "uncertainty.amplitude") -> None:
+    """The plant of ``unc`` must stay a body: its mass matrix on the free DOFs positive definite for every
+    excitation e in [0, amplitude]. Table 2's shift of the centre of gravity grows m r_G^2 faster than the
+    inertia, so past an amplitude of about 23 (the AUV-150) M(t) is no longer a mass matrix and the run
+    diverges; ``key`` is named, with the amplitude where the plant stops being a body (to 3 digits)."""
+    a = float(unc.amplitude)
+    if not a > 0:
+        return
+    ok = lambda es: np.asarray(_physical(veh, unc, jnp.asarray(es, dtype=float)))  # noqa: E731
+    grid = np.linspace(0.0, a, 65)
+    good = ok(grid)
+    if good.all():
+        return
+    first = int(np.argmin(good))
+    lo, hi = grid[first - 1], grid[first]
+    while hi - lo > 1e-3 * hi:  # bisection, geometric while the bracket spans decades (an amplitude of 1e300)
+        mid = math.sqrt(max(lo, 1.0) * hi) if hi > 1e3 * max(lo, 1.0) else 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok([mid])[0] else (lo, mid)
+    raise ConfigError(f"'{key}' = {a:g}: at the excitation e = {hi:.3g} the plant's mass matrix is not positive "
+                      f"definite (the deviations times e are no longer a physical body); use an amplitude below "
+                      f"{hi:.3g}")
+
+
+@jax.jit
+def _physical(veh, unc: Uncertainty, es):
+    """Per excitation in ``es``: is the plant's mass matrix on the free DOFs finite and positive definite?"""
+    M = veh.reduce_matrix(jax.vmap(lambda e: plant_mass(veh, unc, e))(es))
+    finite = jnp.all(jnp.isfinite(M), axis=(-2, -1))
+    lowest = jnp.linalg.eigvalsh(jnp.where(finite[:, None, None], M, jnp.eye(M.shape[-1])))[:, 0]
+    return finite & (lowest > 0)
 
 
 def random_bounds(lo: float = 0.0, hi: float = 2.0, table2_scale: float = 1.0) -> RandomBounds:

@@ -127,11 +127,8 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, att: C.Attitude, nu
     hydrodynamic terms act on nu - nu_c (:func:`sosmc.model._components.mass_and_forces`).
     """
     e = excitation(unc, t)
-    m = veh.mass + unc.d_mass * e
     at = C.at
-    r_G = [at(veh.r_G, i) + at(unc.d_r_G, i) * e for i in range(3)]
-    I_o = [[at(veh.inertia, i, j) + (at(unc.d_inertia, i) * e if i == j else 0.0) for j in range(3)] for i in range(3)]
-    M_A = [[at(veh.M_A, i, j) + (at(unc.d_added_mass, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    m, r_G, I_o, M_A = deviated_body(veh, unc, e)
     d_quad = [at(veh.d_quad, i) + at(unc.d_quad, i) for i in range(6)]
     W = veh.W + unc.d_mass * e * veh.g0
     M_c, (coriolis, damping, g_eta) = C.mass_and_forces(veh, nu, att, m=m, r_G=r_G, I_o=I_o, M_A=M_A,
@@ -139,8 +136,31 @@ def plant_terms(veh: Vehicle, unc: Uncertainty, t, nu: list, att: C.Attitude, nu
     sphi, sth, cth = att.sphi, att.sth, att.cth
     extra = [0.0, 0.0, 0.0, C.mul(unc.d_restoring, cth, sphi), C.mul(unc.d_restoring, sth), 0.0]
     n = [C.add(*terms) for terms in zip(coriolis, coriolis_force_deviation(unc, nu), damping, g_eta, extra)]
-    M = [[C.add(M_c[i][j], at(unc.payload, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
-    return C.reduced(veh, M, n)
+    return C.reduced(veh, with_payload(unc, M_c, e), n)
+
+
+def deviated_body(veh: Vehicle, unc: Uncertainty, e):
+    """m + dm e, r_G + dr_G e, I_o + diag(dI) e and M_A + diag(dM_A) e at the excitation e (component lists)."""
+    at = C.at
+    m = veh.mass + unc.d_mass * e
+    r_G = [at(veh.r_G, i) + at(unc.d_r_G, i) * e for i in range(3)]
+    I_o = [[at(veh.inertia, i, j) + (at(unc.d_inertia, i) * e if i == j else 0.0) for j in range(3)] for i in range(3)]
+    M_A = [[at(veh.M_A, i, j) + (at(unc.d_added_mass, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+    return m, r_G, I_o, M_A
+
+
+def with_payload(unc: Uncertainty, M_c: list, e) -> list:
+    """M = M_c + diag(payload) e."""
+    return [[C.add(M_c[i][j], C.at(unc.payload, i) * e if i == j else 0.0) for j in range(6)] for i in range(6)]
+
+
+def plant_mass(veh: Vehicle, unc: Uncertainty, e):
+    """The true plant's mass matrix M (6 x 6, all DOFs) at the excitation e: M_RB of the deviated body, plus M_A
+    and the payload (docs/uncertainty.md)."""
+    m, r_G, I_o, M_A = deviated_body(veh, unc, e)
+    M_RB = C.rigid_body_mass(m, r_G, I_o)
+    M_c = [[C.add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
+    return jnp.stack([jnp.stack([jnp.asarray(v, dtype=float) for v in row]) for row in with_payload(unc, M_c, e)])
 
 
 def plant_derivative(veh: Vehicle, unc: Uncertainty, t, x, f, *, v_c=None, tau=None):
