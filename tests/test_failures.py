@@ -152,6 +152,7 @@ def test_ctrl_c_while_the_console_script_starts_ends_in_one_line(tmp_path):
     wrote its output and exited 0. It is held until the command line runs, which ends at once in the one
     line, status 2, with nothing written (a signal landing later, in the command, ends the same way)."""
     out = tmp_path / "r.nc"
+    tested = 0
     for delay in (0.1, 0.3, 0.6, 0.9):
         p = subprocess.Popen([sys.executable, str(CONSOLE_SCRIPT), "run", "depth", "--t-final", "2", "--out",
                               str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
@@ -159,10 +160,14 @@ def test_ctrl_c_while_the_console_script_starts_ends_in_one_line(tmp_path):
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, stderr = p.communicate(timeout=120)
+        if p.returncode == -signal.SIGINT and stderr == "" and not list(tmp_path.iterdir()):
+            continue  # on a loaded machine the signal came before Python had its own handler: nothing to test
+        tested += 1
         assert p.returncode == 2, (delay, p.returncode, stderr)
         assert stderr.strip().splitlines() == ["error: interrupted; outputs already written are complete, nothing "
                                                "was left half-written"], (delay, stderr)
         assert not out.exists() and not list(tmp_path.iterdir()), delay
+    assert tested >= 2, "every signal came before the interpreter's start; nothing was tested"
 
 
 LATE_INTERRUPT = """
