@@ -257,7 +257,9 @@ def builtin_text(name):
 @pytest.mark.parametrize("args,needle", [
     (["run", "heading", "--uncertainty", "random", "--seed", str(2**63)], "0 <= seed < 2**63"),
     (["run", "heading", "--uncertainty", "random", "--seed", str(2**64 + 5)], "0 <= seed < 2**63"),
-    (["run", "depth", "--dt", "75", "--t-final", "75"], "a run needs at least 2 steps"),
+    (["run", "depth", "--dt", "75", "--t-final", "75"], "'--dt' = 75 s leaves 1 step in '--t-final' = 75 s; a run "
+                                                         "needs at least 2 steps"),
+    (["run", "depth", "--t-final", "1e300"], "'--t-final' = 1e+300 is 1e+302 steps of dt = 0.01"),  # was 't_final'
     (["run", "heading", "--out", "/proc/x.nc"], "cannot write in the folder '/proc'"),
     (["reproduce", "--out", "/proc/results"], "cannot write in '/proc'"),
     (["optimal", "heading", "--out", "/proc/o.nc"], "cannot write in the folder '/proc'"),
@@ -267,6 +269,12 @@ def builtin_text(name):
 ])
 def test_bad_run_values_end_in_one_line(args, needle):
     assert_clean_error(invoke(*args), needle)
+
+
+def test_the_python_api_names_its_own_arguments():
+    """The command line's option names are the command line's: simulate() names its keyword arguments."""
+    with pytest.raises(ConfigError, match=r"^'t_final' = 1e\+300 is 1e\+302 steps of dt = 0.01"):
+        sosmc.simulate("depth", "smc", t_final=1e300)
 
 
 @pytest.mark.parametrize("edit,needle", [

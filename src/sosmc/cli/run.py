@@ -70,7 +70,8 @@ def run(
     elif record_every != 1:
         raise SosmcError("--record-every applies to a recorded run; add --out FILE.nc")
     p = plan(scn, controller, costate=costate, uncertainty=uncertainty, seed=seed, dt=dt, t_final=t_final,
-             record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation)
+             record=out is not None, record_every=record_every, numerics=numerics, actuation=actuation,
+             names={"t_final": "--t-final", "dt": "--dt"})
     timing = None
     with console.status(f"simulating {scn.name} with {controller.upper()} (compiling on first use)"):
         if controller == "nmpc":  # the per-solve time, the run timed apart from its compilation

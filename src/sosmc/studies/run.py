@@ -85,9 +85,12 @@ class Plan(NamedTuple):
 def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, uncertainty: str | None = None,
          seed: int | None = None, dt: float | None = None, t_final: float | None = None,
          record: bool = True, record_every: int = 1, numerics: str | None = None,
-         actuation: str | None = None) -> Plan:
+         actuation: str | None = None, names: dict[str, str] | None = None) -> Plan:
     """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`). The
-    overrides are applied unchecked (``dataclasses.replace``) and checked here, each under its option's name."""
+    overrides are applied unchecked (``dataclasses.replace``) and checked here, each under its name: the
+    argument's, or what ``names`` calls it (the command line: ``{"t_final": "--t-final", "dt": "--dt"}``)."""
+    given = {"dt": dt is not None, "t_final": t_final is not None}
+    name = {k: (names or {}).get(k, k) if given[k] else k for k in given}
 
     if isinstance(scenario, (str, os.PathLike)):
         scn = load_scenario(os.fspath(scenario))
@@ -108,11 +111,11 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
         if dt is None:
             dt = AUTHORS_DT  # docs/numerics.md: the authors' fixed step
     if dt is not None:
-        scn = dataclasses.replace(scn, dt=check_seconds(dt, "dt"))
+        scn = dataclasses.replace(scn, dt=check_seconds(dt, name["dt"]))
     if t_final is not None:
-        scn = dataclasses.replace(scn, t_final=check_seconds(t_final, "t_final"))
-    check_multiple(scn.t_final, scn.dt, "t_final")
-    check_steps(scn.t_final, scn.dt)
+        scn = dataclasses.replace(scn, t_final=check_seconds(t_final, name["t_final"]))
+    check_multiple(scn.t_final, scn.dt, name["t_final"], step_name=name["dt"])
+    check_steps(scn.t_final, scn.dt, name["t_final"], name["dt"])
     if seed is not None:
         seed = check_seed(seed, "seed")
     if uncertainty is not None or seed is not None:
