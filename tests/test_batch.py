@@ -136,6 +136,8 @@ def test_scenario_batch_and_errors(scn, plants):
 @pytest.mark.parametrize("file_edit,batched,why", [
     (("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 0.0, 8.0, 1.0, 3.0, 1.0]"),
      lambda n, m: dict(lam=np.stack([np.ones(n), np.r_[1.0, 0.0, np.ones(n - 2)]])), "must be > 0 on every free DOF"),
+    (("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 1e300, 8.0, 1.0, 3.0, 1.0]"),
+     lambda n, m: dict(lam=np.stack([np.ones(n), np.r_[1.0, 1e300, np.ones(n - 2)]])), "must be at most 1e+15 in size"),
     (("delta = [0.2, 0.3, 0.27, 0.0, 0.1, 0.1]", "delta = [0.2, 1.0, 0.27, 0.0, 0.1, 0.1]"),
      lambda n, m: dict(delta=np.stack([np.full(m, 0.2), np.r_[0.2, 1.0, np.full(m - 2, 0.2)]])), "must be in [0, 1)"),
     (("Q = 2.0 ", "Q = -2.0 "), lambda n, m: dict(Q=np.stack([np.eye(2 * n), -np.eye(2 * n)])),

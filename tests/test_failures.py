@@ -289,6 +289,10 @@ def test_the_python_api_names_its_own_arguments():
     (lambda s: s.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1.0, 1.0, 0.0, 1.0, 3.0, 1.0]"),
      "'controller.lambda'"),
     (lambda s: s.replace("gamma = 1.5 ", "gamma = 0.0 "), "'controller.gamma' must be > 0"),
+    # these two ended in 'simulation diverged' (1e300 N of switching force, a cost overflowing)
+    (lambda s: s.replace("lambda = [1.0, 1.0, 8.0, 1.0, 3.0, 1.0]", "lambda = [1e300, 1.0, 8.0, 1.0, 3.0, 1.0]"),
+     "'controller.lambda' = [1e+300, 1.0, 8.0, 1.0, 3.0, 1.0] must be at most 1e+15 in size per entry"),
+    (lambda s: s.replace("Q = 2.0 ", "Q = 1e300 "), "'controller.Q' must be at most 1e+15 in size per entry"),
     (lambda s: s.replace("S1 = 1.0 ", "S1 = [1.0, 1.0, 0.0, 1.0, 1.0, 1.0] "), "'controller.S1' is singular"),
     (lambda s: s.replace("S2 = 1.0", "S2 = -1.0"), "S1^-1 S2 has an eigenvalue"),
     (lambda s: s.replace("window = 1.0 ", "window = 0.0 "), "'controller.window' must be > 0"),

@@ -14,6 +14,8 @@ import numpy as np
 SYMMETRY = 1e-9
 #: S1 with a condition number above this is singular
 SINGULAR = 1e12
+#: the largest entry of a gain: beyond any vehicle's forces and weights (lambda = 1e300 made the first step diverge)
+MAGNITUDE = 1e15
 
 
 class Fault(NamedTuple):
@@ -25,7 +27,8 @@ class Fault(NamedTuple):
 
 
 def first_fault(lam=None, gamma=None, delta=None, Q=None, U=None, S1=None, S2=None) -> Fault | None:
-    """The first condition broken, in this order: lam > 0 (Eq. 11), gamma > 0 (Eq. 12), delta in [0, 1) (Eq. 26),
+    """The first condition broken, in this order: lam, Q, U, S1 and S2 finite and at most MAGNITUDE in size per
+    entry, lam > 0 (Eq. 11), gamma > 0 (Eq. 12), delta in [0, 1) (Eq. 26),
     Q >= 0 and U > 0 symmetric (Eq. 20), I - diag(delta) U without an eigenvalue <= 0 (Eq. 26), S1 invertible
     (Eq. 17) and S1^-1 S2 with eigenvalues of positive real part (Eq. 4); None where every run meets them."""
     for gain, bad, why in _conditions(lam, gamma, delta, Q, U, S1, S2):
@@ -39,6 +42,10 @@ def _conditions(lam, gamma, delta, Q, U, S1, S2):
     """(gain, bad per run, why) of each condition, computed only when the ones before it hold."""
     a = {k: np.asarray(v, dtype=float) for k, v in dict(lam=lam, gamma=gamma, delta=delta, Q=Q, U=U, S1=S1,
                                                           S2=S2).items() if v is not None}
+    for gain in ("lam", "Q", "U", "S1", "S2"):  # delta has its own range; gamma none: a steep tanh is a sign
+        if gain in a:
+            yield gain, ~(np.abs(a[gain]) <= MAGNITUDE), (f"must be at most {MAGNITUDE:g} in size per entry (check "
+                                                          "its units)")
     if "lam" in a:
         yield "lam", a["lam"] <= 0, ("must be > 0 on every free DOF (a zero switching gain leaves that sliding "
                                      "variable unforced, Eq. 11)")
