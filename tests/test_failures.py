@@ -343,7 +343,7 @@ def test_a_lawnmower_path_too_fast_for_any_vehicle_is_named(tmp_path):
 def test_a_table2_amplitude_that_leaves_no_body_is_named(tmp_path):
     """Table 2 moves the centre of gravity by 0.08 m times e(t): at e = 100 the AUV-150's mass matrix is no longer
     positive definite (m x_G^2 outgrows I_y) and the run diverged with advice on dt and gains. The bound named is
-    where the smallest eigenvalue of the plant's M(e) crosses zero."""
+    where the smallest eigenvalue of the plant's M(e) crosses zero (to the 3 digits shown)."""
     import numpy as np
 
     from sosmc.io.scenarios import load_scenario
@@ -358,7 +358,7 @@ def test_a_table2_amplitude_that_leaves_no_body_is_named(tmp_path):
     bound = float(r.output.rsplit("below ", 1)[1])
     veh, unc = sosmc.load_vehicle("auv150"), named_uncertainty("table2")
     lowest = [np.linalg.eigvalsh(veh.reduce_matrix(np.asarray(plant_mass(veh, unc, e))))[0]
-              for e in (0.0, 1.0, 0.999 * bound, 1.001 * bound)]
+              for e in (0.0, 1.0, 0.99 * bound, 1.01 * bound)]
     assert lowest[0] > 0 and lowest[1] > 0 and lowest[2] > 0 > lowest[3]
     path.write_text(text.replace("amplitude = 100.0", "amplitude = 1e300"))
     assert_clean_error(invoke("run", path), f"'uncertainty.amplitude' = 1e+300: at the excitation e = {bound:.3g} ")
