@@ -10,12 +10,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..model.vehicle import MAGNITUDE  # lambda = 1e300 made the first step diverge
+
 #: |M - M'| above this, relative to 1 + max |M|, is not symmetric
 SYMMETRY = 1e-9
 #: S1 with a condition number above this is singular
 SINGULAR = 1e12
-#: the largest entry of a gain: beyond any vehicle's forces and weights (lambda = 1e300 made the first step diverge)
-MAGNITUDE = 1e15
 
 
 class Fault(NamedTuple):

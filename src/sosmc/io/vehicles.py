@@ -11,7 +11,7 @@ from .._jax import jnp
 from ..errors import ConfigError
 from ..model.terms import DOF_NAMES, INPUT_NAMES
 from ..model.thrusters import WATER_DENSITY, Thrusters, configuration_matrix, momentum_power_coeff, prepare_thrusters
-from ..model.vehicle import Vehicle, validate_vehicle
+from ..model.vehicle import MAGNITUDE, Vehicle, validate_vehicle
 from .toml import Table, check_matrix, check_name, check_number, check_vector, number_leaves, number_text, read_toml
 
 def preset_names() -> list[str]:
@@ -62,8 +62,6 @@ def vehicle_and_thrusters(data: dict, source: str = "vehicle") -> tuple[Vehicle,
 
 
 REACH = 1000.0  # m: a point of the body (a thruster, the centres of gravity and buoyancy) farther out is a unit slip
-MAGNITUDE = 1e15  # the largest number of a vehicle's body tables (SI units): beyond any vessel, and products of
-# a few such stay finite in float64 (1e300 made M's products overflow, or the first step diverge)
 WEIGHT_RANGE = (1e-6, 1e6)  # a thruster's allocation weight: relative to the others (1e300 overflowed the allocation)
 THRUSTER_DIAMETER = (1e-3, 100.0)  # m: a propeller disc outside these is not a vehicle's (1e-200 made the power nan)
 THRUSTER_KEYS = ("name", "position", "direction", "forward", "reverse", "time_constant", "rate_limit", "diameter",

@@ -324,6 +324,12 @@ class Terms(NamedTuple):
     n: list
 
 
+def body_mass(m, r_G: list, I_o: list, M_A: list):
+    """M_RB(m, r_G, I_o) and M_c = M_RB + M_A (6x6 lists)."""
+    M_RB = rigid_body_mass(m, r_G, I_o)
+    return M_RB, [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
+
+
 def mass_and_forces(veh, nu: list, att: Attitude, *, m, r_G: list, I_o: list, M_A: list, d_quad: list, W,
                     smooth: bool = False, nu_c: list | None = None):
     """M_c = M_RB(m, r_G, I_o) + M_A (6x6) and the force terms [C(nu) nu, D(nu) nu, g(eta)] (6-vectors)
@@ -334,8 +340,7 @@ def mass_and_forces(veh, nu: list, att: Attitude, *, m, r_G: list, I_o: list, M_
     nu_c' = [nu_c1 x omega_f; 0] is the rate of an NED-fixed current seen from the turning body, omega_f =
     T(Theta)^-1 Theta' the rate at which the model's frame turns (:func:`frame_rate`).
     """
-    M_RB = rigid_body_mass(m, r_G, I_o)
-    M = [[add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
+    M_RB, M = body_mass(m, r_G, I_o, M_A)
     g = restoring(W, veh.B_f, r_G, [at(veh.r_B, i) for i in range(3)], att)
     if nu_c is None:
         return M, [coriolis_force(M, nu), damping_force(entries(veh.D_L), d_quad, nu, smooth), g]

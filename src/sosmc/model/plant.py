@@ -157,9 +157,7 @@ def with_payload(unc: Uncertainty, M_c: list, e) -> list:
 def plant_mass(veh: Vehicle, unc: Uncertainty, e):
     """The true plant's mass matrix M (6 x 6, all DOFs) at the excitation e: M_RB of the deviated body, plus M_A
     and the payload (docs/uncertainty.md)."""
-    m, r_G, I_o, M_A = deviated_body(veh, unc, e)
-    M_RB = C.rigid_body_mass(m, r_G, I_o)
-    M_c = [[C.add(a, b) for a, b in zip(ra, rb)] for ra, rb in zip(M_RB, M_A)]
+    _, M_c = C.body_mass(*deviated_body(veh, unc, e))
     return jnp.stack([jnp.stack([jnp.asarray(v, dtype=float) for v in row]) for row in with_payload(unc, M_c, e)])
 
 

@@ -11,6 +11,12 @@ from .._jax import jnp
 from ..errors import ConfigError
 from .terms import DOF_NAMES, INPUT_NAMES, coriolis_matrix, damping_matrix, jacobian, restoring, rigid_body_mass
 
+#: the largest size of a number of the model in SI units (a vehicle's body values, a controller's gains): beyond any
+#: vessel, and products of a few such stay finite in float64 (1e300 made M's products overflow, or the first step
+#: diverge)
+MAGNITUDE = 1e15
+
+
 @dataclasses.dataclass(frozen=True)
 class Vehicle:
     """An immutable vehicle description (a JAX pytree; the static fields are part of its type).

@@ -89,8 +89,7 @@ def plan(scenario, controller: str = "sosmc", *, costate: str | None = None, unc
     """Validate a scenario and its overrides into a :class:`Plan` (arguments as for :func:`simulate`). The
     overrides are applied unchecked (``dataclasses.replace``) and checked here, each under its name: the
     argument's, or what ``names`` calls it (the command line: ``{"t_final": "--t-final", "dt": "--dt"}``)."""
-    given = {"dt": dt is not None, "t_final": t_final is not None}
-    name = {k: (names or {}).get(k, k) if given[k] else k for k in given}
+    name = {k: (names or {}).get(k, k) if v is not None else k for k, v in (("dt", dt), ("t_final", t_final))}
 
     if isinstance(scenario, (str, os.PathLike)):
         scn = load_scenario(os.fspath(scenario))
